@@ -1,0 +1,35 @@
+//! Command-line edge: argument parsing and human/JSON output. Library errors become `anyhow`
+//! errors here, with context naming what the user asked for.
+
+use clap::{Parser, Subcommand};
+
+mod bench;
+mod gpu_args;
+mod info;
+mod sim;
+
+/// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
+#[derive(Debug, Parser)]
+#[command(name = "ardup-gpu", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Adapters found, the one chosen and why, its features and limits.
+    Info(info::InfoArgs),
+    /// Kernel microbenchmarks (GFLOP/s, GB/s, ratio to a same-run CPU baseline).
+    Bench(bench::BenchArgs),
+    /// Tabletop manipulation suite: collect datasets, render scenes, replay and evaluate policies.
+    Sim(sim::SimArgs),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Info(args) => info::run(args),
+        Command::Bench(args) => bench::run(args),
+        Command::Sim(args) => sim::run(args),
+    }
+}

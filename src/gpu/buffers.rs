@@ -1,0 +1,100 @@
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use super::device::Gpu;
+
+/// Recycles storage buffers by exact (rounded) size, so repeated graph compiles and eager op
+/// calls do not pay buffer creation each time. Bounded: beyond `max_retained_bytes` buffers are
+/// dropped instead of kept.
+#[derive(Debug)]
+pub struct BufferPool {
+    free: HashMap<u64, Vec<Arc<wgpu::Buffer>>>,
+    retained_bytes: u64,
+    pub max_retained_bytes: u64,
+}
+
+impl Default for BufferPool {
+    fn default() -> Self {
+        BufferPool {
+            free: HashMap::new(),
+            retained_bytes: 0,
+            max_retained_bytes: 512 << 20,
+        }
+    }
+}
+
+/// Size classes: 256-byte granularity up to 64 KiB, then 1/8 steps of the next power of two, so
+/// reuse wastes at most ~12 %.
+fn size_class(bytes: u64) -> u64 {
+    let b = bytes.max(256);
+    if b <= 65536 {
+        return b.div_ceil(256) * 256;
+    }
+    let step = b.next_power_of_two() / 8;
+    b.div_ceil(step) * step
+}
+
+impl BufferPool {
+    pub fn retained_bytes(&self) -> u64 {
+        self.retained_bytes
+    }
+}
+
+impl Gpu {
+    /// A storage buffer of at least `bytes`, from the pool when one is free.
+    pub fn pooled_buffer(&self, bytes: u64) -> Arc<wgpu::Buffer> {
+        let class = size_class(bytes);
+        let mut pool = self.pool.lock().expect("buffer pool poisoned");
+        if let Some(buf) = pool.free.get_mut(&class).and_then(|v| v.pop()) {
+            pool.retained_bytes -= class;
+            return buf;
+        }
+        drop(pool);
+        Arc::new(self.create_storage_buffer(class, "pooled"))
+    }
+
+    /// Returns a buffer to the pool once nothing else holds it.
+    pub fn recycle(&self, buffer: Arc<wgpu::Buffer>) {
+        if Arc::strong_count(&buffer) != 1 {
+            return;
+        }
+        let class = buffer.size();
+        if class != size_class(class) {
+            return;
+        }
+        let mut pool = self.pool.lock().expect("buffer pool poisoned");
+        if pool.retained_bytes + class > pool.max_retained_bytes {
+            return;
+        }
+        pool.retained_bytes += class;
+        pool.free.entry(class).or_default().push(buffer);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::size_class;
+
+    #[test]
+    fn size_classes_cover_and_bound_waste() {
+        for bytes in [
+            1u64,
+            255,
+            256,
+            257,
+            65536,
+            65537,
+            1 << 20,
+            (1 << 20) + 1,
+            3 << 27,
+        ] {
+            let c = size_class(bytes);
+            assert!(c >= bytes);
+            assert!(
+                c as f64 <= (bytes.max(256) as f64) * 1.13 + 256.0,
+                "{bytes} -> {c}"
+            );
+            assert_eq!(size_class(c), c, "classes are fixed points");
+        }
+    }
+}

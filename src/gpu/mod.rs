@@ -1,0 +1,14 @@
+//! Device layer: adapter choice, device with the adapter's own limits, buffer pool, pipeline
+//! cache, shader registry and the timestamp profiler.
+
+mod buffers;
+mod device;
+mod pipelines;
+mod profiler;
+pub mod shaders;
+
+pub use buffers::BufferPool;
+pub use device::{AdapterClass, AdapterReport, Gpu, GpuOptions};
+pub(crate) use pipelines::CompiledPipeline;
+pub use pipelines::{BindingKind, PipelineCache, PipelineKey};
+pub use profiler::{OpTiming, ProfileReport};

@@ -1,0 +1,16 @@
+//! ardup-gpu: ARDuP (Active Region Video Diffusion for Universal Policies) on portable WGSL compute.
+//!
+//! Layers, bottom up: [`gpu`] (device, buffers, pipelines, profiling), [`tensor`] (GPU and host
+//! tensors), [`ops`] (one op family per file: shape rule, kernel launch, CPU reference), [`graph`]
+//! (static graph builder, liveness memory plan, recorded executor), and the application layers on
+//! top ([`sim`] the tabletop suite).
+
+pub mod bench;
+pub mod error;
+pub mod gpu;
+pub mod graph;
+pub mod ops;
+pub mod sim;
+pub mod tensor;
+
+pub use error::{Error, Result};

@@ -1,0 +1,33 @@
+use clap::Parser;
+
+mod cli;
+
+fn main() -> std::process::ExitCode {
+    quiet_wayland_probe();
+    let args = cli::Cli::parse();
+    match cli::run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Mesa's Vulkan WSI probes libwayland, which prints "XDG_RUNTIME_DIR is invalid" about ten
+/// times on headless machines. Pointing it at a private directory silences that; nothing else
+/// reads it. Runs before any thread exists, so setting the variable is sound.
+fn quiet_wayland_probe() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("ardup-gpu-xdg-{}", std::process::id()));
+    if std::fs::create_dir_all(&dir).is_ok() {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+        }
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
+    }
+}

@@ -1,0 +1,255 @@
+//! Op families. Each file holds one family: its shape rule (`Op::infer`), its kernel launch
+//! (`Op::plan`, naming WGSL entry points in `shaders/<family>.wgsl`) and a plain Rust CPU reference
+//! (`Op::cpu`). The graph executor schedules ops; `run` and `run_cpu` execute one op eagerly.
+//!
+//! Conventions every kernel follows:
+//! - binding 0 is `var<uniform> p: Params` (bound with a dynamic offset into the graph's uniform
+//!   arena); storage bindings follow from 1 in the order of `Dispatch::bindings`, inputs as
+//!   `var<storage, read>`, outputs and scratch as `var<storage, read_write>`;
+//! - shapes travel in the uniform block, never in the shader text; override constants specialise
+//!   (workgroup size, tile sizes, fused activation);
+//! - storage uses the `elem`/`elem4` aliases (f32 or f16) and arithmetic is f32;
+//! - a kernel guards every access itself (shaders are compiled without bounds-check transforms);
+//! - grids wider than `max_compute_workgroups_per_dimension` are folded into y and z with [`grid`].
+
+use std::fmt::Debug;
+
+use crate::error::{Error, Result};
+use crate::gpu::{BindingKind, Gpu};
+use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+
+pub mod elementwise;
+
+/// Where a storage binding's buffer comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slot {
+    Input(usize),
+    Output(usize),
+    /// A temporary the op asked for in `KernelPlan::scratch`, live only during the op.
+    Scratch(usize),
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Bind {
+    pub slot: Slot,
+    /// Byte range within the slot's tensor, for binding part of a tensor over the binding limit.
+    /// The start must be a multiple of `min_storage_buffer_offset_alignment`.
+    pub range: Option<(u64, u64)>,
+    pub kind: BindingKind,
+}
+
+impl Bind {
+    pub fn input(i: usize) -> Bind {
+        Bind {
+            slot: Slot::Input(i),
+            range: None,
+            kind: BindingKind::ReadOnly,
+        }
+    }
+
+    pub fn output(i: usize) -> Bind {
+        Bind {
+            slot: Slot::Output(i),
+            range: None,
+            kind: BindingKind::ReadWrite,
+        }
+    }
+
+    pub fn scratch(i: usize) -> Bind {
+        Bind {
+            slot: Slot::Scratch(i),
+            range: None,
+            kind: BindingKind::ReadWrite,
+        }
+    }
+
+    /// Binds bytes `[offset, offset + size)` of the slot only.
+    pub fn range(mut self, offset: u64, size: u64) -> Bind {
+        self.range = Some((offset, size));
+        self
+    }
+}
+
+/// One compute dispatch of a kernel.
+#[derive(Debug, Clone)]
+pub struct Dispatch {
+    pub shader: &'static str,
+    pub entry: &'static str,
+    pub dtype: DType,
+    pub constants: Vec<(String, f64)>,
+    pub params: Vec<u8>,
+    pub bindings: Vec<Bind>,
+    pub workgroups: [u32; 3],
+    /// Sub-kernel name for the profiler table ("stats", "apply"); the op name is prefixed.
+    pub label: Option<&'static str>,
+}
+
+impl Dispatch {
+    pub fn new(shader: &'static str, entry: &'static str, dtype: DType) -> Dispatch {
+        Dispatch {
+            shader,
+            entry,
+            dtype,
+            constants: Vec::new(),
+            params: Vec::new(),
+            bindings: Vec::new(),
+            workgroups: [1, 1, 1],
+            label: None,
+        }
+    }
+
+    pub fn params<T: bytemuck::Pod>(mut self, params: &T) -> Self {
+        self.params = bytemuck::bytes_of(params).to_vec();
+        self
+    }
+
+    pub fn bind(mut self, bind: Bind) -> Self {
+        self.bindings.push(bind);
+        self
+    }
+
+    pub fn constant(mut self, name: &str, value: f64) -> Self {
+        self.constants.push((name.to_string(), value));
+        self
+    }
+
+    pub fn workgroups(mut self, workgroups: [u32; 3]) -> Self {
+        self.workgroups = workgroups;
+        self
+    }
+
+    pub fn label(mut self, label: &'static str) -> Self {
+        self.label = Some(label);
+        self
+    }
+}
+
+/// What an op needs from the executor: temporaries (bytes each) and its dispatches, in order.
+#[derive(Debug, Clone, Default)]
+pub struct KernelPlan {
+    pub scratch: Vec<u64>,
+    pub dispatches: Vec<Dispatch>,
+}
+
+impl KernelPlan {
+    pub fn single(dispatch: Dispatch) -> Self {
+        KernelPlan {
+            scratch: Vec::new(),
+            dispatches: vec![dispatch],
+        }
+    }
+}
+
+/// Work of one op, for the profiler's GFLOP/s and GB/s columns.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Cost {
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+impl Cost {
+    /// Bytes read and written once each, no flops.
+    pub fn memory(inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        Cost {
+            flops: 0.0,
+            bytes: inputs.iter().chain(outputs).map(|d| d.bytes() as f64).sum(),
+        }
+    }
+}
+
+/// An op: shape rule, GPU plan and CPU reference.
+pub trait Op: Debug + Send + Sync {
+    /// Family-level name for errors and the profiler ("matmul", "conv2d", ...).
+    fn name(&self) -> &'static str;
+
+    /// Shape rule: output descriptors from input descriptors, or an error naming the mismatch.
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>>;
+
+    /// Kernel launches for these (already inferred) shapes on this device.
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan>;
+
+    /// Plain Rust reference, f32 throughout.
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>>;
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        Cost::memory(inputs, outputs)
+    }
+}
+
+/// Errors unless exactly `n` inputs were given.
+pub fn expect_inputs(op: &str, inputs: &[TensorDesc], n: usize) -> Result<()> {
+    if inputs.len() != n {
+        return Err(Error::shape(
+            op,
+            format!("expects {n} inputs, got {}", inputs.len()),
+        ));
+    }
+    Ok(())
+}
+
+/// Errors unless all inputs share one dtype; returns it.
+pub fn common_dtype(op: &str, inputs: &[TensorDesc]) -> Result<DType> {
+    let dtype = inputs.first().map(|d| d.dtype).unwrap_or(DType::F32);
+    if let Some(d) = inputs.iter().find(|d| d.dtype != dtype) {
+        return Err(Error::shape(
+            op,
+            format!(
+                "all inputs must share one storage dtype: {} vs {}",
+                dtype.name(),
+                d.dtype.name()
+            ),
+        ));
+    }
+    Ok(dtype)
+}
+
+/// Folds `workgroups` into a grid that respects the per-dimension limit. Kernels recover the
+/// linear index as `wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y` and skip indices past the end.
+pub fn grid(gpu: &Gpu, workgroups: u64) -> [u32; 3] {
+    let limit = gpu.limits.max_compute_workgroups_per_dimension.max(1) as u64;
+    let n = workgroups.max(1);
+    if n <= limit {
+        return [n as u32, 1, 1];
+    }
+    let y = n.div_ceil(limit);
+    if y <= limit {
+        return [n.div_ceil(y) as u32, y as u32, 1];
+    }
+    let z = y.div_ceil(limit);
+    let per_z = n.div_ceil(z);
+    let yy = per_z.div_ceil(limit);
+    [per_z.div_ceil(yy) as u32, yy as u32, z as u32]
+}
+
+/// Runs one op on the GPU (inputs are bound in place; outputs are fresh tensors).
+pub fn run(gpu: &Gpu, op: impl Op + 'static, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
+    let mut g = crate::graph::Graph::new();
+    let ids: Vec<_> = inputs
+        .iter()
+        .enumerate()
+        .map(|(i, t)| g.constant(&format!("in{i}"), (*t).clone()))
+        .collect();
+    let outs = g.op_multi(op.name(), op, &ids)?;
+    for (i, o) in outs.iter().enumerate() {
+        g.output(&format!("out{i}"), *o);
+    }
+    let exec = g.compile(gpu)?;
+    exec.run(gpu)?;
+    Ok(exec.outputs().into_iter().map(|(_, t)| t).collect())
+}
+
+/// Runs one op's CPU reference after checking its shape rule.
+pub fn run_cpu(op: &dyn Op, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+    let descs: Vec<_> = inputs.iter().map(|t| t.desc(DType::F32)).collect();
+    let expect = op.infer(&descs)?;
+    let outs = op.cpu(inputs)?;
+    for (o, d) in outs.iter().zip(&expect) {
+        if o.shape != d.shape {
+            return Err(Error::shape(
+                op.name(),
+                format!("CPU reference gave {:?}, shape rule {:?}", o.shape, d.shape),
+            ));
+        }
+    }
+    Ok(outs)
+}

@@ -1,0 +1,1 @@
+//! Tabletop manipulation suite (CLIPort-style tasks): world, kinematics, oracle, datasets, scoring.

@@ -1,0 +1,106 @@
+//! Shared test helpers: one device per test binary, and tolerance checks that report where and
+//! by how much a kernel differs from its CPU reference.
+#![allow(dead_code)]
+
+use std::sync::OnceLock;
+
+use ardup_gpu::gpu::{Gpu, GpuOptions};
+use ardup_gpu::ops::{self, Op};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor};
+
+/// The test device: whatever `Gpu::new` picks (lavapipe in CI), one per test binary because
+/// device creation costs ~100 ms on lavapipe and tests run in parallel.
+pub fn gpu() -> &'static Gpu {
+    static GPU: OnceLock<Gpu> = OnceLock::new();
+    GPU.get_or_init(|| Gpu::new(&GpuOptions::from_env()).expect("a wgpu adapter (CI: lavapipe)"))
+}
+
+/// Storage dtypes this device can test.
+pub fn dtypes() -> Vec<DType> {
+    if gpu().supports_f16() {
+        vec![DType::F32, DType::F16]
+    } else {
+        vec![DType::F32]
+    }
+}
+
+/// Asserts |gpu - cpu| <= atol + rtol * |cpu| elementwise.
+pub fn assert_close(got: &HostTensor, want: &HostTensor, atol: f32, rtol: f32, ctx: &str) {
+    assert_eq!(got.shape, want.shape, "{ctx}: shape");
+    let mut worst = (0.0f32, 0usize);
+    for (i, (g, w)) in got.data.iter().zip(&want.data).enumerate() {
+        let excess = if g.is_nan() || w.is_nan() {
+            if g.is_nan() && w.is_nan() {
+                0.0
+            } else {
+                f32::INFINITY
+            }
+        } else {
+            (g - w).abs() - (atol + rtol * w.abs())
+        };
+        if excess > worst.0 {
+            worst = (excess, i);
+        }
+    }
+    let i = worst.1;
+    assert!(
+        worst.0 <= 0.0,
+        "{ctx}: element {i} got {} want {} (atol {atol}, rtol {rtol})",
+        got.data[i],
+        want.data[i]
+    );
+}
+
+/// Runs `op` on the GPU and its CPU reference on the same (dtype-rounded) inputs, and checks
+/// every output within tolerance.
+pub fn check_op(
+    op: impl Op + Clone + 'static,
+    inputs: &[HostTensor],
+    dtype: DType,
+    atol: f32,
+    rtol: f32,
+    ctx: &str,
+) {
+    let g = gpu();
+    let rounded: Vec<HostTensor> = inputs.iter().map(|h| h.rounded(dtype)).collect();
+    let tensors: Vec<Tensor> = inputs
+        .iter()
+        .map(|h| Tensor::upload(g, h, dtype).expect("upload"))
+        .collect();
+    let refs: Vec<&Tensor> = tensors.iter().collect();
+    let outs = ops::run(g, op.clone(), &refs).unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    let host_refs: Vec<&HostTensor> = rounded.iter().collect();
+    let want = ops::run_cpu(&op, &host_refs).unwrap_or_else(|e| panic!("{ctx}: cpu: {e}"));
+    assert_eq!(outs.len(), want.len(), "{ctx}: output count");
+    for (k, (o, w)) in outs.iter().zip(&want).enumerate() {
+        let got = o.download(g).expect("download");
+        assert_close(
+            &got,
+            w,
+            atol,
+            rtol,
+            &format!("{ctx} [{} output {k}]", dtype.name()),
+        );
+    }
+}
+
+/// Small deterministic generator for random shapes in tests.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+
+    /// Uniform in lo..=hi.
+    pub fn range(&mut self, lo: usize, hi: usize) -> usize {
+        lo + (self.next_u64() % (hi - lo + 1) as u64) as usize
+    }
+}

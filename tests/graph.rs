@@ -1,0 +1,194 @@
+mod common;
+
+use ardup_gpu::error::Error;
+use ardup_gpu::gpu::{Gpu, GpuOptions};
+use ardup_gpu::graph::Graph;
+use ardup_gpu::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
+use ardup_gpu::ops::{self};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use common::{assert_close, gpu};
+
+/// x -> silu -> (+ b broadcast) -> * x -> gelu, with a reshape view in the middle.
+fn chain(g: &mut Graph, b: Tensor) -> ardup_gpu::Result<()> {
+    let x = g.input("x", TensorDesc::f32([4, 3, 5]));
+    let b = g.constant("b", b);
+    let s = g.op("silu", Unary(UnaryKind::Silu), &[x])?;
+    let v = g.reshape(s, [4, 15])?;
+    let v = g.reshape(v, [4, 3, 5])?;
+    let a = g.op("add_b", Binary(BinaryKind::Add), &[v, b])?;
+    let m = g.op("mul_x", Binary(BinaryKind::Mul), &[a, x])?;
+    let y = g.op("gelu", Unary(UnaryKind::GeluErf), &[m])?;
+    g.output("y", y);
+    g.output("silu", s);
+    Ok(())
+}
+
+#[test]
+fn recorded_graph_matches_op_by_op_and_cpu() {
+    let g0 = gpu();
+    let xh = HostTensor::random([4, 3, 5], 7, 2.0);
+    let bh = HostTensor::random([3, 1], 8, 1.0);
+    let b = Tensor::upload(g0, &bh, DType::F32).unwrap();
+    let mut g = Graph::new();
+    chain(&mut g, b.clone()).unwrap();
+    let want = g.run_cpu(g0, &[("x", &xh)]).unwrap();
+    let exec = g.clone().compile(g0).unwrap();
+    assert_eq!(exec.dispatch_count(), 4);
+    exec.set_input(g0, "x", &xh).unwrap();
+    exec.run(g0).unwrap();
+    let got = exec.download_outputs(g0).unwrap();
+
+    // Op by op through the eager path.
+    let x = Tensor::upload(g0, &xh, DType::F32).unwrap();
+    let s = &ops::run(g0, Unary(UnaryKind::Silu), &[&x]).unwrap()[0];
+    let a = &ops::run(g0, Binary(BinaryKind::Add), &[s, &b]).unwrap()[0];
+    let m = &ops::run(g0, Binary(BinaryKind::Mul), &[a, &x]).unwrap()[0];
+    let y = ops::run(g0, Unary(UnaryKind::GeluErf), &[m]).unwrap()[0]
+        .download(g0)
+        .unwrap();
+
+    let by_name =
+        |v: &[(String, HostTensor)], n: &str| v.iter().find(|(k, _)| k == n).unwrap().1.clone();
+    assert_eq!(
+        by_name(&got, "y").data,
+        y.data,
+        "recorded vs op-by-op must be bit-identical"
+    );
+    assert_close(
+        &by_name(&got, "y"),
+        &by_name(&want, "y"),
+        1e-5,
+        1e-5,
+        "graph vs cpu",
+    );
+    assert_close(
+        &by_name(&got, "silu"),
+        &by_name(&want, "silu"),
+        1e-6,
+        1e-6,
+        "silu output",
+    );
+
+    // Running again with the same input gives the same bits.
+    exec.run(g0).unwrap();
+    assert_eq!(exec.download_outputs(g0).unwrap(), got);
+}
+
+#[test]
+fn memory_plan_reuses_buffers_in_a_long_chain() {
+    let g0 = gpu();
+    let mut g = Graph::new();
+    let mut x = g.input("x", TensorDesc::f32([1024]));
+    for i in 0..20 {
+        x = g
+            .op(&format!("silu{i}"), Unary(UnaryKind::Silu), &[x])
+            .unwrap();
+    }
+    g.output("y", x);
+    let exec = g.compile(g0).unwrap();
+    let m = exec.memory();
+    assert_eq!(m.unplanned_bytes, 20 * 4096);
+    assert_eq!(
+        m.planned_bytes,
+        2 * 4096,
+        "a chain needs two ping-pong buffers: {m:?}"
+    );
+    assert_eq!(m.buffers, 2);
+    let xh = HostTensor::random([1024], 3, 3.0);
+    exec.set_input(g0, "x", &xh).unwrap();
+    exec.run(g0).unwrap();
+    let got = exec.output("y").unwrap().download(g0).unwrap();
+    let mut want = xh.clone();
+    for _ in 0..20 {
+        want.data
+            .iter_mut()
+            .for_each(|v| *v = UnaryKind::Silu.apply(*v));
+    }
+    assert_close(&got, &want, 1e-6, 1e-5, "20 silus");
+}
+
+#[test]
+fn debug_mode_names_first_node_producing_non_finite_values() {
+    let g0 = gpu();
+    let mut g = Graph::new();
+    let x = g.input("x", TensorDesc::f32([8]));
+    let z = g.input("zero", TensorDesc::f32([8]));
+    let a = g.op("fine", Unary(UnaryKind::Silu), &[x]).unwrap();
+    let d = g
+        .op("divide_by_zero", Binary(BinaryKind::Div), &[a, z])
+        .unwrap();
+    let e = g.op("after", Unary(UnaryKind::Silu), &[d]).unwrap();
+    g.output("e", e);
+    let exec = g.compile(g0).unwrap();
+    exec.set_input(g0, "x", &HostTensor::from_fn([8], |i| i as f32 - 3.5))
+        .unwrap();
+    exec.set_input(g0, "zero", &HostTensor::zeros([8])).unwrap();
+    match exec.run_debug(g0) {
+        Err(Error::NonFinite { node, .. }) => assert_eq!(node, "divide_by_zero"),
+        other => panic!("expected NonFinite, got {other:?}"),
+    }
+}
+
+#[test]
+fn tensor_over_binding_limit_is_a_clear_error() {
+    let g0 = gpu();
+    let limit = g0.limits.max_storage_buffer_binding_size as usize;
+    let n = limit / 4 + 1024;
+    if (n * 4) as u64 > g0.limits.max_buffer_size {
+        return; // this adapter cannot even allocate it; nothing to check
+    }
+    let mut g = Graph::new();
+    let x = g.input("big", TensorDesc::f32([n]));
+    let y = g.op("silu", Unary(UnaryKind::Silu), &[x]).unwrap();
+    g.output("y", y);
+    let err = g.compile(g0).err().expect("over the binding limit");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("max_storage_buffer_binding_size") && msg.contains("silu"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn shape_errors_name_the_node() {
+    let mut g = Graph::new();
+    let a = g.input("a", TensorDesc::f32([2, 3]));
+    let b = g.input("b", TensorDesc::f32([4]));
+    let err = g
+        .op("bad_add", Binary(BinaryKind::Add), &[a, b])
+        .unwrap_err();
+    assert!(err.to_string().contains("bad_add"), "{err}");
+}
+
+#[test]
+fn unknown_adapter_lists_the_adapters_found() {
+    let err = Gpu::new(&GpuOptions {
+        adapter: Some("no-such-gpu-xyz".into()),
+        ..Default::default()
+    })
+    .unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("no-such-gpu-xyz") && msg.contains("adapters found"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn profiler_times_every_dispatch() {
+    let g0 = gpu();
+    if !g0.supports_timestamps() {
+        return;
+    }
+    let mut g = Graph::new();
+    let x = g.input("x", TensorDesc::f32([4096]));
+    let a = g.op("s1", Unary(UnaryKind::Silu), &[x]).unwrap();
+    let b = g.op("s2", Binary(BinaryKind::Add), &[a, x]).unwrap();
+    g.output("b", b);
+    let exec = g.compile(g0).unwrap();
+    let report = exec.profile(g0).unwrap();
+    assert_eq!(report.dispatches.len(), 2);
+    assert_eq!(report.rows.len(), 2);
+    assert!(report.total_ns() > 0.0);
+    assert!(report.to_string().contains("unary"));
+}
