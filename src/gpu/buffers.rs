@@ -23,14 +23,14 @@ impl Default for BufferPool {
     }
 }
 
-/// Size classes: 256-byte granularity up to 64 KiB, then 1/8 steps of the next power of two, so
-/// reuse wastes at most ~12 %.
+/// Size classes: 256-byte granularity up to 64 KiB, then steps of 1/8 of the largest power of two
+/// not above the size, so reuse wastes at most 12.5 %.
 fn size_class(bytes: u64) -> u64 {
     let b = bytes.max(256);
     if b <= 65536 {
         return b.div_ceil(256) * 256;
     }
-    let step = b.next_power_of_two() / 8;
+    let step = (1u64 << (63 - b.leading_zeros())) / 8;
     b.div_ceil(step) * step
 }
 
