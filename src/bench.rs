@@ -55,7 +55,14 @@ pub struct BenchResult {
 /// Every registered case. Families add theirs here.
 pub fn cases() -> Vec<BenchCase> {
     let mut all = Vec::new();
+    all.extend(crate::ops::matmul::bench_cases());
+    all.extend(crate::ops::conv::bench_cases());
+    all.extend(crate::ops::norm::bench_cases());
+    all.extend(crate::ops::attention::bench_cases());
     all.extend(crate::ops::elementwise::bench_cases());
+    all.extend(crate::ops::tensor::bench_cases());
+    all.extend(crate::ops::random::bench_cases());
+    all.extend(crate::ops::sampler::bench_cases());
     all
 }
 

@@ -11,6 +11,10 @@
 //! - storage uses the `elem`/`elem4` aliases (f32 or f16) and arithmetic is f32;
 //! - a kernel guards every access itself (shaders are compiled without bounds-check transforms);
 //! - grids wider than `max_compute_workgroups_per_dimension` are folded into y and z with [`grid`].
+//!
+//! Activation layout: images are NCHW; clips are [B, F, C, H, W] (frames outer), so a per-frame
+//! spatial op sees plain NCHW with N = B*F, the temporal ops stride over F, and a reshape between
+//! the two views is free.
 
 use std::fmt::Debug;
 
@@ -18,7 +22,14 @@ use crate::error::{Error, Result};
 use crate::gpu::{BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
+pub mod attention;
+pub mod conv;
 pub mod elementwise;
+pub mod matmul;
+pub mod norm;
+pub mod random;
+pub mod sampler;
+pub mod tensor;
 
 /// Where a storage binding's buffer comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
