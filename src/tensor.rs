@@ -14,12 +14,15 @@ use crate::gpu::Gpu;
 pub enum DType {
     F32,
     F16,
+    /// Integer storage for indices (token ids, gather positions). Host values are f32 holding
+    /// integers, exact below 2^24.
+    U32,
 }
 
 impl DType {
     pub fn size(self) -> usize {
         match self {
-            DType::F32 => 4,
+            DType::F32 | DType::U32 => 4,
             DType::F16 => 2,
         }
     }
@@ -28,6 +31,7 @@ impl DType {
         match self {
             DType::F32 => "f32",
             DType::F16 => "f16",
+            DType::U32 => "u32",
         }
     }
 }
@@ -165,6 +169,10 @@ impl HostTensor {
     pub fn rounded(&self, dtype: DType) -> HostTensor {
         match dtype {
             DType::F32 => self.clone(),
+            DType::U32 => HostTensor {
+                shape: self.shape.clone(),
+                data: self.data.iter().map(|&v| v.round().max(0.0)).collect(),
+            },
             DType::F16 => HostTensor {
                 shape: self.shape.clone(),
                 data: self
@@ -180,6 +188,14 @@ impl HostTensor {
     pub fn to_bytes(&self, dtype: DType) -> Vec<u8> {
         let mut bytes = match dtype {
             DType::F32 => bytemuck::cast_slice(&self.data).to_vec(),
+            DType::U32 => {
+                let ints: Vec<u32> = self
+                    .data
+                    .iter()
+                    .map(|&v| v.round().max(0.0) as u32)
+                    .collect();
+                bytemuck::cast_slice(&ints).to_vec()
+            }
             DType::F16 => {
                 let halves: Vec<half::f16> =
                     self.data.iter().map(|&v| half::f16::from_f32(v)).collect();
@@ -202,6 +218,10 @@ impl HostTensor {
         }
         let data = match dtype {
             DType::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[..need]),
+            DType::U32 => bytemuck::pod_collect_to_vec::<u8, u32>(&bytes[..need])
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
             DType::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(&bytes[..need])
                 .into_iter()
                 .map(f32::from)

@@ -33,6 +33,9 @@ pub fn instantiate(name: &str, dtype: DType) -> Result<String> {
         DType::F16 => format!(
             "enable f16; {src}\nalias elem = f16;\nalias elem2 = vec2<f16>;\nalias elem4 = vec4<f16>;\n"
         ),
+        DType::U32 => format!(
+            "{src}\nalias elem = u32;\nalias elem2 = vec2<u32>;\nalias elem4 = vec4<u32>;\n"
+        ),
     })
 }
 
