@@ -10,6 +10,7 @@ fn tol(dtype: DType) -> (f32, f32) {
     match dtype {
         DType::F32 => (2e-6, 2e-6),
         DType::F16 => (1e-3, 1e-3),
+        DType::U32 => unreachable!("elementwise ops are float-only"),
     }
 }
 
