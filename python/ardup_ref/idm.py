@@ -1,0 +1,128 @@
+"""Latent inverse dynamics model: two adjacent frame latents -> 7-d action.
+
+ARDuP describes it only as "conv layers with skip connections, then a linear
+layer" (models.md section 5); this is our concrete, config-driven version:
+
+  stem            Conv2d(2*C, channels[0], 3, pad 1)
+  stages.{s}.blocks.{j}   residual block: norm1 GN -> SiLU -> conv1 3x3 ->
+                          norm2 GN -> SiLU -> conv2 3x3, + skip (1x1 `skip`
+                          only where the width changes, i.e. j == 0 and
+                          channels[s-1] != channels[s])
+  stages.{s}.down         Conv2d 3x3 stride 2, pad 1 (not after the last stage)
+  norm_out        GN, then SiLU
+  head            Linear(channels[-1] * h * w, action_dim), on the C-major
+                  flatten of [N, C, h, w] (index c*h*w + y*w + x)
+
+Input: z [B, 2, C, H, W] (frames t, t+1 in the clip layout), concatenated on
+channels in frame order. Output: the *normalised* action; `denormalize`
+applies a = y * std + mean with the per-dimension statistics stored in the
+config (and so in the weights' metadata).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as Fn
+
+
+@dataclass
+class IDMConfig:
+    latent_channels: int = 4
+    latent_size: list = field(default_factory=lambda: [16, 16])  # [H, W]
+    channels: list = field(default_factory=lambda: [64, 64, 64])
+    blocks_per_stage: int = 1
+    norm_groups: int = 8
+    norm_eps: float = 1e-5
+    action_dim: int = 7
+    action_names: list = field(
+        default_factory=lambda: ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+    )
+    action_mean: list = field(default_factory=lambda: [0.0] * 7)
+    action_std: list = field(default_factory=lambda: [1.0] * 7)
+
+    @property
+    def out_size(self):
+        n = len(self.channels) - 1
+        h, w = self.latent_size
+        for _ in range(n):
+            # stride-2, k3, pad1 conv: ceil(x / 2)
+            h, w = (h + 1) // 2, (w + 1) // 2
+        return h, w
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "IDMConfig":
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+class IDMResBlock(nn.Module):
+    def __init__(self, cin, cout, groups, eps):
+        super().__init__()
+        self.norm1 = nn.GroupNorm(groups, cin, eps=eps)
+        self.conv1 = nn.Conv2d(cin, cout, 3, padding=1)
+        self.norm2 = nn.GroupNorm(groups, cout, eps=eps)
+        self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
+        self.skip = nn.Conv2d(cin, cout, 1) if cin != cout else None
+
+    def forward(self, x):
+        h = self.conv1(Fn.silu(self.norm1(x)))
+        h = self.conv2(Fn.silu(self.norm2(h)))
+        return (x if self.skip is None else self.skip(x)) + h
+
+
+class IDMStage(nn.Module):
+    def __init__(self, cin, cout, n, groups, eps, down):
+        super().__init__()
+        self.blocks = nn.ModuleList([IDMResBlock(cin if j == 0 else cout, cout, groups, eps) for j in range(n)])
+        self.down = nn.Conv2d(cout, cout, 3, stride=2, padding=1) if down else None
+
+    def forward(self, x):
+        for b in self.blocks:
+            x = b(x)
+        return x if self.down is None else self.down(x)
+
+
+class LatentIDM(nn.Module):
+    def __init__(self, cfg: IDMConfig):
+        super().__init__()
+        self.cfg = cfg
+        ch = cfg.channels
+        self.stem = nn.Conv2d(2 * cfg.latent_channels, ch[0], 3, padding=1)
+        self.stages = nn.ModuleList()
+        prev = ch[0]
+        for s, c in enumerate(ch):
+            self.stages.append(IDMStage(prev, c, cfg.blocks_per_stage, cfg.norm_groups, cfg.norm_eps, s != len(ch) - 1))
+            prev = c
+        self.norm_out = nn.GroupNorm(cfg.norm_groups, ch[-1], eps=cfg.norm_eps)
+        h, w = cfg.out_size
+        self.head = nn.Linear(ch[-1] * h * w, cfg.action_dim)
+        self.register_buffer("action_mean", torch.tensor(cfg.action_mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("action_std", torch.tensor(cfg.action_std, dtype=torch.float32), persistent=False)
+
+    def forward(self, z_pair):
+        """z_pair [B, 2, C, H, W] -> normalised action [B, action_dim]."""
+        b, f, c, h, w = z_pair.shape
+        assert f == 2, "the IDM takes two adjacent frame latents"
+        x = self.stem(z_pair.reshape(b, f * c, h, w))
+        for s in self.stages:
+            x = s(x)
+        x = Fn.silu(self.norm_out(x))
+        return self.head(x.flatten(1))
+
+    def denormalize(self, y):
+        return y * self.action_std + self.action_mean
+
+    def normalize(self, a):
+        return (a - self.action_mean) / self.action_std
+
+    def plan_actions(self, z_seq):
+        """z_seq [B, T+1, C, H, W] -> T actions [B, T, action_dim] in dataset units."""
+        b, t1 = z_seq.shape[:2]
+        pairs = torch.stack([z_seq[:, :-1], z_seq[:, 1:]], dim=2).flatten(0, 1)
+        return self.denormalize(self(pairs)).reshape(b, t1 - 1, -1)
