@@ -15,6 +15,7 @@ Tensor names are the module's PyTorch state_dict keys, layouts PyTorch-native
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import torch
 from safetensors import safe_open
@@ -80,6 +81,7 @@ def state_tensors(model, dtype: str = "f32") -> dict:
 def save_component(path, model, component: str, dtype: str = "f32") -> None:
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     save_file(state_tensors(model, dtype), str(path), metadata=metadata(model, component, dtype))
 
 
