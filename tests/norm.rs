@@ -2,7 +2,7 @@ mod common;
 
 use ardup_gpu::ops::norm::{GroupNorm, GroupNormMode, LayerNorm, RmsNorm};
 use ardup_gpu::ops::{self, Op};
-use ardup_gpu::tensor::{DType, HostTensor, Tensor};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{assert_close, check_op, dtypes, gpu, Rng};
 
 // f32: the GPU merges f32 (count, mean, M2) summaries while the reference accumulates in f64;
@@ -138,6 +138,7 @@ fn group_norm_per_frame_is_image_on_the_frame_view() {
     let (b, f, c, h, w) = (2, 3, 12, 5, 3);
     let inputs = norm_inputs(&mut rng, &[b, f, c, h, w], c, 2);
     let per_frame = GroupNorm::new(4, 1e-5).with_mode(GroupNormMode::PerFrame);
+    assert_eq!(entries(per_frame, &[b, f, c, h, w]), ["fused"]);
     for dtype in dtypes() {
         let (atol, rtol) = tol(dtype);
         check_op(per_frame, &inputs, dtype, atol, rtol, "per-frame");
@@ -166,10 +167,17 @@ fn group_norm_split_path_matches_cpu() {
             vec![1, 6, 4, 5, 11],
         ),
         (
-            chunked(GroupNorm::new(32, 1e-5), 1000).with_mode(GroupNormMode::Clip { frames: 6 }),
+            chunked(GroupNorm::new(32, 1e-5), 200).with_mode(GroupNormMode::Clip { frames: 6 }),
             vec![1, 6, 64, 8, 8],
         ),
     ];
+    for (op, shape) in &cases {
+        assert_eq!(
+            entries(*op, shape),
+            ["partial", "combine", "apply"],
+            "{shape:?}"
+        );
+    }
     for dtype in dtypes() {
         for (op, shape) in &cases {
             let (atol, rtol) = tol(dtype);
@@ -179,6 +187,7 @@ fn group_norm_split_path_matches_cpu() {
     }
     // 160 000 elements in one group: past the default single-workgroup limit on every class.
     let shape = [1, 4, 200, 200];
+    assert_eq!(entries(GroupNorm::new(1, 1e-6), &shape).len(), 3);
     let inputs = norm_inputs(&mut rng, &shape, 4, 2);
     let (atol, rtol) = tol(DType::F32);
     check_op(
@@ -189,6 +198,25 @@ fn group_norm_split_path_matches_cpu() {
         rtol,
         "default split",
     );
+}
+
+/// Entry points (vec4 suffix dropped) the op plans for an f32 x of `shape` with gamma and beta.
+fn entries(op: GroupNorm, shape: &[usize]) -> Vec<&'static str> {
+    let c = match op.mode {
+        _ if shape.len() == 5 => shape[2],
+        _ => shape[1],
+    };
+    let ins = [
+        TensorDesc::f32(shape.to_vec()),
+        TensorDesc::f32([c]),
+        TensorDesc::f32([c]),
+    ];
+    let outs = op.infer(&ins).unwrap();
+    let plan = op.plan(gpu(), &ins, &outs).unwrap();
+    plan.dispatches
+        .iter()
+        .map(|d| d.entry.trim_end_matches('4'))
+        .collect()
 }
 
 fn chunked(mut op: GroupNorm, max_chunk: usize) -> GroupNorm {
