@@ -98,9 +98,10 @@ struct Tuning {
 fn tuning(gpu: &Gpu) -> Tuning {
     let base = match gpu.class {
         // Two CPU cores: parallelism is cheap to reach, barriers are slow, and every extra
-        // dispatch costs ~40 us; split only very long rows.
+        // dispatch costs ~40 us; split only very long rows. Two 8-wide SIMD rows per workgroup
+        // measured best (layer norm [4096, 384]: 75 ms at 16 vs 177 ms at 64, 964 ms at 256).
         AdapterClass::Lavapipe => Tuning {
-            wg: 64,
+            wg: 16,
             max_chunk: 1 << 17,
             min_chunk: 1 << 15,
             target_workgroups: 8,
