@@ -169,7 +169,7 @@ fn plan_rows(
         eps,
         _pad: [0; 2],
     };
-    let vec4 = rows.seg() % 4 == 0;
+    let vec4 = rows.seg().is_multiple_of(4);
     let pick = |scalar: &'static str, vector: &'static str| if vec4 { vector } else { scalar };
     let dtype = inputs[0].dtype;
     let kernel = |entry: &'static str, label: &'static str| {
@@ -366,7 +366,7 @@ impl GroupNorm {
             }
             GroupNormMode::Clip { frames } => clip_dims(op, shape, frames)?,
         };
-        if self.groups == 0 || c % self.groups != 0 {
+        if self.groups == 0 || !c.is_multiple_of(self.groups) {
             return Err(Error::shape(
                 op,
                 format!(
@@ -412,7 +412,7 @@ fn clip_dims<'a>(
         }
         return Ok((shape[0], frames, shape[2], &shape[3..]));
     }
-    if shape.len() < 2 || shape[0] % frames != 0 {
+    if shape.len() < 2 || !shape[0].is_multiple_of(frames) {
         return Err(Error::shape(
             op,
             format!(
