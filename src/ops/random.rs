@@ -212,7 +212,7 @@ impl StreamPlan {
     fn run(&self, gpu: &Gpu, first: usize, count: usize, bind: &Bind) -> Vec<Dispatch> {
         let pos = self.start + first as u64;
         let mut out = Vec::new();
-        if pos % 4 != 0 {
+        if !pos.is_multiple_of(4) {
             out.push(
                 self.dispatch(gpu, self.entry1, count, 0, pos)
                     .bind(bind.clone()),

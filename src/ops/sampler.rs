@@ -354,7 +354,7 @@ impl Update {
 }
 
 fn check_alpha_bars(op: &str, ab_t: f32, ab_prev: f32) -> Result<()> {
-    if !(ab_t > 0.0 && ab_t < 1.0) || !(ab_prev > 0.0 && ab_prev <= 1.0) {
+    if !(ab_t > 0.0 && ab_t < 1.0 && ab_prev > 0.0 && ab_prev <= 1.0) {
         return Err(Error::shape(
             op,
             format!(
@@ -420,7 +420,7 @@ impl DdimStep {
         let room = 1.0 - self.alpha_bar_prev;
         let sig2 = self.eta_sigma * self.eta_sigma;
         // A relative slack absorbs rounding in a sigma computed at exactly eta = 1.
-        if !(self.eta_sigma >= 0.0) || sig2 > room * (1.0 + 1e-5) + 1e-12 {
+        if self.eta_sigma.is_nan() || self.eta_sigma < 0.0 || sig2 > room * (1.0 + 1e-5) + 1e-12 {
             return Err(Error::shape(
                 op,
                 format!(
