@@ -1,1 +1,22 @@
-//! Tabletop manipulation suite (CLIPort-style tasks): world, kinematics, oracle, datasets, scoring.
+//! Tabletop manipulation suite (CLIPort-style tasks), pure Rust and deterministic.
+//!
+//! - [`world`]: table, colours, shapes, objects, effector, support geometry;
+//! - [`render`]: CPU rasteriser for the top-down camera (RGB + object-id map);
+//! - [`env`]: kinematic stepping with 7-d delta actions, scoring;
+//! - [`tasks`]: task registry, suites, scene and goal sampling;
+//! - [`oracle`]: scripted pick-and-place demonstrations;
+//! - [`policy`]: the policy trait, oracle and random policies, evaluation loop;
+//! - [`dataset`]: episode files (safetensors) and collection with `index.json`.
+
+pub mod dataset;
+pub mod env;
+pub mod oracle;
+pub mod policy;
+pub mod render;
+pub mod rng;
+pub mod tasks;
+pub mod world;
+
+/// Image sizes the suite accepts (square).
+pub const MIN_SIZE: usize = 16;
+pub const MAX_SIZE: usize = 512;

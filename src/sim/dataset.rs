@@ -1,0 +1,349 @@
+//! Episode files and dataset collection.
+//!
+//! One file per pick-and-place step, `{task}-s{seed:06}-p{step:02}.safetensors`, holding
+//! - `frames`        u8  [7, H, W, 3]: x0 and the 6 frames after each coarse action,
+//! - `actions`       f32 [6, 7]: coarse actions between those frames (sums of dense deltas,
+//!   suction = state at the segment end); executing them from x0's state redoes the step,
+//! - `dense_actions` f32 [48, 7]: the oracle's dense trajectory (8 per segment),
+//! - `active_mask`   u8  [H, W]: 1 on pixels of the object this step moves, in x0, arm excluded,
+//! - `object_ids`    u8  [H, W]: per-pixel object ids in x0 (0 table, 255 arm),
+//!
+//! and one metadata entry `episode` holding a JSON object (see [`EpisodeMeta`]). A single JSON
+//! string is used because safetensors writes its metadata map in hash order, which would make
+//! files differ between runs. Python: `safetensors.numpy.load_file(p)` for the tensors and
+//! `json.loads(safe_open(p, "np").metadata()["episode"])` for the metadata.
+
+use super::env::{Action, Env};
+use super::oracle::{self, PHASE_STEPS};
+use super::render::{Frame, ARM_ID};
+use super::tasks::{Split, TaskId};
+use crate::error::{Error, Result};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT: &str = "ardup-sim-episode";
+pub const VERSION: u32 = 1;
+pub const FRAMES: usize = oracle::PHASES + 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMeta {
+    pub format: String,
+    pub version: u32,
+    pub task: String,
+    pub family_variant: String,
+    pub split: String,
+    pub seed: u64,
+    /// Index of this pick-and-place within the task instance, and how many the instance has.
+    pub step: usize,
+    pub steps_total: usize,
+    pub instruction: String,
+    pub size: usize,
+    /// Object ids moved in this step (the active region).
+    pub moved: Vec<u8>,
+    /// Task reward before and after this step.
+    pub reward_before: f32,
+    pub reward_after: f32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub meta: EpisodeMeta,
+    pub frames: Vec<u8>,
+    pub actions: Vec<Action>,
+    pub dense: Vec<Action>,
+    pub active_mask: Vec<u8>,
+    pub object_ids: Vec<u8>,
+}
+
+/// Runs the oracle on one task instance; one episode per pick-and-place, and the final reward.
+pub fn demonstrate(task: TaskId, split: Split, seed: u64, size: usize) -> Result<(Vec<Episode>, f32)> {
+    let mut env = Env::reset(task, split, seed)?;
+    let mut eps = Vec::new();
+    let mut staged = Vec::new();
+    while !env.done() {
+        let Some(plan) = oracle::plan(&env) else { break };
+        let x0 = env.observe(size);
+        let instruction = env.instruction().to_string();
+        let before = env.reward;
+        let mut frames = x0.image.data.clone();
+        for seg in plan.dense.chunks(PHASE_STEPS) {
+            for a in seg {
+                env.step(a);
+            }
+            frames.extend_from_slice(&env.observe(size).image.data);
+        }
+        // The dense actions ran above; an empty chunk just closes the step and scores it.
+        let after = env.execute(&[]);
+        staged.push((plan, x0, frames, instruction, before, after));
+    }
+    let total = staged.len();
+    for (step, (plan, x0, frames, instruction, before, after)) in staged.into_iter().enumerate() {
+        eps.push(Episode {
+            meta: EpisodeMeta {
+                format: FORMAT.into(),
+                version: VERSION,
+                task: task.name(),
+                family_variant: format!("{:?}/{}", task.family, task.variant.name()),
+                split: split.name().into(),
+                seed,
+                step,
+                steps_total: total,
+                instruction,
+                size,
+                moved: vec![plan.object],
+                reward_before: before,
+                reward_after: after,
+            },
+            active_mask: mask_of(&x0, plan.object),
+            object_ids: x0.ids,
+            frames,
+            actions: plan.coarse(),
+            dense: plan.dense,
+        });
+    }
+    Ok((eps, env.reward))
+}
+
+fn mask_of(x0: &Frame, object: u8) -> Vec<u8> {
+    x0.ids
+        .iter()
+        .map(|&i| u8::from(i == object && i != ARM_ID))
+        .collect()
+}
+
+pub fn file_name(meta: &EpisodeMeta) -> String {
+    format!("{}-s{:06}-p{:02}.safetensors", meta.task, meta.seed, meta.step)
+}
+
+fn f32_bytes(a: &[Action]) -> Vec<u8> {
+    a.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+impl Episode {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let s = self.meta.size;
+        let act = f32_bytes(&self.actions);
+        let dense = f32_bytes(&self.dense);
+        let tensors = vec![
+            ("frames", view(Dtype::U8, vec![FRAMES, s, s, 3], &self.frames)?),
+            ("actions", view(Dtype::F32, vec![self.actions.len(), 7], &act)?),
+            ("dense_actions", view(Dtype::F32, vec![self.dense.len(), 7], &dense)?),
+            ("active_mask", view(Dtype::U8, vec![s, s], &self.active_mask)?),
+            ("object_ids", view(Dtype::U8, vec![s, s], &self.object_ids)?),
+        ];
+        let meta = serde_json::to_string(&self.meta).map_err(|e| Error::Invalid(e.to_string()))?;
+        let info = HashMap::from([("episode".to_string(), meta)]);
+        safetensors::serialize(tensors, Some(info)).map_err(|e| Error::Invalid(format!("serialising episode: {e}")))
+    }
+
+    /// Writes to a temporary name in the same folder, then renames, so a crash never leaves a
+    /// half-written episode under its final name.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        write_atomic(path, &self.to_bytes()?)
+    }
+
+    pub fn load(path: &Path) -> Result<Episode> {
+        let bytes = std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+        Self::from_bytes(&bytes).map_err(|m| Error::file(path, m))
+    }
+
+    fn from_bytes(bytes: &[u8]) -> std::result::Result<Episode, String> {
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| format!("corrupted or truncated safetensors: {e}"))?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("episode"))
+            .ok_or("metadata entry `episode` missing")?;
+        let meta: EpisodeMeta = serde_json::from_str(json).map_err(|e| format!("metadata `episode`: {e}"))?;
+        if meta.format != FORMAT || meta.version != VERSION {
+            return Err(format!("format {:?} v{} is not {FORMAT} v{VERSION}", meta.format, meta.version));
+        }
+        let s = meta.size;
+        let frames = tensor(&st, "frames", Dtype::U8, &[FRAMES, s, s, 3])?;
+        let actions = actions(&tensor(&st, "actions", Dtype::F32, &[oracle::PHASES, 7])?);
+        let dense = actions_any(&st, "dense_actions")?;
+        let active_mask = tensor(&st, "active_mask", Dtype::U8, &[s, s])?;
+        let object_ids = tensor(&st, "object_ids", Dtype::U8, &[s, s])?;
+        Ok(Episode { meta, frames, actions, dense, active_mask, object_ids })
+    }
+
+    /// Frame `k` as an RGB image.
+    pub fn frame(&self, k: usize) -> super::render::Image {
+        let s = self.meta.size;
+        let n = s * s * 3;
+        super::render::Image {
+            width: s,
+            height: s,
+            data: self.frames[k * n..(k + 1) * n].to_vec(),
+        }
+    }
+}
+
+fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> {
+    TensorView::new(dtype, shape, data).map_err(|e| Error::Invalid(format!("episode tensor: {e}")))
+}
+
+fn tensor(st: &SafeTensors, name: &str, dtype: Dtype, shape: &[usize]) -> std::result::Result<Vec<u8>, String> {
+    let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
+    if t.dtype() != dtype || t.shape() != shape {
+        return Err(format!(
+            "tensor `{name}`: expected {dtype:?} {shape:?}, found {:?} {:?}",
+            t.dtype(),
+            t.shape()
+        ));
+    }
+    Ok(t.data().to_vec())
+}
+
+fn actions_any(st: &SafeTensors, name: &str) -> std::result::Result<Vec<Action>, String> {
+    let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
+    if t.dtype() != Dtype::F32 || t.shape().len() != 2 || t.shape()[1] != 7 {
+        return Err(format!("tensor `{name}`: expected F32 [N, 7], found {:?} {:?}", t.dtype(), t.shape()));
+    }
+    Ok(actions(t.data()))
+}
+
+fn actions(bytes: &[u8]) -> Vec<Action> {
+    bytes
+        .chunks_exact(28)
+        .map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])))
+        .collect()
+}
+
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).map_err(|e| Error::file(&tmp, format!("cannot write: {e}")))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::file(path, format!("cannot rename from {}: {e}", tmp.display())))
+}
+
+/// Per-dimension statistics of the coarse actions, for normalisation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionStats {
+    pub count: usize,
+    pub mean: [f64; 7],
+    pub std: [f64; 7],
+    pub min: [f64; 7],
+    pub max: [f64; 7],
+}
+
+#[derive(Debug, Default, Clone)]
+struct StatsAcc {
+    n: usize,
+    sum: [f64; 7],
+    sq: [f64; 7],
+    min: [f64; 7],
+    max: [f64; 7],
+}
+
+impl StatsAcc {
+    fn add(&mut self, a: &Action) {
+        for k in 0..7 {
+            let v = f64::from(a[k]);
+            if self.n == 0 {
+                self.min[k] = v;
+                self.max[k] = v;
+            }
+            self.sum[k] += v;
+            self.sq[k] += v * v;
+            self.min[k] = self.min[k].min(v);
+            self.max[k] = self.max[k].max(v);
+        }
+        self.n += 1;
+    }
+
+    fn finish(&self) -> ActionStats {
+        let n = self.n.max(1) as f64;
+        let mean = std::array::from_fn(|k| self.sum[k] / n);
+        let std = std::array::from_fn(|k| (self.sq[k] / n - (self.sum[k] / n).powi(2)).max(0.0).sqrt());
+        ActionStats { count: self.n, mean, std, min: self.min, max: self.max }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskCount {
+    pub task: String,
+    pub instances: usize,
+    pub episodes: usize,
+    /// Instances whose demonstration did not reach reward > 0.99 (not written; CLIPort keeps
+    /// only successful demos).
+    pub rejected: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Index {
+    pub format: String,
+    pub version: u32,
+    pub suite: String,
+    pub split: String,
+    pub seed: u64,
+    pub size: usize,
+    pub instances: usize,
+    pub episodes: usize,
+    pub rejected: usize,
+    pub tasks: Vec<TaskCount>,
+    pub action_stats: ActionStats,
+    pub files: Vec<String>,
+}
+
+pub struct CollectSpec<'a> {
+    pub suite: &'a str,
+    pub tasks: Vec<TaskId>,
+    pub split: Split,
+    pub instances: usize,
+    pub seed: u64,
+    pub size: usize,
+    pub out: &'a Path,
+}
+
+/// Collects `instances` task instances round-robin over the tasks (instance i: task i mod n,
+/// seed = seed + i) and writes their episodes and `index.json`. `progress` is called after
+/// each instance.
+pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<Index> {
+    let mut counts: Vec<TaskCount> = spec
+        .tasks
+        .iter()
+        .map(|t| TaskCount { task: t.name(), instances: 0, episodes: 0, rejected: 0 })
+        .collect();
+    let mut stats = StatsAcc::default();
+    let mut files = Vec::new();
+    for i in 0..spec.instances {
+        let ti = i % spec.tasks.len();
+        let seed = spec.seed + i as u64;
+        let (eps, reward) = demonstrate(spec.tasks[ti], spec.split, seed, spec.size)?;
+        counts[ti].instances += 1;
+        if reward <= 0.99 {
+            counts[ti].rejected += 1;
+        } else {
+            for ep in &eps {
+                let name = file_name(&ep.meta);
+                ep.save(&spec.out.join(&name))?;
+                ep.actions.iter().for_each(|a| stats.add(a));
+                files.push(name);
+            }
+            counts[ti].episodes += eps.len();
+        }
+        progress(i + 1);
+    }
+    let index = Index {
+        format: "ardup-sim-index".into(),
+        version: VERSION,
+        suite: spec.suite.into(),
+        split: spec.split.name().into(),
+        seed: spec.seed,
+        size: spec.size,
+        instances: spec.instances,
+        episodes: files.len(),
+        rejected: counts.iter().map(|c| c.rejected).sum(),
+        tasks: counts,
+        action_stats: stats.finish(),
+        files,
+    };
+    let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
+    write_atomic(&spec.out.join("index.json"), json.as_bytes())?;
+    Ok(index)
+}

@@ -1,0 +1,643 @@
+//! Task registry (names, suites, splits) and scene/goal generation for each task family.
+//! Names and the train/test split mirror CLIPort's multi-task setting as used by UniPi/ARDuP.
+
+use super::rng::Rng;
+use super::world::{
+    rotate, Color, Kind, Object, Piece, Shape, EVAL_COLORS, SEEN_PIECES, TRAIN_COLORS,
+    UNSEEN_PIECES,
+};
+use crate::error::{Error, Result};
+use std::f32::consts::PI;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Family {
+    PutBlockInBowl,
+    PackingBoxesPairs,
+    PackingObjectsGroup,
+    PackingObjectsSeq,
+    StackBlockPyramid,
+    TowersOfHanoi,
+    AssemblingKits,
+    AlignBoxCorner,
+    BlockInsertion,
+}
+
+/// Which colours or objects a task draws from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Variant {
+    SeenColors,
+    UnseenColors,
+    SeenObjects,
+    UnseenObjects,
+    /// Tasks without a colour/object split.
+    Fixed,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::SeenColors => "seen-colors",
+            Variant::UnseenColors => "unseen-colors",
+            Variant::SeenObjects => "seen-objects",
+            Variant::UnseenObjects => "unseen-objects",
+            Variant::Fixed => "fixed",
+        }
+    }
+}
+
+/// CLIPort's modes: `*-unseen-colors` tasks use train colours in train mode, eval colours in
+/// test mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Split {
+    Train,
+    Test,
+}
+
+impl Split {
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Test => "test",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Split> {
+        match s {
+            "train" => Ok(Split::Train),
+            "test" => Ok(Split::Test),
+            _ => Err(Error::Invalid(format!(
+                "unknown split {s:?}; valid splits: train, test"
+            ))),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct TaskId {
+    pub family: Family,
+    pub variant: Variant,
+}
+
+const fn t(family: Family, variant: Variant) -> TaskId {
+    TaskId { family, variant }
+}
+
+use Family as F;
+use Variant as V;
+
+/// CLIPort's 11 training tasks (UniPi appendix), with our object-packing stand-ins for the
+/// Google-object tasks.
+pub const TRAIN_SUITE: [TaskId; 11] = [
+    t(F::PutBlockInBowl, V::UnseenColors),
+    t(F::PackingObjectsSeq, V::UnseenObjects),
+    t(F::AssemblingKits, V::UnseenColors),
+    t(F::StackBlockPyramid, V::SeenColors),
+    t(F::TowersOfHanoi, V::SeenColors),
+    t(F::AssemblingKits, V::SeenColors),
+    t(F::TowersOfHanoi, V::UnseenColors),
+    t(F::StackBlockPyramid, V::UnseenColors),
+    t(F::PackingObjectsSeq, V::SeenObjects),
+    t(F::PackingBoxesPairs, V::SeenColors),
+    t(F::PackingObjectsGroup, V::SeenObjects),
+];
+
+/// Held-out: Place Bowl, Pack Object, Pack Pair.
+pub const TEST_SUITE: [TaskId; 3] = [
+    t(F::PutBlockInBowl, V::SeenColors),
+    t(F::PackingObjectsGroup, V::UnseenObjects),
+    t(F::PackingBoxesPairs, V::UnseenColors),
+];
+
+/// Further CLIPort/Ravens tasks, in no suite.
+pub const EXTRA_TASKS: [TaskId; 2] = [
+    t(F::AlignBoxCorner, V::Fixed),
+    t(F::BlockInsertion, V::Fixed),
+];
+
+pub const SUITES: [&str; 3] = ["train", "test", "all"];
+
+pub fn all_tasks() -> Vec<TaskId> {
+    TRAIN_SUITE
+        .iter()
+        .chain(&TEST_SUITE)
+        .chain(&EXTRA_TASKS)
+        .copied()
+        .collect()
+}
+
+impl TaskId {
+    pub fn name(&self) -> String {
+        let v = self.variant.name();
+        match self.family {
+            F::PutBlockInBowl => format!("put-block-in-bowl-{v}"),
+            F::PackingBoxesPairs => format!("packing-boxes-pairs-{v}"),
+            F::PackingObjectsGroup => format!("packing-{v}-group"),
+            F::PackingObjectsSeq => format!("packing-{v}-seq"),
+            F::StackBlockPyramid => format!("stack-block-pyramid-seq-{v}"),
+            F::TowersOfHanoi => format!("towers-of-hanoi-seq-{v}"),
+            F::AssemblingKits => format!("assembling-kits-seq-{v}"),
+            F::AlignBoxCorner => "align-box-corner".into(),
+            F::BlockInsertion => "block-insertion".into(),
+        }
+    }
+
+    pub fn parse(name: &str) -> Result<TaskId> {
+        all_tasks()
+            .into_iter()
+            .find(|t| t.name() == name)
+            .ok_or_else(|| Error::Invalid(format!("unknown task {name:?}; {}", valid_names())))
+    }
+
+    /// The default split of a task when collected on its own: held-out tasks default to test.
+    pub fn default_split(&self) -> Split {
+        if TEST_SUITE.contains(self) {
+            Split::Test
+        } else {
+            Split::Train
+        }
+    }
+}
+
+fn valid_names() -> String {
+    let tasks: Vec<String> = all_tasks().iter().map(TaskId::name).collect();
+    format!(
+        "valid suites: {}; valid tasks: {}",
+        SUITES.join(", "),
+        tasks.join(", ")
+    )
+}
+
+/// A suite name or a single task name, with the split that suite implies.
+pub fn resolve(name: &str) -> Result<(Vec<TaskId>, Split)> {
+    match name {
+        "train" => Ok((TRAIN_SUITE.to_vec(), Split::Train)),
+        "test" => Ok((TEST_SUITE.to_vec(), Split::Test)),
+        "all" => Ok((all_tasks(), Split::Train)),
+        _ => TaskId::parse(name)
+            .map(|t| (vec![t], t.default_split()))
+            .map_err(|_| Error::Invalid(format!("unknown suite or task {name:?}; {}", valid_names()))),
+    }
+}
+
+/// When a goal counts as achieved.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Check {
+    /// Object resting inside any of the given bowls/boxes/zones (CLIPort's zone metric).
+    InRegion { regions: Vec<u8> },
+    /// Object at a pose: position (x, y, bottom z) within `tol`, yaw within 15 degrees modulo the
+    /// shape's symmetry (CLIPort's pose match).
+    Pose { z: f32, tol: f32 },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Goal {
+    pub object: u8,
+    pub check: Check,
+    /// Where the oracle puts the object (x, y, yaw); for region goals one free spot inside.
+    pub target: [f32; 3],
+    /// The step's instruction for sequential tasks.
+    pub instruction: String,
+}
+
+/// A sampled task instance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    pub objects: Vec<Object>,
+    pub goals: Vec<Goal>,
+    /// Sequential tasks check goals in order, one per step, each with its own instruction.
+    pub sequential: bool,
+    pub instruction: String,
+    pub max_steps: usize,
+}
+
+/// Places footprints without overlap inside the workspace (rejection sampling from the seeded
+/// RNG; the area near the arm's home along the bottom edge is kept free).
+struct Placer<'a> {
+    rng: &'a mut Rng,
+    taken: Vec<[f32; 3]>,
+    next_id: u8,
+    objects: Vec<Object>,
+}
+
+const WS: [f32; 4] = [0.03, 0.47, 0.03, 0.41];
+
+impl<'a> Placer<'a> {
+    fn new(rng: &'a mut Rng) -> Self {
+        Placer {
+            rng,
+            taken: Vec::new(),
+            next_id: 1,
+            objects: Vec::new(),
+        }
+    }
+
+    fn spot(&mut self, r: f32) -> Result<[f32; 2]> {
+        for _ in 0..2000 {
+            let x = self.rng.range(WS[0] + r, WS[1] - r);
+            let y = self.rng.range(WS[2] + r, WS[3] - r);
+            let free = self
+                .taken
+                .iter()
+                .all(|t| (t[0] - x).hypot(t[1] - y) > t[2] + r + 0.01);
+            if free {
+                self.taken.push([x, y, r]);
+                return Ok([x, y]);
+            }
+        }
+        Err(Error::Invalid(format!(
+            "scene sampling found no free spot of radius {r} m after 2000 tries"
+        )))
+    }
+
+    fn add(&mut self, kind: Kind, shape: Shape, rgb: [u8; 3], pos: [f32; 3], yaw: f32, height: f32) -> u8 {
+        let id = self.next_id;
+        self.next_id += 1;
+        self.objects.push(Object {
+            id,
+            kind,
+            shape,
+            rgb,
+            pos,
+            yaw,
+            height,
+        });
+        id
+    }
+
+    /// Adds an object at a fresh free spot with random yaw.
+    fn scatter(&mut self, kind: Kind, shape: Shape, rgb: [u8; 3], height: f32) -> Result<u8> {
+        let p = self.spot(shape.bound())?;
+        let yaw = self.rng.range(-PI, PI);
+        Ok(self.add(kind, shape, rgb, [p[0], p[1], 0.0], yaw, height))
+    }
+}
+
+const BLOCK: f32 = 0.02;
+const BLOCK_H: f32 = 0.04;
+
+fn block() -> Shape {
+    Shape::Rect { hx: BLOCK, hy: BLOCK }
+}
+
+fn colours(task: TaskId, split: Split) -> &'static [Color] {
+    match (task.variant, split) {
+        (Variant::UnseenColors, Split::Test) => &EVAL_COLORS,
+        _ => &TRAIN_COLORS,
+    }
+}
+
+fn pieces(task: TaskId, split: Split) -> &'static [Piece] {
+    match (task.variant, split) {
+        (Variant::UnseenObjects, Split::Test) => &UNSEEN_PIECES,
+        (Variant::UnseenObjects, Split::Train) => &UNSEEN_PIECES,
+        _ => &SEEN_PIECES,
+    }
+}
+
+fn brown(k: f32) -> [u8; 3] {
+    let c = Color::Brown.rgb();
+    [
+        (c[0] as f32 * k).min(255.0) as u8,
+        (c[1] as f32 * k).min(255.0) as u8,
+        (c[2] as f32 * k).min(255.0) as u8,
+    ]
+}
+
+pub fn sample(task: TaskId, split: Split, seed: u64) -> Result<Scene> {
+    let mut rng = Rng::for_name(&format!("{}/{}", task.name(), split.name()), seed);
+    let p = Placer::new(&mut rng);
+    match task.family {
+        F::PutBlockInBowl => put_block_in_bowl(p, colours(task, split)),
+        F::PackingBoxesPairs => packing_pairs(p, colours(task, split)),
+        F::PackingObjectsGroup => packing_objects(p, pieces(task, split), false),
+        F::PackingObjectsSeq => packing_objects(p, pieces(task, split), true),
+        F::StackBlockPyramid => pyramid(p, colours(task, split)),
+        F::TowersOfHanoi => hanoi(p, colours(task, split)),
+        F::AssemblingKits => kits(p, colours(task, split)),
+        F::AlignBoxCorner => align_box_corner(p),
+        F::BlockInsertion => block_insertion(p),
+    }
+}
+
+fn region_goal(object: u8, regions: Vec<u8>, target: [f32; 3], instruction: &str) -> Goal {
+    Goal {
+        object,
+        check: Check::InRegion { regions },
+        target,
+        instruction: instruction.into(),
+    }
+}
+
+fn pose_goal(object: u8, target: [f32; 3], z: f32, tol: f32, instruction: String) -> Goal {
+    Goal {
+        object,
+        check: Check::Pose { z, tol },
+        target,
+        instruction,
+    }
+}
+
+fn group(objects: Vec<Object>, goals: Vec<Goal>, instruction: String) -> Result<Scene> {
+    let max_steps = goals.len() + 1;
+    Ok(Scene {
+        objects,
+        goals,
+        sequential: false,
+        instruction,
+        max_steps,
+    })
+}
+
+fn sequence(objects: Vec<Object>, goals: Vec<Goal>) -> Result<Scene> {
+    let max_steps = goals.len() + 1;
+    let instruction = goals[0].instruction.clone();
+    Ok(Scene {
+        objects,
+        goals,
+        sequential: true,
+        instruction,
+        max_steps,
+    })
+}
+
+/// "put the {pick} blocks in a {place} bowl": 1-3 bowls of one colour, 1..bowls blocks of
+/// another, plus distractor blocks and bowls in other colours.
+fn put_block_in_bowl(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let pick = p.rng.choose(cols, 2);
+    let (block_c, bowl_c) = (pick[0], pick[1]);
+    let n_bowls = p.rng.int(1, 3);
+    let n_blocks = p.rng.int(1, n_bowls);
+    let bowl = Shape::Disc { r: 0.04 };
+    let mut bowls = Vec::new();
+    for _ in 0..n_bowls {
+        bowls.push(p.scatter(Kind::Bowl, bowl, bowl_c.rgb(), 0.03)?);
+    }
+    let mut blocks = Vec::new();
+    for _ in 0..n_blocks {
+        blocks.push(p.scatter(Kind::Solid, block(), block_c.rgb(), BLOCK_H)?);
+    }
+    for _ in 0..4 {
+        if p.rng.unit() < 0.5 {
+            let c = p.rng.choose(&without(cols, &[block_c]), 1)[0];
+            p.scatter(Kind::Solid, block(), c.rgb(), BLOCK_H)?;
+        } else {
+            let c = p.rng.choose(&without(cols, &[bowl_c]), 1)[0];
+            p.scatter(Kind::Bowl, bowl, c.rgb(), 0.03)?;
+        }
+    }
+    let noun = if n_blocks == 1 { "block" } else { "blocks" };
+    let instr = format!("put the {} {noun} in a {} bowl", block_c.name(), bowl_c.name());
+    let goals = blocks
+        .iter()
+        .zip(&bowls)
+        .map(|(&b, &w)| {
+            let o = &p.objects[w as usize - 1];
+            region_goal(b, bowls.clone(), [o.pos[0], o.pos[1], o.yaw], &instr)
+        })
+        .collect();
+    group(p.objects, goals, instr)
+}
+
+fn without(cols: &[Color], drop: &[Color]) -> Vec<Color> {
+    cols.iter().copied().filter(|c| !drop.contains(c)).collect()
+}
+
+/// A brown box with a 2x2 grid of free cells; returns the id and the cell centres (world).
+fn packing_box(p: &mut Placer, cell: f32) -> Result<(u8, Vec<[f32; 3]>)> {
+    let h = cell + super::world::WALL;
+    let shape = Shape::Rect { hx: h, hy: h };
+    let id = p.scatter(Kind::Container, shape, Color::Brown.rgb(), 0.05)?;
+    let o = p.objects[id as usize - 1].clone();
+    let cells = [[-0.5, -0.5], [0.5, -0.5], [-0.5, 0.5], [0.5, 0.5]]
+        .iter()
+        .map(|c| {
+            let w = o.to_world([c[0] * cell, c[1] * cell]);
+            [w[0], w[1], o.yaw]
+        })
+        .collect();
+    Ok((id, cells))
+}
+
+/// "pack all the {c1} and {c2} blocks into the brown box": randomly sized blocks.
+fn packing_pairs(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let cols = without(cols, &[Color::Brown]);
+    let (bx, cells) = packing_box(&mut p, 0.055)?;
+    let pick = p.rng.choose(&cols, 2);
+    let n = p.rng.int(2, 4);
+    let mut targets = Vec::new();
+    for k in 0..n + 2 {
+        let c = if k < n { pick[k % 2] } else { p.rng.choose(&without(&cols, &pick), 1)[0] };
+        let shape = Shape::Rect {
+            hx: p.rng.range(0.014, 0.022),
+            hy: p.rng.range(0.014, 0.022),
+        };
+        let h = p.rng.range(0.025, 0.04);
+        let id = p.scatter(Kind::Solid, shape, c.rgb(), h)?;
+        if k < n {
+            targets.push(id);
+        }
+    }
+    let instr = format!(
+        "pack all the {} and {} blocks into the brown box",
+        pick[0].name(),
+        pick[1].name()
+    );
+    let goals = targets
+        .iter()
+        .zip(cells)
+        .map(|(&id, cell)| region_goal(id, vec![bx], cell, &instr))
+        .collect();
+    group(p.objects, goals, instr)
+}
+
+const PIECE_SCALE: f32 = 0.025;
+
+/// Group: "pack all the {obj} objects in the brown box" (one shape twice, a distractor shape
+/// twice). Seq: "pack the {obj} in the brown box", three shapes in turn plus a distractor.
+fn packing_objects(mut p: Placer, set: &[Piece], seq: bool) -> Result<Scene> {
+    let (bx, cells) = packing_box(&mut p, 0.06)?;
+    let kinds = p.rng.choose(set, if seq { 4 } else { 2 });
+    let order: Vec<Piece> = if seq {
+        kinds.clone()
+    } else {
+        vec![kinds[0], kinds[0], kinds[1], kinds[1]]
+    };
+    let n_targets = if seq { 3 } else { 2 };
+    let mut ids = Vec::new();
+    for &k in &order {
+        let shape = Shape::Piece {
+            piece: k,
+            scale: PIECE_SCALE,
+        };
+        ids.push(p.scatter(Kind::Solid, shape, k.own_color().rgb(), 0.03)?);
+    }
+    let group_instr = format!("pack all the {} objects in the brown box", kinds[0].name());
+    let goals: Vec<Goal> = (0..n_targets)
+        .map(|k| {
+            let instr = if seq {
+                format!("pack the {} in the brown box", order[k].name())
+            } else {
+                group_instr.clone()
+            };
+            region_goal(ids[k], vec![bx], cells[k], &instr)
+        })
+        .collect();
+    if seq {
+        sequence(p.objects, goals)
+    } else {
+        group(p.objects, goals, group_instr)
+    }
+}
+
+/// Six blocks into a 3-2-1 pyramid on a three-shade brown base.
+fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let c = p.rng.choose(cols, 6);
+    let base = p.spot(0.09)?;
+    let yaw = p.rng.range(-PI, PI);
+    let slot = |lx: f32| {
+        let d = rotate([lx, 0.0], yaw);
+        [base[0] + d[0], base[1] + d[1]]
+    };
+    let shades = [1.35, 1.0, 0.65];
+    for (k, s) in shades.iter().enumerate() {
+        let w = slot((k as f32 - 1.0) * 0.045);
+        let sq = Shape::Rect { hx: 0.022, hy: 0.022 };
+        p.add(Kind::Slab, sq, brown(*s), [w[0], w[1], 0.0], yaw, 0.002);
+    }
+    let mut ids = Vec::new();
+    for col in &c {
+        ids.push(p.scatter(Kind::Solid, block(), col.rgb(), BLOCK_H)?);
+    }
+    let rows = [
+        (-0.045, 0), (0.0, 0), (0.045, 0),
+        (-0.0225, 1), (0.0225, 1),
+        (0.0, 2),
+    ];
+    let names = ["lightest", "middle", "darkest"];
+    let mut goals = Vec::new();
+    for (k, &(lx, row)) in rows.iter().enumerate() {
+        let w = slot(lx);
+        let instr = match k {
+            0..=2 => format!("put the {} block on the {} brown block", c[k].name(), names[k]),
+            3 | 4 => format!("put the {} block on the {} and {} blocks", c[k].name(), c[k - 3].name(), c[k - 2].name()),
+            _ => format!("put the {} block on the {} and {} blocks", c[5].name(), c[3].name(), c[4].name()),
+        };
+        let z = 0.002 + row as f32 * BLOCK_H;
+        goals.push(pose_goal(ids[k], [w[0], w[1], yaw], z, 0.015, instr));
+    }
+    sequence(p.objects, goals)
+}
+
+/// Three disks on a stand with three pegs, moved from the lighter side to the darker side.
+fn hanoi(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let c = p.rng.choose(cols, 3);
+    let centre = p.spot(0.12)?;
+    let yaw = p.rng.range(-PI, PI);
+    let peg = |k: usize| {
+        let d = rotate([(k as f32 - 1.0) * 0.075, 0.0], yaw);
+        [centre[0] + d[0], centre[1] + d[1]]
+    };
+    let stand = Shape::Rect { hx: 0.115, hy: 0.04 };
+    p.add(Kind::Slab, stand, brown(0.9), [centre[0], centre[1], 0.0], yaw, 0.01);
+    for (k, s) in [1.3, 1.0, 0.7].iter().enumerate() {
+        let w = peg(k);
+        let sq = Shape::Rect { hx: 0.036, hy: 0.036 };
+        p.add(Kind::Mark, sq, brown(*s), [w[0], w[1], 0.01], yaw, 0.0);
+        p.add(Kind::Mark, Shape::Disc { r: 0.005 }, [40, 34, 30], [w[0], w[1], 0.01], yaw, 0.0);
+    }
+    const H: f32 = 0.012;
+    let radii = [0.033, 0.027, 0.021];
+    let start = peg(0);
+    let disks: Vec<u8> = (0..3)
+        .map(|k| {
+            let shape = Shape::Ring { r: radii[k], inner: 0.0065 };
+            let z = 0.01 + k as f32 * H;
+            p.add(Kind::Solid, shape, c[k].rgb(), [start[0], start[1], z], 0.0, H)
+        })
+        .collect();
+    // Optimal 3-disk solution from peg 0 to peg 2: (disk, to peg); disk 2 is the smallest.
+    let moves = [(2, 2), (1, 1), (2, 1), (0, 2), (2, 0), (1, 2), (2, 2)];
+    let mut stacks: [Vec<usize>; 3] = [vec![0, 1, 2], vec![], vec![]];
+    let places = ["the lighter brown side", "the middle of the stand", "the darker brown side"];
+    let mut goals = Vec::new();
+    for &(d, to) in &moves {
+        for s in stacks.iter_mut() {
+            s.retain(|&x| x != d);
+        }
+        let z = 0.01 + stacks[to].len() as f32 * H;
+        stacks[to].push(d);
+        let w = peg(to);
+        let instr = format!("move the {} ring to {}", c[d].name(), places[to]);
+        goals.push(pose_goal(disks[d], [w[0], w[1], 0.0], z, 0.012, instr));
+    }
+    sequence(p.objects, goals)
+}
+
+/// A kit board with three shaped holes; "put the {colour} {shape} in the {shape} hole".
+fn kits(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let shapes = p.rng.choose(&[SEEN_PIECES, UNSEEN_PIECES].concat(), 3);
+    let c = p.rng.choose(cols, 3);
+    let centre = p.spot(0.11)?;
+    let yaw = p.rng.range(-PI, PI);
+    let board = Shape::Rect { hx: 0.1, hy: 0.04 };
+    p.add(Kind::Slab, board, [205, 190, 160], [centre[0], centre[1], 0.0], yaw, 0.004);
+    let scale = 0.022;
+    let mut holes = Vec::new();
+    for (k, &s) in shapes.iter().enumerate() {
+        let d = rotate([(k as f32 - 1.0) * 0.066, 0.0], yaw);
+        let hyaw = p.rng.range(-PI, PI);
+        let w = [centre[0] + d[0], centre[1] + d[1]];
+        let shape = Shape::Piece { piece: s, scale };
+        p.add(Kind::Mark, shape, [70, 62, 52], [w[0], w[1], 0.004], hyaw, 0.0);
+        holes.push([w[0], w[1], hyaw]);
+    }
+    let mut goals = Vec::new();
+    for k in 0..3 {
+        let shape = Shape::Piece { piece: shapes[k], scale: scale * 0.95 };
+        let id = p.scatter(Kind::Solid, shape, c[k].rgb(), 0.02)?;
+        let name = shapes[k].name();
+        let instr = format!("put the {} {name} in the {name} hole", c[k].name());
+        goals.push(pose_goal(id, holes[k], 0.004, 0.012, instr));
+    }
+    sequence(p.objects, goals)
+}
+
+/// A randomly sized box to align with an L-shaped corner marker.
+fn align_box_corner(mut p: Placer) -> Result<Scene> {
+    let (hx, hy) = (p.rng.range(0.025, 0.045), p.rng.range(0.02, 0.035));
+    // Reserve the whole target footprint, then put the corner marker at its corner.
+    let centre = p.spot(0.06)?;
+    let yaw = p.rng.range(-PI, PI);
+    let d = rotate([hx, hy], yaw);
+    let corner = [centre[0] - d[0], centre[1] - d[1]];
+    let (len, w) = (0.05, 0.004);
+    let green = Color::Green.rgb();
+    let arms = [
+        ([len / 2.0, -w / 2.0], [len / 2.0, w / 2.0]),
+        ([-w / 2.0, len / 2.0], [w / 2.0, len / 2.0]),
+    ];
+    for (c, half) in arms {
+        let d = rotate([c[0] - w, c[1] - w], yaw);
+        let shape = Shape::Rect { hx: half[0], hy: half[1] };
+        p.add(Kind::Mark, shape, green, [corner[0] + d[0], corner[1] + d[1], 0.0], yaw, 0.0);
+    }
+    let id = p.scatter(Kind::Solid, Shape::Rect { hx, hy }, Color::Brown.rgb(), 0.03)?;
+    let instr = "pick up the randomly sized box and align one of its corners to the L-shaped marker on the tabletop".to_string();
+    let goals = vec![pose_goal(id, [centre[0], centre[1], yaw], 0.0, 0.01, instr.clone())];
+    group(p.objects, goals, instr)
+}
+
+/// Ravens' block insertion: an L-shaped block into its fixture.
+fn block_insertion(mut p: Placer) -> Result<Scene> {
+    let centre = p.spot(0.06)?;
+    let yaw = p.rng.range(-PI, PI);
+    let plate = Shape::Rect { hx: 0.045, hy: 0.045 };
+    p.add(Kind::Slab, plate, Color::Green.rgb(), [centre[0], centre[1], 0.0], yaw, 0.006);
+    let l = Shape::Piece { piece: Piece::LetterL, scale: 0.035 };
+    p.add(Kind::Mark, l, [30, 70, 30], [centre[0], centre[1], 0.006], yaw, 0.0);
+    let block = Shape::Piece { piece: Piece::LetterL, scale: 0.033 };
+    let id = p.scatter(Kind::Solid, block, Color::Red.rgb(), 0.03)?;
+    let instr = "insert the red L-shaped block into the green fixture".to_string();
+    let goals = vec![pose_goal(id, [centre[0], centre[1], yaw], 0.006, 0.01, instr.clone())];
+    group(p.objects, goals, instr)
+}
