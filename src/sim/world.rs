@@ -409,7 +409,7 @@ pub struct Effector {
 }
 
 /// Retracted pose: over the near edge of the table, where the arm enters the image.
-pub const HOME: [f32; 3] = [0.25, 0.47, 0.2];
+pub const HOME: [f32; 3] = [0.25, 0.45, 0.2];
 /// Where the arm's link enters the picture (below the bottom image border).
 pub const ARM_BASE: [f32; 2] = [0.25, 0.56];
 
