@@ -23,7 +23,11 @@ fn oracle_dense_demos_succeed_on_every_task() {
         for split in [Split::Train, Split::Test] {
             for seed in 0..SEEDS {
                 let (eps, reward) = dataset::demonstrate(task, split, seed, 32).unwrap();
-                assert!(reward > 0.99, "{} {split:?} seed {seed}: reward {reward}", task.name());
+                assert!(
+                    reward > 0.99,
+                    "{} {split:?} seed {seed}: reward {reward}",
+                    task.name()
+                );
                 assert!(!eps.is_empty());
             }
         }
@@ -70,13 +74,23 @@ fn same_seed_gives_byte_identical_episode_files() {
     let ia = collect_into(&a, "train", 11);
     let ib = collect_into(&b, "train", 11);
     assert_eq!(ia, ib);
-    assert!(ia.episodes > 11, "multi-step tasks give several episodes per instance");
+    assert!(
+        ia.episodes > 11,
+        "multi-step tasks give several episodes per instance"
+    );
     for name in ia.files.iter().map(String::as_str).chain(["index.json"]) {
-        let (x, y) = (std::fs::read(a.join(name)).unwrap(), std::fs::read(b.join(name)).unwrap());
+        let (x, y) = (
+            std::fs::read(a.join(name)).unwrap(),
+            std::fs::read(b.join(name)).unwrap(),
+        );
         assert!(x == y, "{name} differs between runs");
     }
     let leftovers = std::fs::read_dir(&a).unwrap().filter(|e| {
-        e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".tmp")
+        e.as_ref()
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .ends_with(".tmp")
     });
     assert_eq!(leftovers.count(), 0);
 }
@@ -91,8 +105,14 @@ fn replaying_coarse_actions_reproduces_each_step() {
         for ep in &eps {
             assert_eq!(ep.actions.len(), 6);
             assert_eq!(ep.dense.len(), oracle::DENSE_STEPS);
-            assert_eq!(ep.actions[1][6], 1.0, "suction on at the end of the descent");
-            assert_eq!(ep.actions[4][6], 0.0, "released at the end of the place descent");
+            assert_eq!(
+                ep.actions[1][6], 1.0,
+                "suction on at the end of the descent"
+            );
+            assert_eq!(
+                ep.actions[4][6], 0.0,
+                "released at the end of the place descent"
+            );
             let r = env.execute(&ep.actions);
             assert!(
                 (r - ep.meta.reward_after).abs() < 1e-6 && r > ep.meta.reward_before,
@@ -120,7 +140,11 @@ fn episode_files_round_trip_with_consistent_masks() {
         let mask_px = ep.active_mask.iter().filter(|&&m| m == 1).count();
         assert!(mask_px > 0, "{name}: the moved object is visible in x0");
         for (m, id) in ep.active_mask.iter().zip(&ep.object_ids) {
-            assert_eq!(*m == 1, *id == moved, "{name}: mask = pixels of the moved object");
+            assert_eq!(
+                *m == 1,
+                *id == moved,
+                "{name}: mask = pixels of the moved object"
+            );
         }
         assert!(ep.object_ids.contains(&ARM_ID), "{name}: the arm is in x0");
         assert!(!ep.meta.instruction.is_empty());
@@ -129,7 +153,13 @@ fn episode_files_round_trip_with_consistent_masks() {
 
 #[test]
 fn arm_is_visible_in_every_frame() {
-    let (eps, _) = dataset::demonstrate(TaskId::parse("packing-seen-objects-seq").unwrap(), Split::Train, 1, 64).unwrap();
+    let (eps, _) = dataset::demonstrate(
+        TaskId::parse("packing-seen-objects-seq").unwrap(),
+        Split::Train,
+        1,
+        64,
+    )
+    .unwrap();
     for ep in &eps {
         for f in 0..7 {
             let img = ep.frame(f);
@@ -159,7 +189,10 @@ fn corrupted_or_truncated_files_name_file_and_tensor() {
     patched[at + 9] = b'o';
     std::fs::write(&renamed, &patched).unwrap();
     let err = Episode::load(&renamed).unwrap_err().to_string();
-    assert!(err.contains("renamed.safetensors") && err.contains("active_mask"), "{err}");
+    assert!(
+        err.contains("renamed.safetensors") && err.contains("active_mask"),
+        "{err}"
+    );
 
     let garbage = dir.join("garbage.safetensors");
     std::fs::write(&garbage, b"not a file").unwrap();
@@ -174,7 +207,10 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
 #[test]
 fn unknown_names_list_the_valid_ones() {
     let err = resolve("trian").unwrap_err().to_string();
-    assert!(err.contains("train") && err.contains("put-block-in-bowl-seen-colors"), "{err}");
+    assert!(
+        err.contains("train") && err.contains("put-block-in-bowl-seen-colors"),
+        "{err}"
+    );
     let err = TaskId::parse("hanoi").unwrap_err().to_string();
     assert!(err.contains("towers-of-hanoi-seq-seen-colors"), "{err}");
 }
@@ -191,18 +227,52 @@ fn cli_collect_refuses_non_empty_folder_unless_forced_and_eval_prints_json() {
     let dir = tmp_dir("cli");
     std::fs::write(dir.join("keep.txt"), "x").unwrap();
     let d = dir.to_str().unwrap();
-    let base = ["sim", "collect", "--suite", "block-insertion", "--episodes", "2", "--size", "32", "--out", d];
+    let base = [
+        "sim",
+        "collect",
+        "--suite",
+        "block-insertion",
+        "--episodes",
+        "2",
+        "--size",
+        "32",
+        "--out",
+        d,
+    ];
     let out = cli(&base);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--force"));
     let out = cli(&[&base[..], &["--force"]].concat());
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(dir.join("keep.txt").exists() && dir.join("index.json").exists());
 
-    let out = cli(&["sim", "eval", "--policy", "oracle", "--suite", "test", "--episodes", "2", "--size", "32", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = cli(&[
+        "sim",
+        "eval",
+        "--policy",
+        "oracle",
+        "--suite",
+        "test",
+        "--episodes",
+        "2",
+        "--size",
+        "32",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8_lossy(&out.stdout);
-    let rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rows: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(rows.len(), 3);
     for r in rows {
         assert_eq!(r["success_rate"], 1.0);

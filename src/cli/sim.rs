@@ -3,7 +3,7 @@
 use anyhow::{bail, Context};
 use ardup_gpu::sim::dataset::{self, CollectSpec, Episode};
 use ardup_gpu::sim::env::Env;
-use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, RandomPolicy};
+use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, PolicyFactory, RandomPolicy};
 use ardup_gpu::sim::render::Image;
 use ardup_gpu::sim::tasks::{resolve, Split, TaskId};
 use ardup_gpu::sim::{MAX_SIZE, MIN_SIZE};
@@ -112,7 +112,9 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 tasks.iter().for_each(|t| println!("  {}", t.name()));
             }
             println!("extra:");
-            ardup_gpu::sim::tasks::EXTRA_TASKS.iter().for_each(|t| println!("  {}", t.name()));
+            ardup_gpu::sim::tasks::EXTRA_TASKS
+                .iter()
+                .for_each(|t| println!("  {}", t.name()));
             Ok(())
         }
     }
@@ -142,12 +144,16 @@ fn prepare_out(out: &Path, force: bool) -> anyhow::Result<()> {
             .with_context(|| format!("reading output folder {}", out.display()))?
             .collect::<Result<_, _>>()?;
         if !entries.is_empty() && !force {
-            bail!("output folder {} exists and is not empty; pass --force to write into it", out.display());
+            bail!(
+                "output folder {} exists and is not empty; pass --force to write into it",
+                out.display()
+            );
         }
         for e in entries {
             let name = e.file_name().to_string_lossy().to_string();
             if name.ends_with(".safetensors") || name.ends_with(".tmp") || name == "index.json" {
-                std::fs::remove_file(e.path()).with_context(|| format!("removing {}", e.path().display()))?;
+                std::fs::remove_file(e.path())
+                    .with_context(|| format!("removing {}", e.path().display()))?;
             }
         }
     }
@@ -160,8 +166,10 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
     prepare_out(&a.out, a.force)?;
     let bar = indicatif::ProgressBar::new(a.episodes as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} instances {per_sec} eta {eta}")
-            .context("progress bar template")?,
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} instances {per_sec} eta {eta}",
+        )
+        .context("progress bar template")?,
     );
     let spec = CollectSpec {
         suite: &a.suite,
@@ -193,7 +201,8 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
 fn save_png(img: &Image, path: &Path) -> anyhow::Result<()> {
     let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
         .context("image buffer size")?;
-    buf.save(path).with_context(|| format!("writing {}", path.display()))
+    buf.save(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn show(a: ShowArgs) -> anyhow::Result<()> {
@@ -203,9 +212,15 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
         Some(s) => Split::parse(s)?,
         None => task.default_split(),
     };
-    let env = Env::reset(task, split, a.seed).with_context(|| format!("sampling {} seed {}", a.task, a.seed))?;
+    let env = Env::reset(task, split, a.seed)
+        .with_context(|| format!("sampling {} seed {}", a.task, a.seed))?;
     save_png(&env.observe(a.size).image, &a.out)?;
-    println!("{}: \"{}\" -> {}", task.name(), env.instruction(), a.out.display());
+    println!(
+        "{}: \"{}\" -> {}",
+        task.name(),
+        env.instruction(),
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -227,10 +242,13 @@ fn contact_sheet(ep: &Episode, k: usize, out: &Path) -> anyhow::Result<()> {
     let s = ep.meta.size * k;
     let mut sheet = image::RgbaImage::new((s * dataset::FRAMES) as u32, s as u32);
     for f in 0..dataset::FRAMES {
-        let buf = image::RgbaImage::from_raw(s as u32, s as u32, upscale(&ep.frame(f), k)).context("frame size")?;
+        let buf = image::RgbaImage::from_raw(s as u32, s as u32, upscale(&ep.frame(f), k))
+            .context("frame size")?;
         image::imageops::replace(&mut sheet, &buf, (f * s) as i64, 0);
     }
-    sheet.save(out).with_context(|| format!("writing {}", out.display()))
+    sheet
+        .save(out)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 fn replay(a: ReplayArgs) -> anyhow::Result<()> {
@@ -238,27 +256,39 @@ fn replay(a: ReplayArgs) -> anyhow::Result<()> {
     let k = a.scale.clamp(1, 16);
     if a.out.extension().is_some_and(|e| e == "png") {
         contact_sheet(&ep, k, &a.out)?;
-        println!("{} (\"{}\") -> {}", a.episode.display(), ep.meta.instruction, a.out.display());
+        println!(
+            "{} (\"{}\") -> {}",
+            a.episode.display(),
+            ep.meta.instruction,
+            a.out.display()
+        );
         return Ok(());
     }
-    let file = std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let file =
+        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut enc = image::codecs::gif::GifEncoder::new(file);
     enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
     let side = (ep.meta.size * k) as u32;
     for f in 0..dataset::FRAMES {
-        let buf = image::RgbaImage::from_raw(side, side, upscale(&ep.frame(f), k)).context("frame size")?;
+        let buf = image::RgbaImage::from_raw(side, side, upscale(&ep.frame(f), k))
+            .context("frame size")?;
         let delay = image::Delay::from_numer_denom_ms(if f == 0 { 800 } else { 400 }, 1);
         enc.encode_frame(image::Frame::from_parts(buf, 0, 0, delay))
             .with_context(|| format!("writing {}", a.out.display()))?;
     }
-    println!("{} (\"{}\") -> {}", a.episode.display(), ep.meta.instruction, a.out.display());
+    println!(
+        "{} (\"{}\") -> {}",
+        a.episode.display(),
+        ep.meta.instruction,
+        a.out.display()
+    );
     Ok(())
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     check_size(a.size)?;
     let (tasks, split) = suite_split(&a.suite, &a.split)?;
-    let mut make: Box<dyn FnMut(&Env) -> Box<dyn Policy>> = match a.policy.as_str() {
+    let mut make: Box<PolicyFactory> = match a.policy.as_str() {
         "oracle" => Box::new(|env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>),
         "random" => Box::new(|env: &Env| Box::new(RandomPolicy::new(env.seed)) as Box<dyn Policy>),
         p => bail!("unknown policy {p:?}; valid policies: oracle, random"),

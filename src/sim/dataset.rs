@@ -58,12 +58,19 @@ pub struct Episode {
 }
 
 /// Runs the oracle on one task instance; one episode per pick-and-place, and the final reward.
-pub fn demonstrate(task: TaskId, split: Split, seed: u64, size: usize) -> Result<(Vec<Episode>, f32)> {
+pub fn demonstrate(
+    task: TaskId,
+    split: Split,
+    seed: u64,
+    size: usize,
+) -> Result<(Vec<Episode>, f32)> {
     let mut env = Env::reset(task, split, seed)?;
     let mut eps = Vec::new();
     let mut staged = Vec::new();
     while !env.done() {
-        let Some(plan) = oracle::plan(&env) else { break };
+        let Some(plan) = oracle::plan(&env) else {
+            break;
+        };
         let x0 = env.observe(size);
         let instruction = env.instruction().to_string();
         let before = env.reward;
@@ -114,7 +121,10 @@ fn mask_of(x0: &Frame, object: u8) -> Vec<u8> {
 }
 
 pub fn file_name(meta: &EpisodeMeta) -> String {
-    format!("{}-s{:06}-p{:02}.safetensors", meta.task, meta.seed, meta.step)
+    format!(
+        "{}-s{:06}-p{:02}.safetensors",
+        meta.task, meta.seed, meta.step
+    )
 }
 
 fn f32_bytes(a: &[Action]) -> Vec<u8> {
@@ -127,15 +137,28 @@ impl Episode {
         let act = f32_bytes(&self.actions);
         let dense = f32_bytes(&self.dense);
         let tensors = vec![
-            ("frames", view(Dtype::U8, vec![FRAMES, s, s, 3], &self.frames)?),
-            ("actions", view(Dtype::F32, vec![self.actions.len(), 7], &act)?),
-            ("dense_actions", view(Dtype::F32, vec![self.dense.len(), 7], &dense)?),
-            ("active_mask", view(Dtype::U8, vec![s, s], &self.active_mask)?),
+            (
+                "frames",
+                view(Dtype::U8, vec![FRAMES, s, s, 3], &self.frames)?,
+            ),
+            (
+                "actions",
+                view(Dtype::F32, vec![self.actions.len(), 7], &act)?,
+            ),
+            (
+                "dense_actions",
+                view(Dtype::F32, vec![self.dense.len(), 7], &dense)?,
+            ),
+            (
+                "active_mask",
+                view(Dtype::U8, vec![s, s], &self.active_mask)?,
+            ),
             ("object_ids", view(Dtype::U8, vec![s, s], &self.object_ids)?),
         ];
         let meta = serde_json::to_string(&self.meta).map_err(|e| Error::Invalid(e.to_string()))?;
         let info = HashMap::from([("episode".to_string(), meta)]);
-        safetensors::serialize(tensors, Some(info)).map_err(|e| Error::Invalid(format!("serialising episode: {e}")))
+        safetensors::serialize(tensors, Some(info))
+            .map_err(|e| Error::Invalid(format!("serialising episode: {e}")))
     }
 
     /// Writes to a temporary name in the same folder, then renames, so a crash never leaves a
@@ -145,21 +168,28 @@ impl Episode {
     }
 
     pub fn load(path: &Path) -> Result<Episode> {
-        let bytes = std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+        let bytes =
+            std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
         Self::from_bytes(&bytes).map_err(|m| Error::file(path, m))
     }
 
     fn from_bytes(bytes: &[u8]) -> std::result::Result<Episode, String> {
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| format!("corrupted or truncated safetensors: {e}"))?;
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| format!("not a safetensors file: {e}"))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| format!("corrupted or truncated safetensors: {e}"))?;
         let json = header
             .metadata()
             .as_ref()
             .and_then(|m| m.get("episode"))
             .ok_or("metadata entry `episode` missing")?;
-        let meta: EpisodeMeta = serde_json::from_str(json).map_err(|e| format!("metadata `episode`: {e}"))?;
+        let meta: EpisodeMeta =
+            serde_json::from_str(json).map_err(|e| format!("metadata `episode`: {e}"))?;
         if meta.format != FORMAT || meta.version != VERSION {
-            return Err(format!("format {:?} v{} is not {FORMAT} v{VERSION}", meta.format, meta.version));
+            return Err(format!(
+                "format {:?} v{} is not {FORMAT} v{VERSION}",
+                meta.format, meta.version
+            ));
         }
         let s = meta.size;
         let frames = tensor(&st, "frames", Dtype::U8, &[FRAMES, s, s, 3])?;
@@ -167,7 +197,14 @@ impl Episode {
         let dense = actions_any(&st, "dense_actions")?;
         let active_mask = tensor(&st, "active_mask", Dtype::U8, &[s, s])?;
         let object_ids = tensor(&st, "object_ids", Dtype::U8, &[s, s])?;
-        Ok(Episode { meta, frames, actions, dense, active_mask, object_ids })
+        Ok(Episode {
+            meta,
+            frames,
+            actions,
+            dense,
+            active_mask,
+            object_ids,
+        })
     }
 
     /// Frame `k` as an RGB image.
@@ -186,8 +223,15 @@ fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> 
     TensorView::new(dtype, shape, data).map_err(|e| Error::Invalid(format!("episode tensor: {e}")))
 }
 
-fn tensor(st: &SafeTensors, name: &str, dtype: Dtype, shape: &[usize]) -> std::result::Result<Vec<u8>, String> {
-    let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
+fn tensor(
+    st: &SafeTensors,
+    name: &str,
+    dtype: Dtype,
+    shape: &[usize],
+) -> std::result::Result<Vec<u8>, String> {
+    let t = st
+        .tensor(name)
+        .map_err(|e| format!("tensor `{name}`: {e}"))?;
     if t.dtype() != dtype || t.shape() != shape {
         return Err(format!(
             "tensor `{name}`: expected {dtype:?} {shape:?}, found {:?} {:?}",
@@ -199,9 +243,15 @@ fn tensor(st: &SafeTensors, name: &str, dtype: Dtype, shape: &[usize]) -> std::r
 }
 
 fn actions_any(st: &SafeTensors, name: &str) -> std::result::Result<Vec<Action>, String> {
-    let t = st.tensor(name).map_err(|e| format!("tensor `{name}`: {e}"))?;
+    let t = st
+        .tensor(name)
+        .map_err(|e| format!("tensor `{name}`: {e}"))?;
     if t.dtype() != Dtype::F32 || t.shape().len() != 2 || t.shape()[1] != 7 {
-        return Err(format!("tensor `{name}`: expected F32 [N, 7], found {:?} {:?}", t.dtype(), t.shape()));
+        return Err(format!(
+            "tensor `{name}`: expected F32 [N, 7], found {:?} {:?}",
+            t.dtype(),
+            t.shape()
+        ));
     }
     Ok(actions(t.data()))
 }
@@ -209,7 +259,11 @@ fn actions_any(st: &SafeTensors, name: &str) -> std::result::Result<Vec<Action>,
 fn actions(bytes: &[u8]) -> Vec<Action> {
     bytes
         .chunks_exact(28)
-        .map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])))
+        .map(|c| {
+            std::array::from_fn(|k| {
+                f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
+            })
+        })
         .collect()
 }
 
@@ -218,7 +272,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
     std::fs::write(&tmp, bytes).map_err(|e| Error::file(&tmp, format!("cannot write: {e}")))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::file(path, format!("cannot rename from {}: {e}", tmp.display())))
+    std::fs::rename(&tmp, path)
+        .map_err(|e| Error::file(path, format!("cannot rename from {}: {e}", tmp.display())))
 }
 
 /// Per-dimension statistics of the coarse actions, for normalisation.
@@ -242,8 +297,8 @@ struct StatsAcc {
 
 impl StatsAcc {
     fn add(&mut self, a: &Action) {
-        for k in 0..7 {
-            let v = f64::from(a[k]);
+        for (k, &x) in a.iter().enumerate() {
+            let v = f64::from(x);
             if self.n == 0 {
                 self.min[k] = v;
                 self.max[k] = v;
@@ -259,8 +314,15 @@ impl StatsAcc {
     fn finish(&self) -> ActionStats {
         let n = self.n.max(1) as f64;
         let mean = std::array::from_fn(|k| self.sum[k] / n);
-        let std = std::array::from_fn(|k| (self.sq[k] / n - (self.sum[k] / n).powi(2)).max(0.0).sqrt());
-        ActionStats { count: self.n, mean, std, min: self.min, max: self.max }
+        let std =
+            std::array::from_fn(|k| (self.sq[k] / n - (self.sum[k] / n).powi(2)).max(0.0).sqrt());
+        ActionStats {
+            count: self.n,
+            mean,
+            std,
+            min: self.min,
+            max: self.max,
+        }
     }
 }
 
@@ -307,7 +369,12 @@ pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<In
     let mut counts: Vec<TaskCount> = spec
         .tasks
         .iter()
-        .map(|t| TaskCount { task: t.name(), instances: 0, episodes: 0, rejected: 0 })
+        .map(|t| TaskCount {
+            task: t.name(),
+            instances: 0,
+            episodes: 0,
+            rejected: 0,
+        })
         .collect();
     let mut stats = StatsAcc::default();
     let mut files = Vec::new();

@@ -71,8 +71,10 @@ impl Env {
     /// One low-level action.
     pub fn step(&mut self, a: &Action) {
         let e = &mut self.world.effector;
-        for k in 0..3 {
-            e.pos[k] += if a[k].is_finite() { a[k] } else { 0.0 };
+        // Non-finite deltas (a broken policy) are treated as no motion rather than poisoning
+        // the state.
+        for (p, d) in e.pos.iter_mut().zip(&a[..3]) {
+            *p += if d.is_finite() { *d } else { 0.0 };
         }
         e.pos[0] = e.pos[0].clamp(-0.05, 0.55);
         e.pos[1] = e.pos[1].clamp(-0.05, 0.55);
@@ -141,21 +143,27 @@ impl Env {
 
     /// Suction off: the object drops onto whatever supports it (table, stack, container floor).
     fn release(&mut self) {
-        let Some(h) = self.world.held.take() else { return };
+        let Some(h) = self.world.held.take() else {
+            return;
+        };
         let z = self.world.rest_z(h.index);
         self.world.objects[h.index].pos[2] = z;
     }
 
     pub fn goal_met(&self, k: usize) -> bool {
         let g = &self.scene.goals[k];
-        let Some(i) = self.world.index_of(g.object) else { return false };
+        let Some(i) = self.world.index_of(g.object) else {
+            return false;
+        };
         if self.world.held.is_some_and(|h| h.index == i) {
             return false;
         }
         let o = &self.world.objects[i];
         match &g.check {
             Check::InRegion { regions } => regions.iter().any(|&r| {
-                let Some(ri) = self.world.index_of(r) else { return false };
+                let Some(ri) = self.world.index_of(r) else {
+                    return false;
+                };
                 let region = &self.world.objects[ri];
                 let pts = o.world_samples();
                 let inside = pts.iter().filter(|p| region.inside(p[0], p[1])).count();
@@ -190,7 +198,9 @@ impl Env {
         if self.scene.sequential {
             (self.goal_index..self.scene.goals.len()).take(1).collect()
         } else {
-            (0..self.scene.goals.len()).filter(|&k| !self.goal_met(k)).collect()
+            (0..self.scene.goals.len())
+                .filter(|&k| !self.goal_met(k))
+                .collect()
         }
     }
 }

@@ -24,13 +24,17 @@ pub struct OraclePolicy {
 
 impl OraclePolicy {
     pub fn new(env: &Env) -> Self {
-        OraclePolicy { mirror: env.clone() }
+        OraclePolicy {
+            mirror: env.clone(),
+        }
     }
 }
 
 impl Policy for OraclePolicy {
     fn act(&mut self, _frame: &Image, _instruction: &str) -> Vec<Action> {
-        let chunk = oracle::plan(&self.mirror).map(|p| p.coarse()).unwrap_or_default();
+        let chunk = oracle::plan(&self.mirror)
+            .map(|p| p.coarse())
+            .unwrap_or_default();
         self.mirror.execute(&chunk);
         chunk
     }
@@ -68,6 +72,9 @@ impl Policy for RandomPolicy {
     }
 }
 
+/// Builds a policy for a freshly reset environment (the oracle copies its state from it).
+pub type PolicyFactory<'a> = dyn FnMut(&Env) -> Box<dyn Policy> + 'a;
+
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TaskScore {
     pub task: String,
@@ -84,7 +91,7 @@ pub fn evaluate(
     seed: u64,
     episodes: usize,
     size: usize,
-    make: &mut dyn FnMut(&Env) -> Box<dyn Policy>,
+    make: &mut PolicyFactory,
 ) -> Result<TaskScore> {
     let (mut successes, mut total) = (0usize, 0.0f64);
     for k in 0..episodes as u64 {

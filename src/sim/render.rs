@@ -62,7 +62,12 @@ impl Canvas {
         if x0 >= n || y0 >= n || x1 <= 0.0 || y1 <= 0.0 {
             return None;
         }
-        Some((x0 as usize, (x1.min(n)) as usize, y0 as usize, (y1.min(n)) as usize))
+        Some((
+            x0 as usize,
+            (x1.min(n)) as usize,
+            y0 as usize,
+            (y1.min(n)) as usize,
+        ))
     }
 
     fn centre(&self, i: usize) -> f32 {
@@ -93,7 +98,13 @@ impl Canvas {
 
     /// Darkens the canvas under a blurred copy of a footprint: coverage is rasterised into a
     /// local mask, box-blurred (separably) and used as shadow alpha.
-    fn shadow(&mut self, bound: (f32, f32, f32), blur: f32, strength: f32, covers: impl Fn(f32, f32) -> bool) {
+    fn shadow(
+        &mut self,
+        bound: (f32, f32, f32),
+        blur: f32,
+        strength: f32,
+        covers: impl Fn(f32, f32) -> bool,
+    ) {
         let rad = (blur / self.px).round() as usize;
         let Some((x0, x1, y0, y1)) = self.span(bound.0, bound.1, bound.2 + blur) else {
             return;
@@ -138,7 +149,10 @@ impl Canvas {
                         }
                     }
                 }
-                data.extend(acc.iter().map(|a| (a * inv).round().clamp(0.0, 255.0) as u8));
+                data.extend(
+                    acc.iter()
+                        .map(|a| (a * inv).round().clamp(0.0, 255.0) as u8),
+                );
                 // The id of a pixel is that of its lower-right centre sample (deterministic, and
                 // the sample nearest the pixel centre for SS = 2).
                 ids.push(self.ids[(y * SS + SS / 2) * self.n + x * SS + SS / 2]);
@@ -241,14 +255,20 @@ fn draw_arm(c: &mut Canvas, w: &World) {
         let p = [x, y];
         seg_dist(p, ARM_BASE, tip) <= half || seg_dist(p, tip, tip) <= cup
     };
-    c.shadow((mid[0] + off, mid[1] + off, reach), blur, 0.3, |x, y| covers(x - off, y - off));
+    c.shadow((mid[0] + off, mid[1] + off, reach), blur, 0.3, |x, y| {
+        covers(x - off, y - off)
+    });
     let suction = e.suction;
     c.paint((mid[0], mid[1], reach), ARM_ID, |x, y| {
         let p = [x, y];
         let d = seg_dist(p, tip, tip);
         if d <= cup {
             // Suction on shows as a dark centre in the cup.
-            Some(if suction && d < cup * 0.45 { [30.0, 30.0, 34.0] } else { CUP_RGB })
+            Some(if suction && d < cup * 0.45 {
+                [30.0, 30.0, 34.0]
+            } else {
+                CUP_RGB
+            })
         } else if seg_dist(p, ARM_BASE, tip) <= half {
             Some(ARM_RGB)
         } else {

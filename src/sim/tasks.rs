@@ -175,7 +175,9 @@ pub fn resolve(name: &str) -> Result<(Vec<TaskId>, Split)> {
         "all" => Ok((all_tasks(), Split::Train)),
         _ => TaskId::parse(name)
             .map(|t| (vec![t], t.default_split()))
-            .map_err(|_| Error::Invalid(format!("unknown suite or task {name:?}; {}", valid_names()))),
+            .map_err(|_| {
+                Error::Invalid(format!("unknown suite or task {name:?}; {}", valid_names()))
+            }),
     }
 }
 
@@ -249,7 +251,15 @@ impl<'a> Placer<'a> {
         )))
     }
 
-    fn add(&mut self, kind: Kind, shape: Shape, rgb: [u8; 3], pos: [f32; 3], yaw: f32, height: f32) -> u8 {
+    fn add(
+        &mut self,
+        kind: Kind,
+        shape: Shape,
+        rgb: [u8; 3],
+        pos: [f32; 3],
+        yaw: f32,
+        height: f32,
+    ) -> u8 {
         let id = self.next_id;
         self.next_id += 1;
         self.objects.push(Object {
@@ -276,7 +286,10 @@ const BLOCK: f32 = 0.02;
 const BLOCK_H: f32 = 0.04;
 
 fn block() -> Shape {
-    Shape::Rect { hx: BLOCK, hy: BLOCK }
+    Shape::Rect {
+        hx: BLOCK,
+        hy: BLOCK,
+    }
 }
 
 fn colours(task: TaskId, split: Split) -> &'static [Color] {
@@ -386,7 +399,11 @@ fn put_block_in_bowl(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         }
     }
     let noun = if n_blocks == 1 { "block" } else { "blocks" };
-    let instr = format!("put the {} {noun} in a {} bowl", block_c.name(), bowl_c.name());
+    let instr = format!(
+        "put the {} {noun} in a {} bowl",
+        block_c.name(),
+        bowl_c.name()
+    );
     let goals = blocks
         .iter()
         .zip(&bowls)
@@ -426,7 +443,11 @@ fn packing_pairs(mut p: Placer, cols: &[Color]) -> Result<Scene> {
     let n = p.rng.int(2, 4);
     let mut targets = Vec::new();
     for k in 0..n + 2 {
-        let c = if k < n { pick[k % 2] } else { p.rng.choose(&without(&cols, &pick), 1)[0] };
+        let c = if k < n {
+            pick[k % 2]
+        } else {
+            p.rng.choose(&without(&cols, &pick), 1)[0]
+        };
         let shape = Shape::Rect {
             hx: p.rng.range(0.014, 0.022),
             hy: p.rng.range(0.014, 0.022),
@@ -501,7 +522,10 @@ fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
     let shades = [1.35, 1.0, 0.65];
     for (k, s) in shades.iter().enumerate() {
         let w = slot((k as f32 - 1.0) * 0.045);
-        let sq = Shape::Rect { hx: 0.022, hy: 0.022 };
+        let sq = Shape::Rect {
+            hx: 0.022,
+            hy: 0.022,
+        };
         p.add(Kind::Slab, sq, brown(*s), [w[0], w[1], 0.0], yaw, 0.002);
     }
     let mut ids = Vec::new();
@@ -509,8 +533,11 @@ fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         ids.push(p.scatter(Kind::Solid, block(), col.rgb(), BLOCK_H)?);
     }
     let rows = [
-        (-0.045, 0), (0.0, 0), (0.045, 0),
-        (-0.0225, 1), (0.0225, 1),
+        (-0.045, 0),
+        (0.0, 0),
+        (0.045, 0),
+        (-0.0225, 1),
+        (0.0225, 1),
         (0.0, 2),
     ];
     let names = ["lightest", "middle", "darkest"];
@@ -518,9 +545,23 @@ fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
     for (k, &(lx, row)) in rows.iter().enumerate() {
         let w = slot(lx);
         let instr = match k {
-            0..=2 => format!("put the {} block on the {} brown block", c[k].name(), names[k]),
-            3 | 4 => format!("put the {} block on the {} and {} blocks", c[k].name(), c[k - 3].name(), c[k - 2].name()),
-            _ => format!("put the {} block on the {} and {} blocks", c[5].name(), c[3].name(), c[4].name()),
+            0..=2 => format!(
+                "put the {} block on the {} brown block",
+                c[k].name(),
+                names[k]
+            ),
+            3 | 4 => format!(
+                "put the {} block on the {} and {} blocks",
+                c[k].name(),
+                c[k - 3].name(),
+                c[k - 2].name()
+            ),
+            _ => format!(
+                "put the {} block on the {} and {} blocks",
+                c[5].name(),
+                c[3].name(),
+                c[4].name()
+            ),
         };
         let z = 0.002 + row as f32 * BLOCK_H;
         goals.push(pose_goal(ids[k], [w[0], w[1], yaw], z, 0.015, instr));
@@ -537,28 +578,62 @@ fn hanoi(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         let d = rotate([(k as f32 - 1.0) * 0.075, 0.0], yaw);
         [centre[0] + d[0], centre[1] + d[1]]
     };
-    let stand = Shape::Rect { hx: 0.115, hy: 0.04 };
-    p.add(Kind::Slab, stand, brown(0.9), [centre[0], centre[1], 0.0], yaw, 0.01);
+    let stand = Shape::Rect {
+        hx: 0.115,
+        hy: 0.04,
+    };
+    p.add(
+        Kind::Slab,
+        stand,
+        brown(0.9),
+        [centre[0], centre[1], 0.0],
+        yaw,
+        0.01,
+    );
     for (k, s) in [1.3, 1.0, 0.7].iter().enumerate() {
         let w = peg(k);
-        let sq = Shape::Rect { hx: 0.036, hy: 0.036 };
+        let sq = Shape::Rect {
+            hx: 0.036,
+            hy: 0.036,
+        };
         p.add(Kind::Mark, sq, brown(*s), [w[0], w[1], 0.01], yaw, 0.0);
-        p.add(Kind::Mark, Shape::Disc { r: 0.005 }, [40, 34, 30], [w[0], w[1], 0.01], yaw, 0.0);
+        p.add(
+            Kind::Mark,
+            Shape::Disc { r: 0.005 },
+            [40, 34, 30],
+            [w[0], w[1], 0.01],
+            yaw,
+            0.0,
+        );
     }
     const H: f32 = 0.012;
     let radii = [0.033, 0.027, 0.021];
     let start = peg(0);
     let disks: Vec<u8> = (0..3)
         .map(|k| {
-            let shape = Shape::Ring { r: radii[k], inner: 0.0065 };
+            let shape = Shape::Ring {
+                r: radii[k],
+                inner: 0.0065,
+            };
             let z = 0.01 + k as f32 * H;
-            p.add(Kind::Solid, shape, c[k].rgb(), [start[0], start[1], z], 0.0, H)
+            p.add(
+                Kind::Solid,
+                shape,
+                c[k].rgb(),
+                [start[0], start[1], z],
+                0.0,
+                H,
+            )
         })
         .collect();
     // Optimal 3-disk solution from peg 0 to peg 2: (disk, to peg); disk 2 is the smallest.
     let moves = [(2, 2), (1, 1), (2, 1), (0, 2), (2, 0), (1, 2), (2, 2)];
     let mut stacks: [Vec<usize>; 3] = [vec![0, 1, 2], vec![], vec![]];
-    let places = ["the lighter brown side", "the middle of the stand", "the darker brown side"];
+    let places = [
+        "the lighter brown side",
+        "the middle of the stand",
+        "the darker brown side",
+    ];
     let mut goals = Vec::new();
     for &(d, to) in &moves {
         for s in stacks.iter_mut() {
@@ -580,7 +655,14 @@ fn kits(mut p: Placer, cols: &[Color]) -> Result<Scene> {
     let centre = p.spot(0.11)?;
     let yaw = p.rng.range(-PI, PI);
     let board = Shape::Rect { hx: 0.1, hy: 0.04 };
-    p.add(Kind::Slab, board, [205, 190, 160], [centre[0], centre[1], 0.0], yaw, 0.004);
+    p.add(
+        Kind::Slab,
+        board,
+        [205, 190, 160],
+        [centre[0], centre[1], 0.0],
+        yaw,
+        0.004,
+    );
     let scale = 0.022;
     let mut holes = Vec::new();
     for (k, &s) in shapes.iter().enumerate() {
@@ -588,12 +670,22 @@ fn kits(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         let hyaw = p.rng.range(-PI, PI);
         let w = [centre[0] + d[0], centre[1] + d[1]];
         let shape = Shape::Piece { piece: s, scale };
-        p.add(Kind::Mark, shape, [70, 62, 52], [w[0], w[1], 0.004], hyaw, 0.0);
+        p.add(
+            Kind::Mark,
+            shape,
+            [70, 62, 52],
+            [w[0], w[1], 0.004],
+            hyaw,
+            0.0,
+        );
         holes.push([w[0], w[1], hyaw]);
     }
     let mut goals = Vec::new();
     for k in 0..3 {
-        let shape = Shape::Piece { piece: shapes[k], scale: scale * 0.95 };
+        let shape = Shape::Piece {
+            piece: shapes[k],
+            scale: scale * 0.95,
+        };
         let id = p.scatter(Kind::Solid, shape, c[k].rgb(), 0.02)?;
         let name = shapes[k].name();
         let instr = format!("put the {} {name} in the {name} hole", c[k].name());
@@ -618,12 +710,33 @@ fn align_box_corner(mut p: Placer) -> Result<Scene> {
     ];
     for (c, half) in arms {
         let d = rotate([c[0] - w, c[1] - w], yaw);
-        let shape = Shape::Rect { hx: half[0], hy: half[1] };
-        p.add(Kind::Mark, shape, green, [corner[0] + d[0], corner[1] + d[1], 0.0], yaw, 0.0);
+        let shape = Shape::Rect {
+            hx: half[0],
+            hy: half[1],
+        };
+        p.add(
+            Kind::Mark,
+            shape,
+            green,
+            [corner[0] + d[0], corner[1] + d[1], 0.0],
+            yaw,
+            0.0,
+        );
     }
-    let id = p.scatter(Kind::Solid, Shape::Rect { hx, hy }, Color::Brown.rgb(), 0.03)?;
+    let id = p.scatter(
+        Kind::Solid,
+        Shape::Rect { hx, hy },
+        Color::Brown.rgb(),
+        0.03,
+    )?;
     let instr = "pick up the randomly sized box and align one of its corners to the L-shaped marker on the tabletop".to_string();
-    let goals = vec![pose_goal(id, [centre[0], centre[1], yaw], 0.0, 0.01, instr.clone())];
+    let goals = vec![pose_goal(
+        id,
+        [centre[0], centre[1], yaw],
+        0.0,
+        0.01,
+        instr.clone(),
+    )];
     group(p.objects, goals, instr)
 }
 
@@ -631,13 +744,42 @@ fn align_box_corner(mut p: Placer) -> Result<Scene> {
 fn block_insertion(mut p: Placer) -> Result<Scene> {
     let centre = p.spot(0.06)?;
     let yaw = p.rng.range(-PI, PI);
-    let plate = Shape::Rect { hx: 0.045, hy: 0.045 };
-    p.add(Kind::Slab, plate, Color::Green.rgb(), [centre[0], centre[1], 0.0], yaw, 0.006);
-    let l = Shape::Piece { piece: Piece::LetterL, scale: 0.035 };
-    p.add(Kind::Mark, l, [30, 70, 30], [centre[0], centre[1], 0.006], yaw, 0.0);
-    let block = Shape::Piece { piece: Piece::LetterL, scale: 0.033 };
+    let plate = Shape::Rect {
+        hx: 0.045,
+        hy: 0.045,
+    };
+    p.add(
+        Kind::Slab,
+        plate,
+        Color::Green.rgb(),
+        [centre[0], centre[1], 0.0],
+        yaw,
+        0.006,
+    );
+    let l = Shape::Piece {
+        piece: Piece::LetterL,
+        scale: 0.035,
+    };
+    p.add(
+        Kind::Mark,
+        l,
+        [30, 70, 30],
+        [centre[0], centre[1], 0.006],
+        yaw,
+        0.0,
+    );
+    let block = Shape::Piece {
+        piece: Piece::LetterL,
+        scale: 0.033,
+    };
     let id = p.scatter(Kind::Solid, block, Color::Red.rgb(), 0.03)?;
     let instr = "insert the red L-shaped block into the green fixture".to_string();
-    let goals = vec![pose_goal(id, [centre[0], centre[1], yaw], 0.006, 0.01, instr.clone())];
+    let goals = vec![pose_goal(
+        id,
+        [centre[0], centre[1], yaw],
+        0.006,
+        0.01,
+        instr.clone(),
+    )];
     group(p.objects, goals, instr)
 }

@@ -197,12 +197,9 @@ impl Piece {
                     || ((0.1..=0.95).contains(&x) && y.abs() <= (0.95 - x) * 0.85)
             }
             Piece::LetterT => {
-                ((-0.9..=-0.4).contains(&y) && x.abs() <= 0.9)
-                    || (x.abs() <= 0.3 && y.abs() <= 0.9)
+                ((-0.9..=-0.4).contains(&y) && x.abs() <= 0.9) || (x.abs() <= 0.3 && y.abs() <= 0.9)
             }
-            Piece::Crescent => {
-                x * x + y * y <= 0.9 && (x - 0.45) * (x - 0.45) + y * y > 0.45
-            }
+            Piece::Crescent => x * x + y * y <= 0.9 && (x - 0.45) * (x - 0.45) + y * y > 0.45,
             Piece::LetterU => {
                 ((0.4..=0.9).contains(&x.abs()) && y.abs() <= 0.9)
                     || ((0.45..=0.9).contains(&y) && x.abs() <= 0.9)
@@ -236,11 +233,22 @@ fn in_star(x: f32, y: f32) -> bool {
 /// Footprint shape in the object's local frame (metres).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shape {
-    Rect { hx: f32, hy: f32 },
-    Disc { r: f32 },
+    Rect {
+        hx: f32,
+        hy: f32,
+    },
+    Disc {
+        r: f32,
+    },
     /// Annulus (Hanoi disks): outer and inner radius.
-    Ring { r: f32, inner: f32 },
-    Piece { piece: Piece, scale: f32 },
+    Ring {
+        r: f32,
+        inner: f32,
+    },
+    Piece {
+        piece: Piece,
+        scale: f32,
+    },
 }
 
 impl Shape {
@@ -370,7 +378,9 @@ impl Object {
     pub fn inside(&self, x: f32, y: f32) -> bool {
         let l = self.to_local(x, y);
         match (self.kind, self.shape) {
-            (Kind::Bowl, Shape::Disc { r }) => l[0] * l[0] + l[1] * l[1] <= (r * BOWL_INNER).powi(2),
+            (Kind::Bowl, Shape::Disc { r }) => {
+                l[0] * l[0] + l[1] * l[1] <= (r * BOWL_INNER).powi(2)
+            }
             (Kind::Container, Shape::Rect { hx, hy }) => {
                 l[0].abs() <= hx - WALL && l[1].abs() <= hy - WALL
             }
