@@ -276,7 +276,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .map_err(|e| Error::file(path, format!("cannot rename from {}: {e}", tmp.display())))
 }
 
-/// Per-dimension statistics of the coarse actions, for normalisation.
+/// Per-dimension statistics of the coarse actions, for normalisation. Roll and pitch are always
+/// 0 (top-down suction), so their std is 0: normalise with a floor on std.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionStats {
     pub count: usize,

@@ -7,6 +7,10 @@
 //! - [`oracle`]: scripted pick-and-place demonstrations;
 //! - [`policy`]: the policy trait, oracle and random policies, evaluation loop;
 //! - [`dataset`]: episode files (safetensors) and collection with `index.json`.
+//!
+//! A task instance (task, split, seed) is one scene; multi-step tasks (Hanoi, pyramid, kits,
+//! packing) take several pick-and-place steps, and each step is its own episode file: the
+//! planner plans one pick-and-place and replans from the new observation.
 
 pub mod dataset;
 pub mod env;
