@@ -1,6 +1,916 @@
 //! Conv2d as implicit GEMM (kernel 1/3, stride 1/2, symmetric and SD-VAE asymmetric padding, fused bias/SiLU/residual, virtual concat) and temporal conv1d along frames.
+//!
+//! Conv2d inputs, in this order: `x` [N, C1, H, W], then `x2` [N, C2, H, W] if `concat` (the
+//! conv runs over the channel concat [x, x2] without materialising it), then the weight, then
+//! `bias` [Cout] if `bias`, then `residual` (shaped like the output) if `residual`.
+//! Epilogue order: out = act(conv + bias) + residual, as UNet/VAE ResBlocks need.
+//!
+//! The weight is PyTorch's [Cout, Cin, kh, kw], or the packed [Cin, kh, kw, round4(Cout)] from
+//! [`pack_conv_weight`] (4 output channels per vec4 load) with `WeightLayout::Packed`.
+//!
+//! Activations over `max_storage_buffer_binding_size` are handled by splitting the batch over
+//! several dispatches, each binding its images' sub-range of every activation tensor.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::elementwise::UnaryKind;
+use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use crate::error::{Error, Result};
+use crate::gpu::{AdapterClass, Gpu};
+use crate::tensor::{HostTensor, TensorDesc};
+
+const SHADER: &str = "conv";
+const WG: u32 = 64;
+/// Workgroup entry: tile sizes fixed in conv.wgsl (BM x BN, 256 invocations, 8 KiB staged).
+const WG_BM: usize = 64;
+const WG_BN: usize = 64;
+const WG_THREADS: u32 = 256;
+const WG_SHARED_BYTES: u32 = 8192;
+/// Temporal entry: pixels x output channels per invocation (TPX, TCO in conv.wgsl).
+const T_PX: usize = 8;
+const T_CO: usize = 4;
+
+/// Spatial zero padding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Padding {
+    /// `p` on every side.
+    Pad(usize),
+    /// SD-VAE downsample: left 0, right 1, top 0, bottom 1 (torch `F.pad(x, (0, 1, 0, 1))`).
+    DownAsym,
+}
+
+impl Padding {
+    /// (top, bottom, left, right).
+    fn sides(self) -> (usize, usize, usize, usize) {
+        match self {
+            Padding::Pad(p) => (p, p, p, p),
+            Padding::DownAsym => (0, 1, 0, 1),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightLayout {
+    /// PyTorch [Cout, Cin, kh, kw].
+    Torch,
+    /// [`pack_conv_weight`]'s [Cin, kh, kw, round4(Cout)]; Cout is not recoverable from the
+    /// padded shape, so it travels here.
+    Packed { cout: usize },
+}
+
+/// Kernel choice; `None` in the op means "by adapter class".
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvTile {
+    /// No workgroup memory: `tp` pixels (1..=8) x `4 * tc4` channels (tc4 1 or 2) per invocation.
+    Register { tp: u32, tc4: u32 },
+    /// 64 x 64 output tile per workgroup staged through workgroup memory.
+    Workgroup,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Conv2d {
+    pub stride: usize,
+    pub padding: Padding,
+    pub concat: bool,
+    pub bias: bool,
+    pub residual: bool,
+    pub act: UnaryKind,
+    pub weight: WeightLayout,
+    /// Tile override (tests, tuning).
+    pub tile: Option<ConvTile>,
+    /// Lowers the binding limit used for batch splitting below the adapter's (tests).
+    pub max_binding_bytes: Option<u64>,
+}
+
+impl Conv2d {
+    pub fn new(stride: usize, padding: Padding) -> Self {
+        Conv2d {
+            stride,
+            padding,
+            concat: false,
+            bias: false,
+            residual: false,
+            act: UnaryKind::Identity,
+            weight: WeightLayout::Torch,
+            tile: None,
+            max_binding_bytes: None,
+        }
+    }
+
+    fn n_inputs(&self) -> usize {
+        2 + self.concat as usize + self.bias as usize + self.residual as usize
+    }
+
+    fn weight_index(&self) -> usize {
+        1 + self.concat as usize
+    }
+
+    fn bias_index(&self) -> Option<usize> {
+        self.bias.then_some(self.weight_index() + 1)
+    }
+
+    fn residual_index(&self) -> Option<usize> {
+        self.residual
+            .then_some(self.weight_index() + 1 + self.bias as usize)
+    }
+}
+
+/// Reorders a PyTorch [Cout, Cin, kh, kw] weight into [Cin, kh, kw, round4(Cout)] (zero padded),
+/// so the kernel reads four output channels with one vec4 load. Done once at load time.
+pub fn pack_conv_weight(w: &HostTensor) -> Result<HostTensor> {
+    let [cout, cin, kh, kw] = dims4("pack_conv_weight", &w.shape)?;
+    let c4 = cout.div_ceil(4) * 4;
+    let k = cin * kh * kw;
+    let mut out = HostTensor::zeros([cin, kh, kw, c4]);
+    for co in 0..cout {
+        for r in 0..k {
+            out.data[r * c4 + co] = w.data[co * k + r];
+        }
+    }
+    Ok(out)
+}
+
+fn dims4(op: &str, s: &[usize]) -> Result<[usize; 4]> {
+    match s {
+        &[a, b, c, d] => Ok([a, b, c, d]),
+        _ => Err(Error::shape(
+            op,
+            format!("expected a rank-4 tensor, found {s:?}"),
+        )),
+    }
+}
+
+/// Everything the conv2d kernels and the CPU reference need, from the input shapes.
+#[derive(Debug, Clone, Copy)]
+struct Geom {
+    n: usize,
+    c1: usize,
+    c2: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    k: usize,
+    ho: usize,
+    wo: usize,
+    pad_t: usize,
+    pad_l: usize,
+}
+
+impl Geom {
+    fn ktot(&self) -> usize {
+        (self.c1 + self.c2) * self.k * self.k
+    }
+}
+
+impl Conv2d {
+    fn geom(&self, inputs: &[TensorDesc]) -> Result<Geom> {
+        let op = self.name();
+        if inputs.len() != self.n_inputs() {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "expects {} inputs (x{}, weight{}{}), got {}",
+                    self.n_inputs(),
+                    if self.concat { ", x2" } else { "" },
+                    if self.bias { ", bias" } else { "" },
+                    if self.residual { ", residual" } else { "" },
+                    inputs.len()
+                ),
+            ));
+        }
+        if self.stride == 0 {
+            return Err(Error::shape(op, "stride must be >= 1"));
+        }
+        let [n, c1, h, w] = dims4(op, &inputs[0].shape)?;
+        let c2 = if self.concat {
+            let [n2, c2, h2, w2] = dims4(op, &inputs[1].shape)?;
+            if [n2, h2, w2] != [n, h, w] {
+                return Err(Error::shape(
+                    op,
+                    format!(
+                        "x2 must be [{n}, C2, {h}, {w}] like x, found {:?}",
+                        inputs[1].shape
+                    ),
+                ));
+            }
+            c2
+        } else {
+            0
+        };
+        let cin = c1 + c2;
+        let ws = &inputs[self.weight_index()].shape;
+        let (cout, k) = match (self.weight, ws.as_slice()) {
+            (WeightLayout::Torch, &[co, ci, kh, kw]) if ci == cin && kh == kw => (co, kh),
+            (WeightLayout::Packed { cout }, &[ci, kh, kw, c4])
+                if ci == cin && kh == kw && c4 == cout.div_ceil(4) * 4 =>
+            {
+                (cout, kh)
+            }
+            _ => {
+                let want = match self.weight {
+                    WeightLayout::Torch => format!("[Cout, {cin}, k, k]"),
+                    WeightLayout::Packed { cout } => {
+                        format!("[{cin}, k, k, {}] (packed)", cout.div_ceil(4) * 4)
+                    }
+                };
+                return Err(Error::shape(
+                    op,
+                    format!("weight must be {want} for C1 + C2 = {c1} + {c2}, found {ws:?}"),
+                ));
+            }
+        };
+        if k != 1 && k != 3 {
+            return Err(Error::shape(
+                op,
+                format!("kernel size must be 1 or 3, found {k}"),
+            ));
+        }
+        let (pt, pb, pl, pr) = self.padding.sides();
+        if h + pt + pb < k || w + pl + pr < k {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "input {h}x{w} with padding {:?} is smaller than the {k}x{k} kernel",
+                    self.padding
+                ),
+            ));
+        }
+        let ho = (h + pt + pb - k) / self.stride + 1;
+        let wo = (w + pl + pr - k) / self.stride + 1;
+        if let Some(i) = self.bias_index() {
+            if inputs[i].shape != [cout] {
+                return Err(Error::shape(
+                    op,
+                    format!("bias must be [{cout}], found {:?}", inputs[i].shape),
+                ));
+            }
+        }
+        if let Some(i) = self.residual_index() {
+            if inputs[i].shape != [n, cout, ho, wo] {
+                return Err(Error::shape(
+                    op,
+                    format!(
+                        "residual must match the output [{n}, {cout}, {ho}, {wo}], found {:?}",
+                        inputs[i].shape
+                    ),
+                ));
+            }
+        }
+        Ok(Geom {
+            n,
+            c1,
+            c2,
+            h,
+            w,
+            cout,
+            k,
+            ho,
+            wo,
+            pad_t: pt,
+            pad_l: pl,
+        })
+    }
+
+    fn choose_tile(&self, gpu: &Gpu) -> ConvTile {
+        if let Some(t) = self.tile {
+            return t;
+        }
+        let l = &gpu.limits;
+        let wg_fits = l.max_compute_workgroup_storage_size >= WG_SHARED_BYTES
+            && l.max_compute_invocations_per_workgroup >= WG_THREADS
+            && l.max_compute_workgroup_size_x >= WG_THREADS;
+        match gpu.class {
+            AdapterClass::Lavapipe => ConvTile::Register { tp: 8, tc4: 2 },
+            _ if wg_fits => ConvTile::Workgroup,
+            _ => ConvTile::Register { tp: 4, tc4: 2 },
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    n: u32,
+    c1: u32,
+    c2: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    ho: u32,
+    wo: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad_t: u32,
+    pad_l: u32,
+    ktot: u32,
+    cout4: u32,
+    wo_tiles: u32,
+    co_tiles: u32,
+    tiles: u32,
+    m_tiles: u32,
+    x_off: u32,
+    x2_off: u32,
+    res_off: u32,
+    y_off: u32,
+    alpha: f32,
+    beta: f32,
+    _pad: [u32; 3],
+}
+
+/// One dispatch's share of the batch and, per split tensor, its binding sub-range.
+struct Chunk {
+    n0: usize,
+    nb: usize,
+}
+
+/// A bound sub-range of a tensor: the binding starts at an aligned byte offset and the kernel
+/// skips `shift` elements to reach the chunk's first image.
+struct SubRange {
+    offset: u64,
+    size: u64,
+    shift: u32,
+}
+
+fn sub_range(per_image: u64, elem: u64, c: &Chunk, align: u64) -> SubRange {
+    let start = c.n0 as u64 * per_image;
+    let end = (c.n0 + c.nb) as u64 * per_image;
+    let offset = start - start % align;
+    SubRange {
+        offset,
+        size: (end - offset).max(4).div_ceil(4) * 4,
+        shift: ((start - offset) / elem) as u32,
+    }
+}
+
+/// Splits `n` images so every (name, bytes per image, total bytes) tensor's chunk fits in
+/// `limit` bytes including the alignment slack; one chunk when everything fits whole.
+fn split_batch(
+    n: usize,
+    tensors: &[(&str, u64, u64)],
+    limit: u64,
+    align: u64,
+) -> Result<Vec<Chunk>> {
+    if tensors.iter().all(|&(_, _, total)| total <= limit) {
+        return Ok(vec![Chunk { n0: 0, nb: n }]);
+    }
+    let mut per = n;
+    for &(name, img, _) in tensors {
+        let fit = limit.saturating_sub(align - 1) / img.max(1);
+        if fit == 0 {
+            return Err(Error::BindingLimit {
+                tensor: format!("{name} (one image)"),
+                bytes: img,
+                limit_name: "max_storage_buffer_binding_size",
+                limit,
+            });
+        }
+        per = per.min(fit as usize);
+    }
+    Ok((0..n)
+        .step_by(per)
+        .map(|n0| Chunk {
+            n0,
+            nb: per.min(n - n0),
+        })
+        .collect())
+}
+
+fn binding_limit(gpu: &Gpu, over: Option<u64>) -> u64 {
+    let l = gpu.limits.max_storage_buffer_binding_size;
+    over.map_or(l, |o| o.min(l))
+}
+
+impl Op for Conv2d {
+    fn name(&self) -> &'static str {
+        "conv2d"
+    }
+
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
+        let g = self.geom(inputs)?;
+        let dtype = common_dtype(self.name(), inputs)?;
+        Ok(vec![TensorDesc::new([g.n, g.cout, g.ho, g.wo], dtype)])
+    }
+
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+        let g = self.geom(inputs)?;
+        let dtype = outputs[0].dtype;
+        let es = dtype.size() as u64;
+        let img = |c: usize, h: usize, w: usize| (c * h * w) as u64 * es;
+        let x_img = img(g.c1, g.h, g.w);
+        let x2_img = img(g.c2, g.h, g.w);
+        let y_img = img(g.cout, g.ho, g.wo);
+        let mut split = vec![
+            ("x", x_img, inputs[0].bytes()),
+            ("output", y_img, outputs[0].bytes()),
+        ];
+        if self.concat {
+            split.push(("x2", x2_img, inputs[1].bytes()));
+        }
+        if let Some(i) = self.residual_index() {
+            split.push(("residual", y_img, inputs[i].bytes()));
+        }
+        let limit = binding_limit(gpu, self.max_binding_bytes);
+        let w_bytes = inputs[self.weight_index()].bytes();
+        if w_bytes > limit {
+            return Err(Error::BindingLimit {
+                tensor: "conv2d weight".into(),
+                bytes: w_bytes,
+                limit_name: "max_storage_buffer_binding_size",
+                limit,
+            });
+        }
+        let align = gpu.limits.min_storage_buffer_offset_alignment.max(4) as u64;
+        let chunks = split_batch(g.n, &split, limit, align)?;
+        let whole = chunks.len() == 1;
+        let tile = self.choose_tile(gpu);
+        let mut dispatches = Vec::with_capacity(chunks.len());
+        for c in &chunks {
+            let bind = |slot: usize, per: u64| {
+                let b = Bind::input(slot);
+                if whole {
+                    return (b, 0);
+                }
+                let r = sub_range(per, es, c, align);
+                (b.range(r.offset, r.size), r.shift)
+            };
+            let (bx, x_off) = bind(0, x_img);
+            let (bx2, x2_off) = if self.concat {
+                bind(1, x2_img)
+            } else {
+                (bx.clone(), x_off)
+            };
+            let (bres, res_off) = match self.residual_index() {
+                Some(i) => bind(i, y_img),
+                None => (bx.clone(), 0),
+            };
+            let by = if whole {
+                (Bind::output(0), 0)
+            } else {
+                let r = sub_range(y_img, es, c, align);
+                (Bind::output(0).range(r.offset, r.size), r.shift)
+            };
+            let wi = self.weight_index();
+            let bbias = self.bias_index().map_or(Bind::input(wi), Bind::input);
+            let offs = [x_off, x2_off, res_off, by.1];
+            dispatches.push(
+                self.dispatch(gpu, &g, c.nb, tile, offs, dtype)
+                    .bind(bx)
+                    .bind(bx2)
+                    .bind(Bind::input(wi))
+                    .bind(bbias)
+                    .bind(bres)
+                    .bind(by.0),
+            );
+        }
+        Ok(KernelPlan {
+            scratch: Vec::new(),
+            dispatches,
+        })
+    }
+
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+        let descs: Vec<_> = inputs
+            .iter()
+            .map(|t| t.desc(crate::tensor::DType::F32))
+            .collect();
+        let g = self.geom(&descs)?;
+        let w = self.torch_weight(inputs[self.weight_index()], &g);
+        let x2 = self.concat.then(|| inputs[1]);
+        let mut out = HostTensor::zeros([g.n, g.cout, g.ho, g.wo]);
+        let cin = g.c1 + g.c2;
+        let kk = g.k * g.k;
+        let pix = |c: usize, n: usize, iy: usize, ix: usize| -> f32 {
+            if c < g.c1 {
+                inputs[0].data[((n * g.c1 + c) * g.h + iy) * g.w + ix]
+            } else {
+                x2.expect("c >= c1 only with concat").data
+                    [((n * g.c2 + c - g.c1) * g.h + iy) * g.w + ix]
+            }
+        };
+        for n in 0..g.n {
+            for co in 0..g.cout {
+                for oy in 0..g.ho {
+                    for ox in 0..g.wo {
+                        let mut acc = 0.0f32;
+                        for c in 0..cin {
+                            for ky in 0..g.k {
+                                for kx in 0..g.k {
+                                    let iy = (oy * self.stride + ky) as isize - g.pad_t as isize;
+                                    let ix = (ox * self.stride + kx) as isize - g.pad_l as isize;
+                                    if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let wv = w[(co * cin + c) * kk + ky * g.k + kx];
+                                    acc += wv * pix(c, n, iy as usize, ix as usize);
+                                }
+                            }
+                        }
+                        if let Some(b) = self.bias_index() {
+                            acc += inputs[b].data[co];
+                        }
+                        let mut v = self.act.apply(acc);
+                        let i = ((n * g.cout + co) * g.ho + oy) * g.wo + ox;
+                        if let Some(r) = self.residual_index() {
+                            v += inputs[r].data[i];
+                        }
+                        out.data[i] = v;
+                    }
+                }
+            }
+        }
+        Ok(vec![out])
+    }
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        let flops = self
+            .geom(inputs)
+            .map(|g| 2.0 * (g.n * g.ho * g.wo) as f64 * g.cout as f64 * g.ktot() as f64)
+            .unwrap_or(0.0);
+        Cost {
+            flops,
+            ..Cost::memory(inputs, outputs)
+        }
+    }
+}
+
+impl Conv2d {
+    /// The weight in PyTorch layout, flat, whatever layout the op takes.
+    fn torch_weight(&self, w: &HostTensor, g: &Geom) -> Vec<f32> {
+        match self.weight {
+            WeightLayout::Torch => w.data.clone(),
+            WeightLayout::Packed { cout } => {
+                let k = g.ktot();
+                let c4 = cout.div_ceil(4) * 4;
+                let mut t = vec![0.0; cout * k];
+                for co in 0..cout {
+                    for r in 0..k {
+                        t[co * k + r] = w.data[r * c4 + co];
+                    }
+                }
+                t
+            }
+        }
+    }
+
+    /// The dispatch for `nb` images with its params and constants, bindings still to add.
+    fn dispatch(
+        &self,
+        gpu: &Gpu,
+        g: &Geom,
+        nb: usize,
+        tile: ConvTile,
+        offs: [u32; 4],
+        dtype: crate::tensor::DType,
+    ) -> Dispatch {
+        let (alpha, beta) = match self.act {
+            UnaryKind::Affine { alpha, beta } => (alpha, beta),
+            _ => (1.0, 0.0),
+        };
+        let mut p = Params {
+            n: nb as u32,
+            c1: g.c1 as u32,
+            c2: g.c2 as u32,
+            h: g.h as u32,
+            w: g.w as u32,
+            cout: g.cout as u32,
+            ho: g.ho as u32,
+            wo: g.wo as u32,
+            kh: g.k as u32,
+            kw: g.k as u32,
+            stride: self.stride as u32,
+            pad_t: g.pad_t as u32,
+            pad_l: g.pad_l as u32,
+            ktot: g.ktot() as u32,
+            cout4: g.cout.div_ceil(4) as u32,
+            x_off: offs[0],
+            x2_off: offs[1],
+            res_off: offs[2],
+            y_off: offs[3],
+            alpha,
+            beta,
+            ..Zeroable::zeroed()
+        };
+        let flags = [
+            ("ACT", self.act_code()),
+            ("HAS_X2", self.concat as u32),
+            ("HAS_BIAS", self.bias as u32),
+            ("HAS_RES", self.residual as u32),
+            (
+                "PACKED",
+                matches!(self.weight, WeightLayout::Packed { .. }) as u32,
+            ),
+        ];
+        let (entry, workgroups, tiles) = match tile {
+            ConvTile::Register { tp, tc4 } => {
+                let (tp, tc4) = (tp.clamp(1, 8), tc4.clamp(1, 2));
+                p.wo_tiles = g.wo.div_ceil(tp as usize) as u32;
+                p.co_tiles = g.cout.div_ceil(4 * tc4 as usize) as u32;
+                let tiles = (nb * g.ho) as u64 * (p.wo_tiles * p.co_tiles) as u64;
+                p.tiles = tiles as u32;
+                let d = (
+                    "conv_reg",
+                    grid(gpu, tiles.div_ceil(WG as u64)),
+                    vec![("WG", WG), ("TP", tp), ("TC4", tc4)],
+                );
+                d
+            }
+            ConvTile::Workgroup => {
+                p.m_tiles = (nb * g.ho * g.wo).div_ceil(WG_BM) as u32;
+                let tiles = p.m_tiles as u64 * g.cout.div_ceil(WG_BN) as u64;
+                p.tiles = tiles as u32;
+                ("conv_wg", grid(gpu, tiles), vec![])
+            }
+        };
+        let mut d = Dispatch::new(SHADER, entry, dtype)
+            .params(&p)
+            .workgroups(workgroups)
+            .label(entry);
+        for (k, v) in tiles.into_iter().chain(flags) {
+            d = d.constant(k, v as f64);
+        }
+        d
+    }
+
+    fn act_code(&self) -> u32 {
+        match self.act {
+            UnaryKind::Identity => 0,
+            UnaryKind::Silu => 1,
+            UnaryKind::GeluErf => 2,
+            UnaryKind::GeluTanh => 3,
+            UnaryKind::QuickGelu => 4,
+            UnaryKind::Affine { .. } => 5,
+            UnaryKind::Relu => 6,
+            UnaryKind::Sigmoid => 7,
+        }
+    }
+}
+
+/// AVDC pseudo-3D conv, temporal half: x [B, F, C, H, W], weight [Cout, Cin, kt] (PyTorch
+/// Conv1d), optional bias [Cout]; zero padding kt/2 along F; output [B, F, Cout, H, W].
+/// Inputs: x, weight, [bias]. Clips over the binding limit are split over B.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TemporalConv1d {
+    pub bias: bool,
+    pub max_binding_bytes: Option<u64>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct TParams {
+    b: u32,
+    f: u32,
+    cin: u32,
+    cout: u32,
+    hw: u32,
+    kt: u32,
+    pad: u32,
+    hw_tiles: u32,
+    co_tiles: u32,
+    tiles: u32,
+    x_off: u32,
+    y_off: u32,
+}
+
+/// (B, F, Cin, Cout, H*W, kt).
+type TGeom = (usize, usize, usize, usize, usize, usize);
+
+impl TemporalConv1d {
+    fn geom(&self, inputs: &[TensorDesc]) -> Result<TGeom> {
+        let op = self.name();
+        let want = 2 + self.bias as usize;
+        if inputs.len() != want {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "expects {want} inputs (x, weight{}), got {}",
+                    if self.bias { ", bias" } else { "" },
+                    inputs.len()
+                ),
+            ));
+        }
+        let (b, f, c, h, w) = match inputs[0].shape.as_slice() {
+            &[b, f, c, h, w] => (b, f, c, h, w),
+            s => {
+                return Err(Error::shape(
+                    op,
+                    format!("x must be [B, F, C, H, W], found {s:?}"),
+                ))
+            }
+        };
+        let (cout, kt) = match inputs[1].shape.as_slice() {
+            &[co, ci, kt] if ci == c && kt % 2 == 1 => (co, kt),
+            s => {
+                return Err(Error::shape(
+                    op,
+                    format!("weight must be [Cout, {c}, kt] with odd kt, found {s:?}"),
+                ))
+            }
+        };
+        if self.bias && inputs[2].shape != [cout] {
+            return Err(Error::shape(
+                op,
+                format!("bias must be [{cout}], found {:?}", inputs[2].shape),
+            ));
+        }
+        Ok((b, f, c, cout, h * w, kt))
+    }
+}
+
+impl Op for TemporalConv1d {
+    fn name(&self) -> &'static str {
+        "temporal_conv1d"
+    }
+
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
+        self.geom(inputs)?;
+        let dtype = common_dtype(self.name(), inputs)?;
+        let s = &inputs[0].shape;
+        let cout = inputs[1].shape[0];
+        Ok(vec![TensorDesc::new([s[0], s[1], cout, s[3], s[4]], dtype)])
+    }
+
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+        let (b, f, cin, cout, hw, kt) = self.geom(inputs)?;
+        let dtype = outputs[0].dtype;
+        let es = dtype.size() as u64;
+        let x_clip = (f * cin * hw) as u64 * es;
+        let y_clip = (f * cout * hw) as u64 * es;
+        let limit = binding_limit(gpu, self.max_binding_bytes);
+        let align = gpu.limits.min_storage_buffer_offset_alignment.max(4) as u64;
+        let split = [
+            ("x", x_clip, inputs[0].bytes()),
+            ("output", y_clip, outputs[0].bytes()),
+        ];
+        let chunks = split_batch(b, &split, limit, align)?;
+        let whole = chunks.len() == 1;
+        let hw_tiles = hw.div_ceil(T_PX);
+        let co_tiles = cout.div_ceil(T_CO);
+        let mut dispatches = Vec::new();
+        for c in &chunks {
+            let (mut bx, mut by) = (Bind::input(0), Bind::output(0));
+            let (mut x_off, mut y_off) = (0, 0);
+            if !whole {
+                let rx = sub_range(x_clip, es, c, align);
+                let ry = sub_range(y_clip, es, c, align);
+                bx = bx.range(rx.offset, rx.size);
+                by = by.range(ry.offset, ry.size);
+                (x_off, y_off) = (rx.shift, ry.shift);
+            }
+            let tiles = (c.nb * f * hw_tiles * co_tiles) as u64;
+            let p = TParams {
+                b: c.nb as u32,
+                f: f as u32,
+                cin: cin as u32,
+                cout: cout as u32,
+                hw: hw as u32,
+                kt: kt as u32,
+                pad: (kt / 2) as u32,
+                hw_tiles: hw_tiles as u32,
+                co_tiles: co_tiles as u32,
+                tiles: tiles as u32,
+                x_off,
+                y_off,
+            };
+            let bias = if self.bias {
+                Bind::input(2)
+            } else {
+                Bind::input(1)
+            };
+            dispatches.push(
+                Dispatch::new(SHADER, "temporal", dtype)
+                    .params(&p)
+                    .constant("WG", WG as f64)
+                    .constant("HAS_BIAS", self.bias as u32 as f64)
+                    .bind(bx)
+                    .bind(Bind::input(1))
+                    .bind(bias)
+                    .bind(by)
+                    .workgroups(grid(gpu, tiles.div_ceil(WG as u64))),
+            );
+        }
+        Ok(KernelPlan {
+            scratch: Vec::new(),
+            dispatches,
+        })
+    }
+
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+        let descs: Vec<_> = inputs
+            .iter()
+            .map(|t| t.desc(crate::tensor::DType::F32))
+            .collect();
+        let (b, f, cin, cout, hw, kt) = self.geom(&descs)?;
+        let (x, w) = (inputs[0], inputs[1]);
+        let s = &x.shape;
+        let mut out = HostTensor::zeros([b, f, cout, s[3], s[4]]);
+        let pad = kt / 2;
+        for bi in 0..b {
+            for fo in 0..f {
+                for co in 0..cout {
+                    let bias = if self.bias { inputs[2].data[co] } else { 0.0 };
+                    for px in 0..hw {
+                        let mut acc = 0.0f32;
+                        for dt in 0..kt {
+                            let fi = fo as isize + dt as isize - pad as isize;
+                            if fi < 0 || fi >= f as isize {
+                                continue;
+                            }
+                            for ci in 0..cin {
+                                let xv = x.data[((bi * f + fi as usize) * cin + ci) * hw + px];
+                                acc += w.data[(co * cin + ci) * kt + dt] * xv;
+                            }
+                        }
+                        out.data[((bi * f + fo) * cout + co) * hw + px] = acc + bias;
+                    }
+                }
+            }
+        }
+        Ok(vec![out])
+    }
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        let flops = self
+            .geom(inputs)
+            .map(|(b, f, cin, cout, hw, kt)| 2.0 * (b * f * hw) as f64 * (cout * cin * kt) as f64)
+            .unwrap_or(0.0);
+        Cost {
+            flops,
+            ..Cost::memory(inputs, outputs)
+        }
+    }
+}
 
 /// Benchmark cases of this family (see `crate::bench`).
 pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
-    Vec::new()
+    use crate::bench::{BenchCase, Prepared};
+    use crate::graph::Graph;
+    use crate::tensor::{DType, Tensor};
+    fn case(shape: String, op: impl Op + Clone + 'static, descs: Vec<TensorDesc>) -> BenchCase {
+        BenchCase {
+            kernel: "conv",
+            shape,
+            prepare: Box::new(move |gpu| {
+                let mut g = Graph::new();
+                let mut ids = Vec::new();
+                for (i, d) in descs.iter().enumerate() {
+                    let h = HostTensor::random(d.shape.clone(), i as u64 + 1, 0.5);
+                    ids.push(g.constant(&format!("in{i}"), Tensor::upload(gpu, &h, DType::F32)?));
+                }
+                let y = g.op("conv", op.clone(), &ids)?;
+                g.output("y", y);
+                let exec = g.compile(gpu)?;
+                let outs = op.infer(&descs)?;
+                Ok(Prepared {
+                    exec,
+                    cost: op.cost(&descs, &outs),
+                    dispatches: 1,
+                })
+            }),
+            baseline: None,
+            baseline_name: None,
+        }
+    }
+    let conv3 = |n: usize, c: usize, hw: usize| {
+        let mut op = Conv2d::new(1, Padding::Pad(1));
+        op.bias = true;
+        op.weight = WeightLayout::Packed { cout: c };
+        case(
+            format!("3x3 s1 p1 [{n}, {c}, {hw}, {hw}] -> {c} packed+bias f32"),
+            op,
+            vec![
+                TensorDesc::f32([n, c, hw, hw]),
+                TensorDesc::f32([c, 3, 3, c.div_ceil(4) * 4]),
+                TensorDesc::f32([c]),
+            ],
+        )
+    };
+    let down = {
+        let mut op = Conv2d::new(2, Padding::DownAsym);
+        op.bias = true;
+        op.weight = WeightLayout::Packed { cout: 128 };
+        case(
+            "3x3 s2 asym-pad [1, 128, 64, 64] -> 128 packed+bias f32".into(),
+            op,
+            vec![
+                TensorDesc::f32([1, 128, 64, 64]),
+                TensorDesc::f32([128, 3, 3, 128]),
+                TensorDesc::f32([128]),
+            ],
+        )
+    };
+    let temporal = case(
+        "temporal k3 [1, 6, 128, 32, 32] -> 128 +bias f32".into(),
+        TemporalConv1d {
+            bias: true,
+            max_binding_bytes: None,
+        },
+        vec![
+            TensorDesc::f32([1, 6, 128, 32, 32]),
+            TensorDesc::f32([128, 128, 3]),
+            TensorDesc::f32([128]),
+        ],
+    );
+    vec![conv3(6, 128, 16), conv3(6, 128, 64), down, temporal]
 }

@@ -1,0 +1,333 @@
+// Convolutions as implicit GEMM: GEMM rows are output pixels, columns output channels, and the
+// reduction runs over (input channel, ky, kx) read straight from the NCHW input (no im2col).
+// Shapes come in the uniform block; tiles, fused epilogue and optional inputs are overrides.
+//
+// Binding order for conv2d entries: x, x2, weight, bias, residual, y. Optional inputs that are
+// absent are bound to some other read-only tensor and never read (HAS_* = 0).
+// Weight is `elem4`: packed layout [K, cout4] reads 4 output channels per load; the PyTorch
+// layout [Cout, K] is read component-wise through the same binding.
+
+struct Params {
+    n: u32,       // images in this dispatch
+    c1: u32,
+    c2: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    ho: u32,
+    wo: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad_t: u32,
+    pad_l: u32,
+    ktot: u32,    // (c1 + c2) * kh * kw
+    cout4: u32,   // packed weight row length in vec4s
+    wo_tiles: u32,
+    co_tiles: u32,
+    tiles: u32,   // invocation tiles (register entry) or workgroup tiles (workgroup entry)
+    m_tiles: u32,
+    x_off: u32,   // element shifts of each binding's sub-range (batch splitting)
+    x2_off: u32,
+    res_off: u32,
+    y_off: u32,
+    alpha: f32,
+    beta: f32,
+    _p0: u32,
+    _p1: u32,
+    _p2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<elem>;
+@group(0) @binding(2) var<storage, read> x2: array<elem>;
+@group(0) @binding(3) var<storage, read> wt: array<elem4>;
+@group(0) @binding(4) var<storage, read> bias: array<elem>;
+@group(0) @binding(5) var<storage, read> res: array<elem>;
+@group(0) @binding(6) var<storage, read_write> y: array<elem>;
+
+override WG: u32 = 64u;
+override TP: u32 = 8u;    // register entry: consecutive output pixels of one row, <= 8
+override TC4: u32 = 2u;   // register entry: groups of 4 output channels, 1 or 2
+override ACT: u32 = 0u;   // elementwise::UnaryKind code
+override HAS_X2: u32 = 0u;
+override HAS_BIAS: u32 = 0u;
+override HAS_RES: u32 = 0u;
+override PACKED: u32 = 0u;
+
+fn sigmoid(v: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-v));
+}
+
+// erf by Abramowitz & Stegun 7.1.26, as elementwise.wgsl, so fused and unfused GELU agree.
+fn erf_approx(v: f32) -> f32 {
+    let s = sign(v);
+    let a = abs(v);
+    let t = 1.0 / (1.0 + 0.3275911 * a);
+    let r = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-a * a);
+    return s * r;
+}
+
+// Mirrors apply_unary of elementwise.wgsl (same codes and formulas).
+fn act(v: f32) -> f32 {
+    switch ACT {
+        case 1u: { return v * sigmoid(v); }
+        case 2u: { return 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752)); }
+        case 3u: {
+            let inner = 0.79788456080286536 * (v + 0.044715 * v * v * v);
+            let c = clamp(inner, -15.0, 15.0);
+            let e = exp(2.0 * c);
+            return 0.5 * v * (1.0 + (e - 1.0) / (e + 1.0));
+        }
+        case 4u: { return v * sigmoid(1.702 * v); }
+        case 5u: { return p.alpha * v + p.beta; }
+        case 6u: { return max(v, 0.0); }
+        case 7u: { return sigmoid(v); }
+        default: { return v; }
+    }
+}
+
+fn linear_wg(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y;
+}
+
+// Weights of output channels 4*q .. 4*q+3 at reduction index k; zero past Cout.
+fn load_w4(k: u32, q: u32) -> vec4<f32> {
+    if (PACKED != 0u) {
+        if (q >= p.cout4) { return vec4<f32>(0.0); }
+        return vec4<f32>(wt[k * p.cout4 + q]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j++) {
+        let co = q * 4u + j;
+        if (co < p.cout) {
+            let i = co * p.ktot + k;
+            r[j] = f32(wt[i / 4u][i % 4u]);
+        }
+    }
+    return r;
+}
+
+fn load_w1(k: u32, co: u32) -> f32 {
+    if (co >= p.cout) { return 0.0; }
+    var i = co * p.ktot + k;
+    if (PACKED != 0u) { i = k * p.cout4 * 4u + co; }
+    return f32(wt[i / 4u][i % 4u]);
+}
+
+// Input value of source `src` (0: x, 1: x2) at flat index i of its sub-range.
+fn load_x(src: u32, i: u32) -> f32 {
+    if (src == 0u) { return f32(x[p.x_off + i]); }
+    return f32(x2[p.x2_off + i]);
+}
+
+// out = act(acc + bias) + residual: the ResBlock order (conv, then activation, then skip add).
+fn store(img: u32, co: u32, pix: u32, acc: f32) {
+    var v = acc;
+    if (HAS_BIAS != 0u) { v += f32(bias[co]); }
+    v = act(v);
+    let i = (img * p.cout + co) * p.ho * p.wo + pix;
+    if (HAS_RES != 0u) { v += f32(res[p.res_off + i]); }
+    y[p.y_off + i] = elem(v);
+}
+
+// Register-blocked tile: TP consecutive pixels of one output row x 4*TC4 output channels per
+// invocation, no workgroup memory (lavapipe: barriers are slow, vec4 weight loads pay).
+@compute @workgroup_size(WG)
+fn conv_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_index) lid: u32) {
+    let t = linear_wg(wg, nwg) * WG + lid;
+    if (t >= p.tiles) { return; }
+    let q0 = (t % p.co_tiles) * TC4;
+    var rest = t / p.co_tiles;
+    let ox0 = (rest % p.wo_tiles) * TP;
+    rest = rest / p.wo_tiles;
+    let oy = rest % p.ho;
+    let img = rest / p.ho;
+
+    var acc0: array<vec4<f32>, 8>;
+    var acc1: array<vec4<f32>, 8>;
+    for (var j = 0u; j < 8u; j++) {
+        acc0[j] = vec4<f32>(0.0);
+        acc1[j] = vec4<f32>(0.0);
+    }
+    let iy0 = i32(oy * p.stride) - i32(p.pad_t);
+    let ix0 = i32(ox0 * p.stride) - i32(p.pad_l);
+    for (var src = 0u; src <= HAS_X2; src++) {
+        let cs = select(p.c1, p.c2, src == 1u);
+        let cbase = select(0u, p.c1, src == 1u);
+        for (var c = 0u; c < cs; c++) {
+            let plane = (img * cs + c) * p.h;
+            for (var ky = 0u; ky < p.kh; ky++) {
+                let iy = iy0 + i32(ky);
+                if (iy < 0 || iy >= i32(p.h)) { continue; }
+                let row = (plane + u32(iy)) * p.w;
+                for (var kx = 0u; kx < p.kw; kx++) {
+                    let k = ((cbase + c) * p.kh + ky) * p.kw + kx;
+                    let w0 = load_w4(k, q0);
+                    var w1 = vec4<f32>(0.0);
+                    if (TC4 > 1u) { w1 = load_w4(k, q0 + 1u); }
+                    for (var j = 0u; j < TP; j++) {
+                        let ix = ix0 + i32(j * p.stride + kx);
+                        var xv = 0.0;
+                        if (ix >= 0 && ix < i32(p.w)) { xv = load_x(src, row + u32(ix)); }
+                        acc0[j] += xv * w0;
+                        if (TC4 > 1u) { acc1[j] += xv * w1; }
+                    }
+                }
+            }
+        }
+    }
+    for (var j = 0u; j < TP; j++) {
+        let ox = ox0 + j;
+        if (ox >= p.wo) { break; }
+        let pix = oy * p.wo + ox;
+        for (var i = 0u; i < 4u * TC4; i++) {
+            let co = q0 * 4u + i;
+            if (co >= p.cout) { break; }
+            var a = acc0[j][i % 4u];
+            if (i >= 4u) { a = acc1[j][i % 4u]; }
+            store(img, co, pix, a);
+        }
+    }
+}
+
+// Workgroup-memory tile for GPUs: 64 pixels x 64 channels per workgroup of 256, K step 16,
+// each invocation 4 x 4 outputs. Pixels are flattened over (image, oy, ox).
+const BM: u32 = 64u;
+const BN: u32 = 64u;
+const BK: u32 = 16u;
+var<workgroup> xs: array<f32, 1024>; // [BK][BM]
+var<workgroup> ws: array<f32, 1024>; // [BK][BN]
+
+// Element (pixel m, reduction k) of the virtual im2col matrix, zero outside the image.
+fn im2col(m: u32, k: u32) -> f32 {
+    let npix = p.ho * p.wo;
+    if (m >= p.n * npix || k >= p.ktot) { return 0.0; }
+    let img = m / npix;
+    let pix = m % npix;
+    let oy = pix / p.wo;
+    let ox = pix % p.wo;
+    let kk = p.kh * p.kw;
+    let ci = k / kk;
+    let ky = (k % kk) / p.kw;
+    let kx = k % p.kw;
+    let iy = i32(oy * p.stride + ky) - i32(p.pad_t);
+    let ix = i32(ox * p.stride + kx) - i32(p.pad_l);
+    if (iy < 0 || iy >= i32(p.h) || ix < 0 || ix >= i32(p.w)) { return 0.0; }
+    let sp = u32(iy) * p.w + u32(ix);
+    if (ci < p.c1) {
+        return load_x(0u, (img * p.c1 + ci) * p.h * p.w + sp);
+    }
+    if (HAS_X2 == 0u) { return 0.0; }
+    return load_x(1u, (img * p.c2 + ci - p.c1) * p.h * p.w + sp);
+}
+
+@compute @workgroup_size(256)
+fn conv_wg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32) {
+    let t = linear_wg(wg, nwg);
+    // Uniform exit: every invocation of the workgroup sees the same t, so barriers stay uniform.
+    if (t >= p.tiles) { return; }
+    let m0 = (t % p.m_tiles) * BM;
+    let n0 = (t / p.m_tiles) * BN;
+    let tm = lid % 16u;
+    let tn = lid / 16u;
+    var acc: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i++) { acc[i] = vec4<f32>(0.0); }
+    for (var k0 = 0u; k0 < p.ktot; k0 += BK) {
+        for (var r = 0u; r < 4u; r++) {
+            let e = lid + 256u * r;
+            xs[e] = im2col(m0 + e % BM, k0 + e / BM);
+            ws[e] = select(0.0, load_w1(k0 + e / BN, n0 + e % BN), k0 + e / BN < p.ktot);
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk++) {
+            let b = vec4<f32>(ws[kk * BN + tn], ws[kk * BN + tn + 16u],
+                              ws[kk * BN + tn + 32u], ws[kk * BN + tn + 48u]);
+            for (var i = 0u; i < 4u; i++) {
+                acc[i] += xs[kk * BM + tm + 16u * i] * b;
+            }
+        }
+        workgroupBarrier();
+    }
+    let npix = p.ho * p.wo;
+    for (var i = 0u; i < 4u; i++) {
+        let m = m0 + tm + 16u * i;
+        if (m >= p.n * npix) { continue; }
+        for (var j = 0u; j < 4u; j++) {
+            let co = n0 + tn + 16u * j;
+            if (co < p.cout) { store(m / npix, co, m % npix, acc[i][j]); }
+        }
+    }
+}
+
+// Temporal conv1d along frames of a [B, F, C, H, W] clip: per (b, f) a GEMM of HW pixels x Cout
+// over Cin * kt. Weight is PyTorch Conv1d [Cout, Cin, kt]. Bindings: x, weight, bias, y.
+struct TParams {
+    b: u32,
+    f: u32,
+    cin: u32,
+    cout: u32,
+    hw: u32,
+    kt: u32,
+    pad: u32,
+    hw_tiles: u32,
+    co_tiles: u32,
+    tiles: u32,
+    x_off: u32,
+    y_off: u32,
+}
+
+@group(0) @binding(0) var<uniform> tp: TParams;
+@group(0) @binding(1) var<storage, read> tx: array<elem>;
+@group(0) @binding(2) var<storage, read> tw: array<elem>;
+@group(0) @binding(3) var<storage, read> tbias: array<elem>;
+@group(0) @binding(4) var<storage, read_write> ty: array<elem>;
+
+const TPX: u32 = 8u; // pixels per invocation
+const TCO: u32 = 4u; // output channels per invocation
+
+@compute @workgroup_size(WG)
+fn temporal(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_index) lid: u32) {
+    let t = linear_wg(wg, nwg) * WG + lid;
+    if (t >= tp.tiles) { return; }
+    let co0 = (t % tp.co_tiles) * TCO;
+    var rest = t / tp.co_tiles;
+    let px0 = (rest % tp.hw_tiles) * TPX;
+    rest = rest / tp.hw_tiles;
+    let fr = rest % tp.f;
+    let clip = rest / tp.f;
+    var acc: array<vec4<f32>, 8>;
+    for (var j = 0u; j < TPX; j++) { acc[j] = vec4<f32>(0.0); }
+    for (var dt = 0u; dt < tp.kt; dt++) {
+        let fi = i32(fr + dt) - i32(tp.pad);
+        if (fi < 0 || fi >= i32(tp.f)) { continue; }
+        for (var ci = 0u; ci < tp.cin; ci++) {
+            var wv = vec4<f32>(0.0);
+            for (var j = 0u; j < TCO; j++) {
+                let co = co0 + j;
+                if (co < tp.cout) { wv[j] = f32(tw[(co * tp.cin + ci) * tp.kt + dt]); }
+            }
+            let base = ((clip * tp.f + u32(fi)) * tp.cin + ci) * tp.hw;
+            for (var j = 0u; j < TPX; j++) {
+                let px = px0 + j;
+                var xv = 0.0;
+                if (px < tp.hw) { xv = f32(tx[tp.x_off + base + px]); }
+                acc[j] += xv * wv;
+            }
+        }
+    }
+    for (var j = 0u; j < TPX; j++) {
+        let px = px0 + j;
+        if (px >= tp.hw) { break; }
+        for (var i = 0u; i < TCO; i++) {
+            let co = co0 + i;
+            if (co >= tp.cout) { break; }
+            var v = acc[j][i];
+            if (HAS_BIAS != 0u) { v += f32(tbias[co]); }
+            ty[tp.y_off + ((clip * tp.f + fr) * tp.cout + co) * tp.hw + px] = elem(v);
+        }
+    }
+}

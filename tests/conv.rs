@@ -1,0 +1,370 @@
+mod common;
+
+use ardup_gpu::error::Error;
+use ardup_gpu::ops::conv::{
+    pack_conv_weight, Conv2d, ConvTile, Padding, TemporalConv1d, WeightLayout,
+};
+use ardup_gpu::ops::elementwise::UnaryKind;
+use ardup_gpu::ops::{self, Op};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use common::{check_op, dtypes, gpu, Rng};
+
+// f32: GPU and CPU sum the K = Cin*k*k products in different orders; with inputs and weights in
+// [-1, 1] the rounding difference grows like eps * sqrt(K) * |partial sums|, so 1e-5 * sqrt(K).
+// f16 storage: both sides see the same f16-rounded inputs, the GPU output is then rounded to
+// f16 (relative 2^-11 ~ 4.9e-4), hence rtol 1e-3 on top of the f32 term.
+fn tol(dtype: DType, k: usize) -> (f32, f32) {
+    let atol = 1e-5 * (k as f32).sqrt();
+    match dtype {
+        DType::F16 => (atol, 1e-3),
+        _ => (atol, 1e-5),
+    }
+}
+
+const TILES: [ConvTile; 3] = [
+    ConvTile::Register { tp: 8, tc4: 2 },
+    ConvTile::Register { tp: 3, tc4: 1 },
+    ConvTile::Workgroup,
+];
+
+struct Case {
+    n: usize,
+    c1: usize,
+    c2: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+}
+
+/// Inputs in the op's order, weights in the op's layout.
+fn conv_inputs(op: &Conv2d, c: &Case, rng: &mut Rng) -> Vec<HostTensor> {
+    let mut v = vec![HostTensor::random(
+        [c.n, c.c1, c.h, c.w],
+        rng.next_u64(),
+        1.0,
+    )];
+    if op.concat {
+        v.push(HostTensor::random(
+            [c.n, c.c2, c.h, c.w],
+            rng.next_u64(),
+            1.0,
+        ));
+    }
+    let w = HostTensor::random([c.cout, c.c1 + c.c2, c.k, c.k], rng.next_u64(), 1.0);
+    v.push(match op.weight {
+        WeightLayout::Torch => w,
+        WeightLayout::Packed { .. } => pack_conv_weight(&w).unwrap(),
+    });
+    if op.bias {
+        v.push(HostTensor::random([c.cout], rng.next_u64(), 1.0));
+    }
+    if op.residual {
+        let descs: Vec<_> = v.iter().map(|h| h.desc(DType::F32)).collect();
+        // The residual's shape is the output's, which needs every input but itself.
+        let mut probe = *op;
+        probe.residual = false;
+        let out = probe.infer(&descs).unwrap().remove(0);
+        v.push(HostTensor::random(out.shape, rng.next_u64(), 1.0));
+    }
+    v
+}
+
+fn run_case(op: Conv2d, c: &Case, rng: &mut Rng, dtype: DType) {
+    let inputs = conv_inputs(&op, c, rng);
+    let (atol, rtol) = tol(dtype, (c.c1 + c.c2) * c.k * c.k);
+    let ctx = format!(
+        "n{} c{}+{} -> {} {}x{} k{} s{} {:?} {:?} tile {:?} act {:?} bias {} res {}",
+        c.n,
+        c.c1,
+        c.c2,
+        c.cout,
+        c.h,
+        c.w,
+        c.k,
+        op.stride,
+        op.padding,
+        op.weight,
+        op.tile,
+        op.act,
+        op.bias,
+        op.residual
+    );
+    check_op(op, &inputs, dtype, atol, rtol, &ctx);
+}
+
+#[test]
+fn conv2d_random_shapes_match_cpu() {
+    let mut rng = Rng::new(11);
+    let paddings = [Padding::Pad(0), Padding::Pad(1), Padding::DownAsym];
+    let acts = [
+        UnaryKind::Identity,
+        UnaryKind::Silu,
+        UnaryKind::Affine {
+            alpha: -0.5,
+            beta: 0.25,
+        },
+    ];
+    for dtype in dtypes() {
+        for i in 0..12 {
+            let k = [1, 3][i % 2];
+            let stride = [1, 2][(i / 2) % 2];
+            let padding = paddings[i % 3];
+            let mut op = Conv2d::new(stride, padding);
+            op.concat = rng.range(0, 2) == 0;
+            op.bias = rng.range(0, 1) == 1;
+            op.residual = rng.range(0, 1) == 1;
+            op.act = acts[rng.range(0, 2)];
+            op.tile = Some(TILES[i % 3]);
+            let c = Case {
+                n: rng.range(1, 3),
+                c1: rng.range(1, 9),
+                c2: if op.concat { rng.range(1, 6) } else { 0 },
+                cout: rng.range(1, 13),
+                // Down to 1x1 images where the padding leaves room for the kernel.
+                h: rng.range(if padding == Padding::Pad(0) { k } else { 1 }, 11),
+                w: rng.range(if padding == Padding::Pad(0) { k } else { 1 }, 13),
+                k,
+            };
+            if rng.range(0, 1) == 1 {
+                op.weight = WeightLayout::Packed { cout: c.cout };
+            }
+            run_case(op, &c, &mut rng, dtype);
+        }
+    }
+}
+
+#[test]
+fn conv2d_unet_and_vae_shapes_on_every_tile() {
+    let mut rng = Rng::new(12);
+    for tile in TILES {
+        // UNet skip: virtual concat of unequal halves, SiLU-free conv with bias and residual.
+        let mut op = Conv2d::new(1, Padding::Pad(1));
+        (op.concat, op.bias, op.residual, op.tile) = (true, true, true, Some(tile));
+        op.weight = WeightLayout::Packed { cout: 20 };
+        let c = Case {
+            n: 2,
+            c1: 24,
+            c2: 9,
+            cout: 20,
+            h: 9,
+            w: 7,
+            k: 3,
+        };
+        run_case(op, &c, &mut rng, DType::F32);
+        // VAE downsample: asymmetric pad, stride 2, even and odd sizes.
+        for (h, w) in [(8, 8), (9, 5)] {
+            let mut op = Conv2d::new(2, Padding::DownAsym);
+            (op.bias, op.tile) = (true, Some(tile));
+            let c = Case {
+                n: 1,
+                c1: 16,
+                c2: 0,
+                cout: 16,
+                h,
+                w,
+                k: 3,
+            };
+            run_case(op, &c, &mut rng, DType::F32);
+        }
+        // 1x1 images and a 1x1 kernel with SiLU (size-1 dims everywhere but channels).
+        for k in [1, 3] {
+            let mut op = Conv2d::new(1, Padding::Pad(k / 2));
+            (op.act, op.tile) = (UnaryKind::Silu, Some(tile));
+            let c = Case {
+                n: 3,
+                c1: 5,
+                c2: 0,
+                cout: 70,
+                h: 1,
+                w: 1,
+                k,
+            };
+            run_case(op, &c, &mut rng, DType::F32);
+        }
+    }
+}
+
+#[test]
+fn conv2d_fused_epilogue_order_is_act_then_residual() {
+    // 1x1 conv with weight 2 on a single pixel: out = silu(2 * x + b) + r, computed by hand so
+    // the CPU reference itself is checked, not just compared with the kernel.
+    let mut op = Conv2d::new(1, Padding::Pad(0));
+    (op.bias, op.residual, op.act) = (true, true, UnaryKind::Silu);
+    let x = HostTensor::new([1, 1, 1, 2], vec![0.5, -1.0]).unwrap();
+    let w = HostTensor::new([1, 1, 1, 1], vec![2.0]).unwrap();
+    let b = HostTensor::new([1], vec![0.25]).unwrap();
+    let r = HostTensor::new([1, 1, 1, 2], vec![10.0, 20.0]).unwrap();
+    let silu = |v: f32| v / (1.0 + (-v).exp());
+    let want = [silu(1.25) + 10.0, silu(-1.75) + 20.0];
+    let got = ops::run_cpu(&op, &[&x, &w, &b, &r]).unwrap().remove(0);
+    for (g, e) in got.data.iter().zip(want) {
+        assert!((g - e).abs() < 1e-6, "cpu {g} vs hand {e}");
+    }
+    check_op(op, &[x, w, b, r], DType::F32, 1e-6, 1e-6, "epilogue");
+}
+
+#[test]
+fn conv2d_splits_batch_over_the_binding_limit() {
+    let mut rng = Rng::new(13);
+    for dtype in dtypes() {
+        for tile in [TILES[0], TILES[2]] {
+            let mut op = Conv2d::new(1, Padding::Pad(1));
+            (op.concat, op.bias, op.residual, op.tile) = (true, true, true, Some(tile));
+            // Odd per-image sizes so chunk starts are not binding-aligned and need shifts.
+            let c = Case {
+                n: 5,
+                c1: 3,
+                c2: 2,
+                cout: 5,
+                h: 7,
+                w: 5,
+                k: 3,
+            };
+            let per_image = (c.c1 * c.h * c.w * dtype.size()) as u64;
+            op.max_binding_bytes = Some(2 * per_image + 256);
+            let inputs = conv_inputs(&op, &c, &mut rng);
+            let descs: Vec<_> = inputs.iter().map(|h| h.desc(dtype)).collect();
+            let outs = op.infer(&descs).unwrap();
+            let plan = op.plan(gpu(), &descs, &outs).unwrap();
+            assert!(
+                plan.dispatches.len() >= 3,
+                "expected a split, got {}",
+                plan.dispatches.len()
+            );
+            let (atol, rtol) = tol(dtype, 45);
+            check_op(op, &inputs, dtype, atol, rtol, &format!("split {tile:?}"));
+        }
+    }
+}
+
+#[test]
+fn conv2d_single_image_over_the_limit_is_a_binding_error() {
+    let mut op = Conv2d::new(1, Padding::Pad(1));
+    op.max_binding_bytes = Some(1024);
+    let descs = [
+        TensorDesc::f32([2, 4, 16, 16]),
+        TensorDesc::f32([4, 4, 3, 3]),
+    ];
+    let outs = op.infer(&descs).unwrap();
+    match op.plan(gpu(), &descs, &outs) {
+        Err(Error::BindingLimit { tensor, limit, .. }) => {
+            assert!(
+                tensor.contains('x') || tensor.contains("output"),
+                "{tensor}"
+            );
+            assert_eq!(limit, 1024);
+        }
+        other => panic!("expected BindingLimit, got {other:?}"),
+    }
+}
+
+#[test]
+fn conv2d_rejects_bad_shapes() {
+    let mut op = Conv2d::new(1, Padding::Pad(1));
+    op.concat = true;
+    let bad_weight = [
+        TensorDesc::f32([1, 3, 8, 8]),
+        TensorDesc::f32([1, 4, 8, 8]),
+        TensorDesc::f32([6, 6, 3, 3]),
+    ];
+    let e = op.infer(&bad_weight).unwrap_err().to_string();
+    assert!(
+        e.contains("conv2d") && e.contains("3 + 4") && e.contains("[6, 6, 3, 3]"),
+        "{e}"
+    );
+
+    let mut op = Conv2d::new(2, Padding::Pad(1));
+    op.residual = true;
+    let bad_res = [
+        TensorDesc::f32([1, 3, 8, 8]),
+        TensorDesc::f32([5, 3, 3, 3]),
+        TensorDesc::f32([1, 5, 8, 8]),
+    ];
+    let e = op.infer(&bad_res).unwrap_err().to_string();
+    assert!(
+        e.contains("[1, 5, 4, 4]") && e.contains("[1, 5, 8, 8]"),
+        "{e}"
+    );
+
+    let e = Conv2d::new(1, Padding::Pad(1))
+        .infer(&[TensorDesc::f32([1, 3, 8, 8]), TensorDesc::f32([5, 3, 5, 5])])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("kernel size"), "{e}");
+
+    // The GPU path reports the same error instead of panicking.
+    let g = gpu();
+    let x = Tensor::upload(g, &HostTensor::zeros([1, 3, 4, 4]), DType::F32).unwrap();
+    let w = Tensor::upload(g, &HostTensor::zeros([2, 5, 3, 3]), DType::F32).unwrap();
+    assert!(ops::run(g, Conv2d::new(1, Padding::Pad(1)), &[&x, &w]).is_err());
+}
+
+#[test]
+fn temporal_conv_matches_cpu() {
+    let mut rng = Rng::new(14);
+    for dtype in dtypes() {
+        for f in [1, 2, 6] {
+            let op = TemporalConv1d {
+                bias: f != 2,
+                max_binding_bytes: None,
+            };
+            let (b, cin, cout) = (rng.range(1, 2), rng.range(1, 7), rng.range(1, 9));
+            let (h, w) = (rng.range(1, 5), rng.range(1, 7));
+            let kt = if f == 6 { 5 } else { 3 };
+            let mut inputs = vec![
+                HostTensor::random([b, f, cin, h, w], rng.next_u64(), 1.0),
+                HostTensor::random([cout, cin, kt], rng.next_u64(), 1.0),
+            ];
+            if op.bias {
+                inputs.push(HostTensor::random([cout], rng.next_u64(), 1.0));
+            }
+            let (atol, rtol) = tol(dtype, cin * kt);
+            let ctx = format!("temporal b{b} f{f} c{cin}->{cout} {h}x{w} kt{kt}");
+            check_op(op, &inputs, dtype, atol, rtol, &ctx);
+        }
+    }
+}
+
+#[test]
+fn temporal_conv_splits_clips_and_rejects_bad_shapes() {
+    let mut rng = Rng::new(15);
+    let (b, f, c, h, w) = (3, 4, 3, 3, 5);
+    let per_clip = (f * c * h * w * 4) as u64;
+    let op = TemporalConv1d {
+        bias: true,
+        max_binding_bytes: Some(per_clip + 256),
+    };
+    let inputs = vec![
+        HostTensor::random([b, f, c, h, w], rng.next_u64(), 1.0),
+        HostTensor::random([c, c, 3], rng.next_u64(), 1.0),
+        HostTensor::random([c], rng.next_u64(), 1.0),
+    ];
+    let descs: Vec<_> = inputs.iter().map(|h| h.desc(DType::F32)).collect();
+    let outs = op.infer(&descs).unwrap();
+    assert_eq!(op.plan(gpu(), &descs, &outs).unwrap().dispatches.len(), 3);
+    let (atol, rtol) = tol(DType::F32, c * 3);
+    check_op(op, &inputs, DType::F32, atol, rtol, "temporal split");
+
+    let e = op
+        .infer(&[
+            descs[0].clone(),
+            TensorDesc::f32([c, c + 1, 3]),
+            descs[2].clone(),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("temporal_conv1d") && e.contains("[3, 4, 3]"),
+        "{e}"
+    );
+    let e = op
+        .infer(&[
+            TensorDesc::f32([f, c, h, w]),
+            descs[1].clone(),
+            descs[2].clone(),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("[B, F, C, H, W]"), "{e}");
+}
