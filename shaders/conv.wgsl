@@ -47,7 +47,7 @@ struct Params {
 @group(0) @binding(6) var<storage, read_write> y: array<elem>;
 
 override WG: u32 = 64u;
-override TP: u32 = 8u;    // register entry: consecutive output pixels of one row, <= 8
+override TP: u32 = 8u;    // register entry: consecutive output pixels of one row, 4 or 8
 override TC4: u32 = 2u;   // register entry: groups of 4 output channels, 1 or 2
 override ACT: u32 = 0u;   // elementwise::UnaryKind code
 override HAS_X2: u32 = 0u;
@@ -131,8 +131,32 @@ fn store(img: u32, co: u32, pix: u32, acc: f32) {
     y[p.y_off + i] = elem(v);
 }
 
-// Register-blocked tile: TP consecutive pixels of one output row x 4*TC4 output channels per
-// invocation, no workgroup memory (lavapipe: barriers are slow, vec4 weight loads pay).
+// Input value at column ix of an input row, zero outside the image. The load index is clamped
+// so it is always in bounds and the zeroing is a select, not a branch.
+fn xat(src: u32, row: u32, ix: i32) -> f32 {
+    let v = load_x(src, row + u32(clamp(ix, 0, i32(p.w) - 1)));
+    return select(0.0, v, ix >= 0 && ix < i32(p.w));
+}
+
+fn store4(img: u32, co0: u32, pix: u32, a: vec4<f32>) {
+    if (co0 < p.cout) { store(img, co0, pix, a.x); }
+    if (co0 + 1u < p.cout) { store(img, co0 + 1u, pix, a.y); }
+    if (co0 + 2u < p.cout) { store(img, co0 + 2u, pix, a.z); }
+    if (co0 + 3u < p.cout) { store(img, co0 + 3u, pix, a.w); }
+}
+
+// One output pixel's 4*TC4 channels, if the pixel exists.
+fn store_px(img: u32, oy: u32, ox: u32, co0: u32, a: vec4<f32>, b: vec4<f32>) {
+    if (ox >= p.wo) { return; }
+    let pix = oy * p.wo + ox;
+    store4(img, co0, pix, a);
+    if (TC4 > 1u) { store4(img, co0 + 4u, pix, b); }
+}
+
+// Register-blocked tile: TP (4 or 8) consecutive pixels of one output row x 4*TC4 (4 or 8)
+// output channels per invocation, no workgroup memory (lavapipe: barriers are slow; vec4 weight
+// loads and named accumulators, which stay in registers where a dynamically indexed array
+// would spill to memory, are what pay).
 @compute @workgroup_size(WG)
 fn conv_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(local_invocation_index) lid: u32) {
@@ -145,14 +169,14 @@ fn conv_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
     let oy = rest % p.ho;
     let img = rest / p.ho;
 
-    var acc0: array<vec4<f32>, 8>;
-    var acc1: array<vec4<f32>, 8>;
-    for (var j = 0u; j < 8u; j++) {
-        acc0[j] = vec4<f32>(0.0);
-        acc1[j] = vec4<f32>(0.0);
-    }
+    // aJ / bJ: pixel ox0 + J, channels 4*q0.. and 4*q0+4..
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0); var a5 = vec4<f32>(0.0); var a6 = vec4<f32>(0.0); var a7 = vec4<f32>(0.0);
+    var b0 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0); var b3 = vec4<f32>(0.0);
+    var b4 = vec4<f32>(0.0); var b5 = vec4<f32>(0.0); var b6 = vec4<f32>(0.0); var b7 = vec4<f32>(0.0);
     let iy0 = i32(oy * p.stride) - i32(p.pad_t);
     let ix0 = i32(ox0 * p.stride) - i32(p.pad_l);
+    let s = i32(p.stride);
     for (var src = 0u; src <= HAS_X2; src++) {
         let cs = select(p.c1, p.c2, src == 1u);
         let cbase = select(0u, p.c1, src == 1u);
@@ -167,28 +191,35 @@ fn conv_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
                     let w0 = load_w4(k, q0);
                     var w1 = vec4<f32>(0.0);
                     if (TC4 > 1u) { w1 = load_w4(k, q0 + 1u); }
-                    for (var j = 0u; j < TP; j++) {
-                        let ix = ix0 + i32(j * p.stride + kx);
-                        var xv = 0.0;
-                        if (ix >= 0 && ix < i32(p.w)) { xv = load_x(src, row + u32(ix)); }
-                        acc0[j] += xv * w0;
-                        if (TC4 > 1u) { acc1[j] += xv * w1; }
+                    let ix = ix0 + i32(kx);
+                    let x0 = xat(src, row, ix);
+                    let x1 = xat(src, row, ix + s);
+                    let x2 = xat(src, row, ix + 2 * s);
+                    let x3 = xat(src, row, ix + 3 * s);
+                    a0 += x0 * w0; a1 += x1 * w0; a2 += x2 * w0; a3 += x3 * w0;
+                    if (TC4 > 1u) { b0 += x0 * w1; b1 += x1 * w1; b2 += x2 * w1; b3 += x3 * w1; }
+                    if (TP > 4u) {
+                        let x4 = xat(src, row, ix + 4 * s);
+                        let x5 = xat(src, row, ix + 5 * s);
+                        let x6 = xat(src, row, ix + 6 * s);
+                        let x7 = xat(src, row, ix + 7 * s);
+                        a4 += x4 * w0; a5 += x5 * w0; a6 += x6 * w0; a7 += x7 * w0;
+                        if (TC4 > 1u) { b4 += x4 * w1; b5 += x5 * w1; b6 += x6 * w1; b7 += x7 * w1; }
                     }
                 }
             }
         }
     }
-    for (var j = 0u; j < TP; j++) {
-        let ox = ox0 + j;
-        if (ox >= p.wo) { break; }
-        let pix = oy * p.wo + ox;
-        for (var i = 0u; i < 4u * TC4; i++) {
-            let co = q0 * 4u + i;
-            if (co >= p.cout) { break; }
-            var a = acc0[j][i % 4u];
-            if (i >= 4u) { a = acc1[j][i % 4u]; }
-            store(img, co, pix, a);
-        }
+    let co0 = q0 * 4u;
+    store_px(img, oy, ox0, co0, a0, b0);
+    store_px(img, oy, ox0 + 1u, co0, a1, b1);
+    store_px(img, oy, ox0 + 2u, co0, a2, b2);
+    store_px(img, oy, ox0 + 3u, co0, a3, b3);
+    if (TP > 4u) {
+        store_px(img, oy, ox0 + 4u, co0, a4, b4);
+        store_px(img, oy, ox0 + 5u, co0, a5, b5);
+        store_px(img, oy, ox0 + 6u, co0, a6, b6);
+        store_px(img, oy, ox0 + 7u, co0, a7, b7);
     }
 }
 
@@ -285,8 +316,23 @@ struct TParams {
 @group(0) @binding(3) var<storage, read> tbias: array<elem>;
 @group(0) @binding(4) var<storage, read_write> ty: array<elem>;
 
-const TPX: u32 = 8u; // pixels per invocation
-const TCO: u32 = 4u; // output channels per invocation
+const TCO: u32 = 4u; // output channels per invocation (4 pixels x 4 channels, named registers)
+
+fn tx_at(i: u32, ok: bool) -> f32 {
+    return select(0.0, f32(tx[tp.x_off + select(0u, i, ok)]), ok);
+}
+
+fn tstore(clip: u32, fr: u32, co0: u32, px: u32, a: vec4<f32>) {
+    if (px >= tp.hw) { return; }
+    var v = a;
+    for (var i = 0u; i < 4u; i++) {
+        let co = co0 + i;
+        if (co >= tp.cout) { return; }
+        var r = v[i];
+        if (HAS_BIAS != 0u) { r += f32(tbias[co]); }
+        ty[tp.y_off + ((clip * tp.f + fr) * tp.cout + co) * tp.hw + px] = elem(r);
+    }
+}
 
 @compute @workgroup_size(WG)
 fn temporal(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -295,39 +341,32 @@ fn temporal(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (t >= tp.tiles) { return; }
     let co0 = (t % tp.co_tiles) * TCO;
     var rest = t / tp.co_tiles;
-    let px0 = (rest % tp.hw_tiles) * TPX;
+    let px0 = (rest % tp.hw_tiles) * 4u;
     rest = rest / tp.hw_tiles;
     let fr = rest % tp.f;
     let clip = rest / tp.f;
-    var acc: array<vec4<f32>, 8>;
-    for (var j = 0u; j < TPX; j++) { acc[j] = vec4<f32>(0.0); }
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
+    let ok0 = px0 < tp.hw; let ok1 = px0 + 1u < tp.hw; let ok2 = px0 + 2u < tp.hw; let ok3 = px0 + 3u < tp.hw;
     for (var dt = 0u; dt < tp.kt; dt++) {
         let fi = i32(fr + dt) - i32(tp.pad);
         if (fi < 0 || fi >= i32(tp.f)) { continue; }
         for (var ci = 0u; ci < tp.cin; ci++) {
             var wv = vec4<f32>(0.0);
-            for (var j = 0u; j < TCO; j++) {
-                let co = co0 + j;
-                if (co < tp.cout) { wv[j] = f32(tw[(co * tp.cin + ci) * tp.kt + dt]); }
-            }
-            let base = ((clip * tp.f + u32(fi)) * tp.cin + ci) * tp.hw;
-            for (var j = 0u; j < TPX; j++) {
-                let px = px0 + j;
-                var xv = 0.0;
-                if (px < tp.hw) { xv = f32(tx[tp.x_off + base + px]); }
-                acc[j] += xv * wv;
-            }
+            let wi = (co0 * tp.cin + ci) * tp.kt + dt;
+            let wstep = tp.cin * tp.kt;
+            if (co0 < tp.cout) { wv.x = f32(tw[wi]); }
+            if (co0 + 1u < tp.cout) { wv.y = f32(tw[wi + wstep]); }
+            if (co0 + 2u < tp.cout) { wv.z = f32(tw[wi + 2u * wstep]); }
+            if (co0 + 3u < tp.cout) { wv.w = f32(tw[wi + 3u * wstep]); }
+            let base = ((clip * tp.f + u32(fi)) * tp.cin + ci) * tp.hw + px0;
+            a0 += tx_at(base, ok0) * wv;
+            a1 += tx_at(base + 1u, ok1) * wv;
+            a2 += tx_at(base + 2u, ok2) * wv;
+            a3 += tx_at(base + 3u, ok3) * wv;
         }
     }
-    for (var j = 0u; j < TPX; j++) {
-        let px = px0 + j;
-        if (px >= tp.hw) { break; }
-        for (var i = 0u; i < TCO; i++) {
-            let co = co0 + i;
-            if (co >= tp.cout) { break; }
-            var v = acc[j][i];
-            if (HAS_BIAS != 0u) { v += f32(tbias[co]); }
-            ty[tp.y_off + ((clip * tp.f + fr) * tp.cout + co) * tp.hw + px] = elem(v);
-        }
-    }
+    tstore(clip, fr, co0, px0, a0);
+    tstore(clip, fr, co0, px0 + 1u, a1);
+    tstore(clip, fr, co0, px0 + 2u, a2);
+    tstore(clip, fr, co0, px0 + 3u, a3);
 }

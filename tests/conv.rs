@@ -23,7 +23,7 @@ fn tol(dtype: DType, k: usize) -> (f32, f32) {
 
 const TILES: [ConvTile; 3] = [
     ConvTile::Register { tp: 8, tc4: 2 },
-    ConvTile::Register { tp: 3, tc4: 1 },
+    ConvTile::Register { tp: 4, tc4: 1 },
     ConvTile::Workgroup,
 ];
 

@@ -26,8 +26,8 @@ const WG_BM: usize = 64;
 const WG_BN: usize = 64;
 const WG_THREADS: u32 = 256;
 const WG_SHARED_BYTES: u32 = 8192;
-/// Temporal entry: pixels x output channels per invocation (TPX, TCO in conv.wgsl).
-const T_PX: usize = 8;
+/// Temporal entry: pixels x output channels per invocation (4 x TCO in conv.wgsl).
+const T_PX: usize = 4;
 const T_CO: usize = 4;
 
 /// Spatial zero padding.
@@ -61,7 +61,8 @@ pub enum WeightLayout {
 /// Kernel choice; `None` in the op means "by adapter class".
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvTile {
-    /// No workgroup memory: `tp` pixels (1..=8) x `4 * tc4` channels (tc4 1 or 2) per invocation.
+    /// No workgroup memory: `tp` pixels (4 or 8; others round to these) x `4 * tc4` channels
+    /// (tc4 1 or 2) per invocation.
     Register { tp: u32, tc4: u32 },
     /// 64 x 64 output tile per workgroup staged through workgroup memory.
     Workgroup,
@@ -604,7 +605,7 @@ impl Conv2d {
         ];
         let (entry, workgroups, tiles) = match tile {
             ConvTile::Register { tp, tc4 } => {
-                let (tp, tc4) = (tp.clamp(1, 8), tc4.clamp(1, 2));
+                let (tp, tc4) = (if tp > 4 { 8 } else { 4 }, tc4.clamp(1, 2));
                 p.wo_tiles = g.wo.div_ceil(tp as usize) as u32;
                 p.co_tiles = g.cout.div_ceil(4 * tc4 as usize) as u32;
                 let tiles = (nb * g.ho) as u64 * (p.wo_tiles * p.co_tiles) as u64;
