@@ -54,6 +54,7 @@ override HAS_X2: u32 = 0u;
 override HAS_BIAS: u32 = 0u;
 override HAS_RES: u32 = 0u;
 override PACKED: u32 = 0u;
+override WIN3: u32 = 0u;  // register entry: 3x3 kernel at stride 1 (sliding-window loads)
 
 fn sigmoid(v: f32) -> f32 {
     return 1.0 / (1.0 + exp(-v));
@@ -186,6 +187,33 @@ fn conv_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
                 let iy = iy0 + i32(ky);
                 if (iy < 0 || iy >= i32(p.h)) { continue; }
                 let row = (plane + u32(iy)) * p.w;
+                if (WIN3 != 0u) {
+                    // 3 taps at stride 1 share a window of TP + 2 inputs: load it once.
+                    let kb = ((cbase + c) * p.kh + ky) * 3u;
+                    let u0 = load_w4(kb, q0); let u1 = load_w4(kb + 1u, q0); let u2 = load_w4(kb + 2u, q0);
+                    var v0 = vec4<f32>(0.0); var v1 = vec4<f32>(0.0); var v2 = vec4<f32>(0.0);
+                    if (TC4 > 1u) { v0 = load_w4(kb, q0 + 1u); v1 = load_w4(kb + 1u, q0 + 1u); v2 = load_w4(kb + 2u, q0 + 1u); }
+                    let e0 = xat(src, row, ix0); let e1 = xat(src, row, ix0 + 1);
+                    let e2 = xat(src, row, ix0 + 2); let e3 = xat(src, row, ix0 + 3);
+                    let e4 = xat(src, row, ix0 + 4); let e5 = xat(src, row, ix0 + 5);
+                    a0 += e0 * u0 + e1 * u1 + e2 * u2; a1 += e1 * u0 + e2 * u1 + e3 * u2;
+                    a2 += e2 * u0 + e3 * u1 + e4 * u2; a3 += e3 * u0 + e4 * u1 + e5 * u2;
+                    if (TC4 > 1u) {
+                        b0 += e0 * v0 + e1 * v1 + e2 * v2; b1 += e1 * v0 + e2 * v1 + e3 * v2;
+                        b2 += e2 * v0 + e3 * v1 + e4 * v2; b3 += e3 * v0 + e4 * v1 + e5 * v2;
+                    }
+                    if (TP > 4u) {
+                        let e6 = xat(src, row, ix0 + 6); let e7 = xat(src, row, ix0 + 7);
+                        let e8 = xat(src, row, ix0 + 8); let e9 = xat(src, row, ix0 + 9);
+                        a4 += e4 * u0 + e5 * u1 + e6 * u2; a5 += e5 * u0 + e6 * u1 + e7 * u2;
+                        a6 += e6 * u0 + e7 * u1 + e8 * u2; a7 += e7 * u0 + e8 * u1 + e9 * u2;
+                        if (TC4 > 1u) {
+                            b4 += e4 * v0 + e5 * v1 + e6 * v2; b5 += e5 * v0 + e6 * v1 + e7 * v2;
+                            b6 += e6 * v0 + e7 * v1 + e8 * v2; b7 += e7 * v0 + e8 * v1 + e9 * v2;
+                        }
+                    }
+                    continue;
+                }
                 for (var kx = 0u; kx < p.kw; kx++) {
                     let k = ((cbase + c) * p.kh + ky) * p.kw + kx;
                     let w0 = load_w4(k, q0);

@@ -610,12 +610,12 @@ impl Conv2d {
                 p.co_tiles = g.cout.div_ceil(4 * tc4 as usize) as u32;
                 let tiles = (nb * g.ho) as u64 * (p.wo_tiles * p.co_tiles) as u64;
                 p.tiles = tiles as u32;
-                let d = (
+                let win3 = (g.k == 3 && self.stride == 1) as u32;
+                (
                     "conv_reg",
                     grid(gpu, tiles.div_ceil(WG as u64)),
-                    vec![("WG", WG), ("TP", tp), ("TC4", tc4)],
-                );
-                d
+                    vec![("WG", WG), ("TP", tp), ("TC4", tc4), ("WIN3", win3)],
+                )
             }
             ConvTile::Workgroup => {
                 p.m_tiles = (nb * g.ho * g.wo).div_ceil(WG_BM) as u32;
