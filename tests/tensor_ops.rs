@@ -327,7 +327,10 @@ fn mean_tokens_with_and_without_mask() {
                 }
             });
             let ctx = format!("masked mean {shape:?}");
-            check_op(MeanTokens, &[x, mask], dtype, atol, rtol, &ctx);
+            check_op(MeanTokens, &[x.clone(), mask], dtype, atol, rtol, &ctx);
+            // Soft weights summing below 1 show the denominator is sum(m), not max(sum(m), 1).
+            let soft = HostTensor::from_fn([shape[0], t], |i| 0.125 * ((i % 3) as f32) / t as f32);
+            check_op(MeanTokens, &[x, soft], dtype, atol, rtol, &ctx);
         }
     }
 }
