@@ -49,6 +49,33 @@ fn upsample2x(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg
     up_y[o + w2 + 1u] = v;
 }
 
+// W % 4 == 0: four input pixels of a row per invocation, read and written as vec4s (lavapipe
+// pays per scalar load; on GPUs it means fewer, wider transactions).
+@group(0) @binding(1) var<storage, read> up4_x: array<elem4>;
+@group(0) @binding(2) var<storage, read_write> up4_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn upsample2x_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_index) lid: u32) {
+    let i4 = linear_index(wg, nwg, lid);
+    if (i4 >= up.n / 4u) { return; }
+    let i = 4u * i4;
+    let hw = up.h * up.w;
+    let plane = i / hw;
+    let r = i % hw;
+    let row = r / up.w;
+    let col = r % up.w;
+    let w2 = 2u * up.w;
+    let o4 = (plane * 4u * hw + 2u * row * w2 + 2u * col) / 4u;
+    let v = up4_x[i4];
+    let left = v.xxyy;
+    let right = v.zzww;
+    up4_y[o4] = left;
+    up4_y[o4 + 1u] = right;
+    up4_y[o4 + w2 / 4u] = left;
+    up4_y[o4 + w2 / 4u + 1u] = right;
+}
+
 // ---------------------------------------------------------------------------------------------
 // Concat of two tensors along one axis. Both are seen as [outer, len] rows with len = dim * inner
 // (everything after the axis is contiguous), so any rank and axis reduce to one row split.
@@ -77,6 +104,26 @@ fn concat(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
         cat_y[i] = cat_a[row * cat.la + col];
     } else {
         cat_y[i] = cat_b[row * cat.lb + (col - cat.la)];
+    }
+}
+
+// Row lengths multiples of 4: the same split on vec4s (the params are then in vec4 units).
+@group(0) @binding(1) var<storage, read> cat4_a: array<elem4>;
+@group(0) @binding(2) var<storage, read> cat4_b: array<elem4>;
+@group(0) @binding(3) var<storage, read_write> cat4_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn concat_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let i = linear_index(wg, nwg, lid);
+    if (i >= cat.n) { return; }
+    let l = cat.la + cat.lb;
+    let row = i / l;
+    let col = i % l;
+    if (col < cat.la) {
+        cat4_y[i] = cat4_a[row * cat.la + col];
+    } else {
+        cat4_y[i] = cat4_b[row * cat.lb + (col - cat.la)];
     }
 }
 
@@ -134,6 +181,44 @@ fn permute(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
         rem = rem / size;
     }
     pm_y[i] = pm_x[src];
+}
+
+// Batched transpose [batch, rows, cols] -> [batch, cols, rows] with rows and cols multiples of
+// 4 (what NCHW <-> NHWC coalesces to): each invocation moves a 4x4 block in registers, four vec4
+// loads and four vec4 stores instead of sixteen scalar gathers, with no workgroup memory (slow on
+// lavapipe, and not needed for a block this small).
+struct TransposeParams {
+    batch: u32,
+    rows: u32,
+    cols: u32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> tp: TransposeParams;
+@group(0) @binding(1) var<storage, read> tp_x: array<elem4>;
+@group(0) @binding(2) var<storage, read_write> tp_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn transpose4x4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let item = linear_index(wg, nwg, lid);
+    let r4 = tp.rows / 4u;
+    let c4 = tp.cols / 4u;
+    if (item >= tp.batch * r4 * c4) { return; }
+    let b = item / (r4 * c4);
+    let t = item % (r4 * c4);
+    let tr = t / c4;
+    let tc = t % c4;
+    let src = (b * tp.rows + 4u * tr) * c4 + tc;
+    let a0 = tp_x[src];
+    let a1 = tp_x[src + c4];
+    let a2 = tp_x[src + 2u * c4];
+    let a3 = tp_x[src + 3u * c4];
+    let dst = (b * tp.cols + 4u * tc) * r4 + tr;
+    tp_y[dst] = elem4(a0.x, a1.x, a2.x, a3.x);
+    tp_y[dst + r4] = elem4(a0.y, a1.y, a2.y, a3.y);
+    tp_y[dst + 2u * r4] = elem4(a0.z, a1.z, a2.z, a3.z);
+    tp_y[dst + 3u * r4] = elem4(a0.w, a1.w, a2.w, a3.w);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -55,6 +55,8 @@ fn upsample2x_is_exact() {
         vec![1, 1, 1, 13],
         vec![3, 5],
         vec![2, 3, 2, 3, 5],
+        vec![2, 3, 4, 8], // W % 4 == 0: the vec4 kernel
+        vec![1, 1, 3, 4],
     ];
     shapes.push(random_shape(&mut rng, 4, 12));
     for dtype in dtypes() {
@@ -76,6 +78,8 @@ fn concat_is_exact_on_every_axis_and_rank() {
         (vec![2, 3, 1, 5], 3, 2),
         (vec![2, 1, 3, 1, 2, 1, 3, 2], 4, 3),
         (vec![2, 1, 3, 1, 2, 1, 3, 2], 7, 1),
+        (vec![2, 4, 3, 4], 1, 8), // rows split on vec4s: the vec4 kernel
+        (vec![8], 0, 4),
     ];
     let s = random_shape(&mut rng, 3, 9);
     cases.push((s, 2, rng.range(1, 9)));
@@ -131,6 +135,11 @@ fn permute_is_exact_for_ranks_1_to_8() {
         (vec![2, 1, 3, 1], vec![3, 2, 1, 0]),
         (vec![4, 3, 2], vec![0, 1, 2]),
         (vec![2, 3, 1, 2, 3, 1, 2, 3], vec![7, 0, 5, 2, 6, 1, 4, 3]),
+        // Batched transposes with sides % 4 == 0: the 4x4 block kernel.
+        (vec![2, 8, 4, 4], vec![0, 2, 3, 1]),
+        (vec![8, 12], vec![1, 0]),
+        (vec![4, 8, 12], vec![2, 0, 1]),
+        (vec![3, 1, 4, 2, 2], vec![0, 3, 4, 1, 2]),
     ];
     for rank in [3, 5, 8] {
         let s = random_shape(&mut rng, rank, if rank == 8 { 3 } else { 6 });
@@ -143,6 +152,43 @@ fn permute_is_exact_for_ranks_1_to_8() {
             check_exact(Permute { perm: perm.clone() }, &[x], dtype, &ctx);
         }
     }
+}
+
+/// The entry point the op plans for these inputs (so the tests above know they hit each path).
+fn planned_entry(op: &dyn Op, inputs: &[TensorDesc]) -> &'static str {
+    let outputs = op.infer(inputs).unwrap();
+    op.plan(gpu(), inputs, &outputs).unwrap().dispatches[0].entry
+}
+
+#[test]
+fn vector_paths_are_planned_where_shapes_allow() {
+    let f = |s: &[usize]| TensorDesc::f32(s.to_vec());
+    assert_eq!(
+        planned_entry(&Upsample2x, &[f(&[2, 3, 4, 8])]),
+        "upsample2x_vec4"
+    );
+    assert_eq!(
+        planned_entry(&Upsample2x, &[f(&[2, 3, 5, 7])]),
+        "upsample2x"
+    );
+    let cat = Concat { axis: 1 };
+    assert_eq!(
+        planned_entry(&cat, &[f(&[2, 4, 3, 4]), f(&[2, 8, 3, 4])]),
+        "concat_vec4"
+    );
+    assert_eq!(
+        planned_entry(&cat, &[f(&[2, 3, 5, 7]), f(&[2, 4, 5, 7])]),
+        "concat"
+    );
+    let nhwc = Permute {
+        perm: vec![0, 2, 3, 1],
+    };
+    assert_eq!(planned_entry(&nhwc, &[f(&[2, 8, 4, 4])]), "transpose4x4");
+    assert_eq!(planned_entry(&nhwc, &[f(&[2, 5, 3, 7])]), "permute");
+    let t = Permute {
+        perm: vec![2, 0, 1],
+    };
+    assert_eq!(planned_entry(&t, &[f(&[4, 8, 12])]), "transpose4x4");
 }
 
 #[test]

@@ -133,8 +133,13 @@ impl Op for Upsample2x {
             c: x.dim(-1) as u32,
             d: 0,
         };
+        let (entry, items) = if x.dim(-1) % 4 == 0 {
+            ("upsample2x_vec4", n / 4)
+        } else {
+            ("upsample2x", n)
+        };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "upsample2x", x.dtype, n, &params)
+            linear_dispatch(gpu, entry, x.dtype, items, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -203,15 +208,22 @@ impl Op for Concat {
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let (_, da, inner) = split_at_axis(&inputs[0].shape, self.axis);
         let db = inputs[1].shape[self.axis];
-        let n = outputs[0].numel();
+        let (la, lb) = (da * inner, db * inner);
+        // Rows that split on vec4 boundaries move as vec4s; the params are then in vec4 units.
+        let (entry, width) = if la % 4 == 0 && lb % 4 == 0 {
+            ("concat_vec4", 4)
+        } else {
+            ("concat", 1)
+        };
+        let n = outputs[0].numel() / width;
         let params = Words4 {
             a: n as u32,
-            b: (da * inner) as u32,
-            c: (db * inner) as u32,
+            b: (la / width) as u32,
+            c: (lb / width) as u32,
             d: 0,
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "concat", outputs[0].dtype, n, &params)
+            linear_dispatch(gpu, entry, outputs[0].dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::output(0)),
@@ -343,6 +355,21 @@ fn coalesce(shape: &[usize], perm: &[usize]) -> Vec<(usize, usize)> {
     dims
 }
 
+/// (batch, rows, cols) if the coalesced permute is out[b, c, r] = in[b, r, c] on a contiguous
+/// [batch, rows, cols] input.
+fn batched_transpose(dims: &[(usize, usize)]) -> Option<(usize, usize, usize)> {
+    let (lead, tail) = dims.split_at(dims.len().checked_sub(2)?);
+    let ((cols, unit), (rows, row_stride)) = (tail[0], tail[1]);
+    if unit != 1 || row_stride != cols {
+        return None;
+    }
+    match lead {
+        [] => Some((1, rows, cols)),
+        [(batch, stride)] if *stride == rows * cols => Some((*batch, rows, cols)),
+        _ => None,
+    }
+}
+
 impl Op for Permute {
     fn name(&self) -> &'static str {
         "permute"
@@ -375,6 +402,23 @@ impl Op for Permute {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let dims = coalesce(&inputs[0].shape, &self.perm);
+        let dtype = outputs[0].dtype;
+        if let Some((batch, rows, cols)) = batched_transpose(&dims) {
+            if rows % 4 == 0 && cols % 4 == 0 {
+                let params = Words4 {
+                    a: batch as u32,
+                    b: rows as u32,
+                    c: cols as u32,
+                    d: 0,
+                };
+                let blocks = batch * (rows / 4) * (cols / 4);
+                return Ok(KernelPlan::single(
+                    linear_dispatch(gpu, "transpose4x4", dtype, blocks, &params)
+                        .bind(Bind::input(0))
+                        .bind(Bind::output(0)),
+                ));
+            }
+        }
         let n = outputs[0].numel();
         let sizes: Vec<usize> = dims.iter().map(|d| d.0).collect();
         let strides: Vec<usize> = dims.iter().map(|d| d.1).collect();
@@ -386,7 +430,7 @@ impl Op for Permute {
             in_strides: pack8(&strides),
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "permute", outputs[0].dtype, n, &params)
+            linear_dispatch(gpu, "permute", dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
