@@ -116,6 +116,50 @@ fn slice_is_exact_on_every_axis_and_rank() {
     }
 }
 
+#[test]
+fn data_movement_moves_u32_ids_exactly() {
+    // Ids are integers below 2^24 (exact in the f32 host mirror); odd sizes and the vec4 paths.
+    let ids = |shape: &[usize], seed: u64| {
+        let mut rng = Rng::new(seed);
+        HostTensor::from_fn(shape.to_vec(), |_| (rng.next_u64() % (1 << 24)) as f32)
+    };
+    let u = DType::U32;
+    let (a, b) = (ids(&[3, 5], 1), ids(&[3, 2], 2));
+    check_exact(Concat { axis: 1 }, &[a, b], u, "concat u32");
+    let (a, b) = (ids(&[2, 4], 3), ids(&[2, 8], 4));
+    check_exact(Concat { axis: 1 }, &[a, b], u, "concat_vec4 u32");
+    let x = ids(&[4, 7], 5);
+    check_exact(
+        Slice {
+            axis: 1,
+            start: 2,
+            end: 5,
+        },
+        &[x],
+        u,
+        "slice u32",
+    );
+    let x = ids(&[3, 5, 2], 6);
+    check_exact(
+        Permute {
+            perm: vec![2, 0, 1],
+        },
+        &[x],
+        u,
+        "permute u32",
+    );
+    let x = ids(&[2, 8, 12], 7);
+    check_exact(
+        Permute {
+            perm: vec![0, 2, 1],
+        },
+        &[x],
+        u,
+        "transpose4x4 u32",
+    );
+    check_exact(Upsample2x, &[ids(&[2, 3, 5], 8)], u, "upsample u32");
+}
+
 /// A deterministic shuffle of 0..rank.
 fn random_perm(rng: &mut Rng, rank: usize) -> Vec<usize> {
     let mut p: Vec<usize> = (0..rank).collect();
@@ -227,6 +271,8 @@ fn cast_round_trips_match_the_cpu_on_odd_counts() {
             .unwrap();
         assert_close(&got, &small.rounded(DType::F16), 0.0, 0.0, "f16->f32");
         check_exact(Cast { to: DType::F32 }, &[x], DType::F32, "f32->f32 copy");
+        let h = HostTensor::random([n], rng.next_u64(), 100.0);
+        check_exact(Cast { to: DType::F16 }, &[h], DType::F16, "f16->f16 copy");
     }
 }
 
