@@ -259,7 +259,7 @@ fn cast_round_trips_match_the_cpu_on_odd_counts() {
         let x = HostTensor::random([n], rng.next_u64(), 70000.0);
         check_exact(
             Cast { to: DType::F16 },
-            &[x.clone()],
+            std::slice::from_ref(&x),
             DType::F32,
             "f32->f16",
         );
@@ -407,7 +407,14 @@ fn mean_tokens_with_and_without_mask() {
         for shape in [[2, 5, 7], [1, 1, 1], [3, 1, 4], [2, 77, 33]] {
             let x = HostTensor::random(shape, rng.next_u64(), 2.0);
             let ctx = format!("mean {shape:?}");
-            check_op(MeanTokens, &[x.clone()], dtype, atol, rtol, &ctx);
+            check_op(
+                MeanTokens,
+                std::slice::from_ref(&x),
+                dtype,
+                atol,
+                rtol,
+                &ctx,
+            );
             // Mask with a fully masked row (b = 0 when t is small): 0 / max(0, 1e-9) = 0.
             let t = shape[1];
             let mask = HostTensor::from_fn([shape[0], t], |i| {

@@ -133,7 +133,7 @@ impl Op for Upsample2x {
             c: x.dim(-1) as u32,
             d: 0,
         };
-        let (entry, items) = if x.dim(-1) % 4 == 0 {
+        let (entry, items) = if x.dim(-1).is_multiple_of(4) {
             ("upsample2x_vec4", n / 4)
         } else {
             ("upsample2x", n)
@@ -210,7 +210,7 @@ impl Op for Concat {
         let db = inputs[1].shape[self.axis];
         let (la, lb) = (da * inner, db * inner);
         // Rows that split on vec4 boundaries move as vec4s; the params are then in vec4 units.
-        let (entry, width) = if la % 4 == 0 && lb % 4 == 0 {
+        let (entry, width) = if la.is_multiple_of(4) && lb.is_multiple_of(4) {
             ("concat_vec4", 4)
         } else {
             ("concat", 1)
@@ -404,7 +404,7 @@ impl Op for Permute {
         let dims = coalesce(&inputs[0].shape, &self.perm);
         let dtype = outputs[0].dtype;
         if let Some((batch, rows, cols)) = batched_transpose(&dims) {
-            if rows % 4 == 0 && cols % 4 == 0 {
+            if rows.is_multiple_of(4) && cols.is_multiple_of(4) {
                 let params = Words4 {
                     a: batch as u32,
                     b: rows as u32,
