@@ -107,7 +107,9 @@ fn concat(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
     }
 }
 
-// Row lengths multiples of 4: the same split on vec4s (the params are then in vec4 units).
+// Row lengths multiples of 4: the same split on vec4s (the params are then in vec4 units, and
+// n is the row count). The grid is 2-D, x along a row and y/z (folded) over rows, so no
+// invocation divides: lavapipe has no vector integer division and runs it lane by lane.
 @group(0) @binding(1) var<storage, read> cat4_a: array<elem4>;
 @group(0) @binding(2) var<storage, read> cat4_b: array<elem4>;
 @group(0) @binding(3) var<storage, read_write> cat4_y: array<elem4>;
@@ -115,11 +117,11 @@ fn concat(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
 @compute @workgroup_size(WG)
 fn concat_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                @builtin(local_invocation_index) lid: u32) {
-    let i = linear_index(wg, nwg, lid);
-    if (i >= cat.n) { return; }
+    let col = wg.x * WG + lid;
+    let row = wg.y + wg.z * nwg.y;
     let l = cat.la + cat.lb;
-    let row = i / l;
-    let col = i % l;
+    if (row >= cat.n || col >= l) { return; }
+    let i = row * l + col;
     if (col < cat.la) {
         cat4_y[i] = cat4_a[row * cat.la + col];
     } else {

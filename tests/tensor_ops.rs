@@ -57,6 +57,7 @@ fn upsample2x_is_exact() {
         vec![2, 3, 2, 3, 5],
         vec![2, 3, 4, 8], // W % 4 == 0: the vec4 kernel
         vec![1, 1, 3, 4],
+        vec![2, 2, 4, 12], // vec4 kernel, W not a power of two
     ];
     shapes.push(random_shape(&mut rng, 4, 12));
     for dtype in dtypes() {
@@ -248,6 +249,14 @@ fn permute_folds_grids_past_65535_workgroups() {
         DType::F32,
         "permute NCHW->NHWC, folded grid",
     );
+}
+
+#[test]
+fn concat_folds_more_than_65535_rows() {
+    // 70000 rows of vec4-aligned halves: the row grid folds rows into y and z.
+    let a = HostTensor::random([70000, 4], 22, 2.0);
+    let b = HostTensor::random([70000, 8], 23, 2.0);
+    check_exact(Concat { axis: 1 }, &[a, b], DType::F32, "concat 70000 rows");
 }
 
 #[test]

@@ -43,6 +43,32 @@ fn linear_dispatch(
         .workgroups(grid(gpu, items.div_ceil(wg as usize) as u64))
 }
 
+/// A dispatch of `entry` on a (chunk of a row, row) grid: x covers `len` items of a row, y and z
+/// fold `rows`. None if one row needs more workgroups than a grid dimension allows.
+fn row_dispatch(
+    gpu: &Gpu,
+    entry: &'static str,
+    dtype: DType,
+    rows: usize,
+    len: usize,
+    params: &impl Pod,
+) -> Option<Dispatch> {
+    let wg = workgroup_size(gpu);
+    let limit = gpu.limits.max_compute_workgroups_per_dimension.max(1) as usize;
+    let chunks = len.div_ceil(wg as usize).max(1);
+    let y = rows.clamp(1, limit);
+    let z = rows.div_ceil(y).max(1);
+    if chunks > limit || z > limit {
+        return None;
+    }
+    Some(
+        Dispatch::new(SHADER, entry, dtype)
+            .params(params)
+            .constant("WG", wg as f64)
+            .workgroups([chunks as u32, y as u32, z as u32]),
+    )
+}
+
 /// `n` as a kernel index, or an error naming the op.
 fn index_u32(op: &str, n: usize) -> Result<u32> {
     u32::try_from(n).map_err(|_| {
@@ -206,24 +232,43 @@ impl Op for Concat {
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
-        let (_, da, inner) = split_at_axis(&inputs[0].shape, self.axis);
+        let (outer, da, inner) = split_at_axis(&inputs[0].shape, self.axis);
         let db = inputs[1].shape[self.axis];
         let (la, lb) = (da * inner, db * inner);
-        // Rows that split on vec4 boundaries move as vec4s; the params are then in vec4 units.
-        let (entry, width) = if la.is_multiple_of(4) && lb.is_multiple_of(4) {
-            ("concat_vec4", 4)
+        let dispatch = if la.is_multiple_of(4) && lb.is_multiple_of(4) {
+            // Rows that split on vec4 boundaries move as vec4s, on a (row chunk, row) grid.
+            let params = Words4 {
+                a: outer as u32,
+                b: (la / 4) as u32,
+                c: (lb / 4) as u32,
+                d: 0,
+            };
+            row_dispatch(
+                gpu,
+                "concat_vec4",
+                outputs[0].dtype,
+                outer,
+                (la + lb) / 4,
+                &params,
+            )
         } else {
-            ("concat", 1)
+            None
         };
-        let n = outputs[0].numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: (la / width) as u32,
-            c: (lb / width) as u32,
-            d: 0,
+        let dispatch = match dispatch {
+            Some(d) => d,
+            None => {
+                let n = outputs[0].numel();
+                let params = Words4 {
+                    a: n as u32,
+                    b: la as u32,
+                    c: lb as u32,
+                    d: 0,
+                };
+                linear_dispatch(gpu, "concat", outputs[0].dtype, n, &params)
+            }
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, entry, outputs[0].dtype, n, &params)
+            dispatch
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::output(0)),
