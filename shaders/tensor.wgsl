@@ -153,6 +153,20 @@ fn slice(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec
     sl_y[i] = sl_x[row * sl.l_in + sl.start + col];
 }
 
+// Row lengths and start multiples of 4: the same copy on vec4s (params in vec4 units).
+@group(0) @binding(1) var<storage, read> sl4_x: array<elem4>;
+@group(0) @binding(2) var<storage, read_write> sl4_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn slice_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32) {
+    let i = linear_index(wg, nwg, lid);
+    if (i >= sl.n) { return; }
+    let row = i / sl.l_out;
+    let col = i % sl.l_out;
+    sl4_y[i] = sl4_x[row * sl.l_in + sl.start + col];
+}
+
 // ---------------------------------------------------------------------------------------------
 // Permute: one invocation per output element gathers from the input. The host has already
 // dropped size-1 dims and merged dims that stay adjacent, so `rank` is usually 2 or 3.
@@ -355,6 +369,24 @@ fn gather(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
     }
 }
 
+// D % 4 == 0: rows move as vec4s (n and d in vec4 units).
+@group(0) @binding(1) var<storage, read> ga4_ids: array<u32>;
+@group(0) @binding(2) var<storage, read> ga4_table: array<elem4>;
+@group(0) @binding(3) var<storage, read_write> ga4_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn gather_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let i = linear_index(wg, nwg, lid);
+    if (i >= ga.n) { return; }
+    let id = ga4_ids[i / ga.d];
+    if (id < ga.vocab) {
+        ga4_y[i] = ga4_table[id * ga.d + i % ga.d];
+    } else {
+        ga4_y[i] = elem4(); // zero in every storage dtype
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Mean over tokens: [B, T, D] -> [B, D], optionally weighted by a [B, T] mask. One invocation
 // per (b, d) walks T; neighbouring invocations read neighbouring d, so loads stay contiguous.
@@ -483,4 +515,23 @@ fn scale_shift(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
     let scale = f32(ss_emb[row + c]);
     let shift = f32(ss_emb[row + ss.c + c]);
     ss_y[i] = elem(f32(ss_x[i]) * (1.0 + scale) + shift);
+}
+
+// S % 4 == 0: four spatial neighbours (one channel) per invocation, as vec4s (n in vec4 units).
+@group(0) @binding(1) var<storage, read> ss4_x: array<elem4>;
+@group(0) @binding(2) var<storage, read> ss4_emb: array<elem>;
+@group(0) @binding(3) var<storage, read_write> ss4_y: array<elem4>;
+
+@compute @workgroup_size(WG)
+fn scale_shift_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32) {
+    let i = linear_index(wg, nwg, lid);
+    if (i >= ss.n) { return; }
+    let ch = (4u * i) / ss.s;
+    let c = ch % ss.c;
+    let b = ch / (ss.c * ss.g);
+    let row = b * 2u * ss.c;
+    let scale = f32(ss4_emb[row + c]);
+    let shift = f32(ss4_emb[row + ss.c + c]);
+    ss4_y[i] = elem4(vec4<f32>(ss4_x[i]) * (1.0 + scale) + shift);
 }

@@ -106,6 +106,8 @@ fn slice_is_exact_on_every_axis_and_rank() {
         (&[3, 8, 5, 7], 1, 3, 8),
         (&[2, 1, 3, 1, 5, 1, 3, 2], 4, 1, 4),
         (&[2, 1, 3, 1, 5, 1, 3, 2], 0, 1, 2),
+        (&[2, 8, 4], 1, 2, 6), // vec4-aligned rows and start: the vec4 kernel
+        (&[3, 12], 1, 4, 12),
     ];
     let mut rng = Rng::new(12);
     for dtype in dtypes() {
@@ -234,6 +236,22 @@ fn vector_paths_are_planned_where_shapes_allow() {
         perm: vec![2, 0, 1],
     };
     assert_eq!(planned_entry(&t, &[f(&[4, 8, 12])]), "transpose4x4");
+    let sl = Slice {
+        axis: 1,
+        start: 2,
+        end: 6,
+    };
+    assert_eq!(planned_entry(&sl, &[f(&[2, 8, 4])]), "slice_vec4");
+    assert_eq!(planned_entry(&sl, &[f(&[2, 8, 3])]), "slice");
+    let ids = TensorDesc::new([3, 4], DType::U32);
+    let gather = |d: usize| planned_entry(&EmbeddingGather, &[ids.clone(), f(&[50, d])]);
+    assert_eq!(gather(64), "gather_vec4");
+    assert_eq!(gather(7), "gather");
+    let ss = ScaleShift { clip: true };
+    let entry = planned_entry(&ss, &[f(&[2, 3, 4, 2, 4]), f(&[2, 8])]);
+    assert_eq!(entry, "scale_shift_vec4");
+    let entry = planned_entry(&ss, &[f(&[2, 3, 4, 5, 3]), f(&[2, 8])]);
+    assert_eq!(entry, "scale_shift");
 }
 
 #[test]
@@ -505,6 +523,7 @@ fn scale_shift_images_and_clips() {
         (true, &[2, 3, 4, 5, 3]),
         (true, &[1, 1, 1, 1, 1]),
         (true, &[2, 4, 3]),
+        (true, &[2, 3, 4, 2, 4]), // spatial % 4 == 0: the vec4 kernel
     ];
     for dtype in dtypes() {
         let (atol, rtol) = scale_shift_tol(dtype);

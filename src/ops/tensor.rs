@@ -335,15 +335,25 @@ impl Op for Slice {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let (_, dim, inner) = split_at_axis(&inputs[0].shape, self.axis);
-        let n = outputs[0].numel();
+        let (l_out, l_in, start) = (
+            (self.end - self.start) * inner,
+            dim * inner,
+            self.start * inner,
+        );
+        let (entry, width) = if [l_out, l_in, start].iter().all(|l| l.is_multiple_of(4)) {
+            ("slice_vec4", 4)
+        } else {
+            ("slice", 1)
+        };
+        let n = outputs[0].numel() / width;
         let params = Words4 {
             a: n as u32,
-            b: ((self.end - self.start) * inner) as u32,
-            c: (dim * inner) as u32,
-            d: (self.start * inner) as u32,
+            b: (l_out / width) as u32,
+            c: (l_in / width) as u32,
+            d: (start / width) as u32,
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "slice", outputs[0].dtype, n, &params)
+            linear_dispatch(gpu, entry, outputs[0].dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -589,15 +599,21 @@ impl Op for EmbeddingGather {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let table = &inputs[1];
-        let n = outputs[0].numel();
+        let d = table.shape[1];
+        let (entry, width) = if d.is_multiple_of(4) {
+            ("gather_vec4", 4)
+        } else {
+            ("gather", 1)
+        };
+        let n = outputs[0].numel() / width;
         let params = Words4 {
             a: n as u32,
-            b: table.shape[1] as u32,
+            b: (d / width) as u32,
             c: table.shape[0] as u32,
             d: 0,
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "gather", table.dtype, n, &params)
+            linear_dispatch(gpu, entry, table.dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::output(0)),
@@ -916,7 +932,12 @@ impl Op for ScaleShift {
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
         let x = &inputs[0];
         let (_, frames, c, spatial) = self.layout(&x.shape);
-        let n = x.numel();
+        let (entry, width) = if spatial.is_multiple_of(4) {
+            ("scale_shift_vec4", 4)
+        } else {
+            ("scale_shift", 1)
+        };
+        let n = x.numel() / width;
         let params = Words4 {
             a: n as u32,
             b: c as u32,
@@ -924,7 +945,7 @@ impl Op for ScaleShift {
             d: frames as u32,
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "scale_shift", x.dtype, n, &params)
+            linear_dispatch(gpu, entry, x.dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::output(0)),
