@@ -19,6 +19,18 @@ fn tol(dtype: DType) -> (f32, f32) {
 
 const KERNELS: [AttnKernel; 2] = [AttnKernel::Rows, AttnKernel::Tiled];
 
+/// (kernel, storage) pairs of the layout and option tests. Each distinct pipeline costs a cold
+/// lavapipe JIT (~0.5 s CPU), so the tiled kernel, whose storage handling is the rows kernel's
+/// loader, gets f16 only in `tokens_random_shapes_match_cpu_and_naive`.
+fn variants() -> Vec<(AttnKernel, DType)> {
+    let mut v: Vec<_> = dtypes()
+        .into_iter()
+        .map(|d| (AttnKernel::Rows, d))
+        .collect();
+    v.push((AttnKernel::Tiled, DType::F32));
+    v
+}
+
 /// One attention sequence problem, gathered explicitly: q [Tq][D], keys and values [Tk][D], and
 /// for each (query, key) an additive term or `None` when the key is hidden.
 struct Seq {
@@ -212,19 +224,16 @@ fn adm_qkv_orders_match_pytorch_reshapes() {
         (QkvOrder::New, (2, 1, 8, 130)),
     ] {
         let qkv = rand(&[n, 3 * heads * d, t], &mut rng, 1.0);
-        for dtype in dtypes() {
+        for (kernel, dtype) in variants() {
             let want = adm_reference(&qkv.rounded(dtype), heads, order);
             let (atol, rtol) = tol(dtype);
-            for kernel in KERNELS {
-                let got = run_gpu(
-                    Attention::adm(heads, order).kernel(kernel),
-                    &[qkv.clone()],
-                    dtype,
-                );
-                let ctx =
-                    format!("adm {order:?} n={n} heads={heads} d={d} t={t} {kernel:?} {dtype:?}");
-                assert_close(&got, &want, atol, rtol, &ctx);
-            }
+            let got = run_gpu(
+                Attention::adm(heads, order).kernel(kernel),
+                &[qkv.clone()],
+                dtype,
+            );
+            let ctx = format!("adm {order:?} n={n} heads={heads} d={d} t={t} {kernel:?} {dtype:?}");
+            assert_close(&got, &want, atol, rtol, &ctx);
         }
     }
 }
@@ -236,7 +245,7 @@ fn temporal_attention_over_clip_frames() {
         let c = heads * d;
         let shape = [b, f, c, hh, w];
         let x: Vec<HostTensor> = (0..3).map(|_| rand(&shape, &mut rng, 1.0)).collect();
-        for dtype in dtypes() {
+        for (kernel, dtype) in variants() {
             let xr: Vec<HostTensor> = x.iter().map(|t| t.rounded(dtype)).collect();
             let px = hh * w;
             let at = |t: &HostTensor, bi: usize, fi: usize, ch: usize, p: usize| {
@@ -266,11 +275,9 @@ fn temporal_attention_over_clip_frames() {
                 }
             }
             let (atol, rtol) = tol(dtype);
-            for kernel in KERNELS {
-                let got = run_gpu(Attention::temporal(heads).kernel(kernel), &x, dtype);
-                let ctx = format!("temporal {shape:?} heads={heads} {kernel:?} {dtype:?}");
-                assert_close(&got, &want, atol, rtol, &ctx);
-            }
+            let got = run_gpu(Attention::temporal(heads).kernel(kernel), &x, dtype);
+            let ctx = format!("temporal {shape:?} heads={heads} {kernel:?} {dtype:?}");
+            assert_close(&got, &want, atol, rtol, &ctx);
         }
     }
 }
@@ -278,12 +285,17 @@ fn temporal_attention_over_clip_frames() {
 #[test]
 fn bias_causal_and_scale_match_cpu() {
     let mut rng = Rng::new(14);
-    for (b, tq, tk, heads, d) in [
+    for (case, (b, tq, tk, heads, d)) in [
         (2, 7, 33, 4, 8),
         (1, 33, 7, 1, 32),
         (1, 130, 130, 4, 8),
         (1, 1, 1, 1, 40),
-    ] {
+        (1, 130, 33, 4, 32),
+        (1, 33, 130, 1, 8),
+    ]
+    .into_iter()
+    .enumerate()
+    {
         let c = heads * d;
         let x = vec![
             rand(&[b, tq, c], &mut rng, 1.0),
@@ -291,21 +303,17 @@ fn bias_causal_and_scale_match_cpu() {
             rand(&[b, tk, c], &mut rng, 1.0),
             rand(&[heads, tq, tk], &mut rng, 3.0),
         ];
-        let ops = [
+        // Each shape gets one option mix (all mixes meet odd Tq != Tk somewhere).
+        let op = [
             Attention::tokens(heads).with_bias().scale(1.0),
             Attention::tokens(heads).causal(),
             Attention::tokens(heads).causal().with_bias().scale(0.3),
-        ];
-        for op in ops {
-            let n = op.bias as usize;
-            let inputs = &x[..3 + n];
-            for dtype in dtypes() {
-                let (atol, rtol) = tol(dtype);
-                for kernel in KERNELS {
-                    let ctx = format!("b={b} tq={tq} tk={tk} heads={heads} d={d} {op:?}");
-                    check_op(op.kernel(kernel), inputs, dtype, atol, rtol, &ctx);
-                }
-            }
+        ][case % 3];
+        let inputs = &x[..3 + op.bias as usize];
+        for (kernel, dtype) in variants() {
+            let (atol, rtol) = tol(dtype);
+            let ctx = format!("b={b} tq={tq} tk={tk} heads={heads} d={d} {op:?}");
+            check_op(op.kernel(kernel), inputs, dtype, atol, rtol, &ctx);
         }
     }
     // The CPU reference's causal mask and bias against the f64 gather.
@@ -367,12 +375,10 @@ fn prefix_kv_with_and_without_padding_mask() {
             2e-5,
             &format!("prefix masked={masked} cpu vs naive"),
         );
-        for dtype in dtypes() {
+        for (kernel, dtype) in variants() {
             let (atol, rtol) = tol(dtype);
-            for kernel in KERNELS {
-                let ctx = format!("prefix tokens masked={masked} {kernel:?}");
-                check_op(op.kernel(kernel), &inputs, dtype, atol, rtol, &ctx);
-            }
+            let ctx = format!("prefix tokens masked={masked} {kernel:?}");
+            check_op(op.kernel(kernel), &inputs, dtype, atol, rtol, &ctx);
         }
     }
 }
@@ -446,23 +452,21 @@ fn large_logits_stay_finite_and_accurate() {
     }
     let v = rand(&[b, t, c], &mut rng, 1.0);
     let x = [q, k, v];
-    for dtype in dtypes() {
+    for (kernel, dtype) in variants() {
         // Logits of ~50 carry f32 rounding of ~50 * 1e-7 * sqrt(D) into the exponent, so f32
         // gets 5e-5 here; f16 keeps its output-rounding bound.
         let (atol, rtol) = match dtype {
             DType::F32 => (5e-5, 5e-5),
             _ => tol(dtype),
         };
-        for kernel in KERNELS {
-            check_op(
-                Attention::tokens(heads).kernel(kernel),
-                &x,
-                dtype,
-                atol,
-                rtol,
-                &format!("large logits {kernel:?}"),
-            );
-        }
+        check_op(
+            Attention::tokens(heads).kernel(kernel),
+            &x,
+            dtype,
+            atol,
+            rtol,
+            &format!("large logits {kernel:?}"),
+        );
     }
 }
 
