@@ -229,7 +229,7 @@ fn adm_qkv_orders_match_pytorch_reshapes() {
             let (atol, rtol) = tol(dtype);
             let got = run_gpu(
                 Attention::adm(heads, order).kernel(kernel),
-                &[qkv.clone()],
+                std::slice::from_ref(&qkv),
                 dtype,
             );
             let ctx = format!("adm {order:?} n={n} heads={heads} d={d} t={t} {kernel:?} {dtype:?}");
@@ -297,7 +297,7 @@ fn bias_causal_and_scale_match_cpu() {
     .enumerate()
     {
         let c = heads * d;
-        let x = vec![
+        let x = [
             rand(&[b, tq, c], &mut rng, 1.0),
             rand(&[b, tk, c], &mut rng, 1.0),
             rand(&[b, tk, c], &mut rng, 1.0),

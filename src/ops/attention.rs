@@ -219,7 +219,7 @@ struct Resolved {
 }
 
 fn head_dim(op: &str, what: &str, channels: usize, heads: usize) -> Result<usize> {
-    if heads == 0 || channels == 0 || channels % heads != 0 {
+    if heads == 0 || channels == 0 || !channels.is_multiple_of(heads) {
         return Err(Error::shape(
             op,
             format!(
