@@ -6,9 +6,11 @@
 //! top ([`sim`] the tabletop suite).
 
 pub mod bench;
+pub mod diffusion;
 pub mod error;
 pub mod gpu;
 pub mod graph;
+pub mod models;
 pub mod ops;
 pub mod sim;
 pub mod tensor;

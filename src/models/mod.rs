@@ -1,0 +1,3 @@
+//! Model components and the networks built from them.
+
+pub mod unet;
