@@ -192,3 +192,23 @@ fn profiler_times_every_dispatch() {
     assert!(report.total_ns() > 0.0);
     assert!(report.to_string().contains("unary"));
 }
+
+#[test]
+fn cpu_oracle_keeps_index_dtypes() {
+    use ardup_gpu::ops::tensor::EmbeddingGather;
+    let g0 = gpu();
+    let table = HostTensor::random([11, 5], 4, 1.0);
+    let ids = HostTensor::new([2, 3], vec![0.0, 3.0, 10.0, 1.0, 1.0, 7.0]).unwrap();
+    let mut g = Graph::new();
+    let i = g.input("ids", TensorDesc::new([2, 3], DType::U32));
+    let t = g.constant("table", Tensor::upload(g0, &table, DType::F32).unwrap());
+    let e = g.op("gather", EmbeddingGather, &[i, t]).unwrap();
+    g.output("e", e);
+    let want = g.run_cpu(g0, &[("ids", &ids)]).unwrap();
+    let exec = g.compile(g0).unwrap();
+    exec.set_input(g0, "ids", &ids).unwrap();
+    exec.run(g0).unwrap();
+    let got = exec.output("e").unwrap().download(g0).unwrap();
+    assert_eq!(got, want[0].1);
+    assert_eq!(&got.data[10..15], &table.data[50..55], "id 10 picks row 10");
+}

@@ -199,7 +199,12 @@ impl Graph {
                 .map(|v| self.host_value(&vals, *v))
                 .collect::<Result<_>>()?;
             let refs: Vec<&HostTensor> = ins.iter().collect();
-            let outs = ops::run_cpu(node.op.as_ref(), &refs)?;
+            let dtypes: Vec<DType> = node
+                .inputs
+                .iter()
+                .map(|v| self.values[v.0].desc.dtype)
+                .collect();
+            let outs = ops::run_cpu_typed(node.op.as_ref(), &refs, &dtypes)?;
             for (o, id) in outs.into_iter().zip(&node.outputs) {
                 // Outputs are stored in their dtype on the GPU; mirror that rounding here.
                 let dtype = self.values[id.0].desc.dtype;

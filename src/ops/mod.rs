@@ -249,9 +249,24 @@ pub fn run(gpu: &Gpu, op: impl Op + 'static, inputs: &[&Tensor]) -> Result<Vec<T
     Ok(exec.outputs().into_iter().map(|(_, t)| t).collect())
 }
 
-/// Runs one op's CPU reference after checking its shape rule.
+/// Runs one op's CPU reference after checking its shape rule, all inputs taken as f32.
 pub fn run_cpu(op: &dyn Op, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
-    let descs: Vec<_> = inputs.iter().map(|t| t.desc(DType::F32)).collect();
+    let dtypes = vec![DType::F32; inputs.len()];
+    run_cpu_typed(op, inputs, &dtypes)
+}
+
+/// Runs one op's CPU reference after checking its shape rule with the inputs' storage dtypes
+/// (index inputs are `DType::U32`; the host data is f32 either way).
+pub fn run_cpu_typed(
+    op: &dyn Op,
+    inputs: &[&HostTensor],
+    dtypes: &[DType],
+) -> Result<Vec<HostTensor>> {
+    let descs: Vec<_> = inputs
+        .iter()
+        .zip(dtypes.iter().chain(std::iter::repeat(&DType::F32)))
+        .map(|(t, d)| t.desc(*d))
+        .collect();
     let expect = op.infer(&descs)?;
     let outs = op.cpu(inputs)?;
     for (o, d) in outs.iter().zip(&expect) {
