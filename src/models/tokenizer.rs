@@ -15,7 +15,9 @@
 
 use std::path::{Path, PathBuf};
 
-use tokenizers::{PostProcessor, Tokenizer, TruncationDirection, TruncationParams, TruncationStrategy};
+use tokenizers::{
+    PostProcessor, Tokenizer, TruncationDirection, TruncationParams, TruncationStrategy,
+};
 
 use crate::error::{Error, Result};
 use crate::tensor::HostTensor;
@@ -63,13 +65,16 @@ impl TextTokenizer {
     /// Loads `tokenizer.json`; texts are truncated to `max_len` tokens including special tokens.
     pub fn from_file(path: impl AsRef<Path>, max_len: usize) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|e| Error::file(&path, format!("cannot read: {e}")))?;
+        let bytes =
+            std::fs::read(&path).map_err(|e| Error::file(&path, format!("cannot read: {e}")))?;
         let mut full = Tokenizer::from_bytes(&bytes)
             .map_err(|e| Error::file(&path, format!("not a tokenizer.json: {e}")))?;
         full.with_padding(None);
         full.with_truncation(None)
             .map_err(|e| Error::file(&path, format!("cannot disable truncation: {e}")))?;
-        let specials = full.get_post_processor().map_or(0, |p| p.added_tokens(false));
+        let specials = full
+            .get_post_processor()
+            .map_or(0, |p| p.added_tokens(false));
         if max_len <= specials {
             return Err(Error::file(
                 &path,
@@ -170,15 +175,19 @@ impl TextTokenizer {
     }
 
     fn ids(&self, tok: &Tokenizer, text: &str) -> Result<Vec<u32>> {
-        let enc = tok
-            .encode(text, true)
-            .map_err(|e| Error::file(&self.path, format!("cannot tokenise {:?}: {e}", preview(text))))?;
+        let enc = tok.encode(text, true).map_err(|e| {
+            Error::file(
+                &self.path,
+                format!("cannot tokenise {:?}: {e}", preview(text)),
+            )
+        })?;
         Ok(enc.get_ids().to_vec())
     }
 }
 
 fn read_max_seq_length(path: &Path) -> Result<usize> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| Error::file(path, format!("not JSON: {e}")))?;
     value

@@ -111,7 +111,8 @@ impl std::fmt::Debug for WeightFile {
 impl WeightFile {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+        let bytes =
+            std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
         Self::from_bytes(path, bytes)
     }
 
@@ -195,7 +196,9 @@ impl WeightFile {
                 path: &self.path,
                 value,
             }),
-            None => Err(self.err("metadata has no `config` (was it written by the ardup exporter?)")),
+            None => {
+                Err(self.err("metadata has no `config` (was it written by the ardup exporter?)"))
+            }
         }
     }
 
@@ -208,7 +211,10 @@ impl WeightFile {
             let name = match map(&key) {
                 Mapped::Keep => key,
                 Mapped::Drop => continue,
-                Mapped::Rename { key: name, squeeze_1x1 } => {
+                Mapped::Rename {
+                    key: name,
+                    squeeze_1x1,
+                } => {
                     if squeeze_1x1 && entry.shape.len() == 4 && entry.shape[2..] == [1, 1] {
                         entry.shape.truncate(2);
                     }
@@ -281,7 +287,12 @@ impl WeightFile {
             mismatched.len(),
             bad_dtype.len()
         );
-        for line in missing.iter().chain(&unexpected).chain(&mismatched).chain(&bad_dtype) {
+        for line in missing
+            .iter()
+            .chain(&unexpected)
+            .chain(&mismatched)
+            .chain(&bad_dtype)
+        {
             msg.push('\n');
             msg.push_str(line);
         }
@@ -377,7 +388,9 @@ fn parse_meta(path: &Path, raw: Option<&HashMap<String, String>>) -> Result<Weig
         if f != FORMAT_VERSION {
             return Err(Error::file(
                 path,
-                format!("ardup_format {f:?} is not supported (this build reads {FORMAT_VERSION:?})"),
+                format!(
+                    "ardup_format {f:?} is not supported (this build reads {FORMAT_VERSION:?})"
+                ),
             ));
         }
     }
@@ -403,7 +416,8 @@ fn convertible(dtype: Dtype) -> bool {
 /// Little-endian stored values to f32; integers must be exact in f32.
 fn to_f32(raw: &[u8], dtype: Dtype) -> std::result::Result<Vec<f32>, String> {
     fn le<const N: usize>(raw: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
-        raw.chunks_exact(N).map(|c| c.try_into().expect("chunk of N"))
+        raw.chunks_exact(N)
+            .map(|c| c.try_into().expect("chunk of N"))
     }
     let floats: Vec<f32> = match dtype {
         Dtype::F32 => le::<4>(raw).map(f32::from_le_bytes).collect(),
@@ -578,7 +592,14 @@ impl WeightSpec {
     }
 
     /// `prefix.weight` `[out, inp, k, k]` and optionally `prefix.bias` `[out]` (PyTorch Conv2d).
-    pub fn conv2d(&mut self, prefix: &str, out: usize, inp: usize, k: usize, bias: bool) -> &mut Self {
+    pub fn conv2d(
+        &mut self,
+        prefix: &str,
+        out: usize,
+        inp: usize,
+        k: usize,
+        bias: bool,
+    ) -> &mut Self {
         self.add(format!("{prefix}.weight"), [out, inp, k, k]);
         if bias {
             self.add(format!("{prefix}.bias"), [out]);
@@ -609,7 +630,9 @@ impl WeightSpec {
     }
 
     fn is_ignored(&self, key: &str) -> bool {
-        self.ignored_prefixes.iter().any(|p| key.starts_with(p.as_str()))
+        self.ignored_prefixes
+            .iter()
+            .any(|p| key.starts_with(p.as_str()))
     }
 }
 
@@ -658,9 +681,10 @@ fn vae_side(parts: &[&str], levels: usize) -> Option<(String, bool)> {
             format!("down_blocks.{i}.resnets.{j}.{}", resnet_tail(rest)),
             false,
         )),
-        ["down", i, "downsample", rest @ ..] => {
-            Some((format!("down_blocks.{i}.downsamplers.0.{}", join(rest)), false))
-        }
+        ["down", i, "downsample", rest @ ..] => Some((
+            format!("down_blocks.{i}.downsamplers.0.{}", join(rest)),
+            false,
+        )),
         ["up", i, "block", j, rest @ ..] => {
             let d = flip_level(i, levels)?;
             Some((
@@ -674,7 +698,10 @@ fn vae_side(parts: &[&str], levels: usize) -> Option<(String, bool)> {
         }
         ["mid", block @ ("block_1" | "block_2"), rest @ ..] => {
             let r = if *block == "block_1" { 0 } else { 1 };
-            Some((format!("mid_block.resnets.{r}.{}", resnet_tail(rest)), false))
+            Some((
+                format!("mid_block.resnets.{r}.{}", resnet_tail(rest)),
+                false,
+            ))
         }
         ["mid", "attn_1", layer, rest @ ..] => {
             let (name, squeeze) = match *layer {
@@ -685,7 +712,10 @@ fn vae_side(parts: &[&str], levels: usize) -> Option<(String, bool)> {
                 "proj_out" => ("to_out.0", true),
                 _ => return None,
             };
-            Some((format!("mid_block.attentions.0.{name}.{}", join(rest)), squeeze))
+            Some((
+                format!("mid_block.attentions.0.{name}.{}", join(rest)),
+                squeeze,
+            ))
         }
         ["mid_block", "attentions", a, layer, rest @ ..] => {
             let name = match *layer {
@@ -695,7 +725,10 @@ fn vae_side(parts: &[&str], levels: usize) -> Option<(String, bool)> {
                 "proj_attn" => "to_out.0",
                 _ => return None,
             };
-            Some((format!("mid_block.attentions.{a}.{name}.{}", join(rest)), true))
+            Some((
+                format!("mid_block.attentions.{a}.{name}.{}", join(rest)),
+                true,
+            ))
         }
         ["norm_out", rest @ ..] => Some((format!("conv_norm_out.{}", join(rest)), false)),
         _ => None,
@@ -748,6 +781,9 @@ impl TextEmbeddings {
 
     /// Checks ranks, agreeing batch and length, and a 0/1 mask.
     pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.mask.is_some() && self.hidden.is_none() {
+            return Err(format!("`{TEXT_MASK}` given without `{TEXT_HIDDEN}`"));
+        }
         if self.hidden.is_none() && self.pooled.is_none() {
             return Err(format!(
                 "text embeddings need `{TEXT_HIDDEN}` [B, L, D] or `{TEXT_POOLED}` [B, D]; found neither"
@@ -755,7 +791,10 @@ impl TextEmbeddings {
         }
         if let Some(h) = &self.hidden {
             if h.shape.len() != 3 {
-                return Err(format!("`{TEXT_HIDDEN}` must be [B, L, D], found {:?}", h.shape));
+                return Err(format!(
+                    "`{TEXT_HIDDEN}` must be [B, L, D], found {:?}",
+                    h.shape
+                ));
             }
         }
         if let Some(p) = &self.pooled {
@@ -768,10 +807,7 @@ impl TextEmbeddings {
                 ));
             }
         }
-        if let Some(m) = &self.mask {
-            let Some(h) = &self.hidden else {
-                return Err(format!("`{TEXT_MASK}` given without `{TEXT_HIDDEN}`"));
-            };
+        if let (Some(m), Some(h)) = (&self.mask, &self.hidden) {
             if m.shape != h.shape[..2] {
                 return Err(format!(
                     "`{TEXT_MASK}` must be [B, L] = {:?}, found {:?}",
