@@ -6,6 +6,7 @@ mod fixture;
 
 use ardup_gpu::graph::Graph;
 use ardup_gpu::models::unet::{UNet, UNetConfig, UNetInputs};
+use ardup_gpu::models::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor, TensorDesc};
 use fixture::{errors, Fixture};
 
@@ -30,7 +31,12 @@ fn run_unet(dir: &str, dtype: DType, f16_weights: bool) -> Vec<(String, HostTens
             })
             .ok_or_else(|| ardup_gpu::Error::Invalid(format!("missing `{k}`")))
     };
-    let unet = UNet::from_tensors(gpu, cfg.clone(), dtype, &get).expect("load");
+    let unet = if f16_weights {
+        UNet::from_tensors(gpu, cfg.clone(), dtype, &get).expect("load")
+    } else {
+        let file = WeightFile::open(fixture::path(&format!("{dir}/weights.safetensors"))).unwrap();
+        UNet::load(gpu, &file, dtype).expect("load")
+    };
     let x = io.get("input.x");
     let b = x.shape[0];
     let mut g = Graph::new();
@@ -177,15 +183,23 @@ fn unet_bad_inputs_are_errors() {
         let e = build(&x, t).expect_err("bad shape must fail").to_string();
         assert!(e.contains(want), "{x:?}: {e}");
     }
-    let missing = |k: &str| {
-        if k == "middle_block.1.qkv.weight" {
-            Err(ardup_gpu::Error::Invalid(format!("missing `{k}`")))
-        } else {
-            get(k)
-        }
+    // Two broken keys: both must be named in one error.
+    let broken = |k: &str| match k {
+        "middle_block.1.qkv.weight" => Err(ardup_gpu::Error::Invalid(format!("missing `{k}`"))),
+        "out.2.bias" => Ok(HostTensor::zeros([3])),
+        _ => get(k),
     };
-    let e = UNet::from_tensors(gpu, cfg.clone(), DType::F32, &missing).expect_err("missing key");
-    assert!(e.to_string().contains("middle_block.1.qkv.weight"), "{e}");
+    let e = UNet::from_tensors(gpu, cfg.clone(), DType::F32, &broken).expect_err("broken keys");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("middle_block.1.qkv.weight") && msg.contains("out.2.bias"),
+        "{msg}"
+    );
+    assert!(msg.contains("2 problems"), "{msg}");
+    // A file of another architecture is refused by name.
+    let vae = WeightFile::open(fixture::path("vae/weights.safetensors")).unwrap();
+    let e = UNet::load(gpu, &vae, DType::F32).expect_err("vae is not a unet");
+    assert!(e.to_string().contains("adm_unet"), "{e}");
     let mut bad = cfg.clone();
     bad.norm_groups = 5;
     let e = UNet::from_tensors(gpu, bad, DType::F32, &get).expect_err("bad groups");

@@ -2,7 +2,10 @@
 //! PyTorch module of `python/ardup_ref/{nn,unet}.py`. Activations are clips [B, F, C, H, W]
 //! throughout; per-frame spatial ops see the free [B*F, C, H, W] view.
 
-use crate::error::{Error, Result};
+use std::cell::RefCell;
+use std::collections::BTreeSet;
+
+use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::ops::attention::{Attention, PrefixLayout, QkvOrder};
@@ -13,22 +16,32 @@ use crate::ops::tensor::{Concat, ScaleShift, Upsample2x};
 use crate::tensor::{DType, HostTensor, Tensor};
 
 /// Reads PyTorch tensors by state_dict key and uploads them re-tiled for the kernels.
+/// Missing or misshapen tensors are collected, not returned at once, so one error can list
+/// every problem of a checkpoint.
 pub(crate) struct Loader<'a> {
     pub gpu: &'a Gpu,
     pub dtype: DType,
     pub get: &'a dyn Fn(&str) -> Result<HostTensor>,
+    pub problems: RefCell<Vec<String>>,
+    pub used: RefCell<BTreeSet<String>>,
 }
 
 impl Loader<'_> {
     fn host(&self, key: &str, shape: &[usize]) -> Result<HostTensor> {
-        let t = (self.get)(key)?;
-        if t.shape != shape {
-            return Err(Error::Invalid(format!(
-                "unet weight `{key}`: expected shape {shape:?}, found {:?}",
+        self.used.borrow_mut().insert(key.to_string());
+        match (self.get)(key) {
+            Ok(t) if t.shape == shape => return Ok(t),
+            Ok(t) => self.problems.borrow_mut().push(format!(
+                "  shape mismatch `{key}`: expected {shape:?}, found {:?}",
                 t.shape
-            )));
+            )),
+            Err(e) => self
+                .problems
+                .borrow_mut()
+                .push(format!("  `{key}` (expected {shape:?}): {e}")),
         }
-        Ok(t)
+        // A stand-in lets loading continue and find the remaining problems.
+        Ok(HostTensor::zeros(shape.to_vec()))
     }
 
     fn upload(&self, h: &HostTensor) -> Result<Tensor> {

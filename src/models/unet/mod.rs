@@ -21,6 +21,7 @@ pub use config::UNetConfig;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
+use crate::models::weights::WeightFile;
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
 use crate::ops::tensor::{Permute, TimestepEmbedding};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
@@ -101,8 +102,53 @@ impl UNet {
         dtype: DType,
         get: &dyn Fn(&str) -> Result<HostTensor>,
     ) -> Result<UNet> {
+        Self::build(gpu, cfg, dtype, get, None)
+    }
+
+    /// Loads an `adm_unet` weight file: config from its metadata, every tensor checked (all
+    /// missing, misshapen and unexpected keys are reported together).
+    pub fn load(gpu: &Gpu, file: &WeightFile, dtype: DType) -> Result<UNet> {
+        file.require_arch(&["adm_unet"])?;
+        let cfg = UNetConfig::from_json(file.config()?.value())?;
+        let keys: Vec<String> = file.keys().map(str::to_string).collect();
+        Self::build(gpu, cfg, dtype, &|k| file.tensor(k), Some(&keys))
+            .map_err(|e| Error::file(file.path(), e.to_string()))
+    }
+
+    fn build(
+        gpu: &Gpu,
+        cfg: UNetConfig,
+        dtype: DType,
+        get: &dyn Fn(&str) -> Result<HostTensor>,
+        all_keys: Option<&[String]>,
+    ) -> Result<UNet> {
         cfg.validate()?;
-        let l = Loader { gpu, dtype, get };
+        let l = Loader {
+            gpu,
+            dtype,
+            get,
+            problems: Default::default(),
+            used: Default::default(),
+        };
+        let unet = Self::build_layers(&l, cfg, dtype)?;
+        let mut problems = l.problems.into_inner();
+        let used = l.used.into_inner();
+        for k in all_keys.unwrap_or(&[]) {
+            if !used.contains(k) {
+                problems.push(format!("  unexpected `{k}`"));
+            }
+        }
+        if !problems.is_empty() {
+            return Err(Error::Invalid(format!(
+                "unet weights do not match the config ({} problems):\n{}",
+                problems.len(),
+                problems.join("\n")
+            )));
+        }
+        Ok(unet)
+    }
+
+    fn build_layers(l: &Loader, cfg: UNetConfig, dtype: DType) -> Result<UNet> {
         let mc = cfg.model_channels;
         let emb_ch = cfg.emb_channels();
         let tc = cfg.temporal_conv;
@@ -127,7 +173,7 @@ impl UNet {
             for _ in 0..cfg.num_res_blocks {
                 let p = format!("input_blocks.{}", input_blocks.len());
                 let mut layers = vec![Layer::Res(ResBlock::load(
-                    &l,
+                    l,
                     &format!("{p}.0"),
                     ch,
                     emb_ch,
@@ -136,7 +182,7 @@ impl UNet {
                 )?)];
                 ch = mult * mc;
                 if cfg.attention_ds.contains(&ds) {
-                    layers.extend(attn_layers(&l, &p, 1, ch, &cfg)?);
+                    layers.extend(attn_layers(l, &p, 1, ch, &cfg)?);
                 }
                 input_blocks.push(Seq { name: p, layers });
                 skip_chs.push(ch);
@@ -154,17 +200,17 @@ impl UNet {
         }
 
         let mut middle = vec![Layer::Res(ResBlock::load(
-            &l,
+            l,
             "middle_block.0",
             ch,
             emb_ch,
             ch,
             &cfg,
         )?)];
-        middle.extend(attn_layers(&l, "middle_block", 1, ch, &cfg)?);
+        middle.extend(attn_layers(l, "middle_block", 1, ch, &cfg)?);
         let last = middle.len();
         middle.push(Layer::Res(ResBlock::load(
-            &l,
+            l,
             &format!("middle_block.{last}"),
             ch,
             emb_ch,
@@ -185,7 +231,7 @@ impl UNet {
                     .ok_or_else(|| Error::Invalid("unet: skip stack underflow".into()))?;
                 let out = mc * mult;
                 let mut layers = vec![Layer::Res(ResBlock::load(
-                    &l,
+                    l,
                     &format!("{p}.0"),
                     ch + skip,
                     emb_ch,
@@ -194,7 +240,7 @@ impl UNet {
                 )?)];
                 ch = out;
                 if cfg.attention_ds.contains(&ds) {
-                    layers.extend(attn_layers(&l, &p, 1, ch, &cfg)?);
+                    layers.extend(attn_layers(l, &p, 1, ch, &cfg)?);
                 }
                 if level > 0 && i == cfg.num_res_blocks {
                     let q = format!("{p}.{}.conv", layers.len());
