@@ -448,8 +448,9 @@ fn psi_sample(
 #[test]
 fn same_seed_gives_identical_samples() {
     let unet = open_unet(DType::F32);
-    let (a, timing) = psi_sample(&unet, 42, DType::F32);
-    let (b, _) = psi_sample(&unet, 42, DType::F32);
+    let (a, _) = psi_sample(&unet, 42, DType::F32);
+    // The second graph finds its pipelines cached: its timing is the steady state.
+    let (b, timing) = psi_sample(&unet, 42, DType::F32);
     let (c, _) = psi_sample(&unet, 43, DType::F32);
     let bits = |t: &HostTensor| t.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&a), bits(&b), "same seed must give the same bits");
@@ -460,8 +461,8 @@ fn same_seed_gives_identical_samples() {
         "another seed must change the sample (max diff {diff})"
     );
     eprintln!(
-        "psi 3-step guided DDIM, 2x8x8: {} dispatches in one submit; CPU build {:.1} ms, compile {:.1} ms, record+submit {:.2} ms ({:.3} ms/step), GPU wait {:.1} ms",
-        timing.dispatches, timing.build_ms, timing.compile_ms, timing.submit_ms, timing.cpu_ms_per_step(), timing.gpu_wait_ms
+        "psi 3-step guided DDIM, 2x8x8: {} dispatches in one submit; CPU build {:.1} ms, compile {:.1} ms, record {:.2} ms ({:.3} ms/step), submit {:.1} ms, wait {:.1} ms",
+        timing.dispatches, timing.build_ms, timing.compile_ms, timing.encode_ms, timing.cpu_ms_per_step(), timing.submit_ms, timing.gpu_wait_ms
     );
 }
 

@@ -83,27 +83,30 @@ pub struct StepValues {
     pub x_prev: ValueId,
 }
 
-/// CPU-side cost of a sample: graph building, compilation, recording + submit, and the wait.
+/// CPU-side cost of a sample: graph building, compilation, recording, the submit call, and
+/// the wait for the result (on lavapipe the submit itself may run part of the work).
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct SampleTiming {
     pub steps: usize,
     pub build_ms: f64,
     pub compile_ms: f64,
+    pub encode_ms: f64,
     pub submit_ms: f64,
     pub gpu_wait_ms: f64,
     pub dispatches: usize,
 }
 
 impl SampleTiming {
-    /// CPU work per step once compiled: recording and submitting, the part a step costs on the
-    /// host at run time.
+    /// CPU work per step once compiled: recording its dispatches, what a step costs the host
+    /// at run time (there is no per-step submit or readback).
     pub fn cpu_ms_per_step(&self) -> f64 {
-        self.submit_ms / self.steps.max(1) as f64
+        self.encode_ms / self.steps.max(1) as f64
     }
 
-    /// Everything on the CPU (build + compile + record/submit) per step.
+    /// Graph building + compilation + recording, per step (compilation is paid once per
+    /// graph; pipelines are cached across graphs).
     pub fn cpu_total_ms_per_step(&self) -> f64 {
-        (self.build_ms + self.compile_ms + self.submit_ms) / self.steps.max(1) as f64
+        (self.build_ms + self.compile_ms + self.encode_ms) / self.steps.max(1) as f64
     }
 }
 
@@ -314,17 +317,26 @@ impl Sampler {
         let t1 = Instant::now();
         let exe = g.compile(gpu)?;
         let t2 = Instant::now();
-        exe.run(gpu)?;
+        let mut encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("sample"),
+            });
+        exe.encode(&mut encoder);
+        let commands = encoder.finish();
         let t3 = Instant::now();
-        let out = exe.output("x0")?.download(gpu)?;
+        gpu.queue.submit([commands]);
         let t4 = Instant::now();
+        let out = exe.output("x0")?.download(gpu)?;
+        let t5 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         let timing = SampleTiming {
             steps: self.plan().len(),
             build_ms: ms(t0, t1),
             compile_ms: ms(t1, t2),
-            submit_ms: ms(t2, t3),
-            gpu_wait_ms: ms(t3, t4),
+            encode_ms: ms(t2, t3),
+            submit_ms: ms(t3, t4),
+            gpu_wait_ms: ms(t4, t5),
             dispatches: exe.dispatch_count(),
         };
         Ok((out, timing))
