@@ -518,3 +518,101 @@ fn sampler_config_errors() {
     assert_eq!(d.len(), 50);
     assert_eq!((d[49].t, d[49].sigma), (0, 0.0));
 }
+
+/// The guided denoiser evaluates [cond; uncond] as one batch: its halves must equal two
+/// unguided evaluations (phi: x_cond repeated over 6 frames, text tokens + mask prefix, pooled
+/// text), with the unconditional input given explicitly as zeros (the empty-text route) and
+/// via `Uncond::Zero`. Same kernels on the same rows, so 1e-5 (batch position can change the
+/// conv split, not the math).
+#[test]
+fn guided_batch_matches_separate_evaluations() {
+    let gpu = common::gpu();
+    let file = WeightFile::open(fixture::path("unet_video/weights.safetensors")).unwrap();
+    let unet = UNet::load(gpu, &file, DType::F32).unwrap();
+    let io = Fixture::open("unet_video/io.safetensors");
+    let mut g = Graph::new();
+    let up = |g: &mut Graph, name: &str, h: &HostTensor| {
+        g.constant(
+            name,
+            ardup_gpu::tensor::Tensor::upload(gpu, h, DType::F32).unwrap(),
+        )
+    };
+    let b = 1;
+    let first = |h: HostTensor| {
+        let n = h.numel() / h.shape[0];
+        let mut s = h.shape.clone();
+        s[0] = 1;
+        HostTensor::new(s, h.data[..n].to_vec()).unwrap()
+    };
+    let x = up(&mut g, "x", &first(io.get("input.x_t")));
+    let zc = {
+        let (a, o) = (
+            first(io.get("input.z_active_region")),
+            first(io.get("input.z_x0")),
+        );
+        let mut d = a.data.clone();
+        d.extend(&o.data);
+        up(&mut g, "z_cond", &HostTensor::new([1, 8, 8, 8], d).unwrap())
+    };
+    let te = up(&mut g, "te", &first(io.get("input.text_emb")));
+    let tok = up(&mut g, "tok", &first(io.get("input.text_tokens")));
+    let mask = up(&mut g, "mask", &first(io.get("input.text_mask")));
+    let cond = UNetCond {
+        x_cond: Some(zc),
+        text_emb: Some(te),
+        text_tokens: Some(tok),
+        text_mask: Some(mask),
+    };
+    let zero_te = up(&mut g, "zte", &HostTensor::zeros([1, 24]));
+    let zero_tok = up(&mut g, "ztok", &HostTensor::zeros([1, 5, 24]));
+    let uncond = UNetCond {
+        x_cond: None,
+        text_emb: Some(zero_te),
+        text_tokens: Some(zero_tok),
+        text_mask: Some(mask),
+    };
+    let t = 63;
+    let guided =
+        UNetDenoiser::new(gpu, &unet, &mut g, b, cond, Some(Uncond::Given(uncond))).unwrap();
+    let (gc, gu) = guided.denoise(&mut g, x, t, true).unwrap();
+    let zero = UNetDenoiser::new(gpu, &unet, &mut g, b, cond, Some(Uncond::Zero)).unwrap();
+    let (_, zu) = zero.denoise(&mut g, x, t, true).unwrap();
+    let only_c = UNetDenoiser::new(gpu, &unet, &mut g, b, cond, None).unwrap();
+    let (sc, _) = only_c.denoise(&mut g, x, t, false).unwrap();
+    let only_u = UNetDenoiser::new(
+        gpu,
+        &unet,
+        &mut g,
+        b,
+        UNetCond {
+            x_cond: Some(zc),
+            ..uncond
+        },
+        None,
+    )
+    .unwrap();
+    let (su, _) = only_u.denoise(&mut g, x, t, false).unwrap();
+    for (n, v) in [
+        ("gc", gc),
+        ("gu", gu.unwrap()),
+        ("zu", zu.unwrap()),
+        ("sc", sc),
+        ("su", su),
+    ] {
+        g.output(n, v);
+    }
+    let exe = g.compile(gpu).unwrap();
+    exe.run(gpu).unwrap();
+    let o = |n: &str| exe.output(n).unwrap().download(gpu).unwrap();
+    let (sc, su) = (o("sc"), o("su"));
+    assert!(errors(&sc, &su).0 > 1e-3, "text conditioning must matter");
+    common::assert_close(&o("gc"), &sc, 1e-5, 0.0, "guided cond half");
+    common::assert_close(&o("gu"), &su, 1e-5, 0.0, "guided uncond half (given zeros)");
+    common::assert_close(
+        &o("zu"),
+        &su,
+        1e-5,
+        0.0,
+        "guided uncond half (Uncond::Zero)",
+    );
+}
