@@ -43,7 +43,8 @@ pub enum UnaryKind {
 }
 
 impl UnaryKind {
-    fn code(self) -> u32 {
+    /// The `OP` override value of the WGSL kernels (also used by fused epilogues).
+    pub fn code(self) -> u32 {
         match self {
             UnaryKind::Identity => 0,
             UnaryKind::Silu => 1,

@@ -1,6 +1,527 @@
 //! Matmul and batched matmul (transposes, bias, fused activation), tiled and register-blocked, with a per-adapter tile table.
+//!
+//! Inputs: `a` [batch.., M, K] ([batch.., K, M] with `trans_a`), `b` [batch.., K, N]
+//! ([batch.., N, K] with `trans_b`, the Linear weight layout), and with `bias` a third input [N].
+//! Batch dims broadcast numpy-style. Output [batch.., M, N] = act(alpha * a b + bias).
+
+use bytemuck::{Pod, Zeroable};
+
+use super::elementwise::{broadcast_shape, UnaryKind};
+use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use crate::error::{Error, Result};
+use crate::gpu::{AdapterClass, Gpu};
+use crate::tensor::{HostTensor, TensorDesc};
+
+// Links the system OpenBLAS for the bench baseline.
+#[cfg(feature = "blas")]
+use openblas_src as _;
+
+const SHADER: &str = "matmul";
+const MAX_BATCH_RANK: usize = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch: u32,
+    tiles_n: u32,
+    tiles_m: u32,
+    batch_rank: u32,
+    _pad0: u32,
+    alpha: f32,
+    act_alpha: f32,
+    act_beta: f32,
+    _pad1: u32,
+    out_batch: [u32; 8],
+    a_bstride: [u32; 8],
+    b_bstride: [u32; 8],
+}
+
+/// Which kernel and blocking a matmul uses (`mm_reg` / `mm_tiled` in shaders/matmul.wgsl).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tiles {
+    /// No workgroup memory. `wg` invocations per workgroup, `wg_x` of them across column blocks;
+    /// each invocation accumulates 4*`rq` rows x 4*`cq` columns (`rq * cq <= 8`).
+    Register {
+        wg: u32,
+        wg_x: u32,
+        rq: u32,
+        cq: u32,
+    },
+    /// 64x64 output tile per 256-invocation workgroup, K staged 16 at a time through 8 KiB of
+    /// workgroup memory, 4x4 outputs per invocation.
+    Workgroup,
+}
+
+/// Workgroup memory `Tiles::Workgroup` declares (two 16x64 f32 tiles).
+const TILED_WORKGROUP_BYTES: u32 = 2 * 16 * 64 * 4;
+const TILED_INVOCATIONS: u32 = 256;
+const TILED_EDGE: usize = 64;
+
+impl Tiles {
+    /// The tile table: CPU Vulkan wants wide register blocks and no barriers; GPUs want shared
+    /// tiles.
+    pub fn for_class(class: AdapterClass) -> Tiles {
+        match class {
+            AdapterClass::Lavapipe => Tiles::Register {
+                wg: 64,
+                wg_x: 1,
+                rq: 2,
+                cq: 4,
+            },
+            _ => Tiles::Workgroup,
+        }
+    }
+
+    /// Steps down to what the device allows: the shared tile needs 256 invocations and 8 KiB.
+    fn fit(self, gpu: &Gpu) -> Tiles {
+        let l = &gpu.limits;
+        let invocations = l
+            .max_compute_invocations_per_workgroup
+            .min(l.max_compute_workgroup_size_x);
+        match self {
+            Tiles::Workgroup
+                if invocations >= TILED_INVOCATIONS
+                    && l.max_compute_workgroup_storage_size >= TILED_WORKGROUP_BYTES =>
+            {
+                self
+            }
+            Tiles::Workgroup => Tiles::Register {
+                wg: invocations.clamp(1, 64),
+                wg_x: 1,
+                rq: 1,
+                cq: 1,
+            },
+            Tiles::Register { wg, wg_x, rq, cq } => {
+                let wg = wg.min(invocations).max(1);
+                let wg_x = wg_x.clamp(1, wg);
+                Tiles::Register {
+                    wg: wg - wg % wg_x,
+                    wg_x,
+                    rq: rq.clamp(1, 8),
+                    cq: cq.clamp(1, (8 / rq.clamp(1, 8)).min(4)),
+                }
+            }
+        }
+    }
+
+    /// Output rows x columns one workgroup covers.
+    fn edge(self) -> (usize, usize) {
+        match self {
+            Tiles::Register { wg, wg_x, rq, cq } => {
+                (((wg / wg_x) * rq * 4) as usize, (wg_x * cq * 4) as usize)
+            }
+            Tiles::Workgroup => (TILED_EDGE, TILED_EDGE),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Matmul {
+    pub trans_a: bool,
+    pub trans_b: bool,
+    /// A third input [N] is added to every row.
+    pub bias: bool,
+    /// Applied after alpha and bias.
+    pub act: UnaryKind,
+    pub alpha: f32,
+    /// Forces a kernel instead of the adapter's tile-table entry (tests, tuning).
+    pub tiles: Option<Tiles>,
+}
+
+impl Default for Matmul {
+    fn default() -> Self {
+        Matmul {
+            trans_a: false,
+            trans_b: false,
+            bias: false,
+            act: UnaryKind::Identity,
+            alpha: 1.0,
+            tiles: None,
+        }
+    }
+}
+
+/// The matrix dims and batch geometry of one matmul.
+struct Geometry {
+    m: usize,
+    n: usize,
+    k: usize,
+    batch: Vec<usize>,
+    a_bstride: Vec<usize>,
+    b_bstride: Vec<usize>,
+}
+
+impl Geometry {
+    fn count(&self) -> usize {
+        self.batch.iter().product()
+    }
+
+    /// Element offsets of batch `bi`'s a and b matrices.
+    fn offsets(&self, bi: usize) -> (usize, usize) {
+        let (mut rem, mut oa, mut ob) = (bi, 0, 0);
+        for d in (0..self.batch.len()).rev() {
+            let i = rem % self.batch[d];
+            rem /= self.batch[d];
+            oa += i * self.a_bstride[d];
+            ob += i * self.b_bstride[d];
+        }
+        (oa, ob)
+    }
+}
+
+/// Strides (in matrices of `matrix` elements) of `dims` seen through the broadcast to `out`.
+fn batch_strides(dims: &[usize], out: &[usize], matrix: usize) -> Vec<usize> {
+    let off = out.len() - dims.len();
+    let mut strides = vec![0; out.len()];
+    let mut s = matrix;
+    for i in (0..dims.len()).rev() {
+        strides[off + i] = if dims[i] == 1 { 0 } else { s };
+        s *= dims[i];
+    }
+    strides
+}
+
+fn pack(v: &[usize]) -> [u32; 8] {
+    let mut a = [0u32; 8];
+    for (d, x) in a.iter_mut().zip(v) {
+        *d = *x as u32;
+    }
+    a
+}
+
+impl Matmul {
+    /// `y = x W^T + b` with `W` [N, K] as stored by PyTorch's Linear.
+    pub fn linear() -> Matmul {
+        Matmul {
+            trans_b: true,
+            bias: true,
+            ..Matmul::default()
+        }
+    }
+
+    pub fn with_act(mut self, act: UnaryKind) -> Matmul {
+        self.act = act;
+        self
+    }
+
+    pub fn with_tiles(mut self, tiles: Tiles) -> Matmul {
+        self.tiles = Some(tiles);
+        self
+    }
+
+    fn geometry(&self, a: &[usize], b: &[usize]) -> Result<Geometry> {
+        let op = self.name();
+        if a.len() < 2 || b.len() < 2 {
+            return Err(Error::shape(
+                op,
+                format!("a and b need at least 2 dims, got a {a:?} and b {b:?}"),
+            ));
+        }
+        let (ra, ca) = (a[a.len() - 2], a[a.len() - 1]);
+        let (rb, cb) = (b[b.len() - 2], b[b.len() - 1]);
+        let (m, ka) = if self.trans_a { (ca, ra) } else { (ra, ca) };
+        let (kb, n) = if self.trans_b { (cb, rb) } else { (rb, cb) };
+        if ka != kb {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "inner dims differ: a {a:?}{} has K = {ka}, b {b:?}{} has K = {kb}",
+                    if self.trans_a { " (transposed)" } else { "" },
+                    if self.trans_b { " (transposed)" } else { "" },
+                ),
+            ));
+        }
+        let (ba, bb) = (&a[..a.len() - 2], &b[..b.len() - 2]);
+        let batch = broadcast_shape(op, ba, bb)?;
+        if batch.len() > MAX_BATCH_RANK {
+            return Err(Error::shape(
+                op,
+                format!("{} batch dims > {MAX_BATCH_RANK}", batch.len()),
+            ));
+        }
+        Ok(Geometry {
+            m,
+            n,
+            k: ka,
+            a_bstride: batch_strides(ba, &batch, m * ka),
+            b_bstride: batch_strides(bb, &batch, ka * n),
+            batch,
+        })
+    }
+
+    fn epilogue(&self, acc: f32, bias: f32) -> f32 {
+        self.act.apply(self.alpha * acc + bias)
+    }
+
+    fn params(&self, g: &Geometry, tiles: Tiles) -> Params {
+        let (rows, cols) = tiles.edge();
+        let (act_alpha, act_beta) = match self.act {
+            UnaryKind::Affine { alpha, beta } => (alpha, beta),
+            _ => (1.0, 0.0),
+        };
+        Params {
+            m: g.m as u32,
+            n: g.n as u32,
+            k: g.k as u32,
+            batch: g.count() as u32,
+            tiles_n: g.n.div_ceil(cols) as u32,
+            tiles_m: g.m.div_ceil(rows) as u32,
+            batch_rank: g.batch.len() as u32,
+            alpha: self.alpha,
+            act_alpha,
+            act_beta,
+            out_batch: pack(&g.batch),
+            a_bstride: pack(&g.a_bstride),
+            b_bstride: pack(&g.b_bstride),
+            ..Zeroable::zeroed()
+        }
+    }
+}
+
+impl Op for Matmul {
+    fn name(&self) -> &'static str {
+        "matmul"
+    }
+
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
+        let want = if self.bias { 3 } else { 2 };
+        if inputs.len() != want {
+            return Err(Error::shape(
+                self.name(),
+                format!(
+                    "expects {want} inputs (a, b{}), got {}",
+                    if self.bias { ", bias" } else { "" },
+                    inputs.len()
+                ),
+            ));
+        }
+        let dtype = common_dtype(self.name(), inputs)?;
+        let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
+        if self.bias && inputs[2].shape != [g.n] {
+            return Err(Error::shape(
+                self.name(),
+                format!("bias must be [{}] (N), got {:?}", g.n, inputs[2].shape),
+            ));
+        }
+        let mut shape = g.batch.clone();
+        shape.extend([g.m, g.n]);
+        Ok(vec![TensorDesc::new(shape, dtype)])
+    }
+
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+        let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
+        let tiles = self
+            .tiles
+            .unwrap_or_else(|| Tiles::for_class(gpu.class))
+            .fit(gpu);
+        let params = self.params(&g, tiles);
+        let a_vec = if self.trans_a { g.m } else { g.k } % 4 == 0;
+        let b_vec = if self.trans_b { g.k } else { g.n } % 4 == 0;
+        let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
+        let entry = match tiles {
+            Tiles::Register { .. } => "mm_reg",
+            Tiles::Workgroup => "mm_tiled",
+        };
+        let mut d = Dispatch::new(SHADER, entry, outputs[0].dtype)
+            .params(&params)
+            .constant("TRANS_A", self.trans_a as u8 as f64)
+            .constant("TRANS_B", self.trans_b as u8 as f64)
+            .constant("HAS_BIAS", self.bias as u8 as f64)
+            .constant("ACT", self.act.code() as f64);
+        if let Tiles::Register { wg, wg_x, rq, cq } = tiles {
+            d = d
+                .constant("A_VEC", a_vec as u8 as f64)
+                .constant("B_VEC", b_vec as u8 as f64)
+                .constant("WG", wg as f64)
+                .constant("WG_X", wg_x as f64)
+                .constant("RQ", rq as f64)
+                .constant("CQ", cq as f64);
+        }
+        let bias = if self.bias { 2 } else { 0 };
+        Ok(KernelPlan::single(
+            d.bind(Bind::input(0))
+                .bind(Bind::input(1))
+                .bind(Bind::input(bias))
+                .bind(Bind::output(0))
+                .workgroups(grid(gpu, workgroups)),
+        ))
+    }
+
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+        let (a, b) = (inputs[0], inputs[1]);
+        let g = self.geometry(&a.shape, &b.shape)?;
+        let (m, n, k) = (g.m, g.n, g.k);
+        let a_at = |base: usize, i: usize, kk: usize| {
+            a.data[base + if self.trans_a { kk * m + i } else { i * k + kk }]
+        };
+        let b_at = |base: usize, kk: usize, j: usize| {
+            b.data[base + if self.trans_b { j * k + kk } else { kk * n + j }]
+        };
+        let bias = |j: usize| if self.bias { inputs[2].data[j] } else { 0.0 };
+        let mut data = Vec::with_capacity(g.count() * m * n);
+        for bi in 0..g.count() {
+            let (oa, ob) = g.offsets(bi);
+            for i in 0..m {
+                for j in 0..n {
+                    let acc: f32 = (0..k).map(|kk| a_at(oa, i, kk) * b_at(ob, kk, j)).sum();
+                    data.push(self.epilogue(acc, bias(j)));
+                }
+            }
+        }
+        let mut shape = g.batch.clone();
+        shape.extend([m, n]);
+        Ok(vec![HostTensor { shape, data }])
+    }
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        let k = if self.trans_a {
+            inputs[0].dim(-2)
+        } else {
+            inputs[0].dim(-1)
+        };
+        Cost {
+            flops: 2.0 * outputs[0].numel() as f64 * k as f64,
+            ..Cost::memory(inputs, outputs)
+        }
+    }
+}
+
+/// CPU baseline for the same product in f32, in GFLOP/s (median of a few repetitions).
+fn cpu_gflops(m: usize, n: usize, k: usize, trans_b: bool) -> f64 {
+    let a = HostTensor::random([m, k], 1, 1.0).data;
+    let b = HostTensor::random([k, n], 2, 1.0).data;
+    let mut c = vec![0.0f32; m * n];
+    let mut times: Vec<f64> = (0..5)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            sgemm(m, n, k, &a, &b, trans_b, &mut c);
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    std::hint::black_box(&c);
+    2.0 * (m * n * k) as f64 / crate::bench::median(&mut times) / 1e9
+}
+
+#[cfg(feature = "blas")]
+const BASELINE: &str = "openblas";
+#[cfg(not(feature = "blas"))]
+const BASELINE: &str = "matrixmultiply";
+
+/// Row-major `c = a b` (`b` stored [N, K] when `trans_b`).
+#[cfg(feature = "blas")]
+fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], trans_b: bool, c: &mut [f32]) {
+    use cblas_sys::{cblas_sgemm, CBLAS_LAYOUT, CBLAS_TRANSPOSE};
+    let (tb, ldb) = if trans_b {
+        (CBLAS_TRANSPOSE::CblasTrans, k)
+    } else {
+        (CBLAS_TRANSPOSE::CblasNoTrans, n)
+    };
+    // SAFETY: the slices hold m*k, k*n and m*n elements with the leading dims given.
+    unsafe {
+        cblas_sgemm(
+            CBLAS_LAYOUT::CblasRowMajor,
+            CBLAS_TRANSPOSE::CblasNoTrans,
+            tb,
+            m as i32,
+            n as i32,
+            k as i32,
+            1.0,
+            a.as_ptr(),
+            k as i32,
+            b.as_ptr(),
+            ldb as i32,
+            0.0,
+            c.as_mut_ptr(),
+            n as i32,
+        );
+    }
+}
+
+#[cfg(not(feature = "blas"))]
+fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], trans_b: bool, c: &mut [f32]) {
+    let (rsb, csb) = if trans_b {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
+    // SAFETY: the strides describe a, b and c within their m*k, k*n and m*n elements.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            k as isize,
+            1,
+            b.as_ptr(),
+            rsb,
+            csb,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
 
 /// Benchmark cases of this family (see `crate::bench`).
 pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
-    Vec::new()
+    use crate::tensor::DType;
+    let mut cases: Vec<_> = [512, 1024, 2048]
+        .into_iter()
+        .map(|s| case(Matmul::default(), s, s, s, DType::F32))
+        .collect();
+    cases.push(case(Matmul::default(), 1024, 1024, 1024, DType::F16));
+    cases.push(case(Matmul::linear(), 4096, 1280, 320, DType::F32));
+    cases
+}
+
+fn case(
+    op: Matmul,
+    m: usize,
+    n: usize,
+    k: usize,
+    dtype: crate::tensor::DType,
+) -> crate::bench::BenchCase {
+    use crate::bench::{BenchCase, Prepared};
+    use crate::graph::Graph;
+    let shape = if op.trans_b {
+        format!("[{m},{k}]x[{n},{k}]^T+bias {}", dtype.name())
+    } else {
+        format!("{m}x{k} @ {k}x{n} {}", dtype.name())
+    };
+    BenchCase {
+        kernel: "matmul",
+        shape,
+        prepare: Box::new(move |gpu| {
+            let mut descs = vec![
+                TensorDesc::new([m, k], dtype),
+                TensorDesc::new(if op.trans_b { [n, k] } else { [k, n] }, dtype),
+            ];
+            if op.bias {
+                descs.push(TensorDesc::new([n], dtype));
+            }
+            let mut g = Graph::new();
+            let ids: Vec<_> = ["a", "b", "bias"]
+                .iter()
+                .zip(&descs)
+                .map(|(name, d)| g.input(name, d.clone()))
+                .collect();
+            let y = g.op("matmul", op, &ids)?;
+            g.output("y", y);
+            let exec = g.compile(gpu)?;
+            let out = op.infer(&descs)?;
+            Ok(Prepared {
+                exec,
+                cost: op.cost(&descs, &out),
+                dispatches: 1,
+            })
+        }),
+        baseline: Some(Box::new(move || cpu_gflops(m, n, k, op.trans_b))),
+        baseline_name: Some(BASELINE),
+    }
 }

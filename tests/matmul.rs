@@ -1,0 +1,244 @@
+mod common;
+
+use ardup_gpu::ops::elementwise::UnaryKind;
+use ardup_gpu::ops::matmul::{Matmul, Tiles};
+use ardup_gpu::ops::{self, Op};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use common::{check_op, dtypes, Rng};
+
+// Inputs are uniform in [-1, 1), so each output is a sum of K products of |x| <= 1 with a typical
+// magnitude ~sqrt(K)/3. f32 summation-order differences (GPU blocks vs the CPU's sequential sum)
+// grow like sqrt(K) * eps * |terms|: 2e-6 * sqrt(K) leaves ~10x margin over that.
+// f16 storage: check_op rounds the inputs to f16 for the reference too, so only the f16 rounding of
+// the output (relative 2^-11 ~ 4.9e-4) is added: rtol 1e-3.
+fn tol(dtype: DType, k: usize) -> (f32, f32) {
+    let atol = 2e-6 * (k.max(1) as f32).sqrt();
+    match dtype {
+        DType::F32 => (atol, 2e-6),
+        _ => (atol, 1e-3),
+    }
+}
+
+/// The adapter's own tile-table entry only (each variant is a pipeline to JIT on lavapipe).
+fn auto(op: Matmul) -> Vec<(String, Matmul)> {
+    vec![("auto".into(), op)]
+}
+
+/// Every kernel forced, so on lavapipe the GPU (workgroup-memory) path is exercised too, and the
+/// register kernel with column blocks across invocations (wg_x > 1) and a single row quad.
+fn forced(op: Matmul) -> Vec<(String, Matmul)> {
+    vec![
+        ("tiled".into(), op.with_tiles(Tiles::Workgroup)),
+        (
+            "reg 4x16".into(),
+            op.with_tiles(Tiles::Register {
+                wg: 16,
+                wg_x: 1,
+                rq: 1,
+                cq: 4,
+            }),
+        ),
+        (
+            "reg 8x8 wg_x 4".into(),
+            op.with_tiles(Tiles::Register {
+                wg: 32,
+                wg_x: 4,
+                rq: 2,
+                cq: 2,
+            }),
+        ),
+    ]
+}
+
+fn shape_of(batch: &[usize], r: usize, c: usize) -> Vec<usize> {
+    let mut s = batch.to_vec();
+    s.extend([r, c]);
+    s
+}
+
+/// Runs `op` on a [a_batch.., M, K] x b [b_batch.., K, N] (stored as the transposes say) against
+/// the CPU reference, for every kernel variant and storage dtype.
+fn check(op: Matmul, a_batch: &[usize], b_batch: &[usize], m: usize, n: usize, k: usize) {
+    check_with(auto, op, a_batch, b_batch, m, n, k);
+}
+
+fn check_with(
+    variants: fn(Matmul) -> Vec<(String, Matmul)>,
+    op: Matmul,
+    a_batch: &[usize],
+    b_batch: &[usize],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    let mut rng = Rng::new((m * 31 + n * 7 + k) as u64);
+    let a = if op.trans_a { (k, m) } else { (m, k) };
+    let b = if op.trans_b { (n, k) } else { (k, n) };
+    let mut inputs = vec![
+        HostTensor::random(shape_of(a_batch, a.0, a.1), rng.next_u64(), 1.0),
+        HostTensor::random(shape_of(b_batch, b.0, b.1), rng.next_u64(), 1.0),
+    ];
+    if op.bias {
+        inputs.push(HostTensor::random([n], rng.next_u64(), 1.0));
+    }
+    for dtype in dtypes() {
+        let (atol, rtol) = tol(dtype, k);
+        for (name, v) in variants(op) {
+            let ctx = format!(
+                "{name} ta={} tb={} act={:?} a {a_batch:?} b {b_batch:?} M={m} N={n} K={k}",
+                op.trans_a, op.trans_b, op.act
+            );
+            check_op(v, &inputs, dtype, atol, rtol, &ctx);
+        }
+    }
+}
+
+fn transposed(trans_a: bool, trans_b: bool) -> Matmul {
+    Matmul {
+        trans_a,
+        trans_b,
+        ..Matmul::default()
+    }
+}
+
+#[test]
+fn odd_and_unit_sizes_all_transposes() {
+    let sizes = [
+        (1, 1, 1),
+        (1, 37, 5),
+        (61, 1, 8),
+        (37, 61, 127),
+        (132, 72, 20),
+    ];
+    for (m, n, k) in sizes {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            check(transposed(ta, tb), &[], &[], m, n, k);
+        }
+    }
+}
+
+#[test]
+fn forced_kernels_match_cpu() {
+    for (m, n, k) in [(37, 61, 127), (1, 5, 3), (70, 66, 20)] {
+        for (ta, tb) in [(false, false), (true, true)] {
+            check_with(forced, transposed(ta, tb), &[], &[], m, n, k);
+        }
+    }
+    check_with(forced, Matmul::linear(), &[2], &[], 9, 13, 8);
+}
+
+#[test]
+fn random_shapes_match_cpu() {
+    let mut rng = Rng::new(7);
+    for _ in 0..3 {
+        let (m, n, k) = (rng.range(1, 90), rng.range(1, 90), rng.range(1, 150));
+        let op = transposed(rng.range(0, 1) == 1, rng.range(0, 1) == 1);
+        check(op, &[], &[], m, n, k);
+    }
+}
+
+#[test]
+fn batch_dims_broadcast() {
+    // Shared weight (b without batch dims), stretched dims on both sides, and batched b.
+    check(Matmul::default(), &[2, 3], &[], 13, 12, 9);
+    check(transposed(false, true), &[2, 1], &[1, 3], 5, 8, 12);
+    check(transposed(true, false), &[4], &[4], 8, 7, 6);
+}
+
+#[test]
+fn bias_and_each_activation() {
+    let acts = [
+        UnaryKind::Identity,
+        UnaryKind::Silu,
+        UnaryKind::GeluErf,
+        UnaryKind::GeluTanh,
+        UnaryKind::QuickGelu,
+        UnaryKind::Affine {
+            alpha: -1.5,
+            beta: 0.25,
+        },
+        UnaryKind::Relu,
+        UnaryKind::Sigmoid,
+    ];
+    for (i, act) in acts.into_iter().enumerate() {
+        let op = Matmul {
+            alpha: 0.5,
+            ..Matmul::linear().with_act(act)
+        };
+        check(op, &[], &[], 9 + i, 20, 33);
+    }
+    check(
+        Matmul {
+            bias: true,
+            ..Matmul::default()
+        },
+        &[2],
+        &[],
+        6,
+        5,
+        4,
+    );
+}
+
+#[test]
+fn linear_is_x_times_w_transposed_plus_b() {
+    // Checked by hand, independent of the CPU reference: x [1, 2], W [3, 2], b [3].
+    let g = common::gpu();
+    let x = HostTensor::new([1, 2], vec![1.0, 2.0]).unwrap();
+    let w = HostTensor::new([3, 2], vec![1.0, 0.0, 0.0, 1.0, 1.0, 1.0]).unwrap();
+    let b = HostTensor::new([3], vec![10.0, 20.0, 30.0]).unwrap();
+    let t: Vec<Tensor> = [&x, &w, &b]
+        .iter()
+        .map(|h| Tensor::upload(g, h, DType::F32).unwrap())
+        .collect();
+    let y = ops::run(g, Matmul::linear(), &[&t[0], &t[1], &t[2]]).unwrap();
+    let y = y[0].download(g).unwrap();
+    assert_eq!(y.shape, vec![1, 3]);
+    assert_eq!(y.data, vec![11.0, 22.0, 33.0]);
+}
+
+fn infer_err(op: Matmul, shapes: &[&[usize]]) -> String {
+    let descs: Vec<_> = shapes.iter().map(|s| TensorDesc::f32(s.to_vec())).collect();
+    op.infer(&descs)
+        .expect_err("bad shapes must be rejected")
+        .to_string()
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let e = infer_err(Matmul::default(), &[&[3, 4], &[5, 6]]);
+    assert!(e.contains("K = 4") && e.contains("K = 5"), "{e}");
+    let e = infer_err(Matmul::linear(), &[&[3, 4], &[6, 4], &[5]]);
+    assert!(e.contains("bias must be [6]"), "{e}");
+    let e = infer_err(Matmul::default(), &[&[2, 3, 4], &[3, 4, 5]]);
+    assert!(e.contains("cannot broadcast"), "{e}");
+    let e = infer_err(Matmul::default(), &[&[4], &[4, 5]]);
+    assert!(e.contains("at least 2 dims"), "{e}");
+    let e = infer_err(Matmul::linear(), &[&[3, 4], &[6, 4]]);
+    assert!(e.contains("expects 3 inputs"), "{e}");
+
+    // The same through the GPU path: an error, not a panic.
+    let g = common::gpu();
+    let a = Tensor::upload(g, &HostTensor::zeros([3, 4]), DType::F32).unwrap();
+    let b = Tensor::upload(g, &HostTensor::zeros([5, 6]), DType::F32).unwrap();
+    let err = ops::run(g, Matmul::default(), &[&a, &b]).unwrap_err();
+    assert!(err.to_string().contains("inner dims differ"), "{err}");
+}
+
+#[test]
+fn many_workgroups_fold_into_the_grid() {
+    // 70000 batch matrices of 1x1: more workgroups than one grid dimension allows.
+    let g = common::gpu();
+    let batch = g.limits.max_compute_workgroups_per_dimension as usize + 4465;
+    let mut rng = Rng::new(3);
+    let a = HostTensor::random([batch, 1, 3], rng.next_u64(), 1.0);
+    let b = HostTensor::random([batch, 3, 1], rng.next_u64(), 1.0);
+    check_op(
+        Matmul::default().with_tiles(Tiles::Workgroup),
+        &[a, b],
+        DType::F32,
+        tol(DType::F32, 3).0,
+        2e-6,
+        "folded grid",
+    );
+}
