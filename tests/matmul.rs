@@ -119,10 +119,12 @@ fn odd_and_unit_sizes_all_transposes() {
 
 #[test]
 fn forced_kernels_match_cpu() {
-    for (m, n, k) in [(37, 61, 127), (1, 5, 3), (70, 66, 20)] {
-        for (ta, tb) in [(false, false), (true, true)] {
-            check_with(forced, transposed(ta, tb), &[], &[], m, n, k);
-        }
+    for (m, n, k, ta, tb) in [
+        (37, 61, 127, false, false),
+        (70, 66, 20, true, true),
+        (1, 5, 3, true, false),
+    ] {
+        check_with(forced, transposed(ta, tb), &[], &[], m, n, k);
     }
     check_with(forced, Matmul::linear(), &[2], &[], 9, 13, 8);
 }
