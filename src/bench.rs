@@ -63,6 +63,8 @@ pub fn cases() -> Vec<BenchCase> {
     all.extend(crate::ops::tensor::bench_cases());
     all.extend(crate::ops::random::bench_cases());
     all.extend(crate::ops::sampler::bench_cases());
+    all.extend(crate::ops::flow::bench_cases());
+    all.extend(crate::ops::ccl::bench_cases());
     all
 }
 

@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod gpu_args;
 mod info;
+mod label;
 mod sim;
 
 /// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
@@ -24,6 +25,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Tabletop manipulation suite: collect datasets, render scenes, replay and evaluate policies.
     Sim(sim::SimArgs),
+    /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
+    Label(label::LabelArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -31,5 +34,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Info(args) => info::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Label(args) => label::run(args),
     }
 }

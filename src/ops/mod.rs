@@ -23,8 +23,10 @@ use crate::gpu::{BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub mod attention;
+pub mod ccl;
 pub mod conv;
 pub mod elementwise;
+pub mod flow;
 pub mod matmul;
 pub mod norm;
 pub mod random;
