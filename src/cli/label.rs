@@ -45,7 +45,10 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
     }
     let files = io::episode_files(&args.dataset)?;
     if files.is_empty() {
-        bail!("no episode files (*.safetensors) in {}", args.dataset.display());
+        bail!(
+            "no episode files (*.safetensors) in {}",
+            args.dataset.display()
+        );
     }
     if let Some(v) = &args.viz {
         std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
@@ -58,15 +61,20 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
     };
     let bar = indicatif::ProgressBar::new(files.len() as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {per_sec} eta {eta}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} episodes {per_sec} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let mut board = Scoreboard::default();
     let start = Instant::now();
     for f in &files {
         let input = io::load_episode(f)?;
         if args.score && input.gt.is_none() {
-            bail!("{}: no `active_mask` ground truth to score against (--score)", f.display());
+            bail!(
+                "{}: no `active_mask` ground truth to score against (--score)",
+                f.display()
+            );
         }
         let labelled = label_one(&mut labeller, &input, &cfg, &args)?;
         if labelled.is_empty() {
@@ -118,11 +126,26 @@ fn label_one(
     let l = label_clip(labeller, clip, cfg, tracks, masks)
         .with_context(|| format!("labelling {}", input.path.display()))?;
     let p = input.path.as_path();
-    io::write_png_rgb(&io::output_path(p, None, "active.png"), clip.w, clip.h, io::active_image(clip, &l.mask))?;
-    io::write_png_mask(&io::output_path(p, None, "mask.png"), clip.w, clip.h, &l.mask)?;
+    io::write_png_rgb(
+        &io::output_path(p, None, "active.png"),
+        clip.w,
+        clip.h,
+        io::active_image(clip, &l.mask),
+    )?;
+    io::write_png_mask(
+        &io::output_path(p, None, "mask.png"),
+        clip.w,
+        clip.h,
+        &l.mask,
+    )?;
     if let Some(dir) = &args.viz {
         let (w, h, rgb) = viz::render(clip, &l);
-        io::write_png_rgb(&io::output_path(p, Some(Path::new(dir)), "viz.png"), w, h, rgb)?;
+        io::write_png_rgb(
+            &io::output_path(p, Some(Path::new(dir)), "viz.png"),
+            w,
+            h,
+            rgb,
+        )?;
     }
     Ok(l)
 }

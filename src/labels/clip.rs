@@ -36,7 +36,11 @@ impl Clip {
 
     pub fn from_episode(path: &Path, ep: &Episode) -> Result<Clip> {
         let s = ep.meta.size;
-        let t = if s == 0 { 0 } else { ep.frames.len() / (s * s * 3) };
+        let t = if s == 0 {
+            0
+        } else {
+            ep.frames.len() / (s * s * 3)
+        };
         Clip::new(path, ep.frames.clone(), t, s, s)
     }
 

@@ -37,7 +37,10 @@ pub fn load_episode(path: &Path) -> Result<LabelInput> {
     if f.dtype() != Dtype::U8 || s.len() != 4 || s[3] != 3 {
         return Err(Error::file(
             path,
-            format!("`frames` must be U8 [T, H, W, 3], found {:?} {s:?}", f.dtype()),
+            format!(
+                "`frames` must be U8 [T, H, W, 3], found {:?} {s:?}",
+                f.dtype()
+            ),
         ));
     }
     let clip = Clip::new(path, f.data().to_vec(), s[0], s[1], s[2])?;
@@ -100,8 +103,11 @@ pub fn write_png_mask(path: &Path, w: usize, h: usize, mask: &[u8]) -> Result<()
 
 fn encode(path: &Path, img: image::DynamicImage) -> Result<()> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| Error::file(path, format!("cannot encode PNG: {e}")))?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| Error::file(path, format!("cannot encode PNG: {e}")))?;
     write_atomic(path, &bytes)
 }
 
@@ -125,8 +131,11 @@ pub fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     } else {
         (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
     };
-    let header = std::str::from_utf8(b.get(start..start + hlen).ok_or_else(|| bad("short header"))?)
-        .map_err(|_| bad("header is not text"))?;
+    let header = std::str::from_utf8(
+        b.get(start..start + hlen)
+            .ok_or_else(|| bad("short header"))?,
+    )
+    .map_err(|_| bad("header is not text"))?;
     if header.contains("'fortran_order': True") {
         return Err(bad("Fortran order"));
     }
@@ -148,7 +157,10 @@ pub fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     let data = &b[start + hlen..];
     let n: usize = shape.iter().product();
     let vals: Vec<f32> = match descr {
-        "<f4" => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        "<f4" => data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         "<f8" => data
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
@@ -166,14 +178,23 @@ pub fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
 /// (visibility from `<file stem>.vis.npy` beside it if present); a `.safetensors` file holds
 /// `<episode stem>/tracks` [T, N, 2] and optionally `<episode stem>/visibility` [T, N] per episode.
 pub fn import_tracks(file: &Path, episode: &Path) -> Result<Tracks> {
-    let stem = episode.file_stem().unwrap_or_default().to_string_lossy().to_string();
+    let stem = episode
+        .file_stem()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
     let (shape, xy, vis) = if file.extension().is_some_and(|e| e == "npy") {
         let (shape, xy) = read_npy(file)?;
         let vpath = file.with_extension("vis.npy");
-        let vis = if vpath.exists() { Some(read_npy(&vpath)?.1) } else { None };
+        let vis = if vpath.exists() {
+            Some(read_npy(&vpath)?.1)
+        } else {
+            None
+        };
         (shape, xy, vis)
     } else {
-        let bytes = std::fs::read(file).map_err(|e| Error::file(file, format!("cannot read: {e}")))?;
+        let bytes =
+            std::fs::read(file).map_err(|e| Error::file(file, format!("cannot read: {e}")))?;
         let st = SafeTensors::deserialize(&bytes)
             .map_err(|e| Error::file(file, format!("not safetensors: {e}")))?;
         let t = st
@@ -187,7 +208,10 @@ pub fn import_tracks(file: &Path, episode: &Path) -> Result<Tracks> {
         (t.shape().to_vec(), xy, vis)
     };
     if shape.len() != 3 || shape[2] != 2 {
-        return Err(Error::file(file, format!("tracks must be [T, N, 2], found {shape:?}")));
+        return Err(Error::file(
+            file,
+            format!("tracks must be [T, N, 2], found {shape:?}"),
+        ));
     }
     tracks_from_tn(file, &xy, vis.as_deref(), shape[0], shape[1])
 }
@@ -195,7 +219,10 @@ pub fn import_tracks(file: &Path, episode: &Path) -> Result<Tracks> {
 fn st_f32(file: &Path, t: &safetensors::tensor::TensorView) -> Result<Vec<f32>> {
     let d = t.data();
     Ok(match t.dtype() {
-        Dtype::F32 => d.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::F32 => d
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         Dtype::U8 | Dtype::BOOL => d.iter().map(|&v| v as f32).collect(),
         other => return Err(Error::file(file, format!("unsupported dtype {other:?}"))),
     })
@@ -206,7 +233,11 @@ fn st_f32(file: &Path, t: &safetensors::tensor::TensorView) -> Result<Vec<f32>> 
 /// segment (so both SAM's per-mask files and one label image work). Later files win overlaps.
 /// Returns row-major labels, 0 = no segment.
 pub fn import_masks(dir: &Path, episode: &Path, h: usize, w: usize) -> Result<Vec<u32>> {
-    let stem = episode.file_stem().unwrap_or_default().to_string_lossy().to_string();
+    let stem = episode
+        .file_stem()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| Error::file(dir, format!("cannot list: {e}")))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -217,7 +248,10 @@ pub fn import_masks(dir: &Path, episode: &Path, h: usize, w: usize) -> Result<Ve
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::file(dir, format!("no mask PNG for episode `{stem}`")));
+        return Err(Error::file(
+            dir,
+            format!("no mask PNG for episode `{stem}`"),
+        ));
     }
     let mut labels = vec![0u32; h * w];
     for (k, f) in files.iter().enumerate() {
@@ -227,7 +261,11 @@ pub fn import_masks(dir: &Path, episode: &Path, h: usize, w: usize) -> Result<Ve
         if img.width() as usize != w || img.height() as usize != h {
             return Err(Error::file(
                 f,
-                format!("mask is {}x{}, frames are {w}x{h}", img.width(), img.height()),
+                format!(
+                    "mask is {}x{}, frames are {w}x{h}",
+                    img.width(),
+                    img.height()
+                ),
             ));
         }
         for (i, &v) in img.as_raw().iter().enumerate() {

@@ -42,7 +42,13 @@ fn dense_ids(labels: &[u32]) -> (Vec<usize>, usize) {
     (ids, map.len())
 }
 
-fn stats(clip: &Clip, ids: &[usize], k: usize, points: &[[f32; 2]], moving: &[bool]) -> Vec<Region> {
+fn stats(
+    clip: &Clip,
+    ids: &[usize],
+    k: usize,
+    points: &[[f32; 2]],
+    moving: &[bool],
+) -> Vec<Region> {
     let (h, w) = (clip.h, clip.w);
     let mut r = vec![Region::default(); k];
     for (i, &c) in ids.iter().enumerate() {
@@ -71,7 +77,9 @@ fn stats(clip: &Clip, ids: &[usize], k: usize, points: &[[f32; 2]], moving: &[bo
 fn is_shadow(c: [f32; 3], table: [f32; 3]) -> bool {
     let tt: f32 = table.iter().map(|v| v * v).sum();
     let k = c.iter().zip(&table).map(|(a, b)| a * b).sum::<f32>() / tt.max(1.0);
-    let resid = (0..3).map(|j| (c[j] - k * table[j]).abs()).fold(0.0, f32::max);
+    let resid = (0..3)
+        .map(|j| (c[j] - k * table[j]).abs())
+        .fold(0.0, f32::max);
     (0.2..0.97).contains(&k) && resid < 8.0
 }
 
@@ -100,7 +108,12 @@ fn adjacency(ids: &[usize], h: usize, w: usize) -> std::collections::HashSet<(us
 
 /// Prompted regions minus table, shadows and arm, plus rims. `labels` are x0 regions (any ids,
 /// row-major), `points` the grid in x0, `moving` which of them moved.
-pub fn active_mask(clip: &Clip, labels: &[u32], points: &[[f32; 2]], moving: &[bool]) -> RegionMask {
+pub fn active_mask(
+    clip: &Clip,
+    labels: &[u32],
+    points: &[[f32; 2]],
+    moving: &[bool],
+) -> RegionMask {
     let (h, w) = (clip.h, clip.w);
     let (ids, k) = dense_ids(labels);
     let regions = stats(clip, &ids, k, points, moving);
@@ -146,7 +159,11 @@ fn arm_regions(
         let mut grew = false;
         for &(a, b) in &adj {
             for (x, y) in [(a, b), (b, a)] {
-                if arm[x] && !arm[y] && prompted[y] && colour_dist(regions[x].rgb, regions[y].rgb) <= ARM_COLOUR {
+                if arm[x]
+                    && !arm[y]
+                    && prompted[y]
+                    && colour_dist(regions[x].rgb, regions[y].rgb) <= ARM_COLOUR
+                {
                     arm[y] = true;
                     grew = true;
                 }
@@ -171,7 +188,11 @@ fn claim_rims(clip: &Clip, mask: &mut [u8], ids: &[usize], regions: &[Region]) {
                 continue;
             }
             let nb = neighbours8(x, y, w, h);
-            let Some(obj) = nb.iter().flatten().find(|&&j| orig[j] != 0 && (j % w == x || j / w == y)) else {
+            let Some(obj) = nb
+                .iter()
+                .flatten()
+                .find(|&&j| orig[j] != 0 && (j % w == x || j / w == y))
+            else {
                 continue;
             };
             let o = regions[ids[*obj]].rgb;

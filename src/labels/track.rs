@@ -139,7 +139,13 @@ impl<'a> GpuLabeller<'a> {
 
 /// Imported tracks for a clip: Co-Tracker layout [T, N, 2] plus visibility [T, N] (all visible
 /// when absent), transposed to point-major.
-pub fn tracks_from_tn(path: &Path, xy: &[f32], vis: Option<&[f32]>, t: usize, n: usize) -> Result<Tracks> {
+pub fn tracks_from_tn(
+    path: &Path,
+    xy: &[f32],
+    vis: Option<&[f32]>,
+    t: usize,
+    n: usize,
+) -> Result<Tracks> {
     if xy.len() != t * n * 2 || vis.is_some_and(|v| v.len() != t * n) {
         return Err(Error::file(
             path,

@@ -33,9 +33,8 @@ impl Canvas {
             return;
         }
         let k = (y as usize * self.w + x as usize) * 3;
-        for j in 0..3 {
-            let v = self.rgb[k + j] as f32 * (1.0 - a) + c[j] as f32 * a;
-            self.rgb[k + j] = v as u8;
+        for (dst, &src) in self.rgb[k..k + 3].iter_mut().zip(&c) {
+            *dst = (*dst as f32 * (1.0 - a) + src as f32 * a) as u8;
         }
     }
 

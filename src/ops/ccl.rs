@@ -133,7 +133,14 @@ impl Op for Ccl {
 
 /// CPU reference: breadth-first flood fill from each unlabelled pixel in row-major order, so the
 /// first pixel reached is the component's smallest index.
-pub fn label_cpu(img: &[f32], c: usize, h: usize, w: usize, thresh: f32, skip_zero: bool) -> Vec<u32> {
+pub fn label_cpu(
+    img: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    thresh: f32,
+    skip_zero: bool,
+) -> Vec<u32> {
     let hw = h * w;
     let fg = |i: usize| !skip_zero || (0..c).any(|k| img[k * hw + i] != 0.0);
     let joined = |a: usize, b: usize| {

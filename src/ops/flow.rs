@@ -23,7 +23,12 @@ const TRUNC: f32 = 0.09;
 const MAX_C: usize = 3;
 
 /// Level sizes of a pyramid over [planes, h, w]: (offset, w, h) per level, and the total length.
-pub fn pyramid_layout(planes: usize, h: usize, w: usize, levels: usize) -> (Vec<[usize; 3]>, usize) {
+pub fn pyramid_layout(
+    planes: usize,
+    h: usize,
+    w: usize,
+    levels: usize,
+) -> (Vec<[usize; 3]>, usize) {
     let mut out = Vec::with_capacity(levels);
     let (mut off, mut lw, mut lh) = (0, w, h);
     for _ in 0..levels {
@@ -393,7 +398,11 @@ impl CpuTracker<'_> {
         let (x, y) = (bx as i32, by as i32);
         let mix = |a: f32, b: f32, t: f32| a * (1.0 - t) + b * t;
         let top = mix(self.px(l, f, c, x, y), self.px(l, f, c, x + 1, y), tx);
-        let bot = mix(self.px(l, f, c, x, y + 1), self.px(l, f, c, x + 1, y + 1), tx);
+        let bot = mix(
+            self.px(l, f, c, x, y + 1),
+            self.px(l, f, c, x + 1, y + 1),
+            tx,
+        );
         mix(top, bot, ty)
     }
 
@@ -515,21 +524,12 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             let mut g = Graph::new();
             let frames = g.input("frames", TensorDesc::f32([7, 3, size, size]));
             let points = g.input("points", TensorDesc::f32([3600, 2]));
-            let pyr = g.op(
-                "pyramid",
-                Pyramid {
-                    levels: op.levels,
-                },
-                &[frames],
-            )?;
+            let pyr = g.op("pyramid", Pyramid { levels: op.levels }, &[frames])?;
             let outs = g.op_multi("track", op, &[pyr, points])?;
             g.output("tracks", outs[0]);
             g.output("vis", outs[1]);
             let exec = g.compile(gpu)?;
-            let ins = [
-                TensorDesc::f32([op.layout().1]),
-                TensorDesc::f32([3600, 2]),
-            ];
+            let ins = [TensorDesc::f32([op.layout().1]), TensorDesc::f32([3600, 2])];
             let outs = op.infer(&ins)?;
             Ok(Prepared {
                 exec,

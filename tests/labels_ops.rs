@@ -1,0 +1,269 @@
+mod common;
+
+use ardup_gpu::ops::ccl::Ccl;
+use ardup_gpu::ops::flow::{PatchTrack, Pyramid};
+use ardup_gpu::ops::{self, Op};
+use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use common::{check_op, dtypes, gpu, Rng};
+
+fn random_mask(rng: &mut Rng, b: usize, h: usize, w: usize, density: u64) -> HostTensor {
+    HostTensor::from_fn([b, 1, h, w], |_| {
+        (rng.next_u64() % 100 < density) as u32 as f32
+    })
+}
+
+// Labels are integers from a deterministic rule (1 + smallest pixel index), so GPU and CPU must
+// agree exactly: tolerance 0. Sizes include 1x1, single rows/columns and odd sizes.
+#[test]
+fn ccl_matches_cpu_on_random_masks() {
+    let mut rng = Rng::new(11);
+    let shapes = [
+        (1, 1, 1),
+        (1, 1, 37),
+        (2, 29, 1),
+        (1, 17, 23),
+        (3, 40, 33),
+        (1, 64, 64),
+    ];
+    for dtype in dtypes() {
+        for &(b, h, w) in &shapes {
+            for density in [30, 55, 70] {
+                let m = random_mask(&mut rng, b, h, w, density);
+                check_op(
+                    Ccl::mask(),
+                    &[m],
+                    dtype,
+                    0.0,
+                    0.0,
+                    &format!("mask {b}x{h}x{w} d{density}"),
+                );
+            }
+        }
+    }
+}
+
+// Colour mode: channels quantised to multiples of 0.25 (exact in f16) with threshold 0.3, so
+// joins depend only on which level neighbours share; exact agreement again.
+#[test]
+fn ccl_colour_regions_match_cpu() {
+    let mut rng = Rng::new(12);
+    for dtype in dtypes() {
+        for _ in 0..4 {
+            let (h, w) = (rng.range(1, 45), rng.range(1, 45));
+            let img = HostTensor::from_fn([1, 3, h, w], |_| (rng.next_u64() % 3) as f32 * 0.25);
+            let op = Ccl {
+                thresh: 0.3,
+                skip_zero: false,
+            };
+            check_op(op, &[img], dtype, 0.0, 0.0, &format!("colour {h}x{w}"));
+        }
+    }
+}
+
+// Averages of 1-4 values: f32 differs only by summation rounding (1e-6); f16 storage rounds
+// each level to 2^-11 relative, and values are in [0, 1], so 2e-3 absolute.
+#[test]
+fn pyramid_matches_cpu_on_odd_sizes() {
+    let mut rng = Rng::new(13);
+    for dtype in dtypes() {
+        for &(t, h, w, l) in &[(1, 1, 1, 1), (2, 7, 5, 3), (3, 33, 17, 4)] {
+            let x = HostTensor::from_fn([t, 3, h, w], |_| (rng.next_u64() % 1000) as f32 / 1000.0);
+            let atol = if dtype == DType::F32 { 1e-6 } else { 2e-3 };
+            check_op(
+                Pyramid { levels: l },
+                &[x],
+                dtype,
+                atol,
+                0.0,
+                &format!("{t}x{h}x{w} L{l}"),
+            );
+        }
+    }
+}
+
+/// A smooth texture with structure at several scales, sampled at (x, y).
+fn texture(x: f32, y: f32, c: usize) -> f32 {
+    let c = c as f32;
+    0.5 + 0.2 * (0.31 * x + 0.17 * y + c).sin()
+        + 0.15 * (0.23 * x - 0.41 * y + 2.0 * c).cos()
+        + 0.1 * (0.53 * x + 0.11 * y - c).sin()
+}
+
+/// Frames [T, 3, H, W] where frame f shows the texture moved by `motion(f, x, y)`: pixel (x, y)
+/// of frame f shows frame 0's point `inverse(f, x, y)`.
+fn frames(
+    t: usize,
+    h: usize,
+    w: usize,
+    inverse: impl Fn(usize, f32, f32) -> (f32, f32),
+) -> HostTensor {
+    HostTensor::from_fn([t, 3, h, w], |k| {
+        let (x, r) = (k % w, k / w);
+        let (y, r) = (r % h, r / h);
+        let (c, f) = (r % 3, r / 3);
+        let (sx, sy) = inverse(f, x as f32, y as f32);
+        texture(sx, sy, c)
+    })
+}
+
+fn track(frames: &HostTensor, points: &[[f32; 2]]) -> (HostTensor, HostTensor) {
+    let g = gpu();
+    let [t, c, h, w] = [
+        frames.shape[0],
+        frames.shape[1],
+        frames.shape[2],
+        frames.shape[3],
+    ];
+    let op = PatchTrack::new(t, c, h, w);
+    let f = Tensor::upload(g, frames, DType::F32).unwrap();
+    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+        .unwrap()
+        .remove(0);
+    let pts: Vec<f32> = points.iter().flatten().copied().collect();
+    let p = Tensor::upload(
+        g,
+        &HostTensor::new([points.len(), 2], pts).unwrap(),
+        DType::F32,
+    )
+    .unwrap();
+    let outs = ops::run(g, op, &[&pyr, &p]).unwrap();
+    (outs[0].download(g).unwrap(), outs[1].download(g).unwrap())
+}
+
+fn interior_grid(h: usize, w: usize, margin: usize, step: usize) -> Vec<[f32; 2]> {
+    let mut v = Vec::new();
+    for y in (margin..h - margin).step_by(step) {
+        for x in (margin..w - margin).step_by(step) {
+            v.push([x as f32, y as f32]);
+        }
+    }
+    v
+}
+
+/// Mean and max position error over visible frames, and the fraction of frames visible.
+fn errors(
+    tr: &HostTensor,
+    vis: &HostTensor,
+    truth: impl Fn(usize, [f32; 2]) -> [f32; 2],
+    pts: &[[f32; 2]],
+) -> (f32, f32, f32) {
+    let t = vis.shape[1];
+    let (mut sum, mut max, mut n, mut seen) = (0.0f32, 0.0f32, 0usize, 0usize);
+    for (i, p) in pts.iter().enumerate() {
+        for f in 0..t {
+            if vis.data[i * t + f] < 0.5 {
+                continue;
+            }
+            seen += 1;
+            let q = truth(f, *p);
+            let e = ((tr.data[2 * (i * t + f)] - q[0]).powi(2)
+                + (tr.data[2 * (i * t + f) + 1] - q[1]).powi(2))
+            .sqrt();
+            sum += e;
+            max = max.max(e);
+            n += 1;
+        }
+    }
+    (
+        sum / n.max(1) as f32,
+        max,
+        seen as f32 / (pts.len() * t) as f32,
+    )
+}
+
+// Translation by (1.3, -0.7) px per frame: a sub-pixel motion the parabola fit must resolve.
+// Stated accuracy (measured on lavapipe: mean 0.12 px, max 0.86 px): mean error < 0.2 px, max
+// < 1.0 px (the 3x3 parabola fit is biased by up to ~0.4 px in smooth texture), >= 90 % visible.
+#[test]
+fn tracker_follows_subpixel_translation() {
+    let (t, h, w) = (5, 48, 48);
+    let v = [1.3f32, -0.7];
+    let fr = frames(t, h, w, |f, x, y| {
+        (x - v[0] * f as f32, y - v[1] * f as f32)
+    });
+    let pts = interior_grid(h, w, 10, 4);
+    let (tr, vis) = track(&fr, &pts);
+    let truth = |f: usize, p: [f32; 2]| [p[0] + v[0] * f as f32, p[1] + v[1] * f as f32];
+    let (mean, max, seen) = errors(&tr, &vis, truth, &pts);
+    assert!(
+        mean < 0.2 && max < 1.0 && seen > 0.9,
+        "mean {mean} max {max} visible {seen}"
+    );
+}
+
+// Rotation by 2 degrees per frame about the centre: points 12 px out move ~0.4 px per frame,
+// and the 3x3 patch itself turns slightly. Stated accuracy (measured: mean 0.19 px, max 1.05 px):
+// mean < 0.3 px, max < 1.3 px.
+#[test]
+fn tracker_follows_rotation() {
+    let (t, h, w) = (5, 48, 48);
+    let (cx, cy) = (23.5f32, 23.5f32);
+    let a = 2f32.to_radians();
+    let rot = move |f: usize, x: f32, y: f32, s: f32| {
+        let th = s * a * f as f32;
+        let (dx, dy) = (x - cx, y - cy);
+        (
+            cx + dx * th.cos() - dy * th.sin(),
+            cy + dx * th.sin() + dy * th.cos(),
+        )
+    };
+    let fr = frames(t, h, w, move |f, x, y| rot(f, x, y, -1.0));
+    let pts = interior_grid(h, w, 12, 4);
+    let (tr, vis) = track(&fr, &pts);
+    let truth = |f: usize, p: [f32; 2]| {
+        let (x, y) = rot(f, p[0], p[1], 1.0);
+        [x, y]
+    };
+    let (mean, max, seen) = errors(&tr, &vis, truth, &pts);
+    assert!(
+        mean < 0.3 && max < 1.3 && seen > 0.9,
+        "mean {mean} max {max} visible {seen}"
+    );
+}
+
+// GPU vs the CPU reference of the same algorithm on textured frames (no flat ties): positions
+// within 1e-3 px (f32 rounding of costs; a near-tie flip would show as a whole-pixel jump).
+#[test]
+fn tracker_matches_cpu_reference() {
+    let (t, h, w) = (3, 21, 19);
+    let fr = frames(t, h, w, |f, x, y| (x - 0.8 * f as f32, y + 0.5 * f as f32));
+    let op = PatchTrack::new(t, 3, h, w);
+    let g = gpu();
+    let f = Tensor::upload(g, &fr, DType::F32).unwrap();
+    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+        .unwrap()
+        .remove(0);
+    let pyr_host = pyr.download(g).unwrap();
+    let pts = HostTensor::new(
+        [5, 2],
+        vec![0.0, 0.0, 18.0, 20.0, 9.0, 10.0, 4.0, 15.0, 13.0, 3.0],
+    )
+    .unwrap();
+    check_op(op, &[pyr_host, pts], DType::F32, 1e-3, 0.0, "patch_track");
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let op = PatchTrack::new(3, 3, 8, 8);
+    let err = op
+        .infer(&[TensorDesc::f32([10]), TensorDesc::f32([4, 2])])
+        .unwrap_err();
+    assert!(err.to_string().contains("patch_track"), "{err}");
+    assert!(op
+        .infer(&[TensorDesc::f32([op_len(&op)]), TensorDesc::f32([4, 3])])
+        .is_err());
+    assert!(Ccl::mask().infer(&[TensorDesc::f32([4, 4])]).is_err());
+    assert!(Pyramid { levels: 0 }
+        .infer(&[TensorDesc::f32([1, 3, 4, 4])])
+        .is_err());
+    assert!(Pyramid { levels: 2 }
+        .infer(&[TensorDesc::f32([3, 4, 4])])
+        .is_err());
+}
+
+fn op_len(op: &PatchTrack) -> usize {
+    Pyramid { levels: op.levels }
+        .infer(&[TensorDesc::f32([op.frames, op.channels, op.h, op.w])])
+        .unwrap()[0]
+        .shape[0]
+}
