@@ -4,6 +4,15 @@
 use std::{env, fs, path::Path};
 
 fn main() {
+    // The `blas` feature's baseline links the system OpenBLAS directly: openblas-src's build
+    // helper does not compile against the ureq version this lockfile resolves.
+    if env::var_os("CARGO_FEATURE_BLAS").is_some() {
+        println!("cargo:rustc-link-lib=openblas");
+    }
+    register_shaders();
+}
+
+fn register_shaders() {
     let dir = Path::new(&env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("shaders");
     println!("cargo:rerun-if-changed={}", dir.display());
     let mut stems: Vec<String> = fs::read_dir(&dir)

@@ -13,8 +13,6 @@ use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 // Links the system OpenBLAS for the bench baseline.
-#[cfg(feature = "blas")]
-use openblas_src as _;
 
 const SHADER: &str = "matmul";
 const MAX_BATCH_RANK: usize = 8;
