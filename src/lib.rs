@@ -10,6 +10,7 @@ pub mod diffusion;
 pub mod error;
 pub mod gpu;
 pub mod graph;
+pub mod labels;
 pub mod models;
 pub mod ops;
 pub mod sim;
