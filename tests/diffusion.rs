@@ -96,6 +96,9 @@ fn ddim_timesteps_match_torch() {
     }
 }
 
+/// (fixture case, method, guidance, clip, t_prev, fixture has x0).
+type StepCase = (&'static str, Method, f64, Option<f32>, i64, bool);
+
 /// Runs one step op on the GPU.
 fn gpu_step(
     s: &Sampler,
@@ -157,7 +160,7 @@ fn parity_ddim_step() {
     let w: f64 = fx.meta["guidance"].parse().unwrap();
     let mut worst = (0.0f32, 0.0f32);
     for (obj, oname) in [(Objective::Eps, "eps"), (Objective::V, "v")] {
-        let cases: Vec<(&str, Method, f64, Option<f32>, i64, bool)> = vec![
+        let cases: Vec<StepCase> = vec![
             (
                 "eta0",
                 Method::Ddim { eta: 0.0, steps: 4 },

@@ -615,9 +615,10 @@ impl TemporalAttnBlock {
 /// One layer of a TimestepEmbedSequential.
 pub(crate) enum Layer {
     Conv(VideoConv),
-    Res(ResBlock),
-    Attn(AttnBlock),
-    TemporalAttn(TemporalAttnBlock),
+    // Boxed: a ResBlock holds a dozen tensor handles, the other layers a few.
+    Res(Box<ResBlock>),
+    Attn(Box<AttnBlock>),
+    TemporalAttn(Box<TemporalAttnBlock>),
     Down(VideoConv),
     Up(VideoConv),
 }

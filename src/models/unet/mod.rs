@@ -78,17 +78,17 @@ fn attn_layers(
     ch: usize,
     cfg: &UNetConfig,
 ) -> Result<Vec<Layer>> {
-    let mut layers = vec![Layer::Attn(AttnBlock::load(
+    let mut layers = vec![Layer::Attn(Box::new(AttnBlock::load(
         l,
         &format!("{p}.{first}"),
         ch,
         cfg,
-    )?)];
+    )?))];
     if cfg.temporal_attention {
         let q = format!("{p}.{}", first + 1);
-        layers.push(Layer::TemporalAttn(TemporalAttnBlock::load(
+        layers.push(Layer::TemporalAttn(Box::new(TemporalAttnBlock::load(
             l, &q, ch, cfg,
-        )?));
+        )?)));
     }
     Ok(layers)
 }
@@ -172,14 +172,14 @@ impl UNet {
         for (level, &mult) in cfg.channel_mult.iter().enumerate() {
             for _ in 0..cfg.num_res_blocks {
                 let p = format!("input_blocks.{}", input_blocks.len());
-                let mut layers = vec![Layer::Res(ResBlock::load(
+                let mut layers = vec![Layer::Res(Box::new(ResBlock::load(
                     l,
                     &format!("{p}.0"),
                     ch,
                     emb_ch,
                     mult * mc,
                     &cfg,
-                )?)];
+                )?))];
                 ch = mult * mc;
                 if cfg.attention_ds.contains(&ds) {
                     layers.extend(attn_layers(l, &p, 1, ch, &cfg)?);
@@ -199,24 +199,24 @@ impl UNet {
             }
         }
 
-        let mut middle = vec![Layer::Res(ResBlock::load(
+        let mut middle = vec![Layer::Res(Box::new(ResBlock::load(
             l,
             "middle_block.0",
             ch,
             emb_ch,
             ch,
             &cfg,
-        )?)];
+        )?))];
         middle.extend(attn_layers(l, "middle_block", 1, ch, &cfg)?);
         let last = middle.len();
-        middle.push(Layer::Res(ResBlock::load(
+        middle.push(Layer::Res(Box::new(ResBlock::load(
             l,
             &format!("middle_block.{last}"),
             ch,
             emb_ch,
             ch,
             &cfg,
-        )?));
+        )?)));
         let middle_block = Seq {
             name: "middle_block".into(),
             layers: middle,
@@ -230,14 +230,14 @@ impl UNet {
                     .pop()
                     .ok_or_else(|| Error::Invalid("unet: skip stack underflow".into()))?;
                 let out = mc * mult;
-                let mut layers = vec![Layer::Res(ResBlock::load(
+                let mut layers = vec![Layer::Res(Box::new(ResBlock::load(
                     l,
                     &format!("{p}.0"),
                     ch + skip,
                     emb_ch,
                     out,
                     &cfg,
-                )?)];
+                )?))];
                 ch = out;
                 if cfg.attention_ds.contains(&ds) {
                     layers.extend(attn_layers(l, &p, 1, ch, &cfg)?);
@@ -335,8 +335,8 @@ impl UNet {
         let ok = xs.len() == 5
             && xs[1] == self.cfg.frames
             && xs[2] + cc == self.cfg.in_channels
-            && xs[3] % f == 0
-            && xs[4] % f == 0;
+            && xs[3].is_multiple_of(f)
+            && xs[4].is_multiple_of(f);
         if !ok {
             return Err(Error::shape(
                 "unet",
