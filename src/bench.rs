@@ -65,6 +65,7 @@ pub fn cases() -> Vec<BenchCase> {
     all.extend(crate::ops::sampler::bench_cases());
     all.extend(crate::ops::flow::bench_cases());
     all.extend(crate::ops::ccl::bench_cases());
+    all.extend(crate::models::unet::bench_cases());
     all
 }
 

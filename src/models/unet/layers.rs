@@ -24,11 +24,29 @@ pub(crate) struct Loader<'a> {
     pub get: &'a dyn Fn(&str) -> Result<HostTensor>,
     pub problems: RefCell<Vec<String>>,
     pub used: RefCell<BTreeSet<String>>,
+    /// Random weights of the expected shapes from this seed (benchmarks of configs that have
+    /// no checkpoint), instead of `get`.
+    pub random: Option<u64>,
+}
+
+/// Uniform weights with the variance of N(0, 1/fan_in) (rank-1 tensors: 1 + U(+-0.1) gains
+/// would be nicer, but GroupNorm renormalises, so U(+-1) gains and biases only scale outputs).
+fn random_tensor(seed: u64, key: &str, shape: &[usize]) -> HostTensor {
+    let mut h = seed ^ 0xcbf2_9ce4_8422_2325;
+    for b in key.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+    let scale = (3.0 / fan_in as f32).sqrt();
+    HostTensor::random(shape.to_vec(), h, scale)
 }
 
 impl Loader<'_> {
     fn host(&self, key: &str, shape: &[usize]) -> Result<HostTensor> {
         self.used.borrow_mut().insert(key.to_string());
+        if let Some(seed) = self.random {
+            return Ok(random_tensor(seed, key, shape));
+        }
         match (self.get)(key) {
             Ok(t) if t.shape == shape => return Ok(t),
             Ok(t) => self.problems.borrow_mut().push(format!(

@@ -13,8 +13,11 @@
 //! embedding uses `t_scale * t`, so a sampler can pass ones and put the step in the node
 //! params), `text_emb` [B, text_emb_dim], and a [`TextContext`] from [`UNet::text_context`].
 
+mod bench;
 mod config;
 mod layers;
+
+pub use bench::bench_cases;
 
 pub use config::UNetConfig;
 
@@ -102,7 +105,14 @@ impl UNet {
         dtype: DType,
         get: &dyn Fn(&str) -> Result<HostTensor>,
     ) -> Result<UNet> {
-        Self::build(gpu, cfg, dtype, get, None)
+        Self::build(gpu, cfg, dtype, get, None, None)
+    }
+
+    /// A network of `cfg` with random weights (seeded), for timing configurations that have no
+    /// checkpoint here (e.g. AVDC Bridge).
+    pub fn random(gpu: &Gpu, cfg: UNetConfig, dtype: DType, seed: u64) -> Result<UNet> {
+        let none = |k: &str| Err(Error::Invalid(format!("random weights: `{k}` not read")));
+        Self::build(gpu, cfg, dtype, &none, None, Some(seed))
     }
 
     /// Loads an `adm_unet` weight file: config from its metadata, every tensor checked (all
@@ -111,7 +121,7 @@ impl UNet {
         file.require_arch(&["adm_unet"])?;
         let cfg = UNetConfig::from_json(file.config()?.value())?;
         let keys: Vec<String> = file.keys().map(str::to_string).collect();
-        Self::build(gpu, cfg, dtype, &|k| file.tensor(k), Some(&keys))
+        Self::build(gpu, cfg, dtype, &|k| file.tensor(k), Some(&keys), None)
             .map_err(|e| Error::file(file.path(), e.to_string()))
     }
 
@@ -121,6 +131,7 @@ impl UNet {
         dtype: DType,
         get: &dyn Fn(&str) -> Result<HostTensor>,
         all_keys: Option<&[String]>,
+        random: Option<u64>,
     ) -> Result<UNet> {
         cfg.validate()?;
         let l = Loader {
@@ -129,6 +140,7 @@ impl UNet {
             get,
             problems: Default::default(),
             used: Default::default(),
+            random,
         };
         let unet = Self::build_layers(&l, cfg, dtype)?;
         let mut problems = l.problems.into_inner();
