@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod gpu_args;
+mod idm;
 mod info;
 mod sim;
 
@@ -24,6 +25,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Tabletop manipulation suite: collect datasets, render scenes, replay and evaluate policies.
     Sim(sim::SimArgs),
+    /// Latent inverse dynamics: actions between adjacent frame latents, as JSON.
+    Idm(idm::IdmArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -31,5 +34,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Info(args) => info::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Idm(args) => idm::run(args),
     }
 }

@@ -5,6 +5,7 @@
 //! `text_encoder.safetensors`, ...) with PyTorch state_dict keys and layouts; its architecture
 //! comes from the file's `__metadata__` (`python/ardup_ref/export.py` writes both).
 
+pub mod idm;
 pub mod tokenizer;
 pub mod weights;
 

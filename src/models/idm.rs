@@ -1,0 +1,329 @@
+//! Latent inverse dynamics model (`python/ardup_ref/idm.py`): two adjacent frame latents ->
+//! a 7-d action.
+//!
+//! ```text
+//! stem        Conv2d(2C -> channels[0], 3x3, pad 1) on the channel concat [z_t, z_t+1]
+//! stages.s    blocks_per_stage residual blocks (GN+SiLU, conv, GN+SiLU, conv, + skip), then
+//!             `down` (3x3 stride 2, pad 1) except after the last stage
+//! norm_out    GN + SiLU
+//! head        Linear(channels[-1] * h * w -> action_dim) on the C-major flatten
+//! ```
+//!
+//! The network predicts the *normalised* action; the dataset statistics in the weights'
+//! metadata (`action_mean`, `action_std`) give `action = y * std + mean`.
+//!
+//! GPU layout choices: 3x3 conv weights are packed at load ([`pack_conv_weight`]); the head is a
+//! 1x1 conv over the `[B, C*h*w, 1, 1]` view of the features, which is exactly the C-major
+//! flatten followed by `Linear` (its `[out, in]` weight is the `[out, in, 1, 1]` conv weight).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::graph::{Graph, ValueId};
+use crate::models::weights::{WeightFile, WeightSpec};
+use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
+use crate::ops::elementwise::{Binary, BinaryKind};
+use crate::ops::norm::GroupNorm;
+use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+
+pub const ARCH: &str = "latent_idm";
+
+/// Architecture and action statistics, from the weights' metadata `config`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IdmConfig {
+    pub latent_channels: usize,
+    /// [H, W] of one frame latent.
+    pub latent_size: [usize; 2],
+    pub channels: Vec<usize>,
+    pub blocks_per_stage: usize,
+    pub norm_groups: usize,
+    pub norm_eps: f32,
+    pub action_dim: usize,
+    pub action_names: Vec<String>,
+    pub action_mean: Vec<f32>,
+    pub action_std: Vec<f32>,
+}
+
+impl IdmConfig {
+    pub fn from_weights(w: &WeightFile) -> Result<Self> {
+        w.require_arch(&[ARCH])?;
+        let c = w.config()?;
+        let size = c.usize_list("latent_size")?;
+        let bad = |m: String| Error::file(w.path(), m);
+        let latent_size = match size.as_slice() {
+            &[h, w] if h > 0 && w > 0 => [h, w],
+            _ => return Err(bad(format!("config `latent_size` must be [H, W], found {size:?}"))),
+        };
+        let action_dim = c.usize_or("action_dim", 7)?;
+        let action_names = match c.get("action_names").and_then(|v| v.as_array()) {
+            Some(a) => a.iter().map(|v| v.as_str().unwrap_or("?").to_string()).collect(),
+            None => (0..action_dim).map(|i| format!("a{i}")).collect(),
+        };
+        let cfg = IdmConfig {
+            latent_channels: c.usize("latent_channels")?,
+            latent_size,
+            channels: c.usize_list("channels")?,
+            blocks_per_stage: c.usize_or("blocks_per_stage", 1)?,
+            norm_groups: c.usize_or("norm_groups", 8)?,
+            norm_eps: c.f32_or("norm_eps", 1e-5)?,
+            action_dim,
+            action_names,
+            action_mean: c.f32_list("action_mean")?,
+            action_std: c.f32_list("action_std")?,
+        };
+        cfg.validate().map_err(bad)?;
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> std::result::Result<(), String> {
+        if self.channels.is_empty() || self.channels.iter().any(|&c| c == 0) {
+            return Err(format!("config `channels` must be non-empty and positive, found {:?}", self.channels));
+        }
+        if let Some(c) = self.channels.iter().find(|&&c| c % self.norm_groups.max(1) != 0) {
+            return Err(format!("config: {c} channels not divisible by norm_groups {}", self.norm_groups));
+        }
+        let d = self.action_dim;
+        for (what, n) in [
+            ("action_mean", self.action_mean.len()),
+            ("action_std", self.action_std.len()),
+            ("action_names", self.action_names.len()),
+        ] {
+            if n != d {
+                return Err(format!("config `{what}` has {n} entries, action_dim is {d}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Spatial size after the stride-2 convs (ceil halving, one per stage but the last).
+    pub fn out_size(&self) -> [usize; 2] {
+        let [mut h, mut w] = self.latent_size;
+        for _ in 1..self.channels.len() {
+            h = h.div_ceil(2);
+            w = w.div_ceil(2);
+        }
+        [h, w]
+    }
+
+    /// Width going into stage `s` block `j`.
+    fn block_in(&self, s: usize, j: usize) -> usize {
+        match (s, j) {
+            (0, 0) => self.channels[0],
+            (_, 0) => self.channels[s - 1],
+            _ => self.channels[s],
+        }
+    }
+
+    pub fn spec(&self) -> WeightSpec {
+        let mut spec = WeightSpec::new();
+        let ch = &self.channels;
+        spec.conv2d("stem", ch[0], 2 * self.latent_channels, 3, true);
+        for (s, &c) in ch.iter().enumerate() {
+            for j in 0..self.blocks_per_stage {
+                let p = format!("stages.{s}.blocks.{j}");
+                let cin = self.block_in(s, j);
+                spec.norm(&format!("{p}.norm1"), cin)
+                    .conv2d(&format!("{p}.conv1"), c, cin, 3, true)
+                    .norm(&format!("{p}.norm2"), c)
+                    .conv2d(&format!("{p}.conv2"), c, c, 3, true);
+                if cin != c {
+                    spec.conv2d(&format!("{p}.skip"), c, cin, 1, true);
+                }
+            }
+            if s + 1 < ch.len() {
+                spec.conv2d(&format!("stages.{s}.down"), c, c, 3, true);
+            }
+        }
+        let [h, w] = self.out_size();
+        spec.norm("norm_out", ch[ch.len() - 1])
+            .linear("head", self.action_dim, ch[ch.len() - 1] * h * w, true);
+        spec
+    }
+}
+
+/// The IDM with its weights on the GPU.
+pub struct LatentIdm {
+    pub config: IdmConfig,
+    /// Storage dtype of weights and activations.
+    pub dtype: DType,
+    params: HashMap<String, Tensor>,
+}
+
+impl std::fmt::Debug for LatentIdm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "LatentIdm({:?}, {})", self.config.channels, self.dtype.name())
+    }
+}
+
+impl LatentIdm {
+    pub fn open(gpu: &Gpu, path: impl AsRef<Path>, dtype: DType) -> Result<Self> {
+        Self::load(gpu, &WeightFile::open(path)?, dtype)
+    }
+
+    /// Checks every key, packs conv weights for the kernels and uploads in `dtype`.
+    pub fn load(gpu: &Gpu, w: &WeightFile, dtype: DType) -> Result<Self> {
+        let config = IdmConfig::from_weights(w)?;
+        let spec = config.spec();
+        w.check(&spec)?;
+        let mut params = HashMap::new();
+        for key in spec.keys() {
+            let host = w.tensor(key)?;
+            let host = match host.shape.as_slice() {
+                [_, _, 3, 3] => pack_conv_weight(&host)?,
+                [o, i] => host.clone().reshape([*o, *i, 1, 1])?,
+                _ => host,
+            };
+            params.insert(key.to_string(), w.upload_host(gpu, key, &host, dtype)?);
+        }
+        let stats = |v: &[f32]| HostTensor::new([v.len()], v.to_vec());
+        for (name, v) in [("action_std", &config.action_std), ("action_mean", &config.action_mean)] {
+            params.insert(name.into(), w.upload_host(gpu, name, &stats(v)?, dtype)?);
+        }
+        Ok(LatentIdm {
+            config,
+            dtype,
+            params,
+        })
+    }
+
+    /// Graph for `batch` pairs: input `z_pair` [B, 2, C, H, W] (frames t, t+1), outputs
+    /// `action_norm` (network output) and `action` (denormalised), both [B, action_dim].
+    pub fn build(&self, batch: usize) -> Result<Graph> {
+        let c = &self.config;
+        let [h, w] = c.latent_size;
+        let mut b = Builder {
+            g: Graph::new(),
+            model: self,
+        };
+        let z = b
+            .g
+            .input("z_pair", TensorDesc::new([batch, 2, c.latent_channels, h, w], self.dtype));
+        let x = b.g.reshape(z, [batch, 2 * c.latent_channels, h, w])?;
+        let mut x = b.conv("stem", x, 1, None)?;
+        for s in 0..c.channels.len() {
+            x = b.stage(s, x)?;
+        }
+        let x = b.group_norm("norm_out", x)?;
+        let feat = b.g.desc(x).numel() / batch;
+        let flat = b.g.reshape(x, [batch, feat, 1, 1])?;
+        let y = b.conv("head", flat, 1, None)?;
+        let y = b.g.reshape(y, [batch, c.action_dim])?;
+        let std = b.param("action_std");
+        let mean = b.param("action_mean");
+        let scaled = b.g.op("denorm.scale", Binary(BinaryKind::Mul), &[y, std])?;
+        let action = b.g.op("denorm.shift", Binary(BinaryKind::Add), &[scaled, mean])?;
+        b.g.output("action_norm", y);
+        b.g.output("action", action);
+        Ok(b.g)
+    }
+
+    /// Runs `z_pair` [B, 2, C, H, W]; returns (normalised, denormalised) actions [B, action_dim].
+    pub fn predict(&self, gpu: &Gpu, z_pair: &HostTensor) -> Result<(HostTensor, HostTensor)> {
+        let c = &self.config;
+        let [h, w] = c.latent_size;
+        let want = [z_pair.shape.first().copied().unwrap_or(0), 2, c.latent_channels, h, w];
+        if z_pair.shape != want || want[0] == 0 {
+            return Err(Error::shape(
+                "latent_idm",
+                format!("z_pair: expected [B >= 1, 2, {}, {h}, {w}], found {:?}", c.latent_channels, z_pair.shape),
+            ));
+        }
+        let exec = self.build(want[0])?.compile(gpu)?;
+        exec.set_input(gpu, "z_pair", z_pair)?;
+        exec.run(gpu)?;
+        let norm = exec.output("action_norm")?.download(gpu)?;
+        let action = exec.output("action")?.download(gpu)?;
+        Ok((norm, action))
+    }
+
+    /// `latents` [T, C, H, W] (one clip, frames in order) -> T-1 actions [T-1, action_dim] in
+    /// dataset units: action i is the step from frame i to frame i+1.
+    pub fn plan_actions(&self, gpu: &Gpu, latents: &HostTensor) -> Result<HostTensor> {
+        let pairs = latent_pairs(latents)?;
+        Ok(self.predict(gpu, &pairs)?.1)
+    }
+}
+
+/// [T, C, H, W] -> [T-1, 2, C, H, W] adjacent pairs (frame i, frame i+1).
+pub fn latent_pairs(latents: &HostTensor) -> Result<HostTensor> {
+    let s = &latents.shape;
+    if s.len() != 4 || s[0] < 2 {
+        return Err(Error::shape(
+            "latent_idm",
+            format!("latents: expected [T >= 2, C, H, W], found {s:?}"),
+        ));
+    }
+    let frame: usize = s[1..].iter().product();
+    let t = s[0];
+    let mut data = Vec::with_capacity((t - 1) * 2 * frame);
+    for i in 0..t - 1 {
+        data.extend_from_slice(&latents.data[i * frame..(i + 2) * frame]);
+    }
+    HostTensor::new([t - 1, 2, s[1], s[2], s[3]], data)
+}
+
+/// Appends the IDM's nodes to a graph, one method per PyTorch module.
+struct Builder<'a> {
+    g: Graph,
+    model: &'a LatentIdm,
+}
+
+impl Builder<'_> {
+    fn param(&mut self, key: &str) -> ValueId {
+        let t = self.model.params[key].clone();
+        self.g.constant(key, t)
+    }
+
+    /// Conv `prefix` (3x3 pad 1 packed, or 1x1) with bias and an optional fused residual.
+    fn conv(&mut self, prefix: &str, x: ValueId, stride: usize, residual: Option<ValueId>) -> Result<ValueId> {
+        let wkey = format!("{prefix}.weight");
+        let shape = self.model.params[&wkey].desc.shape.clone();
+        let cout = self.model.params[&format!("{prefix}.bias")].desc.shape[0];
+        let mut op = if shape == [shape[0], shape[1], 1, 1] {
+            Conv2d::new(stride, Padding::Pad(0))
+        } else {
+            let mut op = Conv2d::new(stride, Padding::Pad(1));
+            op.weight = WeightLayout::Packed { cout };
+            op
+        };
+        op.bias = true;
+        op.residual = residual.is_some();
+        let mut inputs = vec![x, self.param(&wkey), self.param(&format!("{prefix}.bias"))];
+        inputs.extend(residual);
+        self.g.op(prefix, op, &inputs)
+    }
+
+    /// GroupNorm + SiLU (every norm in this network is followed by SiLU).
+    fn group_norm(&mut self, prefix: &str, x: ValueId) -> Result<ValueId> {
+        let c = &self.model.config;
+        let op = GroupNorm::new(c.norm_groups, c.norm_eps).with_silu(true);
+        let gamma = self.param(&format!("{prefix}.weight"));
+        let beta = self.param(&format!("{prefix}.bias"));
+        self.g.op(prefix, op, &[x, gamma, beta])
+    }
+
+    fn res_block(&mut self, prefix: &str, x: ValueId) -> Result<ValueId> {
+        let h = self.group_norm(&format!("{prefix}.norm1"), x)?;
+        let h = self.conv(&format!("{prefix}.conv1"), h, 1, None)?;
+        let h = self.group_norm(&format!("{prefix}.norm2"), h)?;
+        let skip_key = format!("{prefix}.skip.weight");
+        let skip = if self.model.params.contains_key(&skip_key) {
+            self.conv(&format!("{prefix}.skip"), x, 1, None)?
+        } else {
+            x
+        };
+        self.conv(&format!("{prefix}.conv2"), h, 1, Some(skip))
+    }
+
+    fn stage(&mut self, s: usize, mut x: ValueId) -> Result<ValueId> {
+        for j in 0..self.model.config.blocks_per_stage {
+            x = self.res_block(&format!("stages.{s}.blocks.{j}"), x)?;
+        }
+        if s + 1 < self.model.config.channels.len() {
+            x = self.conv(&format!("stages.{s}.down"), x, 2, None)?;
+        }
+        Ok(x)
+    }
+}

@@ -1,0 +1,111 @@
+//! Latent IDM against the PyTorch reference (tests/fixtures/idm, python/ardup_ref/idm.py).
+mod common;
+
+use ardup_gpu::models::idm::{latent_pairs, LatentIdm};
+use ardup_gpu::models::weights::WeightFile;
+use ardup_gpu::tensor::{DType, HostTensor};
+use common::{assert_close, gpu};
+
+const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/idm");
+
+fn io() -> WeightFile {
+    WeightFile::open(format!("{DIR}/io.safetensors")).unwrap()
+}
+
+/// Max abs error and max relative error |a-b| / max(|b|, 1e-3) (the fixtures README metric).
+fn errors(got: &HostTensor, want: &HostTensor) -> (f32, f32) {
+    let mut worst = (0.0f32, 0.0f32);
+    for (a, b) in got.data.iter().zip(&want.data) {
+        let d = (a - b).abs();
+        worst.0 = worst.0.max(d);
+        worst.1 = worst.1.max(d / b.abs().max(1e-3));
+    }
+    worst
+}
+
+fn run(weights: &str, dtype: DType) -> (HostTensor, HostTensor) {
+    let g = gpu();
+    let idm = LatentIdm::open(g, format!("{DIR}/{weights}"), dtype).unwrap();
+    let z = io().tensor("input.z_pair").unwrap();
+    idm.predict(g, &z).unwrap()
+}
+
+#[test]
+fn parity_idm() {
+    let io = io();
+    let (norm, action) = run("weights.safetensors", DType::F32);
+    let want_norm = io.tensor("output.action_norm").unwrap();
+    let want = io.tensor("output.action").unwrap();
+    let (abs, rel) = errors(&action, &want);
+    let (nabs, nrel) = errors(&norm, &want_norm);
+    eprintln!("parity_idm f32 weights: action max abs {abs:.3e} rel {rel:.3e}; action_norm abs {nabs:.3e} rel {nrel:.3e}");
+    // f32 weights and arithmetic; the only differences are summation orders in the convs, GN
+    // statistics and the 512-long head dot product: the README's conv-net bound.
+    assert_close(&norm, &want_norm, 1e-4, 1e-3, "action_norm");
+    assert_close(&action, &want, 1e-4, 1e-3, "action");
+}
+
+#[test]
+fn parity_idm_f16_weights() {
+    let io = io();
+    let (_, action) = run("weights_f16.safetensors", DType::F32);
+    let want = io.tensor("output.action_f16w").unwrap();
+    let (abs, rel) = errors(&action, &want);
+    eprintln!("parity_idm f16 weights (f32 storage): action max abs {abs:.3e} rel {rel:.3e}");
+    // The fixture was computed in f32 from the same f16-rounded weights, so the f32 bound holds.
+    assert_close(&action, &want, 1e-4, 1e-3, "action (f16 weights)");
+}
+
+#[test]
+fn parity_idm_f16_storage() {
+    if !common::dtypes().contains(&DType::F16) {
+        return;
+    }
+    let io = io();
+    let (norm, action) = run("weights_f16.safetensors", DType::F16);
+    let want_norm = io.tensor("output.action_norm").unwrap();
+    let want = io.tensor("output.action_f16w").unwrap();
+    let (abs, rel) = errors(&action, &want);
+    eprintln!("parity_idm f16 storage: action max abs {abs:.3e} rel {rel:.3e}");
+    // Every activation is rounded to f16 (2^-11 relative) between ~10 layers, so errors of a
+    // few 1e-3 of the output scale accumulate; 2e-2 of the largest |y| bounds them with margin.
+    let scale = want_norm.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert_close(&norm, &want_norm, 2e-2 * scale, 1e-2, "action_norm (f16 storage)");
+}
+
+#[test]
+fn idm_pairs_adjacent_frames() {
+    let g = gpu();
+    let idm = LatentIdm::open(g, format!("{DIR}/weights.safetensors"), DType::F32).unwrap();
+    let z = io().tensor("input.z_pair").unwrap();
+    // A clip [z0, z1, z0]: action 0 is the pair (z0, z1) of fixture sample 0.
+    let frame = z.numel() / 6;
+    let mut clip = z.data[..2 * frame].to_vec();
+    clip.extend_from_slice(&z.data[..frame]);
+    let clip = HostTensor::new([3, 4, 8, 8], clip).unwrap();
+    let actions = idm.plan_actions(g, &clip).unwrap();
+    assert_eq!(actions.shape, vec![2, 7]);
+    let want = io().tensor("output.action").unwrap();
+    let first = HostTensor::new([7], actions.data[..7].to_vec()).unwrap();
+    let want0 = HostTensor::new([7], want.data[..7].to_vec()).unwrap();
+    // Same f32 computation as parity_idm on the same pair.
+    assert_close(&first, &want0, 1e-4, 1e-3, "clip action 0");
+    let pairs = latent_pairs(&clip).unwrap();
+    assert_eq!(&pairs.data[2 * frame..3 * frame], &clip.data[frame..2 * frame]);
+}
+
+#[test]
+fn idm_rejects_bad_inputs() {
+    let g = gpu();
+    let idm = LatentIdm::open(g, format!("{DIR}/weights.safetensors"), DType::F32).unwrap();
+    let wrong_size = HostTensor::zeros([1, 2, 4, 6, 8]);
+    let e = idm.predict(g, &wrong_size).unwrap_err().to_string();
+    assert!(e.contains("[B >= 1, 2, 4, 8, 8]") && e.contains("[1, 2, 4, 6, 8]"), "{e}");
+    let one_frame = HostTensor::zeros([1, 4, 8, 8]);
+    let e = idm.plan_actions(g, &one_frame).unwrap_err().to_string();
+    assert!(e.contains("T >= 2"), "{e}");
+    // A file of another architecture is refused by name.
+    let t5 = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/text_t5/weights.safetensors");
+    let e = LatentIdm::open(g, t5, DType::F32).unwrap_err().to_string();
+    assert!(e.contains("latent_idm") && e.contains("t5_encoder"), "{e}");
+}
