@@ -6,6 +6,7 @@
 //! comes from the file's `__metadata__` (`python/ardup_ref/export.py` writes both).
 
 pub mod idm;
+pub mod text;
 pub mod tokenizer;
 pub mod weights;
 

@@ -1,0 +1,191 @@
+//! Text encoders run in WGSL: [`minilm`] (BERT, all-MiniLM-L6-v2, the default instruction
+//! encoder) and [`t5`] (T5 v1.0 / v1.1 encoder stacks, for users with T5 weights). Both read HF
+//! transformers key names and PyTorch layouts (`python/ardup_ref/text.py`).
+//!
+//! Batching and padding: a batch is right-padded to its longest text. Padded keys must not be
+//! attended, but the attention op's bias is one `[heads, Tq, Tk]` tensor shared by the batch. A
+//! padded batch therefore runs attention as *one* sequence batch with `B * heads` heads: q, k, v
+//! `[B, L, C]` are permuted to `[L, B, C]` (heads of sample b become heads `b*H..(b+1)*H`) and
+//! the bias is per sample `[B * H, L, L]`, holding [`MASK_LOGIT`] on padded keys. An unpadded
+//! batch (all texts of one length, or one text) skips all of that.
+//!
+//! Padded *query* rows compute like any other row; their states are not meaningful (as in
+//! PyTorch) and pooling ignores them.
+
+pub mod minilm;
+pub mod t5;
+
+use std::collections::HashMap;
+
+use crate::error::{Error, Result};
+use crate::graph::{Graph, ValueId};
+use crate::ops::attention::Attention;
+use crate::ops::elementwise::UnaryKind;
+use crate::ops::matmul::Matmul;
+use crate::ops::tensor::Permute;
+use crate::tensor::{HostTensor, Tensor};
+
+pub use minilm::{BertConfig, MiniLm};
+pub use t5::{T5Config, T5Encoder};
+
+/// Additive logit of a padded key: far below any real logit (so its softmax weight is exactly 0
+/// in f32), yet representable in f16 storage (max 65504) with room for a position bias on top.
+pub const MASK_LOGIT: f32 = -3.0e4;
+
+/// Encoder outputs for a batch.
+#[derive(Debug, Clone)]
+pub struct TextOutput {
+    /// Token states [B, L, D].
+    pub hidden: HostTensor,
+    /// [B, L], 1 = real token.
+    pub mask: HostTensor,
+    /// Sentence vector [B, D] (MiniLM: mean pooled, before normalisation).
+    pub pooled: Option<HostTensor>,
+    /// Sentence embedding [B, D] (MiniLM: pooled then L2-normalised, sentence-transformers'
+    /// output).
+    pub embedding: Option<HostTensor>,
+}
+
+/// Errors unless `ids` and `mask` are [B >= 1, L >= 1] alike and the mask is 0/1 with a real
+/// first token (right padding) in every row.
+pub fn check_batch(op: &str, ids: &HostTensor, mask: &HostTensor) -> Result<(usize, usize)> {
+    let (b, l) = match ids.shape.as_slice() {
+        &[b, l] if b > 0 && l > 0 => (b, l),
+        s => {
+            return Err(Error::shape(
+                op,
+                format!("ids: expected [B >= 1, L >= 1], found {s:?}"),
+            ))
+        }
+    };
+    if mask.shape != ids.shape {
+        return Err(Error::shape(
+            op,
+            format!(
+                "mask: expected {:?} like ids, found {:?}",
+                ids.shape, mask.shape
+            ),
+        ));
+    }
+    if mask.data.iter().any(|&m| m != 0.0 && m != 1.0) {
+        return Err(Error::shape(op, "mask must hold 0 or 1"));
+    }
+    if (0..b).any(|i| mask.data[i * l] == 0.0) {
+        return Err(Error::shape(op, "every text needs at least one real token"));
+    }
+    Ok((b, l))
+}
+
+/// True when some key is padding (the batch needs the per-sample attention bias).
+pub fn is_padded(mask: &HostTensor) -> bool {
+    mask.data.contains(&0.0)
+}
+
+/// [B, 1, 1, L]: 0 for real keys, [`MASK_LOGIT`] for padding.
+pub fn key_bias(mask: &HostTensor) -> HostTensor {
+    let (b, l) = (mask.shape[0], mask.shape[1]);
+    HostTensor::from_fn([b, 1, 1, l], |i| {
+        if mask.data[i] == 0.0 {
+            MASK_LOGIT
+        } else {
+            0.0
+        }
+    })
+}
+
+/// Weights on the GPU by state_dict key, and the graph-building helpers shared by both encoders.
+pub(crate) struct Builder<'a> {
+    pub g: Graph,
+    pub params: &'a HashMap<String, Tensor>,
+}
+
+impl Builder<'_> {
+    pub fn param(&mut self, key: &str) -> Result<ValueId> {
+        let t = self
+            .params
+            .get(key)
+            .ok_or_else(|| Error::Graph(format!("text encoder: no weight `{key}` loaded")))?;
+        Ok(self.g.constant(key, t.clone()))
+    }
+
+    /// PyTorch Linear `prefix` on rows x [M, K] -> [M, N], optional bias and fused activation.
+    pub fn linear(
+        &mut self,
+        prefix: &str,
+        x: ValueId,
+        bias: bool,
+        act: UnaryKind,
+    ) -> Result<ValueId> {
+        let w = self.param(&format!("{prefix}.weight"))?;
+        let mut op = Matmul {
+            trans_b: true,
+            bias,
+            ..Matmul::default()
+        };
+        op = op.with_act(act);
+        let mut inputs = vec![x, w];
+        if bias {
+            inputs.push(self.param(&format!("{prefix}.bias"))?);
+        }
+        self.g.op(prefix, op, &inputs)
+    }
+
+    /// Multi-head self-attention of rows q, k, v [B*L, C] -> [B*L, C]. `bias` is [H, L, L]
+    /// (shared by the batch) or, with `per_sample`, [B*H, L, L] (see the module docs).
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention(
+        &mut self,
+        name: &str,
+        qkv: [ValueId; 3],
+        dims: [usize; 4],
+        scale: Option<f32>,
+        bias: Option<ValueId>,
+        per_sample: bool,
+    ) -> Result<ValueId> {
+        let [b, l, heads, c] = dims;
+        let mut op = Attention::tokens(if per_sample { b * heads } else { heads });
+        if let Some(s) = scale {
+            op = op.scale(s);
+        }
+        if bias.is_some() {
+            op = op.with_bias();
+        }
+        let mut inputs = Vec::with_capacity(4);
+        for (v, part) in qkv.iter().zip(["q", "k", "v"]) {
+            let x = self.g.reshape(*v, [b, l, c])?;
+            inputs.push(if per_sample && b > 1 {
+                self.sample_major_heads(&format!("{name}.{part}"), x, [b, l, c])?
+            } else {
+                x
+            });
+        }
+        inputs.extend(bias);
+        let out = self.g.op(name, op, &inputs)?;
+        let out = if per_sample && b > 1 {
+            let lbc = self.g.reshape(out, [l, b, c])?;
+            self.g.op(
+                &format!("{name}.unpermute"),
+                Permute {
+                    perm: vec![1, 0, 2],
+                },
+                &[lbc],
+            )?
+        } else {
+            out
+        };
+        self.g.reshape(out, [b * l, c])
+    }
+
+    /// [B, L, C] -> [1, L, B*C]: one sequence whose heads are the batch's heads, sample-major.
+    fn sample_major_heads(&mut self, name: &str, x: ValueId, dims: [usize; 3]) -> Result<ValueId> {
+        let [b, l, c] = dims;
+        let p = self.g.op(
+            &format!("{name}.permute"),
+            Permute {
+                perm: vec![1, 0, 2],
+            },
+            &[x],
+        )?;
+        self.g.reshape(p, [1, l, b * c])
+    }
+}
