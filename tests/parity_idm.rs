@@ -70,7 +70,13 @@ fn parity_idm_f16_storage() {
     // Every activation is rounded to f16 (2^-11 relative) between ~10 layers, so errors of a
     // few 1e-3 of the output scale accumulate; 2e-2 of the largest |y| bounds them with margin.
     let scale = want_norm.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    assert_close(&norm, &want_norm, 2e-2 * scale, 1e-2, "action_norm (f16 storage)");
+    assert_close(
+        &norm,
+        &want_norm,
+        2e-2 * scale,
+        1e-2,
+        "action_norm (f16 storage)",
+    );
 }
 
 #[test]
@@ -91,7 +97,10 @@ fn idm_pairs_adjacent_frames() {
     // Same f32 computation as parity_idm on the same pair.
     assert_close(&first, &want0, 1e-4, 1e-3, "clip action 0");
     let pairs = latent_pairs(&clip).unwrap();
-    assert_eq!(&pairs.data[2 * frame..3 * frame], &clip.data[frame..2 * frame]);
+    assert_eq!(
+        &pairs.data[2 * frame..3 * frame],
+        &clip.data[frame..2 * frame]
+    );
 }
 
 #[test]
@@ -100,12 +109,18 @@ fn idm_rejects_bad_inputs() {
     let idm = LatentIdm::open(g, format!("{DIR}/weights.safetensors"), DType::F32).unwrap();
     let wrong_size = HostTensor::zeros([1, 2, 4, 6, 8]);
     let e = idm.predict(g, &wrong_size).unwrap_err().to_string();
-    assert!(e.contains("[B >= 1, 2, 4, 8, 8]") && e.contains("[1, 2, 4, 6, 8]"), "{e}");
+    assert!(
+        e.contains("[B >= 1, 2, 4, 8, 8]") && e.contains("[1, 2, 4, 6, 8]"),
+        "{e}"
+    );
     let one_frame = HostTensor::zeros([1, 4, 8, 8]);
     let e = idm.plan_actions(g, &one_frame).unwrap_err().to_string();
     assert!(e.contains("T >= 2"), "{e}");
     // A file of another architecture is refused by name.
-    let t5 = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/text_t5/weights.safetensors");
+    let t5 = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/text_t5/weights.safetensors"
+    );
     let e = LatentIdm::open(g, t5, DType::F32).unwrap_err().to_string();
     assert!(e.contains("latent_idm") && e.contains("t5_encoder"), "{e}");
 }

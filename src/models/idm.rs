@@ -54,11 +54,18 @@ impl IdmConfig {
         let bad = |m: String| Error::file(w.path(), m);
         let latent_size = match size.as_slice() {
             &[h, w] if h > 0 && w > 0 => [h, w],
-            _ => return Err(bad(format!("config `latent_size` must be [H, W], found {size:?}"))),
+            _ => {
+                return Err(bad(format!(
+                    "config `latent_size` must be [H, W], found {size:?}"
+                )))
+            }
         };
         let action_dim = c.usize_or("action_dim", 7)?;
         let action_names = match c.get("action_names").and_then(|v| v.as_array()) {
-            Some(a) => a.iter().map(|v| v.as_str().unwrap_or("?").to_string()).collect(),
+            Some(a) => a
+                .iter()
+                .map(|v| v.as_str().unwrap_or("?").to_string())
+                .collect(),
             None => (0..action_dim).map(|i| format!("a{i}")).collect(),
         };
         let cfg = IdmConfig {
@@ -79,10 +86,20 @@ impl IdmConfig {
 
     fn validate(&self) -> std::result::Result<(), String> {
         if self.channels.is_empty() || self.channels.iter().any(|&c| c == 0) {
-            return Err(format!("config `channels` must be non-empty and positive, found {:?}", self.channels));
+            return Err(format!(
+                "config `channels` must be non-empty and positive, found {:?}",
+                self.channels
+            ));
         }
-        if let Some(c) = self.channels.iter().find(|&&c| c % self.norm_groups.max(1) != 0) {
-            return Err(format!("config: {c} channels not divisible by norm_groups {}", self.norm_groups));
+        if let Some(c) = self
+            .channels
+            .iter()
+            .find(|&&c| c % self.norm_groups.max(1) != 0)
+        {
+            return Err(format!(
+                "config: {c} channels not divisible by norm_groups {}",
+                self.norm_groups
+            ));
         }
         let d = self.action_dim;
         for (what, n) in [
@@ -91,7 +108,9 @@ impl IdmConfig {
             ("action_names", self.action_names.len()),
         ] {
             if n != d {
-                return Err(format!("config `{what}` has {n} entries, action_dim is {d}"));
+                return Err(format!(
+                    "config `{what}` has {n} entries, action_dim is {d}"
+                ));
             }
         }
         Ok(())
@@ -137,8 +156,12 @@ impl IdmConfig {
             }
         }
         let [h, w] = self.out_size();
-        spec.norm("norm_out", ch[ch.len() - 1])
-            .linear("head", self.action_dim, ch[ch.len() - 1] * h * w, true);
+        spec.norm("norm_out", ch[ch.len() - 1]).linear(
+            "head",
+            self.action_dim,
+            ch[ch.len() - 1] * h * w,
+            true,
+        );
         spec
     }
 }
@@ -153,7 +176,12 @@ pub struct LatentIdm {
 
 impl std::fmt::Debug for LatentIdm {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "LatentIdm({:?}, {})", self.config.channels, self.dtype.name())
+        write!(
+            f,
+            "LatentIdm({:?}, {})",
+            self.config.channels,
+            self.dtype.name()
+        )
     }
 }
 
@@ -178,7 +206,10 @@ impl LatentIdm {
             params.insert(key.to_string(), w.upload_host(gpu, key, &host, dtype)?);
         }
         let stats = |v: &[f32]| HostTensor::new([v.len()], v.to_vec());
-        for (name, v) in [("action_std", &config.action_std), ("action_mean", &config.action_mean)] {
+        for (name, v) in [
+            ("action_std", &config.action_std),
+            ("action_mean", &config.action_mean),
+        ] {
             params.insert(name.into(), w.upload_host(gpu, name, &stats(v)?, dtype)?);
         }
         Ok(LatentIdm {
@@ -197,9 +228,10 @@ impl LatentIdm {
             g: Graph::new(),
             model: self,
         };
-        let z = b
-            .g
-            .input("z_pair", TensorDesc::new([batch, 2, c.latent_channels, h, w], self.dtype));
+        let z = b.g.input(
+            "z_pair",
+            TensorDesc::new([batch, 2, c.latent_channels, h, w], self.dtype),
+        );
         let x = b.g.reshape(z, [batch, 2 * c.latent_channels, h, w])?;
         let mut x = b.conv("stem", x, 1, None)?;
         for s in 0..c.channels.len() {
@@ -213,7 +245,8 @@ impl LatentIdm {
         let std = b.param("action_std");
         let mean = b.param("action_mean");
         let scaled = b.g.op("denorm.scale", Binary(BinaryKind::Mul), &[y, std])?;
-        let action = b.g.op("denorm.shift", Binary(BinaryKind::Add), &[scaled, mean])?;
+        let action =
+            b.g.op("denorm.shift", Binary(BinaryKind::Add), &[scaled, mean])?;
         b.g.output("action_norm", y);
         b.g.output("action", action);
         Ok(b.g)
@@ -223,11 +256,20 @@ impl LatentIdm {
     pub fn predict(&self, gpu: &Gpu, z_pair: &HostTensor) -> Result<(HostTensor, HostTensor)> {
         let c = &self.config;
         let [h, w] = c.latent_size;
-        let want = [z_pair.shape.first().copied().unwrap_or(0), 2, c.latent_channels, h, w];
+        let want = [
+            z_pair.shape.first().copied().unwrap_or(0),
+            2,
+            c.latent_channels,
+            h,
+            w,
+        ];
         if z_pair.shape != want || want[0] == 0 {
             return Err(Error::shape(
                 "latent_idm",
-                format!("z_pair: expected [B >= 1, 2, {}, {h}, {w}], found {:?}", c.latent_channels, z_pair.shape),
+                format!(
+                    "z_pair: expected [B >= 1, 2, {}, {h}, {w}], found {:?}",
+                    c.latent_channels, z_pair.shape
+                ),
             ));
         }
         let exec = self.build(want[0])?.compile(gpu)?;
@@ -277,7 +319,13 @@ impl Builder<'_> {
     }
 
     /// Conv `prefix` (3x3 pad 1 packed, or 1x1) with bias and an optional fused residual.
-    fn conv(&mut self, prefix: &str, x: ValueId, stride: usize, residual: Option<ValueId>) -> Result<ValueId> {
+    fn conv(
+        &mut self,
+        prefix: &str,
+        x: ValueId,
+        stride: usize,
+        residual: Option<ValueId>,
+    ) -> Result<ValueId> {
         let wkey = format!("{prefix}.weight");
         let shape = self.model.params[&wkey].desc.shape.clone();
         let cout = self.model.params[&format!("{prefix}.bias")].desc.shape[0];
