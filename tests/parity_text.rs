@@ -247,3 +247,41 @@ fn t5_rejects_wrong_arch_and_missing_keys() {
     let e = t5().encode(g, &ids, &ids).unwrap_err().to_string();
     assert!(e.contains("L >= 1"), "{e}");
 }
+
+#[test]
+fn text_embeddings_round_trip_through_the_precomputed_format() {
+    use ardup_gpu::models::text::TextEncoder;
+    use ardup_gpu::models::TextEmbeddings;
+    let g = gpu();
+    let w = WeightFile::open(format!("{}/text_encoder.safetensors", minilm_dir())).unwrap();
+    let enc = TextEncoder::load(g, &w, DType::F32).unwrap();
+    let tok = TextTokenizer::from_dir(minilm_dir()).unwrap();
+    // The empty text is defined: [CLS] [SEP], two real tokens.
+    let batch = tok.encode_batch(&["", "close the drawer"]).unwrap();
+    assert_eq!(batch.lengths[0], 2);
+    let emb = enc.embed(g, &batch).unwrap();
+    let path = std::env::temp_dir().join(format!("ardup-text-{}.safetensors", std::process::id()));
+    emb.write(&path, &Default::default()).unwrap();
+    let back = TextEmbeddings::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(back, emb);
+    let pooled = emb.pooled.unwrap();
+    let norm0: f32 = pooled.data[..384].iter().map(|v| v * v).sum::<f32>().sqrt();
+    // Unit length up to f32 rounding of a 384-term sum.
+    assert!((norm0 - 1.0).abs() < 1e-5, "{norm0}");
+    // T5 files go to the T5 encoder: no pooled vector, f32 states.
+    let t5w =
+        WeightFile::open(format!("{ROOT}/tests/fixtures/text_t5/weights.safetensors")).unwrap();
+    let t5e = TextEncoder::load(g, &t5w, DType::F16).unwrap();
+    let ids = HostTensor::from_fn([1, 5], |i| i as f32);
+    let mask = HostTensor::from_fn([1, 5], |_| 1.0);
+    let tb = ardup_gpu::models::TokenBatch {
+        ids,
+        mask,
+        lengths: vec![5],
+        warnings: vec![],
+    };
+    let e = t5e.embed(g, &tb).unwrap();
+    assert!(e.pooled.is_none());
+    assert_eq!(e.hidden.unwrap().shape, vec![1, 5, 32]);
+}

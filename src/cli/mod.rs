@@ -8,6 +8,7 @@ mod gpu_args;
 mod idm;
 mod info;
 mod sim;
+mod text;
 
 /// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
 #[derive(Debug, Parser)]
@@ -27,6 +28,8 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Latent inverse dynamics: actions between adjacent frame latents, as JSON.
     Idm(idm::IdmArgs),
+    /// Text encoder: `text embed TEXT... --out EMB.safetensors`.
+    Text(text::TextArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -35,5 +38,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(args) => bench::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Idm(args) => idm::run(args),
+        Command::Text(args) => text::run(args),
     }
 }

@@ -18,12 +18,15 @@ pub mod t5;
 use std::collections::HashMap;
 
 use crate::error::{Error, Result};
+use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
+use crate::models::tokenizer::TokenBatch;
+use crate::models::weights::{TextEmbeddings, WeightFile};
 use crate::ops::attention::Attention;
 use crate::ops::elementwise::UnaryKind;
 use crate::ops::matmul::Matmul;
 use crate::ops::tensor::Permute;
-use crate::tensor::{HostTensor, Tensor};
+use crate::tensor::{DType, HostTensor, Tensor};
 
 pub use minilm::{BertConfig, MiniLm};
 pub use t5::{T5Config, T5Encoder};
@@ -44,6 +47,42 @@ pub struct TextOutput {
     /// Sentence embedding [B, D] (MiniLM: pooled then L2-normalised, sentence-transformers'
     /// output).
     pub embedding: Option<HostTensor>,
+}
+
+/// Either encoder, chosen by the weight file's `arch`.
+#[derive(Debug)]
+pub enum TextEncoder {
+    MiniLm(MiniLm),
+    T5(T5Encoder),
+}
+
+impl TextEncoder {
+    /// `dtype` is MiniLM's storage dtype; T5 always stores f32 (see [`t5`]).
+    pub fn load(gpu: &Gpu, w: &WeightFile, dtype: DType) -> Result<Self> {
+        match w.meta().arch.as_deref() {
+            Some(t5::ARCH) => Ok(TextEncoder::T5(T5Encoder::load(gpu, w)?)),
+            _ => Ok(TextEncoder::MiniLm(MiniLm::load(gpu, w, dtype)?)),
+        }
+    }
+
+    /// Token states, mask and (MiniLM only) the sentence embedding, under the names of a
+    /// precomputed-embedding file (`text.hidden`, `text.mask`, `text.pooled`): what the
+    /// diffusion models consume, whether computed here or read with [`TextEmbeddings::read`].
+    /// MiniLM's `text.pooled` is the L2-normalised mean (the sentence-transformers output).
+    pub fn embed(&self, gpu: &Gpu, batch: &TokenBatch) -> Result<TextEmbeddings> {
+        let (hidden, pooled) = match self {
+            TextEncoder::MiniLm(m) => {
+                let out = m.encode(gpu, &batch.ids, &batch.mask)?;
+                (out.hidden, out.embedding)
+            }
+            TextEncoder::T5(t) => (t.encode(gpu, &batch.ids, &batch.mask)?.0, None),
+        };
+        Ok(TextEmbeddings {
+            hidden: Some(hidden),
+            mask: Some(batch.mask.clone()),
+            pooled,
+        })
+    }
 }
 
 /// Errors unless `ids` and `mask` are [B >= 1, L >= 1] alike and the mask is 0/1 with a real

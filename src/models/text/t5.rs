@@ -56,17 +56,18 @@ impl T5Config {
             Some(_) => c.str("feed_forward_proj")?,
             None => "relu",
         };
-        let gated =
-            match proj {
-                "gated-gelu" => true,
-                "relu" => false,
-                other => return Err(Error::file(
+        let gated = match proj {
+            "gated-gelu" => true,
+            "relu" => false,
+            other => {
+                return Err(Error::file(
                     w.path(),
                     format!(
                         "config `feed_forward_proj` {other:?}: expected \"relu\" or \"gated-gelu\""
                     ),
-                )),
-            };
+                ))
+            }
+        };
         Ok(T5Config {
             vocab_size: c.usize("vocab_size")?,
             d_model: c.usize("d_model")?,
