@@ -85,7 +85,7 @@ impl IdmConfig {
     }
 
     fn validate(&self) -> std::result::Result<(), String> {
-        if self.channels.is_empty() || self.channels.iter().any(|&c| c == 0) {
+        if self.channels.is_empty() || self.channels.contains(&0) {
             return Err(format!(
                 "config `channels` must be non-empty and positive, found {:?}",
                 self.channels
