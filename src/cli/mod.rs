@@ -7,6 +7,7 @@ mod bench;
 mod gpu_args;
 mod idm;
 mod info;
+mod label;
 mod sim;
 mod text;
 
@@ -30,6 +31,8 @@ pub enum Command {
     Idm(idm::IdmArgs),
     /// Text encoder: `text embed TEXT... --out EMB.safetensors`.
     Text(text::TextArgs),
+    /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
+    Label(label::LabelArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -39,5 +42,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(args) => sim::run(args),
         Command::Idm(args) => idm::run(args),
         Command::Text(args) => text::run(args),
+        Command::Label(args) => label::run(args),
     }
 }
