@@ -5,9 +5,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod gpu_args;
+mod idm;
 mod info;
 mod label;
 mod sim;
+mod text;
 
 /// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
 #[derive(Debug, Parser)]
@@ -25,6 +27,10 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Tabletop manipulation suite: collect datasets, render scenes, replay and evaluate policies.
     Sim(sim::SimArgs),
+    /// Latent inverse dynamics: actions between adjacent frame latents, as JSON.
+    Idm(idm::IdmArgs),
+    /// Text encoder: `text embed TEXT... --out EMB.safetensors`.
+    Text(text::TextArgs),
     /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
     Label(label::LabelArgs),
 }
@@ -34,6 +40,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Info(args) => info::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Idm(args) => idm::run(args),
+        Command::Text(args) => text::run(args),
         Command::Label(args) => label::run(args),
     }
 }
