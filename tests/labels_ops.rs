@@ -2,6 +2,7 @@ mod common;
 
 use ardup_gpu::ops::ccl::Ccl;
 use ardup_gpu::ops::flow::{PatchTrack, Pyramid};
+use ardup_gpu::ops::region_match::{RegionMatch, TABLE_COLS};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{check_op, dtypes, gpu, Rng};
@@ -266,4 +267,141 @@ fn op_len(op: &PatchTrack) -> usize {
         .infer(&[TensorDesc::f32([op.frames, op.channels, op.h, op.w])])
         .unwrap()[0]
         .shape[0]
+}
+
+/// Random flat-coloured blobs on a table colour, the blobs moved in later frames, and a region
+/// table covering them: colours on multiples of 0.25 and thresh 0.1, so f16 storage rounds
+/// nothing and every comparison is far from the threshold.
+fn region_scene(rng: &mut Rng, t: usize, h: usize, w: usize, k: usize) -> [HostTensor; 3] {
+    let q = |rng: &mut Rng| (rng.next_u64() % 5) as f32 * 0.25;
+    let frames = HostTensor::from_fn([t, 3, h, w], |_| q(rng));
+    let labels = HostTensor::from_fn([h, w], |_| (rng.next_u64() % (k as u64 + 1)) as f32);
+    let mut table = vec![0.0f32; k * TABLE_COLS];
+    for r in 0..k {
+        let (x0, y0) = (rng.range(0, w - 1), rng.range(0, h - 1));
+        let row = [
+            x0 as f32,
+            y0 as f32,
+            rng.range(x0, w + 2) as f32,
+            rng.range(y0, h + 2) as f32,
+            q(rng),
+            q(rng),
+            q(rng),
+            0.0,
+        ];
+        table[r * TABLE_COLS..(r + 1) * TABLE_COLS].copy_from_slice(&row);
+    }
+    [
+        frames,
+        labels,
+        HostTensor::new([k, TABLE_COLS], table).unwrap(),
+    ]
+}
+
+// Counts are small integers from exact comparisons, so GPU and CPU must agree exactly
+// (tolerance 0); shapes include 1-pixel frames, boxes past the frame edge and step > 1.
+#[test]
+fn region_match_matches_cpu() {
+    let mut rng = Rng::new(21);
+    let cases = [
+        (2, 1, 1, 1, 0, 1),
+        (3, 9, 13, 3, 4, 1),
+        (2, 17, 11, 5, 3, 2),
+        (4, 20, 31, 2, 5, 3),
+    ];
+    for dtype in dtypes() {
+        for &(t, h, w, k, radius, step) in &cases {
+            let ins = region_scene(&mut rng, t, h, w, k);
+            let op = RegionMatch {
+                radius,
+                step,
+                thresh: 0.1,
+            };
+            check_op(
+                op,
+                &ins,
+                dtype,
+                0.0,
+                0.0,
+                &format!("match {t}x{h}x{w} k{k} r{radius} s{step}"),
+            );
+        }
+    }
+}
+
+// A 3x2 block of one colour moved by (+5, -3) in frame 1: the best displacement there is the
+// true move with every pixel matched, and at zero displacement in frame 0 all pixels match.
+#[test]
+fn region_match_finds_a_known_move() {
+    let (h, w) = (16, 20);
+    let mut frames = HostTensor::from_fn([2, 3, h, w], |_| 0.25);
+    let mut labels = HostTensor::from_fn([h, w], |_| 0.0);
+    for (dx, dy) in [(0usize, 0usize), (1, 0), (2, 0), (0, 1), (1, 1), (2, 1)] {
+        let (x, y) = (4 + dx, 8 + dy);
+        labels.data[y * w + x] = 1.0;
+        for c in 0..3 {
+            frames.data[c * h * w + y * w + x] = 0.75;
+            frames.data[(3 + c) * h * w + (y - 3) * w + x + 5] = 0.75;
+        }
+    }
+    let table = HostTensor::new(
+        [1, TABLE_COLS],
+        vec![4.0, 8.0, 7.0, 10.0, 0.75, 0.75, 0.75, 0.0],
+    )
+    .unwrap();
+    let op = RegionMatch {
+        radius: 8,
+        step: 1,
+        thresh: 0.05,
+    };
+    let counts = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap();
+    let t = Tensor::upload(gpu(), &frames, DType::F32).unwrap();
+    let l = Tensor::upload(gpu(), &labels, DType::F32).unwrap();
+    let tb = Tensor::upload(gpu(), &table, DType::F32).unwrap();
+    let got = ops::run(gpu(), op, &[&t, &l, &tb]).unwrap()[0]
+        .download(gpu())
+        .unwrap();
+    assert_eq!(got.data, counts[0].data);
+    let d = op.side() * op.side();
+    let zero = 8 * op.side() + 8;
+    assert_eq!(got.data[zero], 6.0, "frame 0 matches itself in place");
+    let f1 = &got.data[d..2 * d];
+    let best = (0..d).max_by(|&a, &b| f1[a].total_cmp(&f1[b])).unwrap();
+    assert_eq!(op.displacement(best), [5, -3]);
+    assert_eq!(f1[best], 6.0);
+}
+
+#[test]
+fn region_match_rejects_bad_shapes() {
+    let op = RegionMatch {
+        radius: 2,
+        step: 1,
+        thresh: 0.1,
+    };
+    let f = TensorDesc::f32([2, 3, 8, 8]);
+    let err = op
+        .infer(&[
+            f.clone(),
+            TensorDesc::f32([8, 7]),
+            TensorDesc::f32([4, TABLE_COLS]),
+        ])
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("region_match") && err.to_string().contains("[8, 8]"),
+        "{err}"
+    );
+    assert!(op
+        .infer(&[
+            TensorDesc::f32([2, 4, 8, 8]),
+            TensorDesc::f32([8, 8]),
+            TensorDesc::f32([4, 8])
+        ])
+        .is_err());
+    assert!(op
+        .infer(&[f.clone(), TensorDesc::f32([8, 8]), TensorDesc::f32([4, 7])])
+        .is_err());
+    let zero = RegionMatch { step: 0, ..op };
+    assert!(zero
+        .infer(&[f, TensorDesc::f32([8, 8]), TensorDesc::f32([4, 8])])
+        .is_err());
 }

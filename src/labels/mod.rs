@@ -17,12 +17,14 @@
 
 pub mod clip;
 pub mod io;
+pub mod motion;
 pub mod region;
 pub mod score;
 pub mod track;
 pub mod viz;
 
 use crate::error::Result;
+use crate::ops::region_match::RegionMatch;
 use clip::{grid_points, Clip};
 use track::{GpuLabeller, Tracks};
 
@@ -70,6 +72,24 @@ pub fn moving_points(tracks: &Tracks, tau_px: f32) -> Vec<bool> {
         .collect()
 }
 
+/// The grid's trajectories: the point tracker's, replaced by region motion inside every x0
+/// region that could be an object.
+fn track_with_regions(
+    gpu: &mut GpuLabeller,
+    clip: &Clip,
+    cfg: &LabelConfig,
+    labels: &[u32],
+) -> Result<Tracks> {
+    let mut tracks = gpu.track(clip, &grid_points(cfg.grid, clip.h, clip.w))?;
+    let cand = region::candidates(clip, labels);
+    let op = RegionMatch::for_size(clip.h, clip.w);
+    let tbl = motion::region_table(&cand.ids, clip.w, &cand.ids_to_match, &cand.colours, &op);
+    let counts = gpu.match_regions(clip, &tbl)?;
+    let motions = motion::region_motions(&counts, clip.t, &tbl, &op);
+    motion::inherit(&mut tracks, clip, &tbl, &motions);
+    Ok(tracks)
+}
+
 /// Labels one clip. `tracks` and `labels` replace the GPU tracker and segmenter when given.
 pub fn label_clip(
     gpu: &mut GpuLabeller,
@@ -78,15 +98,15 @@ pub fn label_clip(
     tracks: Option<Tracks>,
     labels: Option<Vec<u32>>,
 ) -> Result<Labelled> {
-    let tracks = match tracks {
-        Some(t) => t,
-        None => gpu.track(clip, &grid_points(cfg.grid, clip.h, clip.w))?,
-    };
-    let points: Vec<[f32; 2]> = (0..tracks.n).map(|i| tracks.at(i, 0)).collect();
     let labels = match labels {
         Some(l) => l,
         None => gpu.regions(clip)?,
     };
+    let tracks = match tracks {
+        Some(t) => t,
+        None => track_with_regions(gpu, clip, cfg, &labels)?,
+    };
+    let points: Vec<[f32; 2]> = (0..tracks.n).map(|i| tracks.at(i, 0)).collect();
     let moving = moving_points(&tracks, cfg.tau_px(clip.h, clip.w));
     let r = region::active_mask(clip, &labels, &points, &moving);
     Ok(Labelled {

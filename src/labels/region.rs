@@ -30,6 +30,48 @@ pub struct RegionMask {
     pub arm: Vec<u8>,
 }
 
+/// Smallest region matched for motion, in pixels at the 64 x 64 reference (scaled by area):
+/// smaller ones are anti-aliased rims, which [`claim_rims`] handles.
+const MIN_MATCH_AREA: f32 = 3.0;
+
+/// x0's regions ready for motion matching.
+#[derive(Debug, Clone)]
+pub struct Candidates {
+    /// Dense region id per pixel.
+    pub ids: Vec<usize>,
+    /// Mean x0 colour (0-255) per dense id.
+    pub colours: Vec<[f32; 3]>,
+    /// Dense ids worth matching (not the table, a shadow, a rim or background), largest first.
+    pub ids_to_match: Vec<usize>,
+}
+
+/// Regions of x0 that could be a moved object.
+pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
+    let (h, w) = (clip.h, clip.w);
+    let (ids, k) = dense_ids(labels);
+    let regions = stats(clip, &ids, k, &[], &[]);
+    let table = (0..k).max_by_key(|&c| regions[c].area).unwrap_or(0);
+    let limit = (MAX_AREA * (h * w) as f32) as usize;
+    let min = MIN_MATCH_AREA * (h * w) as f32 / (TAU_AREA as f32);
+    let mut keep: Vec<usize> = (0..k)
+        .filter(|&c| {
+            let g = &regions[c];
+            c != table
+                && g.area <= limit
+                && g.area as f32 >= min
+                && !is_shadow(g.rgb, regions[table].rgb)
+        })
+        .collect();
+    keep.sort_by_key(|&c| std::cmp::Reverse(regions[c].area));
+    Candidates {
+        ids,
+        colours: regions.iter().map(|g| g.rgb).collect(),
+        ids_to_match: keep,
+    }
+}
+
+const TAU_AREA: usize = super::TAU_REFERENCE * super::TAU_REFERENCE;
+
 fn dense_ids(labels: &[u32]) -> (Vec<usize>, usize) {
     let mut map = std::collections::HashMap::new();
     let ids = labels

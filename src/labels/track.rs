@@ -2,11 +2,13 @@
 //! the query grid and labels x0's colour regions, reused for every clip of that shape.
 
 use super::clip::Clip;
+use super::motion::{RegionTable, MAX_REGIONS};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
 use crate::ops::ccl::Ccl;
 use crate::ops::flow::{PatchTrack, Pyramid};
+use crate::ops::region_match::{RegionMatch, TABLE_COLS};
 use crate::tensor::{HostTensor, TensorDesc};
 use std::collections::HashMap;
 use std::path::Path;
@@ -65,7 +67,12 @@ pub struct GpuLabeller<'a> {
     gpu: &'a Gpu,
     trackers: HashMap<(usize, usize, usize, usize), Executable>,
     segmenters: HashMap<(usize, usize), Executable>,
+    matchers: HashMap<(usize, usize, usize), Executable>,
 }
+
+/// Search radius of the point tracker at its coarsest level. Region matching finds the long
+/// moves of objects, so the tracker only needs to follow the rest locally, which keeps it cheap.
+const TRACK_RADIUS: usize = 3;
 
 impl<'a> GpuLabeller<'a> {
     pub fn new(gpu: &'a Gpu) -> Self {
@@ -73,13 +80,17 @@ impl<'a> GpuLabeller<'a> {
             gpu,
             trackers: HashMap::new(),
             segmenters: HashMap::new(),
+            matchers: HashMap::new(),
         }
     }
 
     fn tracker(&mut self, t: usize, h: usize, w: usize, n: usize) -> Result<&Executable> {
         let key = (t, h, w, n);
         if !self.trackers.contains_key(&key) {
-            let op = PatchTrack::new(t, 3, h, w);
+            let op = PatchTrack {
+                radius: TRACK_RADIUS,
+                ..PatchTrack::new(t, 3, h, w)
+            };
             let mut g = Graph::new();
             let frames = g.input("frames", TensorDesc::f32([t, 3, h, w]));
             let points = g.input("points", TensorDesc::f32([n, 2]));
@@ -105,6 +116,33 @@ impl<'a> GpuLabeller<'a> {
             self.segmenters.insert((h, w), g.compile(self.gpu)?);
         }
         Ok(&self.segmenters[&(h, w)])
+    }
+
+    fn matcher(&mut self, t: usize, h: usize, w: usize) -> Result<&Executable> {
+        if !self.matchers.contains_key(&(t, h, w)) {
+            let mut g = Graph::new();
+            let frames = g.input("frames", TensorDesc::f32([t, 3, h, w]));
+            let labels = g.input("labels", TensorDesc::f32([h, w]));
+            let table = g.input("table", TensorDesc::f32([MAX_REGIONS, TABLE_COLS]));
+            let op = RegionMatch::for_size(h, w);
+            let counts = g.op("match", op, &[frames, labels, table])?;
+            g.output("counts", counts);
+            self.matchers.insert((t, h, w), g.compile(self.gpu)?);
+        }
+        Ok(&self.matchers[&(t, h, w)])
+    }
+
+    /// The [`RegionMatch`] cost volume [T, MAX_REGIONS, D] of `tbl`'s regions through the clip.
+    pub fn match_regions(&mut self, clip: &Clip, tbl: &RegionTable) -> Result<Vec<f32>> {
+        let gpu = self.gpu;
+        let (h, w) = (clip.h, clip.w);
+        let exec = self.matcher(clip.t, h, w)?;
+        exec.set_input(gpu, "frames", &clip.planar())?;
+        exec.set_input(gpu, "labels", &HostTensor::new([h, w], tbl.labels.clone())?)?;
+        let table = HostTensor::new([MAX_REGIONS, TABLE_COLS], tbl.table.clone())?;
+        exec.set_input(gpu, "table", &table)?;
+        exec.run(gpu)?;
+        Ok(exec.output("counts")?.download(gpu)?.data)
     }
 
     /// Tracks `points` (x0 positions) through the clip.

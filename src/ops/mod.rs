@@ -30,6 +30,7 @@ pub mod flow;
 pub mod matmul;
 pub mod norm;
 pub mod random;
+pub mod region_match;
 pub mod sampler;
 pub mod tensor;
 

@@ -1,0 +1,220 @@
+//! Region-level matching of x0's colour regions into later frames ([`RegionMatch`]): a cost
+//! volume of colour-consistent pixel counts per region, frame and displacement.
+//!
+//! On small clips the manipulated objects are a few pixels wide and flat-coloured, so a patch
+//! around a point sees only its own colour (or the table) and cannot tell where it went. Matching
+//! the whole region (its pixels' mean colour laid out in its own shape) over the full plausible
+//! displacement range finds long moves in one pass, and the count at zero displacement is plain
+//! frame differencing against x0.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use crate::error::{Error, Result};
+use crate::gpu::{AdapterClass, Gpu};
+use crate::tensor::{HostTensor, TensorDesc};
+
+const SHADER: &str = "region_match";
+/// Columns of the region table: half-open bounding box x0, y0, x1, y1, mean r, g, b, unused.
+pub const TABLE_COLS: usize = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    frames: u32,
+    regions: u32,
+    h: u32,
+    w: u32,
+    radius: u32,
+    side: u32,
+    step: u32,
+    _pad0: u32,
+    thresh: f32,
+    _pad1: [f32; 3],
+}
+
+/// Inputs: frames [T, 3, H, W] in [0, 1]; labels [H, W] (0 = no region, k + 1 = region k);
+/// region table [K, 8] (see [`TABLE_COLS`]). Output: counts [T, K, D] with D = side^2, side =
+/// 2 * radius + 1, displacement index (iy * side + ix) for d = step * (ix - radius, iy - radius).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegionMatch {
+    /// Displacement search radius, in steps.
+    pub radius: usize,
+    /// Lattice step of both the displacements and the sampled region pixels.
+    pub step: usize,
+    /// Per-channel colour distance (same units as the frames) that still counts as a match.
+    pub thresh: f32,
+}
+
+impl RegionMatch {
+    /// Defaults for a clip of this size: a step that keeps about 64 lattice points on the longer
+    /// side, and a radius covering 5/8 of it (objects move up to about half the image, plus their
+    /// own extent).
+    pub fn for_size(h: usize, w: usize) -> RegionMatch {
+        let long = h.max(w).max(1);
+        let step = long.div_ceil(64).max(1);
+        RegionMatch {
+            radius: (long * 5 / 8).div_ceil(step),
+            step,
+            thresh: 6.0 / 255.0,
+        }
+    }
+
+    pub fn side(&self) -> usize {
+        2 * self.radius + 1
+    }
+
+    /// Level-0 displacement of displacement index `di`.
+    pub fn displacement(&self, di: usize) -> [i64; 2] {
+        let (s, r) = (self.step as i64, self.radius as i64);
+        let side = self.side();
+        [((di % side) as i64 - r) * s, ((di / side) as i64 - r) * s]
+    }
+}
+
+fn dims(op: &RegionMatch, inputs: &[TensorDesc]) -> Result<(usize, usize, usize, usize)> {
+    let name = op.name();
+    let f = &inputs[0];
+    if f.rank() != 4 || f.shape[1] != 3 {
+        return Err(Error::shape(
+            name,
+            format!("expects frames [T, 3, H, W], found {:?}", f.shape),
+        ));
+    }
+    let (t, h, w) = (f.shape[0], f.shape[2], f.shape[3]);
+    if inputs[1].shape != [h, w] {
+        return Err(Error::shape(
+            name,
+            format!("expects labels [{h}, {w}], found {:?}", inputs[1].shape),
+        ));
+    }
+    let tb = &inputs[2];
+    if tb.rank() != 2 || tb.shape[1] != TABLE_COLS {
+        return Err(Error::shape(
+            name,
+            format!(
+                "expects a region table [K, {TABLE_COLS}], found {:?}",
+                tb.shape
+            ),
+        ));
+    }
+    if op.step == 0 {
+        return Err(Error::shape(name, "expects step >= 1, found 0"));
+    }
+    Ok((t, tb.shape[0], h, w))
+}
+
+impl Op for RegionMatch {
+    fn name(&self) -> &'static str {
+        "region_match"
+    }
+
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
+        expect_inputs(self.name(), inputs, 3)?;
+        let dtype = common_dtype(self.name(), inputs)?;
+        let (t, k, _, _) = dims(self, inputs)?;
+        let d = self.side() * self.side();
+        Ok(vec![TensorDesc::new([t, k, d], dtype)])
+    }
+
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+        let (t, k, h, w) = dims(self, inputs)?;
+        let params = Params {
+            frames: t as u32,
+            regions: k as u32,
+            h: h as u32,
+            w: w as u32,
+            radius: self.radius as u32,
+            side: self.side() as u32,
+            step: self.step as u32,
+            thresh: self.thresh,
+            ..Zeroable::zeroed()
+        };
+        // Every invocation runs a loop of similar length; lavapipe maps a workgroup to one
+        // thread's SIMD lanes, so a small group spreads the cost volume over both cores.
+        let wg: u32 = match gpu.class {
+            AdapterClass::Lavapipe => 32,
+            _ => 128,
+        };
+        let n = outputs[0].numel().max(1);
+        Ok(KernelPlan::single(
+            Dispatch::new(SHADER, "region_match", inputs[0].dtype)
+                .params(&params)
+                .constant("WG", wg as f64)
+                .bind(Bind::input(0))
+                .bind(Bind::input(1))
+                .bind(Bind::input(2))
+                .bind(Bind::output(0))
+                .workgroups(grid(gpu, n.div_ceil(wg as usize) as u64)),
+        ))
+    }
+
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+        let descs: Vec<TensorDesc> = inputs
+            .iter()
+            .map(|x| x.desc(crate::tensor::DType::F32))
+            .collect();
+        let (t, k, h, w) = dims(self, &descs)?;
+        let d = self.side() * self.side();
+        let mut out = vec![0.0f32; t * k * d];
+        for f in 0..t {
+            for r in 0..k {
+                let row = &inputs[2].data[r * TABLE_COLS..(r + 1) * TABLE_COLS];
+                for di in 0..d {
+                    let c = self.count(inputs[0], inputs[1], (r, row), f, (h, w), di);
+                    out[(f * k + r) * d + di] = c as f32;
+                }
+            }
+        }
+        Ok(vec![HostTensor {
+            shape: vec![t, k, d],
+            data: out,
+        }])
+    }
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        // Each output visits its region's sampled box; assume boxes average 1/16 of the image.
+        let (h, w) = (inputs[1].shape[0], inputs[1].shape[1]);
+        let sampled = (h * w) as f64 / (self.step * self.step) as f64 / 16.0;
+        Cost {
+            flops: outputs[0].numel() as f64 * sampled * 8.0,
+            ..Cost::memory(inputs, outputs)
+        }
+    }
+}
+
+impl RegionMatch {
+    /// One cost-volume entry, the kernel's loop in plain Rust.
+    fn count(
+        &self,
+        frames: &HostTensor,
+        labels: &HostTensor,
+        (k, row): (usize, &[f32]),
+        f: usize,
+        (h, w): (usize, usize),
+        di: usize,
+    ) -> usize {
+        let want = (k + 1) as f32;
+        let [dx, dy] = self.displacement(di);
+        let bx = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
+        let (x0, y0, x1, y1) = (bx(row[0], w), bx(row[1], h), bx(row[2], w), bx(row[3], h));
+        let hw = h * w;
+        let mut n = 0;
+        for y in (y0..y1).step_by(self.step) {
+            for x in (x0..x1).step_by(self.step) {
+                if labels.data[y * w + x] != want {
+                    continue;
+                }
+                let (tx, ty) = (x as i64 + dx, y as i64 + dy);
+                if tx < 0 || ty < 0 || tx >= w as i64 || ty >= h as i64 {
+                    continue;
+                }
+                let i = f * 3 * hw + ty as usize * w + tx as usize;
+                let close =
+                    (0..3).all(|c| (frames.data[i + c * hw] - row[4 + c]).abs() <= self.thresh);
+                n += close as usize;
+            }
+        }
+        n
+    }
+}
