@@ -53,12 +53,14 @@ pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
     let table = (0..k).max_by_key(|&c| regions[c].area).unwrap_or(0);
     let limit = (MAX_AREA * (h * w) as f32) as usize;
     let min = MIN_MATCH_AREA * (h * w) as f32 / (TAU_AREA as f32);
+    let shadowed = shadows_on_neighbours(&regions, &ids, h, w);
     let mut keep: Vec<usize> = (0..k)
         .filter(|&c| {
             let g = &regions[c];
             c != table
                 && g.area <= limit
                 && g.area as f32 >= min
+                && !shadowed[c]
                 && !is_shadow(g.rgb, regions[table].rgb)
         })
         .collect();
@@ -68,6 +70,20 @@ pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
         colours: regions.iter().map(|g| g.rgb).collect(),
         ids_to_match: keep,
     }
+}
+
+/// Regions that are a darkened copy of a larger neighbour: shadows cast inside bowls and onto
+/// objects. They change whenever anything passes over them, so they are never matched.
+fn shadows_on_neighbours(regions: &[Region], ids: &[usize], h: usize, w: usize) -> Vec<bool> {
+    let mut out = vec![false; regions.len()];
+    for (a, b) in adjacency(ids, h, w) {
+        for (s, o) in [(a, b), (b, a)] {
+            if regions[o].area > regions[s].area && is_shadow(regions[s].rgb, regions[o].rgb) {
+                out[s] = true;
+            }
+        }
+    }
+    out
 }
 
 const TAU_AREA: usize = super::TAU_REFERENCE * super::TAU_REFERENCE;
