@@ -147,9 +147,9 @@ pub fn inherit(
         if r == 0 {
             continue;
         }
-        for f in 1..tracks.t {
+        for (f, m) in motions[r - 1].iter().enumerate().take(tracks.t).skip(1) {
             let k = i * tracks.t + f;
-            match motions[r - 1][f] {
+            match *m {
                 Some(d) => {
                     tracks.xy[k] = [p[0] + d[0], p[1] + d[1]];
                     tracks.vis[k] = true;
