@@ -1,0 +1,649 @@
+//! Graph building for the image conv nets (KL-VAE, TAESD): activations held as channel chunks so
+//! that no tensor outgrows one storage binding, and weights sliced, packed and uploaded to match.
+//!
+//! Why channel chunks: a 512x512 SD-VAE decode has 256-channel activations at full resolution
+//! (256 MiB in f32, exactly the 128 MiB limit in f16), and the batch split Conv2d does on its own
+//! cannot help a single image. Splitting on channels keeps the network exact: a conv sums over
+//! input chunks (the `residual` epilogue accumulates, the virtual concat takes two at a time),
+//! group norm stays per group as long as chunk boundaries fall on group boundaries, and
+//! upsampling and activations are per channel. Row tiling would need halos and would break the
+//! group norm statistics.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Mutex;
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::graph::{Graph, ValueId};
+use crate::ops::attention::{Attention, QkvOrder};
+use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
+use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
+use crate::ops::norm::GroupNorm;
+use crate::ops::tensor::Upsample2x;
+use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+
+/// Host weights by (canonical) key, f32.
+pub type Tensors = BTreeMap<String, HostTensor>;
+
+/// Uploaded weight slices, reused by every graph built from one model.
+pub(crate) type UploadCache = Mutex<HashMap<String, Tensor>>;
+
+/// An [N, C, H, W] activation as channel chunks, in channel order.
+#[derive(Debug, Clone)]
+pub struct Act {
+    pub parts: Vec<ValueId>,
+    pub chans: Vec<usize>,
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl Act {
+    pub fn channels(&self) -> usize {
+        self.chans.iter().sum()
+    }
+
+    /// The single tensor, or an error for a chunked activation (attention, graph outputs).
+    pub fn single(&self, what: &str) -> Result<ValueId> {
+        match self.parts.as_slice() {
+            [one] => Ok(*one),
+            _ => Err(Error::Invalid(format!(
+                "{what}: the [{}, {}, {}, {}] activation is split into {} channel chunks to fit \
+                 the binding limit; use a smaller image or batch",
+                self.n,
+                self.channels(),
+                self.h,
+                self.w,
+                self.parts.len()
+            ))),
+        }
+    }
+
+    /// Channel ranges of the chunks.
+    fn ranges(&self) -> Vec<(usize, usize)> {
+        let mut start = 0;
+        self.chans
+            .iter()
+            .map(|&c| {
+                start += c;
+                (start - c, start)
+            })
+            .collect()
+    }
+}
+
+/// How a layer's weights become graph values.
+#[derive(Clone, Copy)]
+pub enum WeightMode<'a> {
+    /// Uploaded once (cached by slice) and bound as constants.
+    Upload(&'a UploadCache),
+    /// Graph inputs with the right shapes and no data: for checking that a large configuration
+    /// plans within the device limits without materialising its weights.
+    Dry,
+}
+
+/// A graph under construction with the chunking rule and the weights of one model.
+pub struct Net<'a> {
+    pub g: Graph,
+    gpu: &'a Gpu,
+    pub dtype: DType,
+    /// Largest bytes one activation tensor may take.
+    limit: u64,
+    /// Chunk counts must divide this (the group-norm group count), so chunks hold whole groups.
+    split_divisor: usize,
+    weights: &'a Tensors,
+    mode: WeightMode<'a>,
+}
+
+/// A conv layer's host weights: PyTorch [Cout, Cin, k, k] and optional bias [Cout].
+pub struct ConvW {
+    pub key: String,
+    pub w: HostTensor,
+    pub b: Option<HostTensor>,
+}
+
+impl ConvW {
+    fn cout(&self) -> usize {
+        self.w.shape[0]
+    }
+
+    fn k(&self) -> usize {
+        self.w.shape[2]
+    }
+}
+
+/// Conv settings beyond the weights.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    pub stride: usize,
+    pub padding: Padding,
+    pub act: UnaryKind,
+}
+
+impl ConvSpec {
+    /// 3x3 (padding 1) or 1x1 (padding 0), stride 1, no activation.
+    pub fn same(k: usize) -> Self {
+        ConvSpec {
+            stride: 1,
+            padding: Padding::Pad(k / 2),
+            act: UnaryKind::Identity,
+        }
+    }
+
+    pub fn act(mut self, act: UnaryKind) -> Self {
+        self.act = act;
+        self
+    }
+}
+
+impl<'a> Net<'a> {
+    /// `max_binding_bytes` lowers the adapter's limit (tests of the chunked path).
+    pub fn new(
+        gpu: &'a Gpu,
+        dtype: DType,
+        weights: &'a Tensors,
+        mode: WeightMode<'a>,
+        split_divisor: usize,
+        max_binding_bytes: Option<u64>,
+    ) -> Self {
+        let device = gpu
+            .limits
+            .max_storage_buffer_binding_size
+            .min(gpu.limits.max_buffer_size);
+        Net {
+            g: Graph::new(),
+            gpu,
+            dtype,
+            limit: max_binding_bytes.map_or(device, |m| m.min(device)),
+            split_divisor: split_divisor.max(1),
+            weights,
+            mode,
+        }
+    }
+
+    pub fn input(&mut self, name: &str, n: usize, c: usize, h: usize, w: usize) -> Result<Act> {
+        let desc = TensorDesc::new([n, c, h, w], self.dtype);
+        if desc.buffer_bytes() > self.limit {
+            return Err(Error::BindingLimit {
+                tensor: format!("input `{name}` {desc}"),
+                bytes: desc.buffer_bytes(),
+                limit_name: "max_storage_buffer_binding_size",
+                limit: self.limit,
+            });
+        }
+        let v = self.g.input(name, desc);
+        Ok(Act {
+            parts: vec![v],
+            chans: vec![c],
+            n,
+            h,
+            w,
+        })
+    }
+
+    /// Host tensor `key`, or an error naming it.
+    pub fn host(&self, key: &str) -> Result<&'a HostTensor> {
+        self.weights
+            .get(key)
+            .ok_or_else(|| Error::Invalid(format!("weight `{key}` missing")))
+    }
+
+    /// `prefix.weight` and `prefix.bias` (if `bias`), as stored.
+    pub fn conv_w(&self, prefix: &str, bias: bool) -> Result<ConvW> {
+        Ok(ConvW {
+            key: prefix.to_string(),
+            w: self.host(&format!("{prefix}.weight"))?.clone(),
+            b: if bias {
+                Some(self.host(&format!("{prefix}.bias"))?.clone())
+            } else {
+                None
+            },
+        })
+    }
+
+    /// Channel chunk sizes for an [n, c, h, w] tensor: the fewest chunks that divide both `c` and
+    /// the split divisor and fit the limit.
+    fn chunking(&self, what: &str, n: usize, c: usize, h: usize, w: usize) -> Result<Vec<usize>> {
+        let es = self.dtype.size() as u64;
+        for k in 1..=self.split_divisor.min(c) {
+            if !self.split_divisor.is_multiple_of(k) || !c.is_multiple_of(k) {
+                continue;
+            }
+            let desc = TensorDesc::new([n, c / k, h, w], self.dtype);
+            if desc.buffer_bytes() <= self.limit {
+                return Ok(vec![c / k; k]);
+            }
+        }
+        Err(Error::BindingLimit {
+            tensor: format!("`{what}` [{n}, {c}, {h}, {w}] even split into channel chunks"),
+            bytes: (n * c * h * w) as u64 * es,
+            limit_name: "max_storage_buffer_binding_size",
+            limit: self.limit,
+        })
+    }
+
+    /// A weight as a graph value: uploaded (cached under `key`) or a dry input.
+    fn weight_value(
+        &mut self,
+        key: &str,
+        make: impl FnOnce() -> Result<HostTensor>,
+    ) -> Result<ValueId> {
+        let WeightMode::Upload(cache) = self.mode else {
+            let desc = make()?.desc(self.dtype);
+            return Ok(self.g.input(key, desc));
+        };
+        let hit = cache.lock().expect("upload cache").get(key).cloned();
+        let t = match hit {
+            Some(t) => t,
+            None => {
+                let host = make()?;
+                let what = format!("weight `{key}`");
+                self.gpu
+                    .check_buffer_size(&what, host.desc(self.dtype).buffer_bytes())?;
+                let t = Tensor::upload(self.gpu, &host, self.dtype)?;
+                cache
+                    .lock()
+                    .expect("upload cache")
+                    .insert(key.to_string(), t.clone());
+                t
+            }
+        };
+        Ok(self.g.constant(key, t))
+    }
+
+    /// Conv over a chunked activation: every output chunk sums its input chunks two at a time
+    /// (virtual concat), chaining partial sums through the residual epilogue; `residual` (chunked
+    /// like the output) is added by the first conv of each chain.
+    pub fn conv(
+        &mut self,
+        name: &str,
+        x: &Act,
+        cw: &ConvW,
+        spec: ConvSpec,
+        residual: Option<&Act>,
+    ) -> Result<Act> {
+        let cin = x.channels();
+        if cw.w.shape.len() != 4 || cw.w.shape[1] != cin {
+            return Err(Error::shape(
+                name,
+                format!(
+                    "weight `{}.weight` expected [Cout, {cin}, k, k], found {:?}",
+                    cw.key, cw.w.shape
+                ),
+            ));
+        }
+        let (k, cout) = (cw.k(), cw.cout());
+        let (pt, pb) = match spec.padding {
+            Padding::Pad(p) => (p, p),
+            Padding::DownAsym => (0, 1),
+        };
+        let ho = (x.h + pt + pb).saturating_sub(k) / spec.stride + 1;
+        let wo = (x.w + pt + pb).saturating_sub(k) / spec.stride + 1;
+        let chans = self.chunking(name, x.n, cout, ho, wo)?;
+        if let Some(r) = residual {
+            if r.chans != chans || (r.h, r.w, r.n) != (ho, wo, x.n) {
+                return Err(Error::shape(
+                    name,
+                    format!(
+                        "residual chunks {:?} at {}x{} expected {chans:?} at {ho}x{wo}",
+                        r.chans, r.h, r.w
+                    ),
+                ));
+            }
+        }
+        let in_ranges = x.ranges();
+        let np = x.parts.len();
+        let pairs: Vec<Vec<usize>> = (0..np)
+            .step_by(2)
+            .map(|i| (i..(i + 2).min(np)).collect())
+            .collect();
+        let single_op = pairs.len() == 1;
+        let mut parts = Vec::with_capacity(chans.len());
+        let mut o0 = 0;
+        for (j, &oc) in chans.iter().enumerate() {
+            let o1 = o0 + oc;
+            let mut acc: Option<ValueId> = residual.map(|r| r.parts[j]);
+            for (pi, pair) in pairs.iter().enumerate() {
+                let (i0, i1) = (
+                    in_ranges[pair[0]].0,
+                    in_ranges[*pair.last().expect("pair")].1,
+                );
+                let first = pi == 0;
+                let wkey = format!("{}.w[{o0}..{o1}][{i0}..{i1}]", cw.key);
+                let wv = self.weight_value(&wkey, || {
+                    pack_conv_weight(&slice_conv_weight(&cw.w, o0, o1, i0, i1))
+                })?;
+                let mut op = Conv2d::new(spec.stride, spec.padding);
+                op.weight = WeightLayout::Packed { cout: oc };
+                op.concat = pair.len() == 2;
+                let mut ins = vec![x.parts[pair[0]]];
+                if op.concat {
+                    ins.push(x.parts[pair[1]]);
+                }
+                ins.push(wv);
+                if let (true, Some(b)) = (first, &cw.b) {
+                    let bkey = format!("{}.b[{o0}..{o1}]", cw.key);
+                    let bv = self.weight_value(&bkey, || slice_rows(b, o0, o1))?;
+                    op.bias = true;
+                    ins.push(bv);
+                }
+                if let Some(a) = acc {
+                    op.residual = true;
+                    ins.push(a);
+                }
+                if single_op {
+                    op.act = spec.act;
+                }
+                let node = if chans.len() == 1 && single_op {
+                    name.to_string()
+                } else {
+                    format!("{name}[{j}.{pi}]")
+                };
+                acc = Some(self.g.op(&node, op, &ins)?);
+            }
+            let mut out = acc.expect("at least one input chunk");
+            if !single_op && spec.act != UnaryKind::Identity {
+                out = self
+                    .g
+                    .op(&format!("{name}[{j}].act"), Unary(spec.act), &[out])?;
+            }
+            parts.push(out);
+            o0 = o1;
+        }
+        Ok(Act {
+            parts,
+            chans,
+            n: x.n,
+            h: ho,
+            w: wo,
+        })
+    }
+
+    /// GroupNorm (+ SiLU) with `prefix.weight`/`prefix.bias`, per chunk on whole groups.
+    pub fn group_norm(
+        &mut self,
+        name: &str,
+        x: &Act,
+        prefix: &str,
+        groups: usize,
+        eps: f32,
+        silu: bool,
+    ) -> Result<Act> {
+        let c = x.channels();
+        if groups == 0 || !c.is_multiple_of(groups) {
+            return Err(Error::shape(
+                name,
+                format!("{c} channels do not split into {groups} groups"),
+            ));
+        }
+        let gsize = c / groups;
+        let gamma = self.host(&format!("{prefix}.weight"))?;
+        let beta = self.host(&format!("{prefix}.bias"))?;
+        for (what, t) in [("weight", gamma), ("bias", beta)] {
+            if t.shape != [c] {
+                return Err(Error::shape(
+                    name,
+                    format!("`{prefix}.{what}` expected [{c}], found {:?}", t.shape),
+                ));
+            }
+        }
+        let mut parts = Vec::with_capacity(x.parts.len());
+        for (j, (c0, c1)) in x.ranges().into_iter().enumerate() {
+            if !(c1 - c0).is_multiple_of(gsize) {
+                return Err(Error::Invalid(format!(
+                    "{name}: channel chunk {c0}..{c1} cuts a group of {gsize}"
+                )));
+            }
+            let gv = self.weight_value(&format!("{prefix}.weight[{c0}..{c1}]"), || {
+                slice_rows(gamma, c0, c1)
+            })?;
+            let bv = self.weight_value(&format!("{prefix}.bias[{c0}..{c1}]"), || {
+                slice_rows(beta, c0, c1)
+            })?;
+            let op = GroupNorm::new((c1 - c0) / gsize, eps).with_silu(silu);
+            let node = chunk_name(name, j, x.parts.len());
+            parts.push(self.g.op(&node, op, &[x.parts[j], gv, bv])?);
+        }
+        Ok(Act { parts, ..x.clone() })
+    }
+
+    pub fn upsample(&mut self, name: &str, x: &Act) -> Result<Act> {
+        let parts = self.per_chunk(name, x, |_| Upsample2x)?;
+        // The output is 4x larger: re-check the limit the chunking was chosen for.
+        let bytes = TensorDesc::new([x.n, x.chans[0], 2 * x.h, 2 * x.w], self.dtype).buffer_bytes();
+        if bytes > self.limit {
+            return Err(Error::BindingLimit {
+                tensor: format!("`{name}` chunk of {} channels", x.chans[0]),
+                bytes,
+                limit_name: "max_storage_buffer_binding_size",
+                limit: self.limit,
+            });
+        }
+        Ok(Act {
+            parts,
+            h: 2 * x.h,
+            w: 2 * x.w,
+            ..x.clone()
+        })
+    }
+
+    pub fn unary(&mut self, name: &str, x: &Act, kind: UnaryKind) -> Result<Act> {
+        let parts = self.per_chunk(name, x, |_| Unary(kind))?;
+        Ok(Act { parts, ..x.clone() })
+    }
+
+    /// Elementwise `a op b` of two activations chunked alike.
+    pub fn binary(&mut self, name: &str, a: &Act, b: &Act, kind: BinaryKind) -> Result<Act> {
+        if a.chans != b.chans || (a.n, a.h, a.w) != (b.n, b.h, b.w) {
+            return Err(Error::shape(
+                name,
+                format!("operands chunked {:?} and {:?}", a.chans, b.chans),
+            ));
+        }
+        let mut parts = Vec::with_capacity(a.parts.len());
+        for (j, (&pa, &pb)) in a.parts.iter().zip(&b.parts).enumerate() {
+            let node = chunk_name(name, j, a.parts.len());
+            parts.push(self.g.op(&node, Binary(kind), &[pa, pb])?);
+        }
+        Ok(Act { parts, ..a.clone() })
+    }
+
+    fn per_chunk<O: crate::ops::Op + 'static>(
+        &mut self,
+        name: &str,
+        x: &Act,
+        op: impl Fn(usize) -> O,
+    ) -> Result<Vec<ValueId>> {
+        let mut parts = Vec::with_capacity(x.parts.len());
+        for (j, &p) in x.parts.iter().enumerate() {
+            parts.push(
+                self.g
+                    .op(&chunk_name(name, j, x.parts.len()), op(j), &[p])?,
+            );
+        }
+        Ok(parts)
+    }
+
+    /// Single-head self-attention over H*W (SD-VAE mid block): a fused q|k|v 1x1 conv feeds
+    /// the flash-attention op in its channel-first layout; `to_out` adds the residual `x`.
+    /// `norm` is the group-normed input.
+    pub fn spatial_attention(
+        &mut self,
+        name: &str,
+        x: &Act,
+        norm: &Act,
+        prefix: &str,
+    ) -> Result<Act> {
+        let c = x.channels();
+        let t = x.h * x.w;
+        let qkv_w = self.qkv_weight(prefix, c)?;
+        let qkv = self.conv(
+            &format!("{name}.qkv"),
+            norm,
+            &qkv_w,
+            ConvSpec::same(1),
+            None,
+        )?;
+        let qkv = qkv.single(name)?;
+        let flat = self.g.reshape(qkv, [x.n, 3 * c, t])?;
+        let a = self.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?;
+        let a = self.g.reshape(a, [x.n, c, x.h, x.w])?;
+        let a = Act {
+            parts: vec![a],
+            chans: vec![c],
+            ..x.clone()
+        };
+        let out_w = self.linear_as_conv(&format!("{prefix}.to_out.0"))?;
+        self.conv(
+            &format!("{name}.out"),
+            &a,
+            &out_w,
+            ConvSpec::same(1),
+            Some(x),
+        )
+    }
+
+    /// to_q, to_k, to_v (Linear [C, C]) stacked as one 1x1 conv [3C, C, 1, 1]: q rows, then k,
+    /// then v, which is `QkvOrder::New` with one head.
+    fn qkv_weight(&self, prefix: &str, c: usize) -> Result<ConvW> {
+        let mut w = Vec::with_capacity(3 * c * c);
+        let mut b = Vec::with_capacity(3 * c);
+        for part in ["to_q", "to_k", "to_v"] {
+            let lw = self.linear_as_conv(&format!("{prefix}.{part}"))?;
+            if lw.w.shape != [c, c, 1, 1] {
+                return Err(Error::shape(
+                    prefix,
+                    format!(
+                        "`{prefix}.{part}.weight` expected [{c}, {c}], found {:?}",
+                        lw.w.shape
+                    ),
+                ));
+            }
+            w.extend_from_slice(&lw.w.data);
+            b.extend_from_slice(&lw.b.expect("linear bias").data);
+        }
+        Ok(ConvW {
+            key: format!("{prefix}.qkv"),
+            w: HostTensor::new([3 * c, c, 1, 1], w)?,
+            b: Some(HostTensor::new([3 * c], b)?),
+        })
+    }
+
+    /// A Linear [out, in] (or a CompVis 1x1 conv) as a 1x1 conv weight.
+    fn linear_as_conv(&self, prefix: &str) -> Result<ConvW> {
+        let mut cw = self.conv_w(prefix, true)?;
+        let s = cw.w.shape.clone();
+        if s.len() == 2 {
+            cw.w = cw.w.reshape([s[0], s[1], 1, 1])?;
+        }
+        Ok(cw)
+    }
+
+    /// Marks `x` as graph output `name` (it must be a single chunk).
+    pub fn output(&mut self, name: &str, x: &Act) -> Result<()> {
+        let v = x.single(name)?;
+        self.g.output(name, v);
+        Ok(())
+    }
+}
+
+fn chunk_name(name: &str, j: usize, chunks: usize) -> String {
+    if chunks == 1 {
+        name.to_string()
+    } else {
+        format!("{name}[{j}]")
+    }
+}
+
+/// Rows `r0..r1` of the leading dim.
+pub fn slice_rows(t: &HostTensor, r0: usize, r1: usize) -> Result<HostTensor> {
+    let row: usize = t.shape[1..].iter().product();
+    let mut shape = t.shape.clone();
+    shape[0] = r1 - r0;
+    HostTensor::new(shape, t.data[r0 * row..r1 * row].to_vec())
+}
+
+/// w[o0..o1, i0..i1, :, :] of a PyTorch conv weight.
+pub fn slice_conv_weight(w: &HostTensor, o0: usize, o1: usize, i0: usize, i1: usize) -> HostTensor {
+    let (cin, kk) = (w.shape[1], w.shape[2] * w.shape[3]);
+    let mut data = Vec::with_capacity((o1 - o0) * (i1 - i0) * kk);
+    for o in o0..o1 {
+        let row = o * cin * kk;
+        data.extend_from_slice(&w.data[row + i0 * kk..row + i1 * kk]);
+    }
+    HostTensor {
+        shape: vec![o1 - o0, i1 - i0, w.shape[2], w.shape[3]],
+        data,
+    }
+}
+
+/// Every tensor of a safetensors file as f32 (F32, F16 and BF16 accepted), and its metadata.
+pub fn read_safetensors(path: &std::path::Path) -> Result<(Tensors, BTreeMap<String, String>)> {
+    use safetensors::tensor::Dtype;
+    let bytes = std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
+    let mut out = Tensors::new();
+    for (name, view) in st.tensors() {
+        let raw = view.data();
+        let data: Vec<f32> =
+            match view.dtype() {
+                Dtype::F32 => raw
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
+                Dtype::F16 => raw
+                    .chunks_exact(2)
+                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                    .collect(),
+                Dtype::BF16 => raw
+                    .chunks_exact(2)
+                    .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+                    .collect(),
+                other => return Err(Error::file(
+                    path,
+                    format!(
+                        "tensor `{name}`: unsupported dtype {other:?} (F32, F16, BF16 accepted)"
+                    ),
+                )),
+            };
+        out.insert(name, HostTensor::new(view.shape().to_vec(), data)?);
+    }
+    let meta = meta
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
+    Ok((out, meta))
+}
+
+/// Writes f32 tensors with string metadata.
+pub fn write_safetensors(
+    path: &std::path::Path,
+    tensors: &[(&str, &HostTensor)],
+    meta: &BTreeMap<String, String>,
+) -> Result<()> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, t)| t.data.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, t), b)| {
+            safetensors::tensor::TensorView::new(
+                safetensors::tensor::Dtype::F32,
+                t.shape.clone(),
+                b,
+            )
+            .map(|v| (name.to_string(), v))
+            .map_err(|e| Error::file(path, format!("tensor `{name}`: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let meta: std::collections::HashMap<String, String> = meta.clone().into_iter().collect();
+    safetensors::tensor::serialize_to_file(views, Some(meta), path)
+        .map_err(|e| Error::file(path, format!("cannot write: {e}")))
+}

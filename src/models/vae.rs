@@ -1,0 +1,776 @@
+//! SD-family KL autoencoder (`python/ardup_ref/vae.py`, diffusers `AutoencoderKL` names).
+//!
+//! Conventions (also those of `ardup-gpu vae`):
+//! - images are [N, 3, H, W] in [-1, 1];
+//! - the encoder graph's input is `image`; its outputs are `latent` (posterior mean times
+//!   `scaling_factor`, what the diffusion model sees), `mean` and `logvar` (clamped to
+//!   [-30, 20] as diffusers does), [N, latent_channels, H/f, W/f] with f = 2^(levels-1);
+//! - the decoder graph's input is `latent`, a *scaled* latent (divided by `scaling_factor`
+//!   before `post_quant_conv`; the division is folded into that conv's weights), and its output
+//!   `image`, not clamped.
+//!
+//! Keys are diffusers names; CompVis and pre-0.14 diffusers files are mapped onto them at load
+//! (see [`canonical_key`]). Activations too large for one storage binding are held as channel
+//! chunks ([`super::net`]), so a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
+
+use std::collections::BTreeMap;
+
+use serde_json::Value;
+
+use super::net::{Act, ConvSpec, ConvW, Net, Tensors, UploadCache, WeightMode};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::graph::{Executable, Graph};
+use crate::ops::conv::Padding;
+use crate::ops::elementwise::{BinaryKind, UnaryKind};
+use crate::tensor::{DType, HostTensor};
+
+/// Graph input/output names.
+pub const IMAGE: &str = "image";
+pub const LATENT: &str = "latent";
+pub const MEAN: &str = "mean";
+pub const LOGVAR: &str = "logvar";
+
+/// `VAEConfig` of the reference (the `config` JSON of the weight file's metadata).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VaeConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub block_out_channels: Vec<usize>,
+    /// Encoder resnets per level; the decoder has one more.
+    pub layers_per_block: usize,
+    pub latent_channels: usize,
+    pub norm_num_groups: usize,
+    pub norm_eps: f32,
+    pub scaling_factor: f32,
+    pub mid_block_add_attention: bool,
+}
+
+impl VaeConfig {
+    /// stabilityai/sd-vae-ft-mse (models.md §4.2): f=8, 4 latent channels.
+    pub fn sd_vae_ft_mse() -> Self {
+        VaeConfig {
+            in_channels: 3,
+            out_channels: 3,
+            block_out_channels: vec![128, 256, 512, 512],
+            layers_per_block: 2,
+            latent_channels: 4,
+            norm_num_groups: 32,
+            norm_eps: 1e-6,
+            scaling_factor: 0.18215,
+            mid_block_add_attention: true,
+        }
+    }
+
+    /// Reads the exporter's config JSON (diffusers field names); absent fields take the
+    /// reference's defaults, except `block_out_channels`, which must be present.
+    pub fn from_json(v: &Value) -> Result<Self> {
+        let bad =
+            |k: &str, want: &str| Error::Invalid(format!("vae config `{k}`: expected {want}"));
+        let d = Self::sd_vae_ft_mse();
+        let usize_or = |k: &str, def: usize| -> Result<usize> {
+            match v.get(k) {
+                None => Ok(def),
+                Some(x) => x
+                    .as_u64()
+                    .map(|u| u as usize)
+                    .ok_or_else(|| bad(k, "an integer")),
+            }
+        };
+        let f32_or = |k: &str, def: f32| -> Result<f32> {
+            match v.get(k) {
+                None => Ok(def),
+                Some(x) => x
+                    .as_f64()
+                    .map(|f| f as f32)
+                    .ok_or_else(|| bad(k, "a number")),
+            }
+        };
+        let boc = v
+            .get("block_out_channels")
+            .and_then(Value::as_array)
+            .ok_or_else(|| bad("block_out_channels", "a list of integers"))?
+            .iter()
+            .map(|x| x.as_u64().map(|u| u as usize))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| bad("block_out_channels", "a list of integers"))?;
+        let cfg = VaeConfig {
+            in_channels: usize_or("in_channels", d.in_channels)?,
+            out_channels: usize_or("out_channels", d.out_channels)?,
+            block_out_channels: boc,
+            layers_per_block: usize_or("layers_per_block", d.layers_per_block)?,
+            latent_channels: usize_or("latent_channels", d.latent_channels)?,
+            norm_num_groups: usize_or("norm_num_groups", d.norm_num_groups)?,
+            norm_eps: f32_or("norm_eps", d.norm_eps)?,
+            scaling_factor: f32_or("scaling_factor", d.scaling_factor)?,
+            mid_block_add_attention: match v.get("mid_block_add_attention") {
+                None => true,
+                Some(x) => x
+                    .as_bool()
+                    .ok_or_else(|| bad("mid_block_add_attention", "a bool"))?,
+            },
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let g = self.norm_num_groups;
+        if self.block_out_channels.is_empty()
+            || g == 0
+            || self
+                .block_out_channels
+                .iter()
+                .any(|c| *c == 0 || c % g != 0)
+        {
+            return Err(Error::Invalid(format!(
+                "vae config: block_out_channels {:?} must be non-empty multiples of norm_num_groups {g}",
+                self.block_out_channels
+            )));
+        }
+        if self.layers_per_block == 0 || self.latent_channels == 0 || self.scaling_factor == 0.0 {
+            return Err(Error::Invalid(
+                "vae config: layers_per_block, latent_channels and scaling_factor must be non-zero"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Spatial downsampling factor f.
+    pub fn factor(&self) -> usize {
+        1 << (self.block_out_channels.len() - 1)
+    }
+
+    /// Every weight key with its PyTorch shape (diffusers names).
+    pub fn spec(&self) -> Vec<(String, Vec<usize>)> {
+        let mut s = Spec::default();
+        let boc = &self.block_out_channels;
+        let top = *boc.last().expect("validated");
+        let lat = self.latent_channels;
+        s.conv("encoder.conv_in", boc[0], self.in_channels, 3);
+        let mut prev = boc[0];
+        for (i, &c) in boc.iter().enumerate() {
+            for j in 0..self.layers_per_block {
+                s.resnet(
+                    &format!("encoder.down_blocks.{i}.resnets.{j}"),
+                    if j == 0 { prev } else { c },
+                    c,
+                );
+            }
+            if i + 1 < boc.len() {
+                s.conv(
+                    &format!("encoder.down_blocks.{i}.downsamplers.0.conv"),
+                    c,
+                    c,
+                    3,
+                );
+            }
+            prev = c;
+        }
+        s.mid(
+            &format!("encoder.mid_block"),
+            top,
+            self.mid_block_add_attention,
+        );
+        s.norm("encoder.conv_norm_out", top);
+        s.conv("encoder.conv_out", 2 * lat, top, 3);
+        s.conv("quant_conv", 2 * lat, 2 * lat, 1);
+        s.conv("post_quant_conv", lat, lat, 1);
+        s.conv("decoder.conv_in", top, lat, 3);
+        s.mid("decoder.mid_block", top, self.mid_block_add_attention);
+        let mut prev = top;
+        for (i, &c) in boc.iter().rev().enumerate() {
+            for j in 0..=self.layers_per_block {
+                s.resnet(
+                    &format!("decoder.up_blocks.{i}.resnets.{j}"),
+                    if j == 0 { prev } else { c },
+                    c,
+                );
+            }
+            if i + 1 < boc.len() {
+                s.conv(&format!("decoder.up_blocks.{i}.upsamplers.0.conv"), c, c, 3);
+            }
+            prev = c;
+        }
+        s.norm("decoder.conv_norm_out", boc[0]);
+        s.conv("decoder.conv_out", self.out_channels, boc[0], 3);
+        s.0
+    }
+}
+
+#[derive(Default)]
+struct Spec(Vec<(String, Vec<usize>)>);
+
+impl Spec {
+    fn conv(&mut self, p: &str, o: usize, i: usize, k: usize) {
+        self.0.push((format!("{p}.weight"), vec![o, i, k, k]));
+        self.0.push((format!("{p}.bias"), vec![o]));
+    }
+
+    fn linear(&mut self, p: &str, o: usize, i: usize) {
+        self.0.push((format!("{p}.weight"), vec![o, i]));
+        self.0.push((format!("{p}.bias"), vec![o]));
+    }
+
+    fn norm(&mut self, p: &str, c: usize) {
+        self.0.push((format!("{p}.weight"), vec![c]));
+        self.0.push((format!("{p}.bias"), vec![c]));
+    }
+
+    fn resnet(&mut self, p: &str, cin: usize, cout: usize) {
+        self.norm(&format!("{p}.norm1"), cin);
+        self.conv(&format!("{p}.conv1"), cout, cin, 3);
+        self.norm(&format!("{p}.norm2"), cout);
+        self.conv(&format!("{p}.conv2"), cout, cout, 3);
+        if cin != cout {
+            self.conv(&format!("{p}.conv_shortcut"), cout, cin, 1);
+        }
+    }
+
+    fn mid(&mut self, p: &str, c: usize, attention: bool) {
+        self.resnet(&format!("{p}.resnets.0"), c, c);
+        if attention {
+            let a = format!("{p}.attentions.0");
+            self.norm(&format!("{a}.group_norm"), c);
+            for l in ["to_q", "to_k", "to_v", "to_out.0"] {
+                self.linear(&format!("{a}.{l}"), c, c);
+            }
+        }
+        self.resnet(&format!("{p}.resnets.1"), c, c);
+    }
+}
+
+/// Compares `tensors` with `spec`, listing every missing, unexpected and mis-shaped key at once.
+pub fn check_keys(what: &str, spec: &[(String, Vec<usize>)], tensors: &Tensors) -> Result<()> {
+    let want: BTreeMap<&str, &Vec<usize>> = spec.iter().map(|(k, s)| (k.as_str(), s)).collect();
+    let mut problems = Vec::new();
+    for (k, s) in &want {
+        match tensors.get(*k) {
+            None => problems.push(format!("  missing `{k}`: expected {s:?}")),
+            Some(t) if &&t.shape != s => problems.push(format!(
+                "  shape mismatch `{k}`: expected {s:?}, found {:?}",
+                t.shape
+            )),
+            Some(_) => {}
+        }
+    }
+    for (k, t) in tensors {
+        if !want.contains_key(k.as_str()) {
+            problems.push(format!("  unexpected `{k}`: found {:?}", t.shape));
+        }
+    }
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!(
+        "{what}: {} weight problems:\n{}",
+        problems.len(),
+        problems.join("\n")
+    )))
+}
+
+/// Storage and limits for a loaded VAE.
+#[derive(Debug, Clone, Copy)]
+pub struct VaeOptions {
+    /// Storage dtype of weights and activations (arithmetic is f32 either way).
+    pub dtype: DType,
+    /// Lowers the per-tensor byte limit below the adapter's (tests of the chunked path).
+    pub max_binding_bytes: Option<u64>,
+}
+
+impl Default for VaeOptions {
+    fn default() -> Self {
+        VaeOptions {
+            dtype: DType::F32,
+            max_binding_bytes: None,
+        }
+    }
+}
+
+/// A loaded KL-VAE: host weights (checked), and weight slices uploaded on first use.
+pub struct Vae {
+    pub cfg: VaeConfig,
+    pub opts: VaeOptions,
+    weights: Tensors,
+    cache: UploadCache,
+}
+
+impl std::fmt::Debug for Vae {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Vae({:?}, {:?})",
+            self.cfg.block_out_channels, self.opts.dtype
+        )
+    }
+}
+
+/// Which half of the autoencoder a graph runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Half {
+    Encoder,
+    Decoder,
+}
+
+impl Vae {
+    /// `weights` may use diffusers, pre-0.14 diffusers or CompVis names (with or without the
+    /// `first_stage_model.` prefix); every problem with them is reported at once.
+    pub fn new(cfg: VaeConfig, weights: Tensors, opts: VaeOptions) -> Result<Self> {
+        cfg.validate()?;
+        let weights = canonical_weights(weights, cfg.block_out_channels.len())?;
+        check_keys("vae", &cfg.spec(), &weights)?;
+        Ok(Vae {
+            cfg,
+            opts,
+            weights,
+            cache: UploadCache::default(),
+        })
+    }
+
+    /// Random weights of the reference's init (weights N(0, 1/fan_in), biases N(0, 0.1), norm
+    /// gains 1 + N(0, 0.1)), for benchmarks and limit checks.
+    pub fn random(cfg: VaeConfig, seed: u64, opts: VaeOptions) -> Result<Self> {
+        cfg.validate()?;
+        let mut weights = Tensors::new();
+        for (i, (k, shape)) in cfg.spec().into_iter().enumerate() {
+            let s = seed.wrapping_add(i as u64 * 7919);
+            let t = if shape.len() == 1 {
+                let is_norm_gain = k.ends_with(".weight");
+                let mut t = HostTensor::random(shape, s, 0.1);
+                if is_norm_gain {
+                    t.data.iter_mut().for_each(|v| *v += 1.0);
+                }
+                t
+            } else {
+                let fan_in: usize = shape[1..].iter().product();
+                HostTensor::random(shape, s, (1.0 / fan_in as f32).sqrt())
+            };
+            weights.insert(k, t);
+        }
+        Vae::new(cfg, weights, opts)
+    }
+
+    fn net<'a>(&'a self, gpu: &'a Gpu, dry: bool) -> Net<'a> {
+        let mode = if dry {
+            WeightMode::Dry
+        } else {
+            WeightMode::Upload(&self.cache)
+        };
+        Net::new(
+            gpu,
+            self.opts.dtype,
+            &self.weights,
+            mode,
+            self.cfg.norm_num_groups,
+            self.opts.max_binding_bytes,
+        )
+    }
+
+    /// The graph of one half for `n` images of `h` x `w` pixels (the decoder's latent is
+    /// `h/f` x `w/f`). `taps` adds inner outputs named by state_dict prefix (parity tests;
+    /// they keep those activations alive). `dry` leaves weights as graph inputs (limit checks).
+    pub fn graph(
+        &self,
+        gpu: &Gpu,
+        half: Half,
+        n: usize,
+        h: usize,
+        w: usize,
+        taps: bool,
+        dry: bool,
+    ) -> Result<Graph> {
+        let mut net = self.net(gpu, dry);
+        match half {
+            Half::Encoder => Encoder {
+                cfg: &self.cfg,
+                taps,
+            }
+            .build(&mut net, n, h, w)?,
+            Half::Decoder => Decoder {
+                cfg: &self.cfg,
+                taps,
+            }
+            .build(&mut net, n, h, w)?,
+        }
+        Ok(net.g)
+    }
+
+    /// Encoder graph for `n` images of `h` x `w`, compiled.
+    pub fn encoder(&self, gpu: &Gpu, n: usize, h: usize, w: usize) -> Result<Executable> {
+        self.graph(gpu, Half::Encoder, n, h, w, false, false)?
+            .compile(gpu)
+    }
+
+    /// Decoder graph for `n` latents of `h` x `w`, compiled.
+    pub fn decoder(&self, gpu: &Gpu, n: usize, h: usize, w: usize) -> Result<Executable> {
+        let f = self.cfg.factor();
+        self.graph(gpu, Half::Decoder, n, h * f, w * f, false, false)?
+            .compile(gpu)
+    }
+
+    /// Image [N, 3, H, W] in [-1, 1] -> scaled latent (posterior mean x scaling factor).
+    pub fn encode(&self, gpu: &Gpu, image: &HostTensor) -> Result<HostTensor> {
+        let [n, _, h, w] = nchw("vae encode: image", &image.shape)?;
+        let exec = self.encoder(gpu, n, h, w)?;
+        exec.set_input(gpu, IMAGE, image)?;
+        exec.run(gpu)?;
+        exec.output(LATENT)?.download(gpu)
+    }
+
+    /// Scaled latent [N, L, h, w] -> image [N, 3, h*f, w*f] in about [-1, 1].
+    pub fn decode(&self, gpu: &Gpu, latent: &HostTensor) -> Result<HostTensor> {
+        let [n, _, h, w] = nchw("vae decode: latent", &latent.shape)?;
+        let exec = self.decoder(gpu, n, h, w)?;
+        exec.set_input(gpu, LATENT, latent)?;
+        exec.run(gpu)?;
+        exec.output(IMAGE)?.download(gpu)
+    }
+}
+
+pub(crate) fn nchw(what: &str, s: &[usize]) -> Result<[usize; 4]> {
+    match s {
+        [n, c, h, w] => Ok([*n, *c, *h, *w]),
+        _ => Err(Error::Invalid(format!(
+            "{what}: expected [N, C, H, W], found {s:?}"
+        ))),
+    }
+}
+
+/// Blocks shared by encoder and decoder.
+struct Blocks<'c> {
+    cfg: &'c VaeConfig,
+    taps: bool,
+}
+
+impl Blocks<'_> {
+    fn gn(&self, net: &mut Net, x: &Act, prefix: &str, silu: bool) -> Result<Act> {
+        net.group_norm(
+            prefix,
+            x,
+            prefix,
+            self.cfg.norm_num_groups,
+            self.cfg.norm_eps,
+            silu,
+        )
+    }
+
+    fn conv(
+        &self,
+        net: &mut Net,
+        x: &Act,
+        prefix: &str,
+        spec: ConvSpec,
+        residual: Option<&Act>,
+    ) -> Result<Act> {
+        let cw: ConvW = net.conv_w(prefix, true)?;
+        net.conv(prefix, x, &cw, spec, residual)
+    }
+
+    fn tap(&self, net: &mut Net, name: &str, x: &Act) -> Result<()> {
+        if self.taps {
+            net.output(&format!("inner.{name}"), x)?;
+        }
+        Ok(())
+    }
+
+    /// norm1 -> SiLU -> conv1 -> norm2 -> SiLU -> conv2, + shortcut (1x1 when widths differ).
+    fn resnet(&self, net: &mut Net, x: &Act, p: &str) -> Result<Act> {
+        let h = self.gn(net, x, &format!("{p}.norm1"), true)?;
+        let h = self.conv(net, &h, &format!("{p}.conv1"), ConvSpec::same(3), None)?;
+        let h = self.gn(net, &h, &format!("{p}.norm2"), true)?;
+        let skip_key = format!("{p}.conv_shortcut");
+        let skip = if net.host(&format!("{skip_key}.weight")).is_ok() {
+            self.conv(net, x, &skip_key, ConvSpec::same(1), None)?
+        } else {
+            x.clone()
+        };
+        self.conv(
+            net,
+            &h,
+            &format!("{p}.conv2"),
+            ConvSpec::same(3),
+            Some(&skip),
+        )
+    }
+
+    fn mid(&self, net: &mut Net, x: &Act, p: &str) -> Result<Act> {
+        let mut x = self.resnet(net, x, &format!("{p}.resnets.0"))?;
+        if self.cfg.mid_block_add_attention {
+            let a = format!("{p}.attentions.0");
+            let norm = self.gn(net, &x, &format!("{a}.group_norm"), false)?;
+            x = net.spatial_attention(&a, &x, &norm, &a)?;
+            self.tap(net, &a, &x)?;
+        }
+        let x = self.resnet(net, &x, &format!("{p}.resnets.1"))?;
+        self.tap(net, p, &x)?;
+        Ok(x)
+    }
+}
+
+struct Encoder<'c> {
+    cfg: &'c VaeConfig,
+    taps: bool,
+}
+
+impl Encoder<'_> {
+    fn build(&self, net: &mut Net, n: usize, h: usize, w: usize) -> Result<()> {
+        let b = Blocks {
+            cfg: self.cfg,
+            taps: self.taps,
+        };
+        let x = net.input(IMAGE, n, self.cfg.in_channels, h, w)?;
+        let mut x = b.conv(net, &x, "encoder.conv_in", ConvSpec::same(3), None)?;
+        b.tap(net, "encoder.conv_in", &x)?;
+        let levels = self.cfg.block_out_channels.len();
+        for i in 0..levels {
+            let p = format!("encoder.down_blocks.{i}");
+            for j in 0..self.cfg.layers_per_block {
+                x = b.resnet(net, &x, &format!("{p}.resnets.{j}"))?;
+            }
+            if i + 1 < levels {
+                let down = ConvSpec {
+                    stride: 2,
+                    padding: Padding::DownAsym,
+                    act: UnaryKind::Identity,
+                };
+                x = b.conv(net, &x, &format!("{p}.downsamplers.0.conv"), down, None)?;
+            }
+            b.tap(net, &p, &x)?;
+        }
+        let x = b.mid(net, &x, "encoder.mid_block")?;
+        let x = b.gn(net, &x, "encoder.conv_norm_out", true)?;
+        let moments = b.conv(net, &x, "encoder.conv_out", ConvSpec::same(3), None)?;
+        self.quant(net, &b, &moments)
+    }
+
+    /// quant_conv split into its mean and logvar halves (no slice op), the latent as a third
+    /// 1x1 conv with `scaling_factor` folded into the mean rows, and the logvar clamp.
+    fn quant(&self, net: &mut Net, b: &Blocks, moments: &Act) -> Result<()> {
+        let lat = self.cfg.latent_channels;
+        let q = net.conv_w("quant_conv", true)?;
+        if b.taps {
+            let full = net.conv("quant_conv", moments, &q, ConvSpec::same(1), None)?;
+            b.tap(net, "quant_conv", &full)?;
+        }
+        let half = |r0: usize, scale: f32, key: &str| -> Result<ConvW> {
+            let mut w = super::net::slice_rows(&q.w, r0, r0 + lat)?;
+            let mut bias = super::net::slice_rows(q.b.as_ref().expect("bias"), r0, r0 + lat)?;
+            w.data
+                .iter_mut()
+                .chain(bias.data.iter_mut())
+                .for_each(|v| *v *= scale);
+            Ok(ConvW {
+                key: key.into(),
+                w,
+                b: Some(bias),
+            })
+        };
+        let sf = self.cfg.scaling_factor;
+        let mean = net.conv(
+            MEAN,
+            moments,
+            &half(0, 1.0, "quant_conv.mean")?,
+            ConvSpec::same(1),
+            None,
+        )?;
+        let latent = net.conv(
+            LATENT,
+            moments,
+            &half(0, sf, "quant_conv.latent")?,
+            ConvSpec::same(1),
+            None,
+        )?;
+        // clamp(v, -30, 20) = v - relu(v - 20) + relu(-30 - v): both corrections are exactly 0
+        // unless the clamp bites, so f16 storage loses nothing (a shifted form would round
+        // v + 30 to 11 bits). The shifts ride on the 1x1 convs' biases, the ReLUs on their
+        // epilogues.
+        let v = net.conv(
+            "logvar.raw",
+            moments,
+            &half(lat, 1.0, "quant_conv.logvar")?,
+            ConvSpec::same(1),
+            None,
+        )?;
+        let mut above = half(lat, 1.0, "quant_conv.logvar_above")?;
+        above
+            .b
+            .as_mut()
+            .expect("bias")
+            .data
+            .iter_mut()
+            .for_each(|b| *b -= 20.0);
+        let mut below = half(lat, -1.0, "quant_conv.logvar_below")?;
+        below
+            .b
+            .as_mut()
+            .expect("bias")
+            .data
+            .iter_mut()
+            .for_each(|b| *b -= 30.0);
+        let relu = ConvSpec::same(1).act(UnaryKind::Relu);
+        let above = net.conv("logvar.above", moments, &above, relu, None)?;
+        let below = net.conv("logvar.below", moments, &below, relu, None)?;
+        let t = net.binary("logvar.hi", &v, &above, BinaryKind::Sub)?;
+        let logvar = net.binary(LOGVAR, &t, &below, BinaryKind::Add)?;
+        net.output(LATENT, &latent)?;
+        net.output(MEAN, &mean)?;
+        net.output(LOGVAR, &logvar)
+    }
+}
+
+struct Decoder<'c> {
+    cfg: &'c VaeConfig,
+    taps: bool,
+}
+
+impl Decoder<'_> {
+    fn build(&self, net: &mut Net, n: usize, h: usize, w: usize) -> Result<()> {
+        let b = Blocks {
+            cfg: self.cfg,
+            taps: self.taps,
+        };
+        let f = self.cfg.factor();
+        if h % f != 0 || w % f != 0 || h == 0 || w == 0 {
+            return Err(Error::Invalid(format!(
+                "vae decoder: image size {h}x{w} must be a positive multiple of f = {f}"
+            )));
+        }
+        let z = net.input(LATENT, n, self.cfg.latent_channels, h / f, w / f)?;
+        let mut pq = net.conv_w("post_quant_conv", true)?;
+        // decode(z) = post_quant_conv(z / scaling_factor): the division folds into the weights.
+        let inv = 1.0 / self.cfg.scaling_factor;
+        pq.w.data.iter_mut().for_each(|v| *v *= inv);
+        let x = net.conv("post_quant_conv", &z, &pq, ConvSpec::same(1), None)?;
+        b.tap(net, "post_quant_conv", &x)?;
+        let x = b.conv(net, &x, "decoder.conv_in", ConvSpec::same(3), None)?;
+        b.tap(net, "decoder.conv_in", &x)?;
+        let mut x = b.mid(net, &x, "decoder.mid_block")?;
+        let levels = self.cfg.block_out_channels.len();
+        for i in 0..levels {
+            let p = format!("decoder.up_blocks.{i}");
+            for j in 0..=self.cfg.layers_per_block {
+                x = b.resnet(net, &x, &format!("{p}.resnets.{j}"))?;
+            }
+            if i + 1 < levels {
+                let up = net.upsample(&format!("{p}.upsample"), &x)?;
+                x = b.conv(
+                    net,
+                    &up,
+                    &format!("{p}.upsamplers.0.conv"),
+                    ConvSpec::same(3),
+                    None,
+                )?;
+            }
+            b.tap(net, &p, &x)?;
+        }
+        let x = b.gn(net, &x, "decoder.conv_norm_out", true)?;
+        let img = b.conv(net, &x, "decoder.conv_out", ConvSpec::same(3), None)?;
+        net.output(IMAGE, &img)
+    }
+}
+
+/// Renames every key onto diffusers `AutoencoderKL` names (see [`canonical_key`]) and reshapes
+/// CompVis 1x1-conv attention weights to Linear [C, C]; two keys landing on one name is an
+/// error.
+pub fn canonical_weights(weights: Tensors, levels: usize) -> Result<Tensors> {
+    let mut out = Tensors::new();
+    let mut clashes = Vec::new();
+    for (k, mut t) in weights {
+        let Some((name, squeeze)) = canonical_key(&k, levels) else {
+            continue;
+        };
+        if squeeze && t.shape.len() == 4 && t.shape[2..] == [1, 1] {
+            t.shape.truncate(2);
+        }
+        if out.contains_key(&name) {
+            clashes.push(format!("`{k}` -> `{name}`"));
+        }
+        out.insert(name, t);
+    }
+    if !clashes.is_empty() {
+        return Err(Error::Invalid(format!(
+            "vae weights: several keys map to one name: {}",
+            clashes.join(", ")
+        )));
+    }
+    Ok(out)
+}
+
+/// The diffusers name of a VAE key (and whether it is a 1x1 conv standing for a Linear), or
+/// None for training-only state (`loss.*`). Accepts diffusers, pre-0.14 diffusers attention
+/// names (`query`, `key`, `value`, `proj_attn`) and CompVis names (models.md §4.3), with or
+/// without the `first_stage_model.` prefix. Unknown keys pass through for the key check.
+pub fn canonical_key(key: &str, levels: usize) -> Option<(String, bool)> {
+    let key = key.strip_prefix("first_stage_model.").unwrap_or(key);
+    if key.starts_with("loss.") {
+        return None;
+    }
+    let parts: Vec<&str> = key.split('.').collect();
+    let (side, rest) = match parts.as_slice() {
+        [s @ ("encoder" | "decoder"), rest @ ..] => (*s, rest),
+        _ => return Some((key.to_string(), false)),
+    };
+    let tail = |p: &[&str]| p.join(".");
+    let resnet = |p: &[&str]| match p {
+        ["nin_shortcut", t @ ..] => format!("conv_shortcut.{}", tail(t)),
+        _ => tail(p),
+    };
+    let flip = |i: &str| {
+        i.parse::<usize>()
+            .ok()
+            .filter(|i| *i < levels)
+            .map(|i| levels - 1 - i)
+    };
+    let (name, squeeze) = match rest {
+        ["down", i, "block", j, r @ ..] => {
+            (format!("down_blocks.{i}.resnets.{j}.{}", resnet(r)), false)
+        }
+        ["down", i, "downsample", r @ ..] => {
+            (format!("down_blocks.{i}.downsamplers.0.{}", tail(r)), false)
+        }
+        ["up", i, "block", j, r @ ..] if flip(i).is_some() => (
+            format!("up_blocks.{}.resnets.{j}.{}", flip(i)?, resnet(r)),
+            false,
+        ),
+        ["up", i, "upsample", r @ ..] if flip(i).is_some() => (
+            format!("up_blocks.{}.upsamplers.0.{}", flip(i)?, tail(r)),
+            false,
+        ),
+        ["mid", b @ ("block_1" | "block_2"), r @ ..] => (
+            format!(
+                "mid_block.resnets.{}.{}",
+                (*b == "block_2") as usize,
+                resnet(r)
+            ),
+            false,
+        ),
+        ["mid", "attn_1", layer, r @ ..] => {
+            let (l, sq) = match *layer {
+                "norm" => ("group_norm", false),
+                "q" => ("to_q", true),
+                "k" => ("to_k", true),
+                "v" => ("to_v", true),
+                "proj_out" => ("to_out.0", true),
+                other => (other, false),
+            };
+            (format!("mid_block.attentions.0.{l}.{}", tail(r)), sq)
+        }
+        ["mid_block", "attentions", a, layer @ ("query" | "key" | "value" | "proj_attn"), r @ ..] =>
+        {
+            let l = match *layer {
+                "query" => "to_q",
+                "key" => "to_k",
+                "value" => "to_v",
+                _ => "to_out.0",
+            };
+            (format!("mid_block.attentions.{a}.{l}.{}", tail(r)), true)
+        }
+        ["mid_block", "attentions", _, "to_q" | "to_k" | "to_v" | "to_out", ..] => {
+            (tail(rest), true)
+        }
+        ["norm_out", r @ ..] => (format!("conv_norm_out.{}", tail(r)), false),
+        _ => (tail(rest), false),
+    };
+    Some((format!("{side}.{name}"), squeeze))
+}
