@@ -1,6 +1,15 @@
-//! Model components built from weight files: the KL-VAE ([`vae`]) and the TAESD preview decoder
-//! ([`taesd`]), on the chunked conv-net builder ([`net`]).
+//! Model components: weight files ([`weights`]), tokenisation ([`tokenizer`]), and the networks
+//! built from them.
+//!
+//! Every network reads one safetensors file per component (`vae.safetensors`,
+//! `text_encoder.safetensors`, ...) with PyTorch state_dict keys and layouts; its architecture
+//! comes from the file's `__metadata__` (`python/ardup_ref/export.py` writes both).
 
 pub mod net;
 pub mod taesd;
+pub mod tokenizer;
 pub mod vae;
+pub mod weights;
+
+pub use tokenizer::{TextTokenizer, TokenBatch};
+pub use weights::{KeyMap, Mapped, TextEmbeddings, WeightFile, WeightMeta, WeightSpec};

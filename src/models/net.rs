@@ -15,11 +15,11 @@ use std::sync::Mutex;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::ops::attention::{Attention, QkvOrder};
+use crate::ops::attention::{Attention, QkvOrder, MAX_HEAD_DIM};
 use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
 use crate::ops::norm::GroupNorm;
-use crate::ops::tensor::Upsample2x;
+use crate::ops::tensor::{Concat, Permute, Slice, Upsample2x};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 /// Host weights by (canonical) key, f32.
@@ -204,8 +204,22 @@ impl<'a> Net<'a> {
     /// Channel chunk sizes for an [n, c, h, w] tensor: the fewest chunks that divide both `c` and
     /// the split divisor and fit the limit.
     fn chunking(&self, what: &str, n: usize, c: usize, h: usize, w: usize) -> Result<Vec<usize>> {
+        self.chunking_multiple(what, n, c, h, w, 1)
+    }
+
+    /// [`Net::chunking`] with a chunk count that is a multiple of `base` (a refinement of a
+    /// `base`-chunk split).
+    fn chunking_multiple(
+        &self,
+        what: &str,
+        n: usize,
+        c: usize,
+        h: usize,
+        w: usize,
+        base: usize,
+    ) -> Result<Vec<usize>> {
         let es = self.dtype.size() as u64;
-        for k in 1..=self.split_divisor.min(c) {
+        for k in (base..=self.split_divisor.min(c)).step_by(base.max(1)) {
             if !self.split_divisor.is_multiple_of(k) || !c.is_multiple_of(k) {
                 continue;
             }
@@ -407,22 +421,41 @@ impl<'a> Net<'a> {
         Ok(Act { parts, ..x.clone() })
     }
 
+    /// Nearest x2. The output is 4x larger than the input its chunking was chosen for, so the
+    /// chunks are first sliced finer where the output needs it.
     pub fn upsample(&mut self, name: &str, x: &Act) -> Result<Act> {
-        let parts = self.per_chunk(name, x, |_| Upsample2x)?;
-        // The output is 4x larger: re-check the limit the chunking was chosen for.
-        let bytes = TensorDesc::new([x.n, x.chans[0], 2 * x.h, 2 * x.w], self.dtype).buffer_bytes();
-        if bytes > self.limit {
-            return Err(Error::BindingLimit {
-                tensor: format!("`{name}` chunk of {} channels", x.chans[0]),
-                bytes,
-                limit_name: "max_storage_buffer_binding_size",
-                limit: self.limit,
-            });
-        }
+        let c = x.channels();
+        let out = self.chunking_multiple(name, x.n, c, 2 * x.h, 2 * x.w, x.parts.len())?;
+        let x = self.rechunk(&format!("{name}.split"), x, out[0])?;
+        let parts = self.per_chunk(name, &x, |_| Upsample2x)?;
         Ok(Act {
             parts,
             h: 2 * x.h,
             w: 2 * x.w,
+            ..x
+        })
+    }
+
+    /// `x` with every chunk sliced into chunks of `size` channels (which divides them).
+    fn rechunk(&mut self, name: &str, x: &Act, size: usize) -> Result<Act> {
+        if x.chans.iter().all(|&c| c == size) {
+            return Ok(x.clone());
+        }
+        let mut parts = Vec::new();
+        for (j, (&p, &c)) in x.parts.iter().zip(&x.chans).enumerate() {
+            for s0 in (0..c).step_by(size) {
+                let op = Slice {
+                    axis: 1,
+                    start: s0,
+                    end: s0 + size,
+                };
+                parts.push(self.g.op(&format!("{name}[{j}.{s0}]"), op, &[p])?);
+            }
+        }
+        let chans = vec![size; parts.len()];
+        Ok(Act {
+            parts,
+            chans,
             ..x.clone()
         })
     }
@@ -464,34 +497,49 @@ impl<'a> Net<'a> {
         Ok(parts)
     }
 
-    /// Single-head self-attention over H*W (SD-VAE mid block): a fused q|k|v 1x1 conv feeds
-    /// the flash-attention op in its channel-first layout; `to_out` adds the residual `x`.
-    /// `norm` is the group-normed input.
+    /// Single-head self-attention over H*W (SD-VAE mid block); `norm` is the group-normed
+    /// input and `to_out` adds the residual `x`. Up to [`MAX_HEAD_DIM`] channels a fused
+    /// q|k|v 1x1 conv feeds the flash-attention op in its channel-first layout. Wider (512 in
+    /// sd-vae-ft-mse) goes through [`Net::wide_attention`].
     pub fn spatial_attention(
         &mut self,
         name: &str,
         x: &Act,
         norm: &Act,
         prefix: &str,
+        max_head_dim: usize,
     ) -> Result<Act> {
         let c = x.channels();
-        let t = x.h * x.w;
-        let qkv_w = self.qkv_weight(prefix, c)?;
-        let qkv = self.conv(
-            &format!("{name}.qkv"),
-            norm,
-            &qkv_w,
-            ConvSpec::same(1),
-            None,
-        )?;
-        let qkv = qkv.single(name)?;
-        let flat = self.g.reshape(qkv, [x.n, 3 * c, t])?;
-        let a = self.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?;
-        let a = self.g.reshape(a, [x.n, c, x.h, x.w])?;
-        let a = Act {
-            parts: vec![a],
-            chans: vec![c],
-            ..x.clone()
+        let a = if c <= max_head_dim.min(MAX_HEAD_DIM) {
+            let qkv_w = self.qkv_weight(prefix, c)?;
+            let qkv = self.conv(
+                &format!("{name}.qkv"),
+                norm,
+                &qkv_w,
+                ConvSpec::same(1),
+                None,
+            )?;
+            let qkv = qkv.single(name)?;
+            let flat = self.g.reshape(qkv, [x.n, 3 * c, x.h * x.w])?;
+            let a = self.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?;
+            let a = self.g.reshape(a, [x.n, c, x.h, x.w])?;
+            Act {
+                parts: vec![a],
+                chans: vec![c],
+                ..x.clone()
+            }
+        } else {
+            let mut images = Vec::with_capacity(x.n);
+            for i in 0..x.n {
+                let img = self.image(&format!("{name}.img{i}"), norm, i)?;
+                images.push(self.wide_attention(
+                    &format!("{name}.img{i}"),
+                    &img,
+                    prefix,
+                    max_head_dim,
+                )?);
+            }
+            self.stack_images(&format!("{name}.stack"), images)?
         };
         let out_w = self.linear_as_conv(&format!("{prefix}.to_out.0"))?;
         self.conv(
@@ -501,6 +549,136 @@ impl<'a> Net<'a> {
             ConvSpec::same(1),
             Some(x),
         )
+    }
+
+    /// Attention of one image whose channel count exceeds the attention op's head dim: the
+    /// logits L[t, s] = q_t . k_s / sqrt(C) come from a 1x1 conv of k with q^T as its weight
+    /// (one GEMM, [T, T] per image), and enter the attention op as its additive bias with the
+    /// op's own logit scale 0; the op then does softmax(L) v on `d`-channel slices of v, one
+    /// call each. The slices' q and k rows are unused (scale 0), so they are zero-weight rows.
+    /// Result: the attention output as channel chunks of `d`.
+    fn wide_attention(
+        &mut self,
+        name: &str,
+        norm: &Act,
+        prefix: &str,
+        max_head_dim: usize,
+    ) -> Result<Act> {
+        let c = norm.channels();
+        let t = norm.h * norm.w;
+        let lin = |net: &Self, part: &str, scale: f32| -> Result<ConvW> {
+            let mut w = net.linear_as_conv(&format!("{prefix}.{part}"))?;
+            w.key = format!("{prefix}.{part}*{scale}");
+            w.w.data.iter_mut().for_each(|v| *v *= scale);
+            if let Some(b) = w.b.as_mut() {
+                b.data.iter_mut().for_each(|v| *v *= scale);
+            }
+            Ok(w)
+        };
+        let q = self.conv(
+            &format!("{name}.q"),
+            norm,
+            &lin(self, "to_q", 1.0 / (c as f32).sqrt())?,
+            ConvSpec::same(1),
+            None,
+        )?;
+        let k = self.conv(
+            &format!("{name}.k"),
+            norm,
+            &lin(self, "to_k", 1.0)?,
+            ConvSpec::same(1),
+            None,
+        )?;
+        let (q, k) = (q.single(name)?, k.single(name)?);
+        let q = self.g.reshape(q, [1, c, t])?;
+        let qt = self.g.op(
+            &format!("{name}.qT"),
+            Permute {
+                perm: vec![0, 2, 1],
+            },
+            &[q],
+        )?;
+        let qt = self.g.reshape(qt, [t, c, 1, 1])?;
+        let k = self.g.reshape(k, [1, c, 1, t])?;
+        let logits = self.g.op(
+            &format!("{name}.logits"),
+            Conv2d::new(1, Padding::Pad(0)),
+            &[k, qt],
+        )?;
+        let bias = self.g.reshape(logits, [1, t, t])?;
+        let d = (1..=max_head_dim.min(MAX_HEAD_DIM).min(c))
+            .rev()
+            .find(|d| c.is_multiple_of(*d))
+            .expect("1 divides c");
+        let v = self.linear_as_conv(&format!("{prefix}.to_v"))?;
+        let mut parts = Vec::with_capacity(c / d);
+        for j in 0..c / d {
+            let mut w = HostTensor::zeros([3 * d, c, 1, 1]);
+            w.data[2 * d * c..].copy_from_slice(&v.w.data[j * d * c..(j + 1) * d * c]);
+            let mut b = HostTensor::zeros([3 * d]);
+            b.data[2 * d..].copy_from_slice(&v.b.as_ref().expect("bias").data[j * d..(j + 1) * d]);
+            let cw = ConvW {
+                key: format!("{prefix}.to_v[{j}]"),
+                w,
+                b: Some(b),
+            };
+            let qkv = self.conv(&format!("{name}.v{j}"), norm, &cw, ConvSpec::same(1), None)?;
+            let qkv = self.g.reshape(qkv.single(name)?, [1, 3 * d, t])?;
+            let op = Attention::adm(1, QkvOrder::New).scale(0.0).with_bias();
+            let a = self.g.op(&format!("{name}.attn{j}"), op, &[qkv, bias])?;
+            parts.push(self.g.reshape(a, [1, d, norm.h, norm.w])?);
+        }
+        Ok(Act {
+            parts,
+            chans: vec![d; c / d],
+            n: 1,
+            ..norm.clone()
+        })
+    }
+
+    /// Image `i` of a single-chunk activation (the activation itself when N = 1).
+    fn image(&mut self, name: &str, x: &Act, i: usize) -> Result<Act> {
+        let v = x.single(name)?;
+        if x.n == 1 {
+            return Ok(x.clone());
+        }
+        let s = self.g.op(
+            name,
+            Slice {
+                axis: 0,
+                start: i,
+                end: i + 1,
+            },
+            &[v],
+        )?;
+        Ok(Act {
+            parts: vec![s],
+            n: 1,
+            ..x.clone()
+        })
+    }
+
+    /// Per-image activations (chunked alike) stacked back into a batch, chunk by chunk.
+    fn stack_images(&mut self, name: &str, images: Vec<Act>) -> Result<Act> {
+        let mut it = images.into_iter();
+        let mut acc = it
+            .next()
+            .ok_or_else(|| Error::Invalid(format!("{name}: no images")))?;
+        for (i, img) in it.enumerate() {
+            let mut parts = Vec::with_capacity(acc.parts.len());
+            for (j, (&a, &b)) in acc.parts.iter().zip(&img.parts).enumerate() {
+                parts.push(
+                    self.g
+                        .op(&format!("{name}{i}[{j}]"), Concat { axis: 0 }, &[a, b])?,
+                );
+            }
+            acc = Act {
+                parts,
+                n: acc.n + 1,
+                ..acc
+            };
+        }
+        Ok(acc)
     }
 
     /// to_q, to_k, to_v (Linear [C, C]) stacked as one 1x1 conv [3C, C, 1, 1]: q rows, then k,
@@ -575,49 +753,6 @@ pub fn slice_conv_weight(w: &HostTensor, o0: usize, o1: usize, i0: usize, i1: us
         shape: vec![o1 - o0, i1 - i0, w.shape[2], w.shape[3]],
         data,
     }
-}
-
-/// Every tensor of a safetensors file as f32 (F32, F16 and BF16 accepted), and its metadata.
-pub fn read_safetensors(path: &std::path::Path) -> Result<(Tensors, BTreeMap<String, String>)> {
-    use safetensors::tensor::Dtype;
-    let bytes = std::fs::read(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
-    let mut out = Tensors::new();
-    for (name, view) in st.tensors() {
-        let raw = view.data();
-        let data: Vec<f32> =
-            match view.dtype() {
-                Dtype::F32 => raw
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect(),
-                Dtype::F16 => raw
-                    .chunks_exact(2)
-                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                    .collect(),
-                Dtype::BF16 => raw
-                    .chunks_exact(2)
-                    .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-                    .collect(),
-                other => return Err(Error::file(
-                    path,
-                    format!(
-                        "tensor `{name}`: unsupported dtype {other:?} (F32, F16, BF16 accepted)"
-                    ),
-                )),
-            };
-        out.insert(name, HostTensor::new(view.shape().to_vec(), data)?);
-    }
-    let meta = meta
-        .metadata()
-        .clone()
-        .unwrap_or_default()
-        .into_iter()
-        .collect();
-    Ok((out, meta))
 }
 
 /// Writes f32 tensors with string metadata.

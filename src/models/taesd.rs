@@ -9,7 +9,8 @@
 use serde_json::Value;
 
 use super::net::{Act, ConvSpec, Net, Tensors, UploadCache, WeightMode};
-use super::vae::{check_keys, nchw, IMAGE, LATENT};
+use super::vae::{check_keys, nchw, read_spec, IMAGE, LATENT};
+use super::weights::{Mapped, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
@@ -164,6 +165,29 @@ impl Taesd {
             weights,
             cache: UploadCache::default(),
         })
+    }
+
+    /// Opens a TAESD decoder weight file (`arch` `taesd_decoder` with its config, or a file
+    /// without a config, read as the SD TAESD).
+    pub fn open(path: impl AsRef<std::path::Path>, dtype: DType) -> Result<Self> {
+        let wf = WeightFile::open(path)?;
+        let cfg = match &wf.meta().config {
+            Some(_) => {
+                wf.require_arch(&["taesd_decoder"])?;
+                TaesdConfig::from_json(wf.config()?.value())?
+            }
+            None => TaesdConfig::sd(),
+        };
+        let bare = |k: &str| match k.split('.').next().map(str::parse::<usize>) {
+            Some(Ok(_)) => Mapped::Rename {
+                key: format!("decoder.layers.{k}"),
+                squeeze_1x1: false,
+            },
+            _ => Mapped::Keep,
+        };
+        let wf = wf.remap(&bare)?;
+        let weights = read_spec(&wf, &cfg.spec())?;
+        Taesd::new(cfg, weights, dtype)
     }
 
     /// The decoder graph for `n` latents of `h` x `w`; `taps` adds `inner.decoder.layers.{0,2,3}`.

@@ -18,6 +18,7 @@ use std::collections::BTreeMap;
 use serde_json::Value;
 
 use super::net::{Act, ConvSpec, ConvW, Net, Tensors, UploadCache, WeightMode};
+use super::weights::{vae_canonical, Mapped, WeightFile, WeightSpec};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
@@ -277,6 +278,9 @@ pub struct VaeOptions {
     pub dtype: DType,
     /// Lowers the per-tensor byte limit below the adapter's (tests of the chunked path).
     pub max_binding_bytes: Option<u64>,
+    /// Lowers the widest attention run as one head (tests of the wide-attention path, which
+    /// sd-vae-ft-mse's 512 channels take).
+    pub max_head_dim: Option<usize>,
 }
 
 impl Default for VaeOptions {
@@ -284,6 +288,7 @@ impl Default for VaeOptions {
         VaeOptions {
             dtype: DType::F32,
             max_binding_bytes: None,
+            max_head_dim: None,
         }
     }
 }
@@ -328,6 +333,23 @@ impl Vae {
         })
     }
 
+    /// Opens a VAE weight file: the exporter's (`arch` `autoencoder_kl`, config in metadata) or a
+    /// third-party diffusers/CompVis file without a config, read as sd-vae-ft-mse.
+    pub fn open(path: impl AsRef<std::path::Path>, opts: VaeOptions) -> Result<Self> {
+        let wf = WeightFile::open(path)?;
+        let cfg = match &wf.meta().config {
+            Some(_) => {
+                wf.require_arch(&["autoencoder_kl"])?;
+                VaeConfig::from_json(wf.config()?.value())?
+            }
+            None => VaeConfig::sd_vae_ft_mse(),
+        };
+        let levels = cfg.block_out_channels.len();
+        let wf = wf.remap(&super::weights::vae_key_map(levels))?;
+        let weights = read_spec(&wf, &cfg.spec())?;
+        Vae::new(cfg, weights, opts)
+    }
+
     /// Random weights of the reference's init (weights N(0, 1/fan_in), biases N(0, 0.1), norm
     /// gains 1 + N(0, 0.1)), for benchmarks and limit checks.
     pub fn random(cfg: VaeConfig, seed: u64, opts: VaeOptions) -> Result<Self> {
@@ -348,6 +370,17 @@ impl Vae {
             };
             weights.insert(k, t);
         }
+        Vae::new(cfg, weights, opts)
+    }
+
+    /// All-zero weights of the right shapes (graph planning and limit checks).
+    pub fn zeros(cfg: VaeConfig, opts: VaeOptions) -> Result<Self> {
+        cfg.validate()?;
+        let weights = cfg
+            .spec()
+            .into_iter()
+            .map(|(k, s)| (k, HostTensor::zeros(s)))
+            .collect();
         Vae::new(cfg, weights, opts)
     }
 
@@ -381,15 +414,18 @@ impl Vae {
         dry: bool,
     ) -> Result<Graph> {
         let mut net = self.net(gpu, dry);
+        let max_head_dim = self.opts.max_head_dim.unwrap_or(usize::MAX);
         match half {
             Half::Encoder => Encoder {
                 cfg: &self.cfg,
                 taps,
+                max_head_dim,
             }
             .build(&mut net, n, h, w)?,
             Half::Decoder => Decoder {
                 cfg: &self.cfg,
                 taps,
+                max_head_dim,
             }
             .build(&mut net, n, h, w)?,
         }
@@ -441,6 +477,7 @@ pub(crate) fn nchw(what: &str, s: &[usize]) -> Result<[usize; 4]> {
 struct Blocks<'c> {
     cfg: &'c VaeConfig,
     taps: bool,
+    max_head_dim: usize,
 }
 
 impl Blocks<'_> {
@@ -499,7 +536,7 @@ impl Blocks<'_> {
         if self.cfg.mid_block_add_attention {
             let a = format!("{p}.attentions.0");
             let norm = self.gn(net, &x, &format!("{a}.group_norm"), false)?;
-            x = net.spatial_attention(&a, &x, &norm, &a)?;
+            x = net.spatial_attention(&a, &x, &norm, &a, self.max_head_dim)?;
             self.tap(net, &a, &x)?;
         }
         let x = self.resnet(net, &x, &format!("{p}.resnets.1"))?;
@@ -511,6 +548,7 @@ impl Blocks<'_> {
 struct Encoder<'c> {
     cfg: &'c VaeConfig,
     taps: bool,
+    max_head_dim: usize,
 }
 
 impl Encoder<'_> {
@@ -518,6 +556,7 @@ impl Encoder<'_> {
         let b = Blocks {
             cfg: self.cfg,
             taps: self.taps,
+            max_head_dim: self.max_head_dim,
         };
         let x = net.input(IMAGE, n, self.cfg.in_channels, h, w)?;
         let mut x = b.conv(net, &x, "encoder.conv_in", ConvSpec::same(3), None)?;
@@ -622,6 +661,7 @@ impl Encoder<'_> {
 struct Decoder<'c> {
     cfg: &'c VaeConfig,
     taps: bool,
+    max_head_dim: usize,
 }
 
 impl Decoder<'_> {
@@ -629,6 +669,7 @@ impl Decoder<'_> {
         let b = Blocks {
             cfg: self.cfg,
             taps: self.taps,
+            max_head_dim: self.max_head_dim,
         };
         let f = self.cfg.factor();
         if h % f != 0 || w % f != 0 || h == 0 || w == 0 {
@@ -670,19 +711,23 @@ impl Decoder<'_> {
     }
 }
 
-/// Renames every key onto diffusers `AutoencoderKL` names (see [`canonical_key`]) and reshapes
-/// CompVis 1x1-conv attention weights to Linear [C, C]; two keys landing on one name is an
-/// error.
+/// Renames every key onto diffusers `AutoencoderKL` names with [`vae_canonical`] (CompVis,
+/// pre-0.14 diffusers; `loss.*` dropped) and reshapes 1x1-conv attention weights to Linear
+/// [C, C]; two keys landing on one name is an error.
 pub fn canonical_weights(weights: Tensors, levels: usize) -> Result<Tensors> {
     let mut out = Tensors::new();
     let mut clashes = Vec::new();
     for (k, mut t) in weights {
-        let Some((name, squeeze)) = canonical_key(&k, levels) else {
-            continue;
+        let name = match vae_canonical(&k, levels) {
+            Mapped::Drop => continue,
+            Mapped::Keep => k.clone(),
+            Mapped::Rename { key, squeeze_1x1 } => {
+                if squeeze_1x1 && t.shape.len() == 4 && t.shape[2..] == [1, 1] {
+                    t.shape.truncate(2);
+                }
+                key
+            }
         };
-        if squeeze && t.shape.len() == 4 && t.shape[2..] == [1, 1] {
-            t.shape.truncate(2);
-        }
         if out.contains_key(&name) {
             clashes.push(format!("`{k}` -> `{name}`"));
         }
@@ -697,80 +742,14 @@ pub fn canonical_weights(weights: Tensors, levels: usize) -> Result<Tensors> {
     Ok(out)
 }
 
-/// The diffusers name of a VAE key (and whether it is a 1x1 conv standing for a Linear), or
-/// None for training-only state (`loss.*`). Accepts diffusers, pre-0.14 diffusers attention
-/// names (`query`, `key`, `value`, `proj_attn`) and CompVis names (models.md §4.3), with or
-/// without the `first_stage_model.` prefix. Unknown keys pass through for the key check.
-pub fn canonical_key(key: &str, levels: usize) -> Option<(String, bool)> {
-    let key = key.strip_prefix("first_stage_model.").unwrap_or(key);
-    if key.starts_with("loss.") {
-        return None;
+/// Every tensor of `spec` from a checked weight file, as f32 host tensors.
+pub(crate) fn read_spec(wf: &WeightFile, spec: &[(String, Vec<usize>)]) -> Result<Tensors> {
+    let mut ws = WeightSpec::new();
+    for (k, s) in spec {
+        ws.add(k.clone(), s.clone());
     }
-    let parts: Vec<&str> = key.split('.').collect();
-    let (side, rest) = match parts.as_slice() {
-        [s @ ("encoder" | "decoder"), rest @ ..] => (*s, rest),
-        _ => return Some((key.to_string(), false)),
-    };
-    let tail = |p: &[&str]| p.join(".");
-    let resnet = |p: &[&str]| match p {
-        ["nin_shortcut", t @ ..] => format!("conv_shortcut.{}", tail(t)),
-        _ => tail(p),
-    };
-    let flip = |i: &str| {
-        i.parse::<usize>()
-            .ok()
-            .filter(|i| *i < levels)
-            .map(|i| levels - 1 - i)
-    };
-    let (name, squeeze) = match rest {
-        ["down", i, "block", j, r @ ..] => {
-            (format!("down_blocks.{i}.resnets.{j}.{}", resnet(r)), false)
-        }
-        ["down", i, "downsample", r @ ..] => {
-            (format!("down_blocks.{i}.downsamplers.0.{}", tail(r)), false)
-        }
-        ["up", i, "block", j, r @ ..] if flip(i).is_some() => (
-            format!("up_blocks.{}.resnets.{j}.{}", flip(i)?, resnet(r)),
-            false,
-        ),
-        ["up", i, "upsample", r @ ..] if flip(i).is_some() => (
-            format!("up_blocks.{}.upsamplers.0.{}", flip(i)?, tail(r)),
-            false,
-        ),
-        ["mid", b @ ("block_1" | "block_2"), r @ ..] => (
-            format!(
-                "mid_block.resnets.{}.{}",
-                (*b == "block_2") as usize,
-                resnet(r)
-            ),
-            false,
-        ),
-        ["mid", "attn_1", layer, r @ ..] => {
-            let (l, sq) = match *layer {
-                "norm" => ("group_norm", false),
-                "q" => ("to_q", true),
-                "k" => ("to_k", true),
-                "v" => ("to_v", true),
-                "proj_out" => ("to_out.0", true),
-                other => (other, false),
-            };
-            (format!("mid_block.attentions.0.{l}.{}", tail(r)), sq)
-        }
-        ["mid_block", "attentions", a, layer @ ("query" | "key" | "value" | "proj_attn"), r @ ..] =>
-        {
-            let l = match *layer {
-                "query" => "to_q",
-                "key" => "to_k",
-                "value" => "to_v",
-                _ => "to_out.0",
-            };
-            (format!("mid_block.attentions.{a}.{l}.{}", tail(r)), true)
-        }
-        ["mid_block", "attentions", _, "to_q" | "to_k" | "to_v" | "to_out", ..] => {
-            (tail(rest), true)
-        }
-        ["norm_out", r @ ..] => (format!("conv_norm_out.{}", tail(r)), false),
-        _ => (tail(rest), false),
-    };
-    Some((format!("{side}.{name}"), squeeze))
+    wf.check(&ws)?;
+    spec.iter()
+        .map(|(k, _)| Ok((k.clone(), wf.tensor(k)?)))
+        .collect()
 }
