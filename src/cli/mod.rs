@@ -8,6 +8,7 @@ mod gpu_args;
 mod info;
 mod label;
 mod sim;
+mod vae;
 
 /// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
 #[derive(Debug, Parser)]
@@ -27,6 +28,8 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
     Label(label::LabelArgs),
+    /// KL-VAE alone: encode an image to a latent file, decode one (optionally with TAESD).
+    Vae(vae::VaeArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -35,5 +38,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(args) => bench::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Label(args) => label::run(args),
+        Command::Vae(args) => vae::run(args),
     }
 }

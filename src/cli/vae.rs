@@ -1,0 +1,212 @@
+//! `ardup-gpu vae encode|decode`: the KL-VAE (and the TAESD preview decoder) on its own.
+//!
+//! Images are 8-bit RGB files (PNG and whatever the `image` crate reads); pixel v maps to
+//! v / 127.5 - 1 in [-1, 1] and back with clamping. Latent files are safetensors with f32
+//! tensors `latent` [N, C, h, w] (the *scaled* latent: posterior mean x `scaling_factor`, what
+//! the diffusion model sees and what `decode` reads), `mean` and `logvar` (the unscaled
+//! posterior, logvar clamped to [-30, 20]); metadata `scaling_factor`, `image_range` ("-1..1")
+//! and `latent` (a sentence saying the above).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use ardup_gpu::models::net::write_safetensors;
+use ardup_gpu::models::taesd::Taesd;
+use ardup_gpu::models::vae::{Vae, VaeOptions, LATENT, LOGVAR, MEAN};
+use ardup_gpu::models::WeightFile;
+use ardup_gpu::tensor::{DType, HostTensor};
+
+use super::gpu_args::GpuArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct VaeArgs {
+    #[command(subcommand)]
+    pub command: VaeCommand,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum VaeCommand {
+    /// Image -> latent safetensors (`latent` = posterior mean x scaling_factor).
+    Encode(EncodeArgs),
+    /// Latent safetensors (`latent`, scaled) -> image.
+    Decode(DecodeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct Common {
+    /// KL-VAE weights (exporter format, or a diffusers/CompVis sd-vae-ft-mse file).
+    #[arg(long, default_value = "weights/vae.safetensors")]
+    pub weights: PathBuf,
+    /// Store weights and activations as f16 (faster, ~1e-2 relative error).
+    #[arg(long)]
+    pub f16: bool,
+    #[command(flatten)]
+    pub gpu: GpuArgs,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EncodeArgs {
+    pub image: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DecodeArgs {
+    pub latent: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Decode with these TAESD preview-decoder weights instead of the KL-VAE.
+    #[arg(long, value_name = "TAESD_WEIGHTS")]
+    pub preview: Option<PathBuf>,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+pub fn run(args: VaeArgs) -> anyhow::Result<()> {
+    match args.command {
+        VaeCommand::Encode(a) => encode(a),
+        VaeCommand::Decode(a) => decode(a),
+    }
+}
+
+fn dtype(common: &Common, gpu: &ardup_gpu::gpu::Gpu) -> anyhow::Result<DType> {
+    if !common.f16 {
+        return Ok(DType::F32);
+    }
+    if !gpu.supports_f16() {
+        bail!(
+            "--f16: the adapter {} has no SHADER_F16",
+            gpu.adapter_name()
+        );
+    }
+    Ok(DType::F16)
+}
+
+fn open_vae(common: &Common, gpu: &ardup_gpu::gpu::Gpu) -> anyhow::Result<Vae> {
+    let opts = VaeOptions {
+        dtype: dtype(common, gpu)?,
+        ..Default::default()
+    };
+    Vae::open(&common.weights, opts)
+        .with_context(|| format!("loading VAE weights {}", common.weights.display()))
+}
+
+fn encode(a: EncodeArgs) -> anyhow::Result<()> {
+    let gpu = a.common.gpu.open()?;
+    let vae = open_vae(&a.common, &gpu)?;
+    let image = read_image(&a.image)?;
+    let f = vae.cfg.factor();
+    let (h, w) = (image.shape[2], image.shape[3]);
+    if h % f != 0 || w % f != 0 {
+        bail!(
+            "{}: {w}x{h} is not a multiple of the VAE's factor {f}; crop or resize it",
+            a.image.display()
+        );
+    }
+    let exec = vae.encoder(&gpu, 1, h, w)?;
+    exec.set_input(&gpu, ardup_gpu::models::vae::IMAGE, &image)?;
+    exec.run(&gpu)?;
+    let get = |name: &str| exec.output(name).and_then(|t| t.download(&gpu));
+    let (latent, mean, logvar) = (get(LATENT)?, get(MEAN)?, get(LOGVAR)?);
+    let meta = BTreeMap::from([
+        (
+            "scaling_factor".to_string(),
+            vae.cfg.scaling_factor.to_string(),
+        ),
+        ("image_range".to_string(), "-1..1".to_string()),
+        (
+            "latent".to_string(),
+            "`latent` = posterior mean * scaling_factor (decode input); `mean`, `logvar` unscaled"
+                .to_string(),
+        ),
+        ("image_size".to_string(), format!("{w}x{h}")),
+    ]);
+    let tensors = [(LATENT, &latent), (MEAN, &mean), (LOGVAR, &logvar)];
+    write_safetensors(&a.out, &tensors, &meta)?;
+    eprintln!(
+        "{} -> {} latent {:?} (scaling_factor {})",
+        a.image.display(),
+        a.out.display(),
+        latent.shape,
+        vae.cfg.scaling_factor
+    );
+    Ok(())
+}
+
+fn decode(a: DecodeArgs) -> anyhow::Result<()> {
+    let gpu = a.common.gpu.open()?;
+    let file = WeightFile::open(&a.latent)?;
+    let latent = file
+        .tensor(LATENT)
+        .with_context(|| format!("{}: reading tensor `{LATENT}`", a.latent.display()))?;
+    if latent.shape.len() != 4 {
+        bail!(
+            "{}: `{LATENT}` must be [N, C, h, w], found {:?}",
+            a.latent.display(),
+            latent.shape
+        );
+    }
+    let (image, range01) = match &a.preview {
+        Some(p) => {
+            let taesd = Taesd::open(p, dtype(&a.common, &gpu)?)
+                .with_context(|| format!("loading TAESD weights {}", p.display()))?;
+            (taesd.decode(&gpu, &latent)?, true)
+        }
+        None => (open_vae(&a.common, &gpu)?.decode(&gpu, &latent)?, false),
+    };
+    write_images(&a.out, &image, range01)?;
+    eprintln!(
+        "{} -> {} {:?}",
+        a.latent.display(),
+        a.out.display(),
+        image.shape
+    );
+    Ok(())
+}
+
+/// RGB file -> [1, 3, H, W] in [-1, 1].
+fn read_image(path: &Path) -> anyhow::Result<HostTensor> {
+    let img = image::open(path)
+        .with_context(|| format!("reading image {}", path.display()))?
+        .to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw = img.into_raw();
+    let t = HostTensor::from_fn([1, 3, h, w], |i| {
+        let (c, p) = (i / (h * w), i % (h * w));
+        raw[p * 3 + c] as f32 / 127.5 - 1.0
+    });
+    Ok(t)
+}
+
+/// [N, 3, H, W] -> PNG(s): `out` for N = 1, else `stem.{i}.png`. `range01`: TAESD's [0, 1];
+/// otherwise [-1, 1].
+fn write_images(out: &Path, img: &HostTensor, range01: bool) -> anyhow::Result<()> {
+    let (n, c, h, w) = (img.shape[0], img.shape[1], img.shape[2], img.shape[3]);
+    if c != 3 {
+        bail!("decoded image has {c} channels, expected 3");
+    }
+    for i in 0..n {
+        let mut rgb = vec![0u8; h * w * 3];
+        for (p, px) in rgb.chunks_exact_mut(3).enumerate() {
+            for (ch, v) in px.iter_mut().enumerate() {
+                let x = img.data[(i * 3 + ch) * h * w + p];
+                let unit = if range01 { x } else { (x + 1.0) * 0.5 };
+                *v = (unit.clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+        let path = if n == 1 {
+            out.to_path_buf()
+        } else {
+            out.with_extension(format!("{i}.png"))
+        };
+        image::RgbImage::from_raw(w as u32, h as u32, rgb)
+            .context("image buffer")?
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
