@@ -31,6 +31,25 @@ pub enum VaeCommand {
     Encode(EncodeArgs),
     /// Latent safetensors (`latent`, scaled) -> image.
     Decode(DecodeArgs),
+    /// Time a random-weight VAE (sd-vae-ft-mse shape by default) encoding and decoding one
+    /// image, with peak device memory.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value_t = 512)]
+    pub size: usize,
+    /// Timed runs of each half after one warm-up run.
+    #[arg(long, default_value_t = 1)]
+    pub runs: usize,
+    #[arg(long)]
+    pub f16: bool,
+    /// Print per-op timings (one extra profiled run of each half).
+    #[arg(long)]
+    pub profile: bool,
+    #[command(flatten)]
+    pub gpu: GpuArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -70,6 +89,7 @@ pub fn run(args: VaeArgs) -> anyhow::Result<()> {
     match args.command {
         VaeCommand::Encode(a) => encode(a),
         VaeCommand::Decode(a) => decode(a),
+        VaeCommand::Bench(a) => bench(a),
     }
 }
 
@@ -207,6 +227,66 @@ fn write_images(out: &Path, img: &HostTensor, range01: bool) -> anyhow::Result<(
             .context("image buffer")?
             .save(&path)
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> anyhow::Result<()> {
+    let gpu = a.gpu.open()?;
+    let dtype = if a.f16 { DType::F16 } else { DType::F32 };
+    let opts = VaeOptions {
+        dtype,
+        ..Default::default()
+    };
+    let cfg = ardup_gpu::models::vae::VaeConfig::sd_vae_ft_mse();
+    let vae = Vae::random(cfg, 0, opts)?;
+    let f = vae.cfg.factor();
+    let s = a.size;
+    let image = HostTensor::random([1, 3, s, s], 1, 1.0);
+    let latent = HostTensor::random([1, vae.cfg.latent_channels, s / f, s / f], 2, 0.2);
+    println!("{} {}x{s} {}:", gpu.adapter_name(), s, dtype.name());
+    let halves = [
+        (
+            "encode",
+            vae.encoder(&gpu, 1, s, s)?,
+            ardup_gpu::models::vae::IMAGE,
+            &image,
+        ),
+        (
+            "decode",
+            vae.decoder(&gpu, 1, s / f, s / f)?,
+            LATENT,
+            &latent,
+        ),
+    ];
+    for (name, exec, input, host) in &halves {
+        exec.set_input(&gpu, input, host)?;
+        let warm = std::time::Instant::now();
+        exec.run(&gpu)?;
+        gpu.wait()?;
+        let first = warm.elapsed().as_secs_f64();
+        let mut times = Vec::with_capacity(a.runs);
+        for _ in 0..a.runs {
+            let t = std::time::Instant::now();
+            exec.run(&gpu)?;
+            gpu.wait()?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        times.sort_by(f64::total_cmp);
+        let median = times.get(times.len() / 2).copied().unwrap_or(first);
+        let m = exec.memory();
+        println!(
+            "  {name}: first run {first:.2} s, median {median:.2} s over {} runs, {} dispatches, \
+             peak memory {:.0} MiB (intermediates {:.0} MiB, weights {:.0} MiB)",
+            a.runs,
+            exec.dispatch_count(),
+            m.peak_bytes() as f64 / 1048576.0,
+            m.planned_bytes as f64 / 1048576.0,
+            m.constant_bytes as f64 / 1048576.0
+        );
+        if a.profile {
+            println!("{}", exec.profile(&gpu)?);
+        }
     }
     Ok(())
 }
