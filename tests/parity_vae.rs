@@ -4,11 +4,16 @@
 
 mod common;
 
+const TAPS: Build = Build {
+    taps: true,
+    dry: false,
+};
+
 use std::path::Path;
 
 use ardup_gpu::models::net::Tensors;
 use ardup_gpu::models::taesd::{Taesd, TaesdConfig};
-use ardup_gpu::models::vae::{Half, Vae, VaeConfig, VaeOptions};
+use ardup_gpu::models::vae::{Build, Half, Vae, VaeConfig, VaeOptions};
 use ardup_gpu::models::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::{gpu, Rng};
@@ -147,7 +152,7 @@ fn parity_vae_encoder() {
         };
         let vae = Vae::new(cfg.clone(), mode.weights(&w), opts).expect("load");
         let graph = vae
-            .graph(gpu(), Half::Encoder, n, h, wd, true, false)
+            .graph(gpu(), Half::Encoder, n, h, wd, TAPS)
             .expect("graph");
         let out = run_graph(graph, ("image", image));
         for name in ["latent", "mean", "logvar"] {
@@ -184,7 +189,7 @@ fn parity_vae_decoder() {
         let vae = Vae::new(cfg.clone(), mode.weights(&w), opts).expect("load");
         let (n, h, wd) = (z.shape[0], z.shape[2] * f, z.shape[3] * f);
         let graph = vae
-            .graph(gpu(), Half::Decoder, n, h, wd, true, false)
+            .graph(gpu(), Half::Decoder, n, h, wd, TAPS)
             .expect("graph");
         let out = run_graph(graph, ("latent", z));
         mode.check(&out["image"], &io["output.image"], "decoder image");
@@ -251,7 +256,7 @@ fn vae_channel_chunks_match_unchunked() {
     .expect("vae");
     let enc = |v: &Vae| {
         let g = v
-            .graph(gpu(), Half::Encoder, n, h, w, false, false)
+            .graph(gpu(), Half::Encoder, n, h, w, Build::default())
             .expect("graph");
         (g.node_count(), run_graph(g, ("image", &image)))
     };
@@ -279,7 +284,7 @@ fn vae_channel_chunks_match_unchunked() {
     let z = &a["latent"];
     let dec = |v: &Vae| {
         let g = v
-            .graph(gpu(), Half::Decoder, n, h, w, false, false)
+            .graph(gpu(), Half::Decoder, n, h, w, Build::default())
             .expect("graph");
         (g.node_count(), run_graph(g, ("latent", z)))
     };
@@ -298,7 +303,7 @@ fn vae_channel_chunks_match_unchunked() {
     );
     // The same graph on the CPU oracle, to catch a chunking error both GPU runs share.
     let g = chunked
-        .graph(gpu(), Half::Decoder, n, h, w, false, false)
+        .graph(gpu(), Half::Decoder, n, h, w, Build::default())
         .expect("graph");
     let cpu: std::collections::BTreeMap<_, _> = g
         .run_cpu(gpu(), &[("latent", z)])
@@ -323,7 +328,17 @@ fn vae_sd_ft_mse_512_plans_within_limits() {
     let limit = gpu().limits.max_storage_buffer_binding_size;
     for half in [Half::Encoder, Half::Decoder] {
         let g = vae
-            .graph(gpu(), half, 1, 512, 512, false, true)
+            .graph(
+                gpu(),
+                half,
+                1,
+                512,
+                512,
+                Build {
+                    taps: false,
+                    dry: true,
+                },
+            )
             .expect("graph");
         let exec = g.compile(gpu()).unwrap_or_else(|e| panic!("{half:?}: {e}"));
         let mem = exec.memory();
@@ -345,13 +360,13 @@ fn vae_logvar_clamp() {
     let (io, _) = fixture("vae_encoder/io.safetensors");
     let image = &io["input.image"];
     let g = vae
-        .graph(gpu(), Half::Encoder, 2, 32, 32, false, false)
+        .graph(gpu(), Half::Encoder, 2, 32, 32, Build::default())
         .expect("graph");
     let out = run_graph(g, ("image", image));
     let lv = &out["logvar"];
     let plane = lv.shape[2] * lv.shape[3];
     for (i, v) in lv.data.iter().enumerate() {
-        let want = if (i / plane) % lat % 2 == 0 {
+        let want = if ((i / plane) % lat).is_multiple_of(2) {
             20.0
         } else {
             -30.0
@@ -466,7 +481,7 @@ fn vae_wide_attention_matches_fixture() {
     let vae = Vae::new(cfg, w, opts).expect("vae");
     let (io, _) = fixture("vae_encoder/io.safetensors");
     let g = vae
-        .graph(gpu(), Half::Encoder, 2, 32, 32, true, false)
+        .graph(gpu(), Half::Encoder, 2, 32, 32, TAPS)
         .expect("graph");
     let out = run_graph(g, ("image", &io["input.image"]));
     let key = "inner.encoder.mid_block.attentions.0";

@@ -169,11 +169,7 @@ impl VaeConfig {
             }
             prev = c;
         }
-        s.mid(
-            &format!("encoder.mid_block"),
-            top,
-            self.mid_block_add_attention,
-        );
+        s.mid("encoder.mid_block", top, self.mid_block_add_attention);
         s.norm("encoder.conv_norm_out", top);
         s.conv("encoder.conv_out", 2 * lat, top, 3);
         s.conv("quant_conv", 2 * lat, 2 * lat, 1);
@@ -311,6 +307,15 @@ impl std::fmt::Debug for Vae {
     }
 }
 
+/// Extras of a graph build: `taps` adds inner outputs named `inner.<state_dict prefix>`
+/// (parity tests; they keep those activations alive); `dry` leaves weights as graph inputs
+/// (planning against device limits without uploading anything).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Build {
+    pub taps: bool,
+    pub dry: bool,
+}
+
 /// Which half of the autoencoder a graph runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Half {
@@ -401,8 +406,7 @@ impl Vae {
     }
 
     /// The graph of one half for `n` images of `h` x `w` pixels (the decoder's latent is
-    /// `h/f` x `w/f`). `taps` adds inner outputs named by state_dict prefix (parity tests;
-    /// they keep those activations alive). `dry` leaves weights as graph inputs (limit checks).
+    /// `h/f` x `w/f`), with the extras of `build`.
     pub fn graph(
         &self,
         gpu: &Gpu,
@@ -410,9 +414,9 @@ impl Vae {
         n: usize,
         h: usize,
         w: usize,
-        taps: bool,
-        dry: bool,
+        build: Build,
     ) -> Result<Graph> {
+        let Build { taps, dry } = build;
         let mut net = self.net(gpu, dry);
         let max_head_dim = self.opts.max_head_dim.unwrap_or(usize::MAX);
         match half {
@@ -434,14 +438,14 @@ impl Vae {
 
     /// Encoder graph for `n` images of `h` x `w`, compiled.
     pub fn encoder(&self, gpu: &Gpu, n: usize, h: usize, w: usize) -> Result<Executable> {
-        self.graph(gpu, Half::Encoder, n, h, w, false, false)?
+        self.graph(gpu, Half::Encoder, n, h, w, Build::default())?
             .compile(gpu)
     }
 
     /// Decoder graph for `n` latents of `h` x `w`, compiled.
     pub fn decoder(&self, gpu: &Gpu, n: usize, h: usize, w: usize) -> Result<Executable> {
         let f = self.cfg.factor();
-        self.graph(gpu, Half::Decoder, n, h * f, w * f, false, false)?
+        self.graph(gpu, Half::Decoder, n, h * f, w * f, Build::default())?
             .compile(gpu)
     }
 
@@ -672,7 +676,7 @@ impl Decoder<'_> {
             max_head_dim: self.max_head_dim,
         };
         let f = self.cfg.factor();
-        if h % f != 0 || w % f != 0 || h == 0 || w == 0 {
+        if !h.is_multiple_of(f) || !w.is_multiple_of(f) || h == 0 || w == 0 {
             return Err(Error::Invalid(format!(
                 "vae decoder: image size {h}x{w} must be a positive multiple of f = {f}"
             )));
