@@ -10,6 +10,7 @@ mod info;
 mod label;
 mod sim;
 mod text;
+mod vae;
 
 /// ARDuP on portable GPU compute (Vulkan, Metal, DX12, lavapipe).
 #[derive(Debug, Parser)]
@@ -33,6 +34,8 @@ pub enum Command {
     Text(text::TextArgs),
     /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
     Label(label::LabelArgs),
+    /// KL-VAE alone: encode an image to a latent file, decode one (optionally with TAESD).
+    Vae(vae::VaeArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -43,5 +46,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Idm(args) => idm::run(args),
         Command::Text(args) => text::run(args),
         Command::Label(args) => label::run(args),
+        Command::Vae(args) => vae::run(args),
     }
 }

@@ -6,9 +6,12 @@
 //! comes from the file's `__metadata__` (`python/ardup_ref/export.py` writes both).
 
 pub mod idm;
+pub mod net;
+pub mod taesd;
 pub mod text;
 pub mod tokenizer;
 pub mod unet;
+pub mod vae;
 pub mod weights;
 
 pub use tokenizer::{TextTokenizer, TokenBatch};
