@@ -13,6 +13,7 @@ pub mod graph;
 pub mod labels;
 pub mod models;
 pub mod ops;
+pub mod pipeline;
 pub mod sim;
 pub mod tensor;
 

@@ -1,0 +1,433 @@
+//! The ARDuP plan: image x0 + instruction -> active region o, six future frame latents and six
+//! 7-d actions.
+//!
+//! Stages, each one compiled graph and one submit (the DDIM loops are unrolled, so a progress
+//! callback fires per stage with the number of sampling steps it covered, not per step):
+//! 1. `encode`: VAE encoder on x0 -> z0 [1, L, h, w];
+//! 2. `text`: MiniLM sentence vector [1, 384] (the UNets' added text embedding);
+//! 3. `active_region`: psi (F=1) samples o's latent conditioned on z0 and the text;
+//! 4. `planner`: phi (F=6) samples x1..x6, every noisy frame concatenated with [z_o, z0];
+//! 5. `idm`: actions between adjacent latents of [z0, x1..x6];
+//! 6. `decode`: VAE decoder on o (always) and x1..x6 (unless `decode` is off).
+//!
+//! `samples` K > 1 runs stages 3-6 once over a batch of K (z0 and the text repeated), each
+//! sample with its own noise. Seeds: psi draws from `seed`'s stream 1, phi from stream 2, so a
+//! seed fixes the whole plan on a given adapter.
+
+pub mod models;
+pub mod output;
+pub mod sim;
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use crate::diffusion::sampler::{Method, Noise, Sampler, SamplerConfig};
+use crate::diffusion::schedule::Schedule;
+use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::graph::{Executable, Graph};
+use crate::models::idm::latent_pairs;
+use crate::models::unet::UNet;
+use crate::models::vae::{Half, IMAGE, LATENT};
+use crate::ops::random::RandomNormal;
+use crate::tensor::{HostTensor, TensorDesc};
+pub use models::{DefaultConfigs, Models, ACTION_DIM, ACTION_NAMES, ACTION_UNITS, HORIZON};
+
+#[derive(Debug, Clone)]
+pub struct PlanOptions {
+    /// DDIM steps for each of the two samplers.
+    pub steps: usize,
+    /// AVDC guidance weight w (0 = off); the unconditional input is a zero text embedding.
+    pub guidance: f64,
+    pub samples: usize,
+    pub seed: u64,
+    /// Decode the six planned frames (the active region is always decoded).
+    pub decode: bool,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        PlanOptions {
+            steps: 20,
+            guidance: 0.0,
+            samples: 1,
+            seed: 0,
+            decode: true,
+        }
+    }
+}
+
+/// Wall time and planned device memory of one stage.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StageReport {
+    pub name: String,
+    pub ms: f64,
+    pub steps: usize,
+    pub peak_bytes: u64,
+}
+
+/// Everything one plan produced. Tensors are host copies; images are in [-1, 1].
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// [1, 3, S, S].
+    pub x0: HostTensor,
+    /// [1, L, h, w].
+    pub z0: HostTensor,
+    /// [K, L, h, w].
+    pub active_region: HostTensor,
+    /// [K, 6, L, h, w].
+    pub latents: HostTensor,
+    /// [K, 6, 7] in simulator units.
+    pub actions: HostTensor,
+    /// [K, 3, S, S].
+    pub active_region_image: HostTensor,
+    /// [K, 6, 3, S, S] when decoded.
+    pub frames: Option<HostTensor>,
+    pub stages: Vec<StageReport>,
+}
+
+impl Plan {
+    /// Sample `k`'s six actions.
+    pub fn action_rows(&self, k: usize) -> Vec<[f32; ACTION_DIM]> {
+        let base = k * HORIZON * ACTION_DIM;
+        (0..HORIZON)
+            .map(|i| {
+                let mut row = [0.0; ACTION_DIM];
+                let s = base + i * ACTION_DIM;
+                row.copy_from_slice(&self.actions.data[s..s + ACTION_DIM]);
+                row
+            })
+            .collect()
+    }
+
+    pub fn peak_bytes(&self) -> u64 {
+        self.stages.iter().map(|s| s.peak_bytes).max().unwrap_or(0)
+    }
+}
+
+/// Called after each stage with its name and the sampling steps it covered (0 for the
+/// non-sampling stages).
+pub type Progress<'a> = dyn FnMut(&str, usize) + 'a;
+
+/// Total progress units of a plan (for a progress bar's length): one per sampling step plus
+/// one per other stage.
+pub fn progress_len(opts: &PlanOptions) -> u64 {
+    (2 * opts.steps + 4) as u64
+}
+
+/// Checks the options against the models (steps within each schedule, K >= 1).
+pub fn validate(models: &Models, opts: &PlanOptions) -> Result<()> {
+    if opts.samples == 0 {
+        return Err(Error::Invalid("--samples must be at least 1".into()));
+    }
+    for (name, unet) in [
+        ("active-region", &models.active_region),
+        ("planner", &models.planner),
+    ] {
+        sampler_for(unet, opts).map_err(|e| Error::Invalid(format!("{name} sampler: {e}")))?;
+    }
+    if !(opts.guidance.is_finite() && opts.guidance >= 0.0) {
+        return Err(Error::Invalid(format!(
+            "--guidance must be finite and >= 0, got {}",
+            opts.guidance
+        )));
+    }
+    Ok(())
+}
+
+fn sampler_for(unet: &UNet, opts: &PlanOptions) -> Result<Sampler> {
+    let t = unet.cfg.timesteps;
+    if opts.steps == 0 || opts.steps > t {
+        return Err(Error::Invalid(format!(
+            "steps must be in 1..={t} (the schedule's length), got {}",
+            opts.steps
+        )));
+    }
+    Sampler::new(SamplerConfig {
+        schedule: Schedule::from_name(&unet.cfg.schedule, t)?,
+        objective: unet.cfg.objective,
+        method: Method::Ddim {
+            eta: 0.0,
+            steps: opts.steps,
+        },
+        guidance: opts.guidance,
+        clip_x0: None,
+    })
+}
+
+/// Image [1, 3, S, S] in [-1, 1] and an instruction -> a plan.
+pub fn plan(
+    gpu: &Gpu,
+    models: &Models,
+    x0: &HostTensor,
+    instruction: &str,
+    opts: &PlanOptions,
+    progress: &mut Progress,
+) -> Result<Plan> {
+    validate(models, opts)?;
+    let s = models.image_size;
+    if x0.shape != [1, 3, s, s] {
+        return Err(Error::shape(
+            "plan",
+            format!("x0: expected [1, 3, {s}, {s}], found {:?}", x0.shape),
+        ));
+    }
+    let mut stages = Vec::new();
+    let k = opts.samples;
+
+    let t = Instant::now();
+    let (z0, mem) = run_vae(gpu, models, Half::Encoder, x0)?;
+    stages.push(stage("encode", t, 0, mem));
+    progress("encode", 0);
+
+    let t = Instant::now();
+    let text = text_vector(gpu, models, instruction)?;
+    stages.push(stage("text", t, 0, 0));
+    progress("text", 0);
+
+    let z0k = repeat_batch(&z0, k)?;
+    let textk = repeat_batch(&text, k)?;
+
+    let t = Instant::now();
+    let (o, mem) = sample(
+        gpu,
+        &models.active_region,
+        opts,
+        &z0k,
+        &textk,
+        mix_seed(opts.seed, 1),
+    )?;
+    stages.push(stage("active_region", t, opts.steps, mem));
+    progress("active_region", opts.steps);
+    let [_, _, l, h, w] = five(&o.shape)?;
+    let o = o.reshape([k, l, h, w])?;
+
+    let t = Instant::now();
+    let cond = concat_channels(&o, &z0k)?;
+    let (latents, mem) = sample(
+        gpu,
+        &models.planner,
+        opts,
+        &cond,
+        &textk,
+        mix_seed(opts.seed, 2),
+    )?;
+    stages.push(stage("planner", t, opts.steps, mem));
+    progress("planner", opts.steps);
+
+    let t = Instant::now();
+    let (actions, mem) = run_idm(gpu, models, &z0, &latents)?;
+    stages.push(stage("idm", t, 0, mem));
+    progress("idm", 0);
+
+    let t = Instant::now();
+    let mut to_decode = o.clone();
+    if opts.decode {
+        let frames = latents.clone().reshape([k * HORIZON, l, h, w])?;
+        to_decode = concat_batch(&to_decode, &frames)?;
+    }
+    let (images, mem) = run_vae(gpu, models, Half::Decoder, &to_decode)?;
+    let per = 3 * s * s;
+    let active_region_image = HostTensor::new([k, 3, s, s], images.data[..k * per].to_vec())?;
+    let frames = if opts.decode {
+        Some(HostTensor::new(
+            [k, HORIZON, 3, s, s],
+            images.data[k * per..].to_vec(),
+        )?)
+    } else {
+        None
+    };
+    stages.push(stage("decode", t, 0, mem));
+    progress("decode", 0);
+
+    Ok(Plan {
+        x0: x0.clone(),
+        z0,
+        active_region: o,
+        latents,
+        actions,
+        active_region_image,
+        frames,
+        stages,
+    })
+}
+
+fn stage(name: &str, t: Instant, steps: usize, peak_bytes: u64) -> StageReport {
+    StageReport {
+        name: name.to_string(),
+        ms: t.elapsed().as_secs_f64() * 1e3,
+        steps,
+        peak_bytes,
+    }
+}
+
+/// SplitMix64 of (seed, stream): decorrelated seeds for the two samplers.
+fn mix_seed(seed: u64, stream: u64) -> u64 {
+    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn five(s: &[usize]) -> Result<[usize; 5]> {
+    s.try_into()
+        .map_err(|_| Error::shape("plan", format!("expected a rank-5 latent, found {s:?}")))
+}
+
+fn run_exe(gpu: &Gpu, exe: &Executable, input: &str, x: &HostTensor) -> Result<()> {
+    exe.set_input(gpu, input, x)?;
+    exe.run(gpu)
+}
+
+/// One VAE half; returns the output and the graph's peak device memory.
+fn run_vae(gpu: &Gpu, models: &Models, half: Half, x: &HostTensor) -> Result<(HostTensor, u64)> {
+    let [n, _, h, w] = x.shape[..]
+        .try_into()
+        .map_err(|_| Error::shape("plan", format!("vae input rank 4, found {:?}", x.shape)))?;
+    let vae = &models.vae;
+    let (exe, input, output) = match half {
+        Half::Encoder => (vae.encoder(gpu, n, h, w)?, IMAGE, LATENT),
+        Half::Decoder => (vae.decoder(gpu, n, h, w)?, LATENT, IMAGE),
+    };
+    run_exe(gpu, &exe, input, x)?;
+    let out = exe.output(output)?.download(gpu)?;
+    Ok((out, exe.memory().peak_bytes()))
+}
+
+fn text_vector(gpu: &Gpu, models: &Models, instruction: &str) -> Result<HostTensor> {
+    let batch = models.tokenizer.encode_batch(&[instruction])?;
+    let emb = models.text.embed(gpu, &batch)?;
+    emb.pooled
+        .ok_or_else(|| Error::Invalid("the text encoder gives no sentence vector".into()))
+}
+
+/// [1, ...] -> [k, ...].
+fn repeat_batch(x: &HostTensor, k: usize) -> Result<HostTensor> {
+    let mut shape = x.shape.clone();
+    shape[0] *= k;
+    HostTensor::new(shape, x.data.repeat(k))
+}
+
+fn concat_batch(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
+    let mut shape = a.shape.clone();
+    shape[0] += b.shape[0];
+    let mut data = a.data.clone();
+    data.extend_from_slice(&b.data);
+    HostTensor::new(shape, data)
+}
+
+/// [N, Ca, h, w] ++ [N, Cb, h, w] along channels.
+fn concat_channels(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
+    let (n, pa) = (a.shape[0], a.numel() / a.shape[0]);
+    let pb = b.numel() / b.shape[0];
+    let mut data = Vec::with_capacity(a.numel() + b.numel());
+    for i in 0..n {
+        data.extend_from_slice(&a.data[i * pa..(i + 1) * pa]);
+        data.extend_from_slice(&b.data[i * pb..(i + 1) * pb]);
+    }
+    let mut shape = a.shape.clone();
+    shape[1] += b.shape[1];
+    HostTensor::new(shape, data)
+}
+
+/// The whole DDIM loop of `unet` as one graph and one submit; returns x0 [K, F, L, h, w] and
+/// the graph's peak device memory.
+fn sample(
+    gpu: &Gpu,
+    unet: &UNet,
+    opts: &PlanOptions,
+    x_cond: &HostTensor,
+    text: &HostTensor,
+    seed: u64,
+) -> Result<(HostTensor, u64)> {
+    let sampler = sampler_for(unet, opts)?;
+    let dtype = unet.dtype;
+    let [k, _, h, w] = x_cond.shape[..]
+        .try_into()
+        .map_err(|_| Error::shape("plan", format!("x_cond rank 4, found {:?}", x_cond.shape)))?;
+    let mut g = Graph::new();
+    let c = g.input("x_cond", TensorDesc::new(x_cond.shape.clone(), dtype));
+    let e = g.input("text", TensorDesc::new(text.shape.clone(), dtype));
+    let cond = UNetCond {
+        x_cond: Some(c),
+        text_emb: Some(e),
+        ..UNetCond::default()
+    };
+    let uncond = sampler.guided().then_some(Uncond::Zero);
+    let model = UNetDenoiser::new(gpu, unet, &mut g, k, cond, uncond)?;
+    let shape = vec![k, unet.cfg.frames, unet.cfg.out_channels, h, w];
+    let x_t = g.op("x_T", RandomNormal::new(shape, dtype, seed, 0), &[])?;
+    let (x0, _) = sampler.build(&mut g, &model, x_t, &Noise::Seeded(seed))?;
+    g.output("x0", x0);
+    let exe = g.compile(gpu)?;
+    exe.set_input(gpu, "x_cond", x_cond)?;
+    exe.set_input(gpu, "text", text)?;
+    exe.run(gpu)?;
+    let out = exe.output("x0")?.download(gpu)?;
+    Ok((out, exe.memory().peak_bytes()))
+}
+
+/// Actions of every sample in one batch: pairs of [z0, x1..x6] -> [K, 6, 7].
+fn run_idm(
+    gpu: &Gpu,
+    models: &Models,
+    z0: &HostTensor,
+    latents: &HostTensor,
+) -> Result<(HostTensor, u64)> {
+    let [k, f, l, h, w] = five(&latents.shape)?;
+    let per = f * l * h * w;
+    let mut pairs = Vec::new();
+    for i in 0..k {
+        let clip = concat_batch(
+            z0,
+            &HostTensor::new([f, l, h, w], latents.data[i * per..(i + 1) * per].to_vec())?,
+        )?;
+        pairs.extend(latent_pairs(&clip)?.data);
+    }
+    let pairs = HostTensor::new([k * f, 2, l, h, w], pairs)?;
+    let exe = models.idm.build(k * f)?.compile(gpu)?;
+    run_exe(gpu, &exe, "z_pair", &pairs)?;
+    let actions = exe.output("action")?.download(gpu)?;
+    let d = models.idm.config.action_dim;
+    Ok((actions.reshape([k, f, d])?, exe.memory().peak_bytes()))
+}
+
+/// Stage times by name (for reports).
+pub fn stage_ms(stages: &[StageReport]) -> BTreeMap<String, f64> {
+    stages.iter().map(|s| (s.name.clone(), s.ms)).collect()
+}
+
+/// An RGB8 image (row-major HWC) as [1, 3, H, W] in [-1, 1].
+pub fn image_to_tensor(width: usize, height: usize, rgb: &[u8]) -> Result<HostTensor> {
+    if rgb.len() != width * height * 3 {
+        return Err(Error::shape(
+            "plan",
+            format!(
+                "image: expected {} RGB bytes for {width}x{height}, found {}",
+                width * height * 3,
+                rgb.len()
+            ),
+        ));
+    }
+    let plane = width * height;
+    Ok(HostTensor::from_fn([1, 3, height, width], |i| {
+        let (c, p) = (i / plane, i % plane);
+        rgb[p * 3 + c] as f32 / 127.5 - 1.0
+    }))
+}
+
+/// Image `n` of [N, 3, H, W] in [-1, 1] as RGB8 (clamped).
+pub fn tensor_to_rgb(t: &HostTensor, n: usize) -> Vec<u8> {
+    let (h, w) = (t.shape[t.shape.len() - 2], t.shape[t.shape.len() - 1]);
+    let plane = h * w;
+    let base = n * 3 * plane;
+    let mut out = vec![0u8; plane * 3];
+    for p in 0..plane {
+        for c in 0..3 {
+            let v = t.data[base + c * plane + p];
+            out[p * 3 + c] = ((v.clamp(-1.0, 1.0) + 1.0) * 127.5).round() as u8;
+        }
+    }
+    out
+}
