@@ -70,7 +70,8 @@ pub fn run_cli(args: PlanArgs) -> anyhow::Result<()> {
         seed: args.seed,
         decode: !args.no_decode,
     };
-    let bar = ProgressBar::with_draw_target(Some(progress_len(&opts)), ProgressDrawTarget::stderr());
+    let bar =
+        ProgressBar::with_draw_target(Some(progress_len(&opts)), ProgressDrawTarget::stderr());
     bar.set_style(
         ProgressStyle::with_template("{spinner} {msg:>14} [{bar:30}] {pos}/{len} {elapsed}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),

@@ -168,7 +168,8 @@ fn random_idm_file(cfg: &IdmConfig, seed: u64) -> Result<WeightFile> {
                 (3.0 / fan_in.max(1) as f32).sqrt(),
             )
         };
-        tensors.push((key.to_string(), shape, t.to_bytes(DType::F32)));
+        let bytes = t.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        tensors.push((key.to_string(), shape, bytes));
     }
     let config = json!({
         "latent_channels": cfg.latent_channels,
@@ -263,7 +264,11 @@ pub fn load(gpu: &Gpu, dir: &Path, defaults: &DefaultConfigs) -> Result<(Models,
         LatentIdm::open(gpu, &idm_path, dtype)?
     } else {
         note("idm", &idm_path, true);
-        LatentIdm::load(gpu, &random_idm_file(&defaults.idm_config(), 0xA5D0_0004)?, dtype)?
+        LatentIdm::load(
+            gpu,
+            &random_idm_file(&defaults.idm_config(), 0xA5D0_0004)?,
+            dtype,
+        )?
     };
 
     let text_dir = dir.join(TEXT_DIR);
@@ -316,7 +321,13 @@ impl Models {
         };
         let checks: [(&str, &str, &str, usize, usize); 8] = [
             ("active_region", "vae", "out_channels", lat, ar.out_channels),
-            ("active_region", "vae", "in_channels", 2 * lat, ar.in_channels),
+            (
+                "active_region",
+                "vae",
+                "in_channels",
+                2 * lat,
+                ar.in_channels,
+            ),
             ("active_region", "planner", "frames", 1, ar.frames),
             ("planner", "vae", "out_channels", lat, pl.out_channels),
             ("planner", "vae", "in_channels", 3 * lat, pl.in_channels),

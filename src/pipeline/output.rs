@@ -36,7 +36,10 @@ impl OutDir {
     pub fn create(target: &Path, force: bool) -> Result<OutDir> {
         if target.exists() {
             if !target.is_dir() {
-                return Err(Error::file(target, "the output path exists and is not a folder"));
+                return Err(Error::file(
+                    target,
+                    "the output path exists and is not a folder",
+                ));
             }
             if !force && !is_empty_dir(target)? {
                 return Err(Error::file(
@@ -82,8 +85,12 @@ impl OutDir {
             };
             res.map_err(|e| Error::file(&self.target, format!("cannot replace: {e}")))?;
         }
-        fs::rename(&self.tmp, &self.target)
-            .map_err(|e| Error::file(&self.target, format!("cannot move the plan into place: {e}")))?;
+        fs::rename(&self.tmp, &self.target).map_err(|e| {
+            Error::file(
+                &self.target,
+                format!("cannot move the plan into place: {e}"),
+            )
+        })?;
         self.committed = true;
         Ok(self.target.clone())
     }
@@ -123,7 +130,10 @@ fn save_gif(path: &Path, side: usize, frames: &[Vec<u8>]) -> Result<()> {
     let mut enc = GifEncoder::new(file);
     enc.set_repeat(Repeat::Infinite).map_err(|e| io(path, e))?;
     for rgb in frames {
-        let rgba: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
+        let rgba: Vec<u8> = rgb
+            .chunks(3)
+            .flat_map(|p| [p[0], p[1], p[2], 255])
+            .collect();
         let img = RgbaImage::from_raw(side as u32, side as u32, rgba)
             .ok_or_else(|| Error::Invalid("gif frame of the wrong size".into()))?;
         let frame = Frame::from_parts(img, 0, 0, Delay::from_numer_denom_ms(250, 1));
@@ -149,7 +159,11 @@ fn write_images(dir: &Path, plan: &Plan, k: usize) -> Result<()> {
     let side = plan.x0.shape[3];
     let x0 = tensor_to_rgb(&plan.x0, 0);
     let region = tensor_to_rgb(&plan.active_region_image, k);
-    save_png(&dir.join("active_region_overlay.png"), side, overlay(&x0, &region))?;
+    save_png(
+        &dir.join("active_region_overlay.png"),
+        side,
+        overlay(&x0, &region),
+    )?;
     save_png(&dir.join("active_region.png"), side, region)?;
     if let Some(frames) = &plan.frames {
         let fdir = dir.join("frames");

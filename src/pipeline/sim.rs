@@ -101,7 +101,14 @@ pub fn run_episode(
 }
 
 fn stages_json(plans: &[Plan]) -> Value {
-    let stage_names = ["encode", "text", "active_region", "planner", "idm", "decode"];
+    let stage_names = [
+        "encode",
+        "text",
+        "active_region",
+        "planner",
+        "idm",
+        "decode",
+    ];
     let mut per = serde_json::Map::new();
     for name in stage_names {
         let ms: f64 = plans
@@ -162,8 +169,7 @@ pub fn run(
         }
         Scene::Sim { task } => {
             let id = pick_task(task.as_deref(), req.opts.seed)?;
-            let (outcome, plans) =
-                run_episode(gpu, &models, id, &req.opts, out.path(), progress)?;
+            let (outcome, plans) = run_episode(gpu, &models, id, &req.opts, out.path(), progress)?;
             let first = outcome.instructions.first().cloned().unwrap_or_default();
             (plans, Some(outcome), first)
         }

@@ -1,0 +1,290 @@
+//! `ardup-gpu plan` through the library entry point (`pipeline::sim::run`), on the tiny
+//! random-initialised configs so each plan takes seconds on lavapipe.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use ardup_gpu::models::weights::WeightFile;
+use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
+use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use serde_json::Value;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ardup_plan_test_{}_{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A weights folder with only the shipped text encoder: every other component is random.
+fn weights_dir(root: &Path) -> PathBuf {
+    let w = root.join("weights");
+    std::fs::create_dir_all(&w).unwrap();
+    let text = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/all-minilm-l6-v2");
+    std::os::unix::fs::symlink(text, w.join("all-minilm-l6-v2")).unwrap();
+    w
+}
+
+fn write_png(path: &Path, side: u32, seed: u64) {
+    let mut rng = common::Rng::new(seed);
+    let img = image::RgbImage::from_fn(side, side, |_, _| {
+        image::Rgb([0, 1, 2].map(|_| rng.range(0, 256) as u8))
+    });
+    img.save(path).unwrap();
+}
+
+fn request(root: &Path, scene: Scene, out: &str, opts: PlanOptions) -> RunRequest {
+    RunRequest {
+        scene,
+        weights: weights_dir_cached(root),
+        opts,
+        out: root.join(out),
+        force: false,
+        defaults: DefaultConfigs::tiny(),
+    }
+}
+
+fn weights_dir_cached(root: &Path) -> PathBuf {
+    let w = root.join("weights");
+    if w.exists() {
+        w
+    } else {
+        weights_dir(root)
+    }
+}
+
+fn image_scene(root: &Path, side: u32) -> Scene {
+    let path = root.join(format!("x0_{side}.png"));
+    write_png(&path, side, 7);
+    Scene::Image {
+        path,
+        instruction: "put the red block in the green bowl".into(),
+    }
+}
+
+fn quick(steps: usize) -> PlanOptions {
+    PlanOptions {
+        steps,
+        ..PlanOptions::default()
+    }
+}
+
+fn go(req: &RunRequest) -> (ardup_gpu::Result<Value>, Vec<String>) {
+    let mut logs = Vec::new();
+    let r = run(
+        common::gpu(),
+        req,
+        &mut |m: &str| logs.push(m.to_string()),
+        &mut |_, _| {},
+    );
+    (r, logs)
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+/// No `.NAME.tmp-*` sibling may survive a run, failed or not.
+fn assert_no_temp(root: &Path) {
+    for e in std::fs::read_dir(root).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().to_string();
+        assert!(!name.contains(".tmp-"), "left over temp folder {name}");
+    }
+}
+
+#[test]
+fn plan_writes_every_file_with_guidance_and_samples() {
+    let root = scratch("files");
+    let opts = PlanOptions {
+        steps: 2,
+        guidance: 1.0,
+        samples: 2,
+        ..PlanOptions::default()
+    };
+    let req = request(&root, image_scene(&root, 16), "out", opts);
+    let (report, logs) = go(&req);
+    let report = report.expect("plan");
+    let out = root.join("out");
+    for f in [
+        "active_region.png",
+        "active_region_overlay.png",
+        "plan.gif",
+        "actions.json",
+        "latents.safetensors",
+        "report.json",
+        "sample_1/active_region.png",
+        "sample_1/plan.gif",
+    ] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    for i in 1..=6 {
+        let f = out.join(format!("frames/{i:02}.png"));
+        let img = image::open(&f).unwrap();
+        assert_eq!((img.width(), img.height()), (16, 16), "{}", f.display());
+    }
+    let actions = read_json(&out.join("actions.json"));
+    let rows = actions["actions"].as_array().unwrap();
+    assert_eq!(rows.len(), 6);
+    assert!(rows.iter().all(|r| r.as_array().unwrap().len() == 7));
+    assert!(rows
+        .iter()
+        .flat_map(|r| r.as_array().unwrap())
+        .all(|v| v.as_f64().unwrap().is_finite()));
+    assert_eq!(actions["samples"].as_array().unwrap().len(), 2);
+    assert_eq!(actions["dimensions"].as_array().unwrap().len(), 7);
+    assert_eq!(actions["units"].as_array().unwrap().len(), 7);
+
+    let lat = WeightFile::open(out.join("latents.safetensors")).unwrap();
+    assert_eq!(lat.shape("x0").unwrap(), [1, 4, 4, 4]);
+    assert_eq!(lat.shape("active_region").unwrap(), [2, 4, 4, 4]);
+    assert_eq!(lat.shape("plan").unwrap(), [2, 6, 4, 4, 4]);
+    // Two samples draw different noise, so their plans differ.
+    let plan = lat.tensor("plan").unwrap();
+    let half = plan.data.len() / 2;
+    assert_ne!(plan.data[..half], plan.data[half..]);
+
+    assert_eq!(report, read_json(&out.join("report.json")));
+    assert_eq!(report["weights"]["vae"], "random-init");
+    assert_eq!(report["weights"]["planner"], "random-init");
+    assert_eq!(report["weights"]["text_encoder"], "file");
+    assert!(report["peak_gpu_bytes"].as_u64().unwrap() > 0);
+    for s in ["encode", "active_region", "planner", "idm", "decode"] {
+        assert!(report["stages"][s]["ms"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    assert_eq!(
+        logs.iter()
+            .filter(|l| l.contains("RANDOM-INITIALISED"))
+            .count(),
+        4,
+        "{logs:?}"
+    );
+    assert_no_temp(&root);
+}
+
+#[test]
+fn same_seed_is_bit_identical_and_no_decode_skips_frames() {
+    let root = scratch("determinism");
+    let scene = image_scene(&root, 24);
+    let opts = PlanOptions {
+        decode: false,
+        ..quick(2)
+    };
+    let (r, logs) = go(&request(&root, scene.clone(), "a", opts.clone()));
+    r.expect("plan a");
+    // A 24x24 input is resized to the models' 16x16 with a notice.
+    assert!(logs.iter().any(|l| l.contains("resized")), "{logs:?}");
+    go(&request(&root, scene.clone(), "b", opts.clone()))
+        .0
+        .expect("plan b");
+    let other = PlanOptions { seed: 1, ..opts };
+    go(&request(&root, scene, "c", other)).0.expect("plan c");
+    let bytes = |d: &str, f: &str| std::fs::read(root.join(d).join(f)).unwrap();
+    assert_eq!(
+        bytes("a", "latents.safetensors"),
+        bytes("b", "latents.safetensors")
+    );
+    assert_eq!(bytes("a", "actions.json"), bytes("b", "actions.json"));
+    assert_eq!(
+        bytes("a", "active_region.png"),
+        bytes("b", "active_region.png")
+    );
+    assert_ne!(
+        bytes("a", "latents.safetensors"),
+        bytes("c", "latents.safetensors")
+    );
+    for d in ["a", "b"] {
+        assert!(!root.join(d).join("frames").exists());
+        assert!(!root.join(d).join("plan.gif").exists());
+        assert!(root.join(d).join("active_region.png").exists());
+    }
+}
+
+#[test]
+fn bad_inputs_are_errors_and_leave_nothing() {
+    let root = scratch("bad");
+    let err = |req: RunRequest| {
+        let (r, _) = go(&req);
+        let e = r.expect_err("should fail").to_string();
+        assert!(
+            !req.out.exists() || req.force,
+            "{} was created",
+            req.out.display()
+        );
+        e
+    };
+    let missing = Scene::Image {
+        path: root.join("nope.png"),
+        instruction: "x".into(),
+    };
+    assert!(err(request(&root, missing, "o1", quick(2))).contains("nope.png"));
+
+    let garbage = root.join("garbage.png");
+    std::fs::write(&garbage, b"not a png").unwrap();
+    let scene = Scene::Image {
+        path: garbage,
+        instruction: "x".into(),
+    };
+    assert!(err(request(&root, scene, "o2", quick(2))).contains("cannot read the image"));
+
+    let unknown = Scene::Sim {
+        task: Some("juggle-chainsaws".into()),
+    };
+    assert!(err(request(&root, unknown, "o3", quick(2))).contains("unknown task"));
+
+    let scene = image_scene(&root, 16);
+    for steps in [0, 21] {
+        let e = err(request(&root, scene.clone(), "o4", quick(steps)));
+        assert!(e.contains("steps must be in 1..=20"), "{e}");
+    }
+    let e = err(request(
+        &root,
+        scene.clone(),
+        "o5",
+        PlanOptions {
+            samples: 0,
+            ..quick(2)
+        },
+    ));
+    assert!(e.contains("samples"), "{e}");
+
+    // An existing non-empty folder is refused and left as it was.
+    let full = root.join("full");
+    std::fs::create_dir_all(&full).unwrap();
+    std::fs::write(full.join("keep.txt"), b"mine").unwrap();
+    let (r, _) = go(&request(&root, scene.clone(), "full", quick(2)));
+    assert!(r.unwrap_err().to_string().contains("--force"));
+    assert_eq!(std::fs::read(full.join("keep.txt")).unwrap(), b"mine");
+
+    // Unwritable: the parent is a file.
+    let file = root.join("afile");
+    std::fs::write(&file, b"").unwrap();
+    let mut req = request(&root, scene, "x", quick(2));
+    req.out = file.join("out");
+    let (r, _) = go(&req);
+    assert!(r.unwrap_err().to_string().contains("cannot create"));
+    assert_no_temp(&root);
+}
+
+#[test]
+fn sim_scene_plans_and_executes() {
+    let root = scratch("sim");
+    let scene = Scene::Sim {
+        task: Some("put-block-in-bowl-seen-colors".into()),
+    };
+    let mut req = request(&root, scene, "out", quick(1));
+    // --force over an existing empty folder is accepted too.
+    std::fs::create_dir_all(&req.out).unwrap();
+    req.force = true;
+    let (r, _) = go(&req);
+    let report = r.expect("sim plan");
+    let sim = &report["sim"];
+    assert_eq!(sim["task"], "put-block-in-bowl-seen-colors");
+    let steps = sim["steps"].as_u64().unwrap();
+    assert!(steps >= 1 && steps <= sim["max_steps"].as_u64().unwrap());
+    assert_eq!(report["plans"].as_u64().unwrap(), steps);
+    assert!(sim["reward"].as_f64().unwrap().is_finite());
+    assert!(root.join("out/actions.json").is_file());
+    assert!(!sim["instructions"][0].as_str().unwrap().is_empty());
+    assert_no_temp(&root);
+}
