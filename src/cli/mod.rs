@@ -8,6 +8,7 @@ mod gpu_args;
 mod idm;
 mod info;
 mod label;
+mod plan;
 mod sim;
 mod text;
 mod vae;
@@ -32,6 +33,8 @@ pub enum Command {
     Idm(idm::IdmArgs),
     /// Text encoder: `text embed TEXT... --out EMB.safetensors`.
     Text(text::TextArgs),
+    /// ARDuP plan: active region, six future frames and six actions from an image (or a sim scene).
+    Plan(plan::PlanArgs),
     /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
     Label(label::LabelArgs),
     /// KL-VAE alone: encode an image to a latent file, decode one (optionally with TAESD).
@@ -45,6 +48,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(args) => sim::run(args),
         Command::Idm(args) => idm::run(args),
         Command::Text(args) => text::run(args),
+        Command::Plan(args) => plan::run_cli(args),
         Command::Label(args) => label::run(args),
         Command::Vae(args) => vae::run(args),
     }
