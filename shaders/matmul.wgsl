@@ -2,9 +2,12 @@
 // Storage is `elem` (f32 or f16), accumulation is f32. Shapes and batch strides come in the
 // uniform; transposes, bias, activation, vec4 eligibility and block sizes are override constants.
 //
-// Two kernels share the bindings:
+// Three kernels share the bindings:
+// - `mm_v8` / `mm_v8_scalar`: no workgroup memory; a fixed 8x8 block per invocation in named
+//   vec4 accumulators, every operand read as vec4 (the fast path for CPU Vulkan when K and the
+//   operands' contiguous axes are multiples of 4); stores as vec4 or, for N % 4 != 0, elements;
 // - `mm_reg`: no workgroup memory; each invocation keeps a (4 RQ) x (4 CQ) block in registers and
-//   reads 4x4 sub-blocks of a and b per K step (for CPU Vulkan, where barriers are slow);
+//   reads 4x4 sub-blocks of a and b per K step (any shape; the guarded fallback of `mm_v8`);
 // - `mm_tiled`: 64x64 output tile per workgroup staged through workgroup memory, 4x4 per thread.
 
 struct Params {
@@ -34,6 +37,9 @@ struct Params {
 // Without a bias the op binds `a` here again; HAS_BIAS = false never reads it.
 @group(0) @binding(3) var<storage, read> bias: array<elem>;
 @group(0) @binding(4) var<storage, read_write> c: array<elem>;
+// mm_v8's view of c (N a multiple of 4), so row quads store in one access. One entry point may
+// not use both views, hence `mm_v8_scalar` for other N.
+@group(0) @binding(4) var<storage, read_write> c4: array<elem4>;
 
 override TRANS_A: bool = false;
 override TRANS_B: bool = false;
@@ -251,6 +257,188 @@ fn mm_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
             }
         }
     }
+}
+
+// ---- 8x8 vec4 register kernel ----
+//
+// llvmpipe runs invocations as SIMD lanes and a vec4 as four lane-wide registers, so component
+// shuffles and transposes cost nothing, while a function-local array indexed by loops it cannot
+// unroll (bounds from override constants) is spilled to memory. Hence: constant block sizes,
+// straight-line code, and accumulators as plain named values.
+//
+// The plan only picks this kernel when K and both operands' contiguous axes are multiples of 4, so
+// every quad is aligned. Rows/columns of a ragged last block are clamped to the last valid ones on
+// load (their sums are computed but never stored).
+
+// Eight rows or columns of a 4-deep K slice: `lo[x]`/`hi[x]` are the four K values of row (or
+// column) x and 4 + x, or four consecutive rows/columns at K step x, as each use says.
+struct Panel {
+    lo: mat4x4<f32>,
+    hi: mat4x4<f32>,
+}
+
+fn a_vec4(o: u32) -> vec4<f32> {
+    return vec4<f32>(a4[o >> 2u]);
+}
+
+fn b_vec4(o: u32) -> vec4<f32> {
+    return vec4<f32>(b4[o >> 2u]);
+}
+
+// lo[r] = a[i0 + r, k..k+3], hi[r] = a[i0 + 4 + r, k..k+3].
+fn v8_a(base: u32, i0: u32, k: u32) -> Panel {
+    if (TRANS_A) {
+        // Stored [K, M] with M a multiple of 4: read quads along M, then transpose in registers.
+        let q0 = base + i0 + k * p.m;
+        let q1 = base + min(i0 + 4u, p.m - 4u) + k * p.m;
+        return Panel(
+            transpose(mat4x4<f32>(a_vec4(q0), a_vec4(q0 + p.m), a_vec4(q0 + 2u * p.m),
+                                  a_vec4(q0 + 3u * p.m))),
+            transpose(mat4x4<f32>(a_vec4(q1), a_vec4(q1 + p.m), a_vec4(q1 + 2u * p.m),
+                                  a_vec4(q1 + 3u * p.m))));
+    }
+    let last = p.m - 1u;
+    let r = base + k;
+    return Panel(
+        mat4x4<f32>(a_vec4(r + min(i0, last) * p.k), a_vec4(r + min(i0 + 1u, last) * p.k),
+                    a_vec4(r + min(i0 + 2u, last) * p.k), a_vec4(r + min(i0 + 3u, last) * p.k)),
+        mat4x4<f32>(a_vec4(r + min(i0 + 4u, last) * p.k), a_vec4(r + min(i0 + 5u, last) * p.k),
+                    a_vec4(r + min(i0 + 6u, last) * p.k), a_vec4(r + min(i0 + 7u, last) * p.k)));
+}
+
+// lo[s] = b[k + s, j0..j0+3], hi[s] = b[k + s, j0+4..j0+7], so `lo * a_row` is a row's update.
+fn v8_b(base: u32, k: u32, j0: u32) -> Panel {
+    if (TRANS_B) {
+        // Stored [N, K] (the Linear layout): each column's K quad is one vec4 along K.
+        let last = p.n - 1u;
+        let r = base + k;
+        return Panel(
+            transpose(mat4x4<f32>(b_vec4(r + min(j0, last) * p.k),
+                                  b_vec4(r + min(j0 + 1u, last) * p.k),
+                                  b_vec4(r + min(j0 + 2u, last) * p.k),
+                                  b_vec4(r + min(j0 + 3u, last) * p.k))),
+            transpose(mat4x4<f32>(b_vec4(r + min(j0 + 4u, last) * p.k),
+                                  b_vec4(r + min(j0 + 5u, last) * p.k),
+                                  b_vec4(r + min(j0 + 6u, last) * p.k),
+                                  b_vec4(r + min(j0 + 7u, last) * p.k))));
+    }
+    let q0 = base + j0 + k * p.n;
+    let q1 = base + min(j0 + 4u, p.n - 4u) + k * p.n;
+    return Panel(
+        mat4x4<f32>(b_vec4(q0), b_vec4(q0 + p.n), b_vec4(q0 + 2u * p.n), b_vec4(q0 + 3u * p.n)),
+        mat4x4<f32>(b_vec4(q1), b_vec4(q1 + p.n), b_vec4(q1 + 2u * p.n), b_vec4(q1 + 3u * p.n)));
+}
+
+// The 8x8 block of one invocation: `rRl` / `rRh` hold row i0 + R, columns j0..j0+3 / j0+4..j0+7.
+struct Block8 {
+    r0l: vec4<f32>, r0h: vec4<f32>, r1l: vec4<f32>, r1h: vec4<f32>,
+    r2l: vec4<f32>, r2h: vec4<f32>, r3l: vec4<f32>, r3h: vec4<f32>,
+    r4l: vec4<f32>, r4h: vec4<f32>, r5l: vec4<f32>, r5h: vec4<f32>,
+    r6l: vec4<f32>, r6h: vec4<f32>, r7l: vec4<f32>, r7h: vec4<f32>,
+}
+
+// The (unscaled) sums of the block at rows i0.., columns j0.. of batch matrices at `off`.
+fn v8_block(off: vec2<u32>, i0: u32, j0: u32) -> Block8 {
+    var c0l = vec4<f32>(0.0); var c0h = vec4<f32>(0.0);
+    var c1l = vec4<f32>(0.0); var c1h = vec4<f32>(0.0);
+    var c2l = vec4<f32>(0.0); var c2h = vec4<f32>(0.0);
+    var c3l = vec4<f32>(0.0); var c3h = vec4<f32>(0.0);
+    var c4l = vec4<f32>(0.0); var c4h = vec4<f32>(0.0);
+    var c5l = vec4<f32>(0.0); var c5h = vec4<f32>(0.0);
+    var c6l = vec4<f32>(0.0); var c6h = vec4<f32>(0.0);
+    var c7l = vec4<f32>(0.0); var c7h = vec4<f32>(0.0);
+    for (var k = 0u; k < p.k; k += 4u) {
+        let a = v8_a(off.x, i0, k);
+        let b = v8_b(off.y, k, j0);
+        c0l += b.lo * a.lo[0]; c0h += b.hi * a.lo[0];
+        c1l += b.lo * a.lo[1]; c1h += b.hi * a.lo[1];
+        c2l += b.lo * a.lo[2]; c2h += b.hi * a.lo[2];
+        c3l += b.lo * a.lo[3]; c3h += b.hi * a.lo[3];
+        c4l += b.lo * a.hi[0]; c4h += b.hi * a.hi[0];
+        c5l += b.lo * a.hi[1]; c5h += b.hi * a.hi[1];
+        c6l += b.lo * a.hi[2]; c6h += b.hi * a.hi[2];
+        c7l += b.lo * a.hi[3]; c7h += b.hi * a.hi[3];
+    }
+    return Block8(c0l, c0h, c1l, c1h, c2l, c2h, c3l, c3h,
+                  c4l, c4h, c5l, c5h, c6l, c6h, c7l, c7h);
+}
+
+struct V8Tile {
+    bi: u32,
+    i0: u32,
+    j0: u32,
+    live: bool,
+}
+
+// This invocation's batch and block origin; `live` is false past the grid or the matrix.
+fn v8_tile(wg: vec3<u32>, nwg: vec3<u32>, lid: u32) -> V8Tile {
+    let t = linear_wg(wg, nwg);
+    let tiles = p.tiles_n * p.tiles_m;
+    let bi = t / tiles;
+    let tn = t % tiles % p.tiles_n;
+    let tm = t % tiles / p.tiles_n;
+    let j0 = (tn * WG_X + lid % WG_X) * 8u;
+    let i0 = (tm * (WG / WG_X) + lid / WG_X) * 8u;
+    return V8Tile(bi, i0, j0, t < tiles * p.batch && i0 < p.m && j0 < p.n);
+}
+
+fn epilogue4(acc: vec4<f32>, j: u32) -> vec4<f32> {
+    var v = p.alpha * acc;
+    if (HAS_BIAS) {
+        v += vec4<f32>(f32(bias[j]), f32(bias[j + 1u]), f32(bias[j + 2u]), f32(bias[j + 3u]));
+    }
+    return vec4<f32>(activate(v.x), activate(v.y), activate(v.z), activate(v.w));
+}
+
+// Row i of the block as two aligned quads (N % 4 == 0, so a quad starting below N is whole).
+fn store_row4(cbase: u32, i: u32, j0: u32, lo: vec4<f32>, hi: vec4<f32>) {
+    if (i >= p.m) { return; }
+    let o = (cbase + i * p.n + j0) >> 2u;
+    c4[o] = elem4(epilogue4(lo, j0));
+    if (j0 + 4u < p.n) { c4[o + 1u] = elem4(epilogue4(hi, j0 + 4u)); }
+}
+
+// Row i of the block element by element, for any N.
+fn store_row1(cbase: u32, i: u32, j0: u32, lo: vec4<f32>, hi: vec4<f32>) {
+    if (i >= p.m) { return; }
+    for (var s = 0u; s < 4u; s++) {
+        if (j0 + s < p.n) { store(cbase, i, j0 + s, lo[s]); }
+        if (j0 + 4u + s < p.n) { store(cbase, i, j0 + 4u + s, hi[s]); }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn mm_v8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32) {
+    let t = v8_tile(wg, nwg, lid);
+    if (!t.live) { return; }
+    let b = v8_block(batch_offsets(t.bi), t.i0, t.j0);
+    let cb = t.bi * p.m * p.n;
+    store_row4(cb, t.i0, t.j0, b.r0l, b.r0h);
+    store_row4(cb, t.i0 + 1u, t.j0, b.r1l, b.r1h);
+    store_row4(cb, t.i0 + 2u, t.j0, b.r2l, b.r2h);
+    store_row4(cb, t.i0 + 3u, t.j0, b.r3l, b.r3h);
+    store_row4(cb, t.i0 + 4u, t.j0, b.r4l, b.r4h);
+    store_row4(cb, t.i0 + 5u, t.j0, b.r5l, b.r5h);
+    store_row4(cb, t.i0 + 6u, t.j0, b.r6l, b.r6h);
+    store_row4(cb, t.i0 + 7u, t.j0, b.r7l, b.r7h);
+}
+
+@compute @workgroup_size(WG)
+fn mm_v8_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let t = v8_tile(wg, nwg, lid);
+    if (!t.live) { return; }
+    let b = v8_block(batch_offsets(t.bi), t.i0, t.j0);
+    let cb = t.bi * p.m * p.n;
+    store_row1(cb, t.i0, t.j0, b.r0l, b.r0h);
+    store_row1(cb, t.i0 + 1u, t.j0, b.r1l, b.r1h);
+    store_row1(cb, t.i0 + 2u, t.j0, b.r2l, b.r2h);
+    store_row1(cb, t.i0 + 3u, t.j0, b.r3l, b.r3h);
+    store_row1(cb, t.i0 + 4u, t.j0, b.r4l, b.r4h);
+    store_row1(cb, t.i0 + 5u, t.j0, b.r5l, b.r5h);
+    store_row1(cb, t.i0 + 6u, t.j0, b.r6l, b.r6h);
+    store_row1(cb, t.i0 + 7u, t.j0, b.r7l, b.r7h);
 }
 
 // ---- workgroup-memory tiled kernel ----

@@ -24,8 +24,9 @@ fn auto(op: Matmul) -> Vec<(String, Matmul)> {
     vec![("auto".into(), op)]
 }
 
-/// Every kernel forced, so on lavapipe the GPU (workgroup-memory) path is exercised too, and the
-/// register kernel with column blocks across invocations (wg_x > 1) and a single row quad.
+/// Every kernel forced, so on lavapipe the GPU (workgroup-memory) path is exercised too, the
+/// register kernel with column blocks across invocations (wg_x > 1) and a single row quad, and the
+/// vec4 kernel (or its fallback) on any adapter.
 fn forced(op: Matmul) -> Vec<(String, Matmul)> {
     vec![
         ("tiled".into(), op.with_tiles(Tiles::Workgroup)),
@@ -37,6 +38,10 @@ fn forced(op: Matmul) -> Vec<(String, Matmul)> {
                 rq: 1,
                 cq: 4,
             }),
+        ),
+        (
+            "v8 wg_x 4".into(),
+            op.with_tiles(Tiles::Vec8 { wg: 16, wg_x: 4 }),
         ),
         (
             "reg 8x8 wg_x 4".into(),
@@ -243,4 +248,81 @@ fn many_workgroups_fold_into_the_grid() {
         2e-6,
         "folded grid",
     );
+}
+
+/// The entry point the plan picks for this op and shape.
+fn planned_entry(op: Matmul, a: &[usize], b: &[usize]) -> &'static str {
+    let descs = vec![TensorDesc::f32(a.to_vec()), TensorDesc::f32(b.to_vec())];
+    let out = op.infer(&descs).unwrap();
+    let plan = op.plan(common::gpu(), &descs, &out).unwrap();
+    plan.dispatches[0].entry
+}
+
+#[test]
+fn vec4_kernel_only_where_quads_are_aligned() {
+    let v8 = Matmul::default().with_tiles(Tiles::Vec8 { wg: 64, wg_x: 1 });
+    assert_eq!(planned_entry(v8, &[16, 8], &[8, 16]), "mm_v8");
+    // Ragged M and N % 8 == 4 still read aligned quads.
+    assert_eq!(planned_entry(v8, &[13, 8], &[8, 12]), "mm_v8");
+    // K, N (b's contiguous axis) or, transposed, M not a multiple of 4: the guarded kernel.
+    assert_eq!(planned_entry(v8, &[16, 6], &[6, 16]), "mm_reg");
+    assert_eq!(planned_entry(v8, &[16, 8], &[8, 18]), "mm_reg");
+    let ta = Matmul {
+        trans_a: true,
+        ..v8
+    };
+    assert_eq!(planned_entry(ta, &[8, 14], &[8, 16]), "mm_reg");
+    // Linear layout: N is free (b is read along K), K must be a multiple of 4.
+    let tb = Matmul {
+        trans_b: true,
+        ..v8
+    };
+    assert_eq!(planned_entry(tb, &[16, 8], &[13, 8]), "mm_v8_scalar");
+    assert_eq!(planned_entry(tb, &[16, 10], &[13, 10]), "mm_reg");
+}
+
+fn vec8_default(op: Matmul) -> Vec<(String, Matmul)> {
+    vec![(
+        "v8 wg 64".into(),
+        op.with_tiles(Tiles::Vec8 { wg: 64, wg_x: 1 }),
+    )]
+}
+
+/// Both lane layouts: invocations of a workgroup down the rows, and across the columns.
+fn vec8(op: Matmul) -> Vec<(String, Matmul)> {
+    vec![
+        (
+            "v8 wg 64".into(),
+            op.with_tiles(Tiles::Vec8 { wg: 64, wg_x: 1 }),
+        ),
+        (
+            "v8 wg_x 8".into(),
+            op.with_tiles(Tiles::Vec8 { wg: 64, wg_x: 8 }),
+        ),
+    ]
+}
+
+#[test]
+fn vec4_kernel_edges_and_near_misses() {
+    // Exact blocks, ragged last row/column blocks (clamped loads, skipped stores), N % 8 == 4,
+    // single rows/columns, and shapes that just miss the vec4 path (K or N one off).
+    let sizes = [(61, 36, 20), (1, 4, 4), (20, 28, 13), (17, 33, 16)];
+    for (m, n, k) in sizes {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            check_with(vec8_default, transposed(ta, tb), &[], &[], m, n, k);
+        }
+    }
+}
+
+#[test]
+fn vec4_kernel_epilogue_and_batches() {
+    // Vector stores with bias (N % 4 == 0) and element stores (N = 13, read along K).
+    let op = Matmul {
+        alpha: 0.5,
+        ..Matmul::linear().with_act(UnaryKind::Silu)
+    };
+    check_with(vec8, op, &[2], &[], 19, 24, 12);
+    check_with(vec8, op, &[], &[], 9, 13, 8);
+    check_with(vec8, transposed(true, false), &[3], &[1], 12, 16, 8);
+    check_with(vec8, Matmul::default(), &[2, 1], &[1, 2], 9, 8, 4);
 }

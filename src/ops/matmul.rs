@@ -1,4 +1,5 @@
-//! Matmul and batched matmul (transposes, bias, fused activation), tiled and register-blocked, with a per-adapter tile table.
+//! Matmul and batched matmul (transposes, bias, fused activation), tiled and register-blocked, with a
+//! per-adapter tile table.
 //!
 //! Inputs: `a` [batch.., M, K] ([batch.., K, M] with `trans_a`), `b` [batch.., K, N]
 //! ([batch.., N, K] with `trans_b`, the Linear weight layout), and with `bias` a third input [N].
@@ -37,9 +38,15 @@ struct Params {
     b_bstride: [u32; 8],
 }
 
-/// Which kernel and blocking a matmul uses (`mm_reg` / `mm_tiled` in shaders/matmul.wgsl).
+/// Which kernel and blocking a matmul uses (`mm_v8` / `mm_reg` / `mm_tiled` in
+/// shaders/matmul.wgsl).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tiles {
+    /// No workgroup memory, a fixed 8x8 block per invocation with every operand read as vec4;
+    /// `wg` invocations per workgroup, `wg_x` of them across column blocks. Needs K and both
+    /// operands' contiguous axes to be multiples of 4; other shapes run `Register` with the same
+    /// workgroup and an 8x8 block.
+    Vec8 { wg: u32, wg_x: u32 },
     /// No workgroup memory. `wg` invocations per workgroup, `wg_x` of them across column blocks;
     /// each invocation accumulates 4*`rq` rows x 4*`cq` columns (`rq * cq <= 8`).
     Register {
@@ -63,12 +70,7 @@ impl Tiles {
     /// tiles.
     pub fn for_class(class: AdapterClass) -> Tiles {
         match class {
-            AdapterClass::Lavapipe => Tiles::Register {
-                wg: 64,
-                wg_x: 1,
-                rq: 2,
-                cq: 4,
-            },
+            AdapterClass::Lavapipe => Tiles::Vec8 { wg: 64, wg_x: 1 },
             _ => Tiles::Workgroup,
         }
     }
@@ -93,15 +95,31 @@ impl Tiles {
                 cq: 1,
             },
             Tiles::Register { wg, wg_x, rq, cq } => {
-                let wg = wg.min(invocations).max(1);
-                let wg_x = wg_x.clamp(1, wg);
+                let (wg, wg_x) = fit_workgroup(wg, wg_x, invocations);
                 Tiles::Register {
-                    wg: wg - wg % wg_x,
+                    wg,
                     wg_x,
                     rq: rq.clamp(1, 8),
                     cq: cq.clamp(1, (8 / rq.clamp(1, 8)).min(4)),
                 }
             }
+            Tiles::Vec8 { wg, wg_x } => {
+                let (wg, wg_x) = fit_workgroup(wg, wg_x, invocations);
+                Tiles::Vec8 { wg, wg_x }
+            }
+        }
+    }
+
+    /// `Vec8` becomes the guarded register kernel when the shape has no aligned vec4 path.
+    fn for_shape(self, vec4_ok: bool) -> Tiles {
+        match self {
+            Tiles::Vec8 { wg, wg_x } if !vec4_ok => Tiles::Register {
+                wg,
+                wg_x,
+                rq: 2,
+                cq: 2,
+            },
+            _ => self,
         }
     }
 
@@ -111,9 +129,17 @@ impl Tiles {
             Tiles::Register { wg, wg_x, rq, cq } => {
                 (((wg / wg_x) * rq * 4) as usize, (wg_x * cq * 4) as usize)
             }
+            Tiles::Vec8 { wg, wg_x } => (((wg / wg_x) * 8) as usize, (wg_x * 8) as usize),
             Tiles::Workgroup => (TILED_EDGE, TILED_EDGE),
         }
     }
+}
+
+/// Workgroup size within the device's invocation limit, a multiple of the column count.
+fn fit_workgroup(wg: u32, wg_x: u32, invocations: u32) -> (u32, u32) {
+    let wg = wg.min(invocations).max(1);
+    let wg_x = wg_x.clamp(1, wg);
+    (wg - wg % wg_x, wg_x)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -311,15 +337,18 @@ impl Op for Matmul {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
+        let a_vec = if self.trans_a { g.m } else { g.k } % 4 == 0;
+        let b_vec = if self.trans_b { g.k } else { g.n } % 4 == 0;
         let tiles = self
             .tiles
             .unwrap_or_else(|| Tiles::for_class(gpu.class))
-            .fit(gpu);
+            .fit(gpu)
+            .for_shape(a_vec && b_vec && g.k % 4 == 0);
         let params = self.params(&g, tiles);
-        let a_vec = if self.trans_a { g.m } else { g.k } % 4 == 0;
-        let b_vec = if self.trans_b { g.k } else { g.n } % 4 == 0;
         let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
         let entry = match tiles {
+            Tiles::Vec8 { .. } if g.n % 4 == 0 => "mm_v8",
+            Tiles::Vec8 { .. } => "mm_v8_scalar",
             Tiles::Register { .. } => "mm_reg",
             Tiles::Workgroup => "mm_tiled",
         };
@@ -337,6 +366,9 @@ impl Op for Matmul {
                 .constant("WG_X", wg_x as f64)
                 .constant("RQ", rq as f64)
                 .constant("CQ", cq as f64);
+        }
+        if let Tiles::Vec8 { wg, wg_x } = tiles {
+            d = d.constant("WG", wg as f64).constant("WG_X", wg_x as f64);
         }
         let bias = if self.bias { 2 } else { 0 };
         Ok(KernelPlan::single(
