@@ -66,11 +66,12 @@ const TILED_INVOCATIONS: u32 = 256;
 const TILED_EDGE: usize = 64;
 
 impl Tiles {
-    /// The tile table: CPU Vulkan wants wide register blocks and no barriers; GPUs want shared
-    /// tiles.
+    /// The tile table: CPU Vulkan wants fixed 8x8 vec4 register blocks and no barriers (its lanes
+    /// are 8 consecutive invocations, here along a block row, so a's quads are shared); GPUs want
+    /// shared tiles.
     pub fn for_class(class: AdapterClass) -> Tiles {
         match class {
-            AdapterClass::Lavapipe => Tiles::Vec8 { wg: 64, wg_x: 1 },
+            AdapterClass::Lavapipe => Tiles::Vec8 { wg: 64, wg_x: 8 },
             _ => Tiles::Workgroup,
         }
     }
