@@ -288,3 +288,53 @@ fn sim_scene_plans_and_executes() {
     assert!(!sim["instructions"][0].as_str().unwrap().is_empty());
     assert_no_temp(&root);
 }
+
+/// A weights folder whose files come from different configurations must be refused before any
+/// work, naming both files and the field that disagrees.
+#[test]
+fn weights_whose_configs_disagree_are_refused_naming_both_files() {
+    let root = scratch("mismatch");
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let cases = [
+        // A psi checkpoint (F=1, 8 input channels) where the planner (12 channels) belongs.
+        (
+            "planner.safetensors",
+            "unet_ar",
+            "in_channels 8",
+            "vae.safetensors",
+        ),
+        // A planner (3 conditions, F=6) where the active-region model (2 conditions) belongs.
+        (
+            "active_region.safetensors",
+            "unet_video",
+            "in_channels 12",
+            "vae.safetensors",
+        ),
+    ];
+    for (i, (file, fixture, found, other)) in cases.into_iter().enumerate() {
+        let case = root.join(format!("case{i}"));
+        std::fs::create_dir_all(&case).unwrap();
+        let w = weights_dir(&case);
+        std::fs::copy(
+            fixtures.join("vae/weights.safetensors"),
+            w.join("vae.safetensors"),
+        )
+        .unwrap();
+        std::fs::copy(
+            fixtures.join(fixture).join("weights.safetensors"),
+            w.join(file),
+        )
+        .unwrap();
+        let mut req = request(&case, image_scene(&case, 16), "out", quick(2));
+        req.weights = w;
+        let (r, _) = go(&req);
+        let e = r.expect_err("mismatched configs must fail").to_string();
+        assert!(e.contains("disagree"), "{e}");
+        assert!(
+            e.contains(file) && e.contains(other),
+            "both files named: {e}"
+        );
+        assert!(e.contains(found), "field and found value named: {e}");
+        assert!(!req.out.exists(), "nothing written on a config error");
+    }
+}
