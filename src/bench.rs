@@ -83,7 +83,8 @@ pub fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Wall time of `run` + wait, after one warm-up run (which also pays pipeline JIT), over `runs`
-/// repetitions or until `budget_s` has been spent (at least 3 runs).
+/// repetitions or until `budget_s` has been spent (at least `min(runs, 3)` runs, so `--runs 1`
+/// times one evaluation of a case that takes minutes).
 pub fn time_executable(
     gpu: &Gpu,
     exec: &Executable,
@@ -94,12 +95,13 @@ pub fn time_executable(
     gpu.wait()?;
     let start = Instant::now();
     let mut times = Vec::with_capacity(runs);
-    while times.len() < runs.max(3) {
+    let runs = runs.max(1);
+    while times.len() < runs {
         let t = Instant::now();
         exec.run(gpu)?;
         gpu.wait()?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
-        if times.len() >= 3 && start.elapsed().as_secs_f64() > budget_s {
+        if times.len() >= runs.min(3) && start.elapsed().as_secs_f64() > budget_s {
             break;
         }
     }

@@ -16,7 +16,7 @@ pub struct BenchArgs {
     /// Timed repetitions per case (after one warm-up).
     #[arg(long, default_value_t = 9)]
     pub runs: usize,
-    /// Stop repeating a case after this many seconds (at least 3 runs are always made).
+    /// Stop repeating a case after this many seconds (at least min(runs, 3) runs are always made).
     #[arg(long, default_value_t = 10.0)]
     pub budget_s: f64,
 }

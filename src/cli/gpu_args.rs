@@ -7,10 +7,11 @@ pub struct GpuArgs {
     #[arg(long, env = "ARDUP_ADAPTER")]
     pub adapter: Option<String>,
     /// Do not use f16 even where the adapter supports it.
-    #[arg(long, env = "ARDUP_FORCE_F32")]
+    // Boolish so that `ARDUP_FORCE_F32=1` (as README writes it) works, not only `true`.
+    #[arg(long, env = "ARDUP_FORCE_F32", value_parser = clap::builder::BoolishValueParser::new())]
     pub force_f32: bool,
     /// Do not use subgroup operations even where the adapter supports them.
-    #[arg(long, env = "ARDUP_NO_SUBGROUPS")]
+    #[arg(long, env = "ARDUP_NO_SUBGROUPS", value_parser = clap::builder::BoolishValueParser::new())]
     pub no_subgroups: bool,
 }
 
