@@ -1,0 +1,203 @@
+"""A `ardup-gpu sim collect` folder in RAM, for training.
+
+Each episode file (src/sim/dataset.rs) holds `frames` u8 [7, S, S, 3] (x0 and the six frames
+after each coarse action), `actions` f32 [6, 7], `active_mask` u8 [S, S] (ground truth),
+`object_ids` u8 [S, S] and a JSON metadata entry `episode` (task, seed, instruction, ...).
+`ardup-gpu label` writes `<stem>.mask.png` (the pseudo active region, 255 inside) beside each
+episode it labels; those masks are the training targets of the active-region models, the
+ground truth is only used for scoring.
+
+Splits are by task instance (task, seed), never by clip, so that the pick-and-places of one
+demonstration do not straddle train and validation; the choice hashes the instance name, so
+it does not change when the dataset grows.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FRAMES = 7
+ACTION_DIM = 7
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "suction"]
+# Dimensions the oracle never moves (roll, pitch) have std 0; the floor keeps the normalised
+# target finite (it is then exactly 0) and the denormalised output negligible.
+MIN_ACTION_STD = 1e-4
+
+
+class DataError(ValueError):
+    """A dataset file or folder that does not match the expected format."""
+
+
+@dataclass
+class Dataset:
+    root: Path
+    files: list  # episode paths, sorted
+    frames: np.ndarray  # u8 [N, 7, S, S, 3]
+    actions: np.ndarray  # f32 [N, 6, 7]
+    gt_masks: np.ndarray  # u8 [N, S, S] (0/1)
+    instructions: list
+    tasks: list
+    instances: list  # "task-sSEED", the split unit
+    pseudo_masks: np.ndarray  # u8 [N, S, S] (0/1); zeros where has_label is False
+    has_label: np.ndarray  # bool [N]
+    meta: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    @property
+    def size(self) -> int:
+        return self.frames.shape[2]
+
+
+def _episode_meta(path: Path) -> dict:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="np") as f:
+        md = f.metadata() or {}
+    if "episode" not in md:
+        raise DataError(f"{path}: metadata entry `episode` missing (not a sim collect episode?)")
+    try:
+        return json.loads(md["episode"])
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: metadata `episode` is not JSON: {e}") from e
+
+
+def _check(path: Path, name: str, arr, dtype, shape) -> np.ndarray:
+    if arr is None:
+        raise DataError(f"{path}: tensor `{name}` missing")
+    if arr.dtype != dtype or tuple(arr.shape) != tuple(shape):
+        raise DataError(f"{path}: tensor `{name}`: expected {np.dtype(dtype)} {list(shape)}, found {arr.dtype} {list(arr.shape)}")
+    return arr
+
+
+def load_episode(path: Path, size: int | None = None) -> dict:
+    """One episode file -> dict of arrays + metadata, shapes checked."""
+    from safetensors.numpy import load_file
+
+    path = Path(path)
+    try:
+        t = load_file(str(path))
+    except Exception as e:  # safetensors raises several types for bad files
+        raise DataError(f"{path}: not a readable safetensors file: {e}") from e
+    meta = _episode_meta(path)
+    s = int(meta.get("size", 0)) if size is None else size
+    return {
+        "frames": _check(path, "frames", t.get("frames"), np.uint8, (FRAMES, s, s, 3)),
+        "actions": _check(path, "actions", t.get("actions"), np.float32, (FRAMES - 1, ACTION_DIM)),
+        "active_mask": _check(path, "active_mask", t.get("active_mask"), np.uint8, (s, s)),
+        "meta": meta,
+    }
+
+
+def pseudo_mask_path(episode: Path, labels_dir: Path | None = None) -> Path:
+    """Where `ardup-gpu label` puts an episode's mask: `<dir>/<stem>.mask.png`."""
+    d = Path(labels_dir) if labels_dir is not None else Path(episode).parent
+    return d / f"{Path(episode).stem}.mask.png"
+
+
+def read_mask_png(path: Path, size: int) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        m = np.asarray(im.convert("L"))
+    if m.shape != (size, size):
+        raise DataError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, expected {size}x{size}")
+    return (m > 127).astype(np.uint8)
+
+
+def episode_files(root: Path) -> list:
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"{root}: dataset folder not found")
+    files = sorted(p for p in root.iterdir() if p.suffix == ".safetensors")
+    if not files:
+        raise DataError(f"{root}: no episode files (*.safetensors); run `ardup-gpu sim collect` first")
+    return files
+
+
+def load_dataset(root, labels_dirs=(), limit: int | None = None) -> Dataset:
+    """Every episode of `root` into RAM; pseudo masks from `root` and each of `labels_dirs`."""
+    files = episode_files(root)
+    if limit is not None:
+        files = files[:limit]
+    first = load_episode(files[0])
+    s = first["frames"].shape[1]
+    n = len(files)
+    frames = np.empty((n, FRAMES, s, s, 3), np.uint8)
+    actions = np.empty((n, FRAMES - 1, ACTION_DIM), np.float32)
+    gt = np.empty((n, s, s), np.uint8)
+    pseudo = np.zeros((n, s, s), np.uint8)
+    has = np.zeros(n, bool)
+    metas = []
+    search = [Path(root)] + [Path(d) for d in labels_dirs]
+    for i, f in enumerate(files):
+        ep = first if i == 0 else load_episode(f, s)
+        frames[i], actions[i], gt[i] = ep["frames"], ep["actions"], ep["active_mask"]
+        metas.append(ep["meta"])
+        for d in search:
+            mp = pseudo_mask_path(f, d)
+            if mp.exists():
+                pseudo[i], has[i] = read_mask_png(mp, s), True
+                break
+    return Dataset(
+        root=Path(root),
+        files=files,
+        frames=frames,
+        actions=actions,
+        gt_masks=(gt != 0).astype(np.uint8),
+        instructions=[m["instruction"] for m in metas],
+        tasks=[m["task"] for m in metas],
+        instances=[f"{m['task']}-s{int(m['seed']):06}" for m in metas],
+        pseudo_masks=pseudo,
+        has_label=has,
+        meta=metas,
+    )
+
+
+def _hash01(name: str) -> float:
+    return zlib.crc32(name.encode()) / 2**32
+
+
+def split_indices(instances, val_fraction: float = 0.05):
+    """-> (train idx, val idx) as int arrays, by hashed instance name (stable as data grows)."""
+    val = np.array([_hash01(x) < val_fraction for x in instances], bool)
+    idx = np.arange(len(instances))
+    return idx[~val], idx[val]
+
+
+def label_subset(files, instances, n: int, val_fraction: float = 0.05) -> list:
+    """The first `n` training-split episode files in a hashed order: which clips to pseudo-label.
+
+    The order depends only on the file names, so a larger `n` extends a smaller one.
+    """
+    train, _ = split_indices(instances, val_fraction)
+    order = sorted(train, key=lambda i: (_hash01("label:" + Path(files[i]).name), Path(files[i]).name))
+    return [files[i] for i in order[:n]]
+
+
+def action_stats(actions: np.ndarray) -> tuple[list, list]:
+    """Per-dimension mean and std over [N, 6, 7] actions (std floored at MIN_ACTION_STD)."""
+    a = actions.reshape(-1, actions.shape[-1]).astype(np.float64)
+    mean = a.mean(0)
+    std = np.maximum(a.std(0), MIN_ACTION_STD)
+    return [float(x) for x in mean], [float(x) for x in std]
+
+
+def to_unit_range(frames_u8):
+    """u8 [..., S, S, 3] (numpy or torch) -> f32 torch [..., 3, S, S] in [-1, 1]."""
+    import torch
+
+    x = torch.as_tensor(frames_u8)
+    x = x.movedim(-1, -3).float()
+    return x / 127.5 - 1.0
+
+
+def active_images(x0_u8: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """o = x0 * M + white * (1 - M), as `ardup-gpu label` writes `<stem>.active.png`."""
+    return np.where(masks[..., None] != 0, x0_u8, np.uint8(255)).astype(np.uint8)

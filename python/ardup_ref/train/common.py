@@ -1,0 +1,275 @@
+"""The training loop every model shares: AdamW with warm-up and cosine decay, EMA, gradient
+clipping, bf16 autocast, JSONL loss log + loss.png, atomic checkpoints and exact resume.
+
+A model is a `Task`: it builds its network, draws a batch and computes a loss, all from one
+`torch.Generator`, so that the generator state in the checkpoint is the whole randomness of
+the run and a resumed run repeats an uninterrupted one (bit-exact in fp32).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+CHECKPOINT = "checkpoint.pt"
+LOG = "loss.jsonl"
+PLOT = "loss.png"
+STOPPED_EXIT = 130  # exit code after a signal-triggered checkpoint, so a driver stops too
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1000
+    batch: int = 32
+    lr: float = 2e-4
+    warmup: int = 500
+    min_lr_ratio: float = 0.1  # cosine decay ends at lr * min_lr_ratio
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.999)
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    precision: str = "bf16"  # "bf16" (CPU autocast, fp32 master weights) or "fp32"
+    checkpoint_every: int = 500
+    log_every: int = 25
+    seed: int = 0
+    threads: int = 2
+    extra: dict = field(default_factory=dict)  # model-specific settings
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up, then cosine decay to lr * min_lr_ratio at the last step."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    span = max(1, cfg.steps - cfg.warmup)
+    p = min(1.0, (step - cfg.warmup) / span)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+class EMA:
+    """Exponential moving average of parameters and buffers; warm-up decay min(d, (1+n)/(10+n))."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for e, p in zip(self.model.parameters(), model.parameters()):
+            e.mul_(d).add_(p.detach(), alpha=1 - d)
+        for e, b in zip(self.model.buffers(), model.buffers()):
+            e.copy_(b)
+
+
+class Task:
+    """One trainable model. Subclasses set `name` and implement the three methods."""
+
+    name = "task"
+
+    def build(self) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def batch(self, gen: torch.Generator, size: int):
+        raise NotImplementedError
+
+    def loss(self, model: torch.nn.Module, batch, gen: torch.Generator) -> torch.Tensor:
+        raise NotImplementedError
+
+    def summary(self) -> dict:
+        """Facts about the data for the run's config.json."""
+        return {}
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class StopFlag:
+    """SIGTERM/SIGINT set a flag; the loop checkpoints at the end of the current step."""
+
+    def __init__(self):
+        self.signal = None
+        self._old = {}
+
+    def __enter__(self):
+        for s in (signal.SIGTERM, signal.SIGINT):
+            self._old[s] = signal.signal(s, self._set)
+        return self
+
+    def _set(self, signum, _frame):
+        self.signal = signum
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def read_log(run: Path) -> list:
+    p = Path(run) / LOG
+    if not p.exists():
+        return []
+    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
+
+def _truncate_log(run: Path, step: int) -> None:
+    """Drop log lines past the checkpoint's step, so that a resumed run does not repeat them."""
+    rows = [r for r in read_log(run) if r["step"] <= step]
+    atomic_write_text(Path(run) / LOG, "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def plot_losses(run: Path) -> None:
+    rows = read_log(run)
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    keys = sorted({k for r in rows for k in r if k.startswith("loss")})
+    for k in keys:
+        pts = [(r["step"], r[k]) for r in rows if k in r]
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], label=k)
+    ax.set_xlabel("step")
+    ax.set_yscale("log")
+    ax.set_title(Path(run).name)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    tmp = Path(run) / (PLOT + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, Path(run) / PLOT)
+
+
+class Trainer:
+    def __init__(self, task: Task, cfg: TrainConfig, run: Path, quiet: bool = False):
+        self.task, self.cfg, self.run, self.quiet = task, cfg, Path(run), quiet
+        self.run.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.seed)
+        self.model = task.build()
+        self.ema = EMA(self.model, cfg.ema_decay)
+        self.opt = torch.optim.AdamW(
+            self.model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay
+        )
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.step = 0
+        if (self.run / CHECKPOINT).exists():
+            self._load()
+        else:
+            _truncate_log(self.run, -1)
+        atomic_write_text(
+            self.run / "config.json",
+            json.dumps({"model": task.name, "train": cfg.to_dict(), "data": task.summary()}, indent=2, sort_keys=True),
+        )
+
+    # -- checkpoints ---------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "ema": self.ema.model.state_dict(),
+            "opt": self.opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "train": self.cfg.to_dict(),
+            "task": self.task.name,
+        }
+
+    def save(self) -> None:
+        atomic_torch_save(self.state(), self.run / CHECKPOINT)
+
+    def _load(self) -> None:
+        path = self.run / CHECKPOINT
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        if ck.get("task") != self.task.name:
+            raise ValueError(f"{path}: checkpoint is for model {ck.get('task')!r}, not {self.task.name!r}")
+        self.model.load_state_dict(ck["model"])
+        self.ema.model.load_state_dict(ck["ema"])
+        self.opt.load_state_dict(ck["opt"])
+        self.gen.set_state(ck["gen"])
+        torch.set_rng_state(ck["torch_rng"])
+        self.step = int(ck["step"])
+        _truncate_log(self.run, self.step)
+        if not self.quiet:
+            print(f"{self.task.name}: resumed at step {self.step} from {path}", flush=True)
+
+    # -- loop ----------------------------------------------------------------
+    def _autocast(self):
+        if self.cfg.precision == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        if self.cfg.precision == "fp32":
+            return torch.autocast("cpu", enabled=False)
+        raise ValueError(f"precision must be bf16 or fp32, got {self.cfg.precision!r}")
+
+    def train_step(self) -> float:
+        for g in self.opt.param_groups:
+            g["lr"] = lr_at(self.cfg, self.step)
+        self.model.train()
+        batch = self.task.batch(self.gen, self.cfg.batch)
+        with self._autocast():
+            loss = self.task.loss(self.model, batch, self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.opt.step()
+        self.ema.update(self.model, self.step)
+        self.step += 1
+        return float(loss.detach())
+
+    def fit(self, steps: int | None = None) -> int:
+        """Train to `steps` (default cfg.steps). Returns 0, or STOPPED_EXIT after a signal."""
+        end = self.cfg.steps if steps is None else steps
+        log = open(self.run / LOG, "a")
+        window, t_window, t0 = [], time.time(), time.time()
+        code = 0
+        with StopFlag() as stop:
+            while self.step < end:
+                window.append(self.train_step())
+                if self.step % self.cfg.log_every == 0 or self.step == end:
+                    dt = (time.time() - t_window) / len(window)
+                    row = {"step": self.step, "loss": sum(window) / len(window), "lr": lr_at(self.cfg, self.step - 1), "s_per_step": dt}
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
+                    if not self.quiet:
+                        eta = (end - self.step) * dt / 3600
+                        print(f"{self.task.name} step {self.step}/{end} loss {row['loss']:.5f} {dt:.3f} s/step eta {eta:.2f} h", flush=True)
+                    window, t_window = [], time.time()
+                if self.step % self.cfg.checkpoint_every == 0 or self.step == end:
+                    self.save()
+                    plot_losses(self.run)
+                if stop.signal is not None:
+                    self.save()
+                    plot_losses(self.run)
+                    if not self.quiet:
+                        print(f"{self.task.name}: signal {stop.signal}: checkpoint at step {self.step}", flush=True)
+                    code = STOPPED_EXIT
+                    break
+        log.close()
+        if not self.quiet and code == 0:
+            print(f"{self.task.name}: done, {self.step} steps in this process {time.time() - t0:.0f} s", flush=True)
+        return code

@@ -1,0 +1,232 @@
+"""What each `python -m ardup_ref.train MODEL` command does: load data, train, finish (EMA
+weights to RUN/MODEL.safetensors and a few quality numbers in RUN/metrics.json)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import data as D
+from ..export import save_component
+from .common import Trainer, atomic_write_text
+from .configs import train_config
+from .label import chunk_dirs
+
+
+def _runs_root(args) -> Path:
+    if args.runs is not None:
+        return args.runs
+    if args.run is not None:
+        return args.run.parent
+    raise ValueError("give --run RUN_DIR or --runs RUNS_ROOT")
+
+
+def _run_dir(args) -> Path:
+    return args.run if args.run is not None else _runs_root(args) / args.model
+
+
+def _labels_dirs(args) -> list:
+    out = []
+    for d in args.labels:
+        chunks = chunk_dirs(d)
+        out += chunks if chunks else [d]
+    return out
+
+
+def _need_data(args) -> D.Dataset:
+    if args.data is None:
+        raise ValueError(f"{args.model}: --data DIR (a sim collect folder) is required")
+    t = time.time()
+    ds = D.load_dataset(args.data, _labels_dirs(args), limit=args.limit)
+    print(f"data: {len(ds)} clips ({ds.has_label.sum()} pseudo-labelled) from {args.data} in {time.time() - t:.0f} s", flush=True)
+    return ds
+
+
+def save_atomic(path: Path, model, component: str, dtype: str = "f32") -> None:
+    tmp = path.with_name(path.stem + ".tmp.safetensors")
+    save_component(tmp, model, component, dtype)
+    os.replace(tmp, path)
+
+
+def _cfg(args):
+    cfg = train_config(
+        args.model, args.config, steps=args.steps, batch=args.batch, lr=args.lr, precision=args.precision,
+        threads=args.threads, seed=args.seed, checkpoint_every=args.checkpoint_every,
+    )
+    torch.set_num_threads(cfg.threads)
+    return cfg
+
+
+def _vae_path(args) -> Path:
+    p = _runs_root(args) / "vae" / "vae.safetensors"
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: the trained VAE is missing; run `python -m ardup_ref.train vae` first")
+    return p
+
+
+def _latents(args, ds):
+    from .prep import frame_latents
+
+    return frame_latents(ds, _vae_path(args), _runs_root(args) / "latents" / "frames.pt")
+
+
+# ---------------------------------------------------------------------------
+def run_vae(args) -> int:
+    from .vae import VAETask, default_vae_config, encode_frames, latent_std, reconstruct, tiny_vae_config
+
+    cfg = _cfg(args)
+    ds = _need_data(args)
+    train, val = D.split_indices(ds.instances)
+    frames = ds.frames[train].reshape(-1, *ds.frames.shape[2:])
+    vcfg = tiny_vae_config() if args.tiny else default_vae_config()
+    task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)})
+    run = _run_dir(args)
+    tr = Trainer(task, cfg, run)
+    code = tr.fit()
+    if code != 0:
+        return code
+    model = tr.ema.model.eval()
+    # Latent scale: unit variance for the diffusion models (1/std of posterior-mean latents).
+    val_frames = ds.frames[val].reshape(-1, *ds.frames.shape[2:])
+    sample = val_frames[np.random.default_rng(0).permutation(len(val_frames))[:2048]]
+    std = latent_std(encode_frames(model, sample))
+    model.cfg.scaling_factor = 1.0 / std
+    rec = reconstruct(model, sample[:512])
+    x = D.to_unit_range(sample[:512])
+    l1 = float((rec - x).abs().mean())
+    l1_u8 = l1 * 127.5
+    # Error on the moving objects only: ground-truth masks of the x0 frames in the sample set.
+    write_recon_png(run / "recon.png", sample[:16], rec[:16])
+    metrics = {"val_l1": l1, "val_l1_u8": l1_u8, "latent_std": std, "scaling_factor": 1.0 / std,
+               "steps": tr.step, "val_frames": int(len(sample))}
+    atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=2))
+    save_atomic(run / "vae.safetensors", model, "vae")
+    print(f"vae: val L1 {l1:.4f} ({l1_u8:.2f}/255), latent std {std:.4f} -> scaling_factor {1 / std:.4f}; {run / 'vae.safetensors'}", flush=True)
+    return 0
+
+
+def write_recon_png(path: Path, frames_u8, rec) -> None:
+    """Rows: originals, reconstructions, |difference| x4; each tile upscaled x4 (nearest)."""
+    from PIL import Image
+
+    orig = np.asarray(frames_u8)
+    r = ((rec.permute(0, 2, 3, 1).numpy() + 1) * 127.5).round().clip(0, 255).astype(np.uint8)
+    diff = np.clip(np.abs(orig.astype(np.int16) - r.astype(np.int16)) * 4, 0, 255).astype(np.uint8)
+    rows = [np.concatenate(list(a), axis=1) for a in (orig, r, diff)]
+    img = np.concatenate(rows, axis=0).repeat(4, 0).repeat(4, 1)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    Image.fromarray(img).save(tmp)
+    os.replace(tmp, path)
+
+
+def run_encode(args) -> int:
+    ds = _need_data(args)
+    t = time.time()
+    z = _latents(args, ds)
+    print(f"encode: latents {list(z.shape)} std {float(z.std()):.4f} mean {float(z.mean()):.4f} in {time.time() - t:.0f} s", flush=True)
+    return 0
+
+
+def run_idm(args) -> int:
+    from .idm import IDMTask
+
+    cfg = _cfg(args)
+    ds = _need_data(args)
+    z = _latents(args, ds)
+    train, val = D.split_indices(ds.instances)
+    mean, std = D.action_stats(ds.actions[train])
+    task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny)
+    run = _run_dir(args)
+    tr = Trainer(task, cfg, run)
+    code = tr.fit()
+    if code != 0:
+        return code
+    model = tr.ema.model.eval()
+    m = task.evaluate(model, z[val], torch.from_numpy(ds.actions[val]))
+    m["steps"] = tr.step
+    atomic_write_text(run / "metrics.json", json.dumps(m, indent=2))
+    save_atomic(run / "idm.safetensors", model, "idm")
+    print(f"idm: val {json.dumps(m)}", flush=True)
+    return 0
+
+
+def run_diffusion(args) -> int:
+    from .diffusion import DiffusionTask, unet_config
+    from .prep import active_latents, text_embeddings
+
+    cfg = _cfg(args)
+    ds = _need_data(args)
+    z = _latents(args, ds)
+    train, val = D.split_indices(ds.instances)
+    name = args.model
+    use_o = name in ("active_region", "planner")
+    clips = cfg.extra.get("clips", "labelled")
+    if clips == "labelled":
+        # The planner without o sees the same clips as the one with o (a fair ablation).
+        train = train[ds.has_label[train]]
+        if len(train) == 0:
+            raise ValueError(f"{name}: no pseudo-labelled training clips; run the label stage (--labels DIR)")
+    elif clips != "all" or use_o:
+        raise ValueError(f"{name}: `clips` must be 'labelled'{'' if use_o else ' or all'}, got {clips!r}")
+    text = text_embeddings(ds.instructions, _runs_root(args) / "latents" / "text.pt")[train]
+    z0 = z[train, 0]
+    conds = []
+    if name == "active_region":
+        target = active_latents(ds, train, _vae_path(args))[:, None]
+        conds = [z0]
+    else:
+        target = z[train, 1:]
+        if use_o:
+            conds = [active_latents(ds, train, _vae_path(args)), z0]
+        else:
+            conds = [z0]
+    ucfg = unet_config(name, tiny=args.tiny, latent_hw=z.shape[-2:])
+    task = DiffusionTask(name, ucfg, target, conds, text, p_uncond=float(cfg.extra.get("p_uncond", 0.1)),
+                         summary={"clips": int(len(train)), "clip_set": clips, "dataset": str(args.data)})
+    run = _run_dir(args)
+    tr = Trainer(task, cfg, run)
+    code = tr.fit()
+    if code != 0:
+        return code
+    model = tr.ema.model.eval()
+    m = {"steps": tr.step, "final_loss": tr_final_loss(run)}
+    atomic_write_text(run / "metrics.json", json.dumps(m, indent=2))
+    save_atomic(run / f"{name}.safetensors", model, "planner" if name.startswith("planner") else name)
+    print(f"{name}: done, {json.dumps(m)}", flush=True)
+    return 0
+
+
+def tr_final_loss(run: Path):
+    from .common import read_log
+
+    rows = read_log(run)[-20:]
+    return sum(r["loss"] for r in rows) / len(rows) if rows else None
+
+
+def run_export(args) -> int:
+    from .export_all import export_all
+
+    if args.out is None:
+        raise ValueError("export: --out WEIGHTS_DIR is required")
+    export_all(_runs_root(args), args.out, args.dtype)
+    return 0
+
+
+COMMANDS = {
+    "vae": run_vae,
+    "encode": run_encode,
+    "idm": run_idm,
+    "active_region": run_diffusion,
+    "planner": run_diffusion,
+    "planner_no_ar": run_diffusion,
+    "export": run_export,
+}
+
+
+def run_command(args) -> int:
+    return COMMANDS[args.model](args)

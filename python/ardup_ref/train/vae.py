@@ -1,0 +1,92 @@
+"""KL-VAE f=4 (torch_cpu.md config e) on single frames: L1 + a small KL.
+
+The KL weight is LDM's 1e-6 on their scale: LDM sums the L1 over pixels and the KL over latent
+elements per image; here the L1 is a per-pixel mean, so the KL sum is divided by the pixel
+count, which keeps the same balance. Training uses a posterior sample (LDM); the exported
+encoder and the latent cache use the posterior mean.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..data import to_unit_range
+from ..vae import AutoencoderKL, VAEConfig
+from .common import Task
+
+KL_WEIGHT = 1e-6
+
+
+def default_vae_config() -> VAEConfig:
+    """DefaultConfigs::ardup().vae in src/pipeline/models.rs, trained at unit latent scale."""
+    return VAEConfig(block_out_channels=[32, 64, 128], layers_per_block=1, latent_channels=4, scaling_factor=1.0)
+
+
+def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor) -> tuple:
+    """-> (total, l1, kl per image). x [N, 3, S, S] in [-1, 1]; noise like the latent."""
+    mean, logvar = model.encode_moments(x)
+    z = mean + torch.exp(0.5 * logvar) * noise
+    rec = model.decoder(model.post_quant_conv(z))
+    l1 = (rec.float() - x).abs().mean()
+    mean, logvar = mean.float(), logvar.float()
+    kl = 0.5 * (mean.pow(2) + logvar.exp() - 1.0 - logvar).flatten(1).sum(1).mean()
+    pixels = x[0].numel()
+    return l1 + KL_WEIGHT * kl / pixels, l1, kl
+
+
+class VAETask(Task):
+    name = "vae"
+
+    def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None):
+        """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips)."""
+        self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
+        self.cfg = cfg or default_vae_config()
+        self._summary = summary or {}
+        f = self.cfg.downsample_factor
+        self.latent_hw = (self.frames.shape[1] // f, self.frames.shape[2] // f)
+
+    def build(self):
+        return AutoencoderKL(self.cfg)
+
+    def batch(self, gen, size):
+        idx = torch.randint(0, self.frames.shape[0], (size,), generator=gen)
+        x = to_unit_range(self.frames[idx])
+        noise = torch.randn((size, self.cfg.latent_channels, *self.latent_hw), generator=gen)
+        return x, noise
+
+    def loss(self, model, batch, gen):
+        x, noise = batch
+        total, _, _ = vae_loss(model, x, noise)
+        return total
+
+    def summary(self):
+        return {"frames": int(self.frames.shape[0]), **self._summary}
+
+
+@torch.no_grad()
+def encode_frames(model: AutoencoderKL, frames_u8, batch: int = 256) -> torch.Tensor:
+    """u8 [M, S, S, 3] -> posterior-mean latents [M, C, h, w] times the model's scaling_factor."""
+    model.eval()
+    out = []
+    for i in range(0, len(frames_u8), batch):
+        out.append(model.encode(to_unit_range(frames_u8[i : i + batch])).float())
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def reconstruct(model: AutoencoderKL, frames_u8) -> torch.Tensor:
+    """u8 [M, S, S, 3] -> reconstructions in [-1, 1], [M, 3, S, S] (posterior mean)."""
+    model.eval()
+    x = to_unit_range(frames_u8)
+    return model.decode(model.encode(x)).clamp(-1, 1)
+
+
+def latent_std(latents: torch.Tensor) -> float:
+    """One std over all latent elements (LDM's scale_factor = 1/std of the first batch; here of many)."""
+    return float(latents.double().std())
+
+
+def tiny_vae_config() -> VAEConfig:
+    """A few-thousand-parameter VAE of the same structure, for tests and smoke runs."""
+    return VAEConfig(block_out_channels=[8, 16, 16], layers_per_block=1, latent_channels=4, norm_num_groups=8, scaling_factor=1.0)

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The whole ARDuP training chain (python/ardup_ref/train/all.py): collect, vae, encode, idm,
+# label, active_region, planner, planner_no_ar, export. Every stage resumes, and is skipped
+# when its output exists: rerun the same command after an interruption.
+#
+#   PYTHON=venv/bin/python ARDUP_BIN=target/release/ardup-gpu \
+#     nohup nice -n 19 python/scripts/train_all.sh > runs/train_all.log 2>&1 &
+#
+# PYTHON: an interpreter with torch (default: python/.venv/bin/python, else python3).
+# ARDUP_BIN: the ardup-gpu binary (default: target/release/ardup-gpu, else ardup-gpu on PATH).
+# Extra arguments go to the driver (--data, --labels, --runs, --config, --only, ...).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"   # python/
+repo="$(dirname "$here")"
+if [[ -z "${PYTHON:-}" ]]; then
+  if [[ -x "$here/.venv/bin/python" ]]; then PYTHON="$here/.venv/bin/python"; else PYTHON=python3; fi
+fi
+if [[ -z "${ARDUP_BIN:-}" ]]; then
+  if [[ -x "$repo/target/release/ardup-gpu" ]]; then ARDUP_BIN="$repo/target/release/ardup-gpu"; else ARDUP_BIN=ardup-gpu; fi
+fi
+export ARDUP_BIN
+# Mesa's lavapipe warns without a runtime dir; the label stage runs on it.
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
+export PYTHONPATH="$here${PYTHONPATH:+:$PYTHONPATH}"
+cd "$here"
+exec "$PYTHON" -m ardup_ref.train.all "$@"
