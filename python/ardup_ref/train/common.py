@@ -40,7 +40,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 25
     seed: int = 0
-    threads: int = 2
+    # 0 = auto: start at 1 and re-measure 1 against 2 every `probe_every` steps. On this
+    # shared 2-core machine at nice 19, 2 threads ran a VAE step 5x slower than 1 while
+    # other jobs held the cores (the threads wait on each other), and 1.75x faster when idle.
+    threads: int = 0
+    probe_every: int = 1000
     extra: dict = field(default_factory=dict)  # model-specific settings
 
     def to_dict(self) -> dict:
@@ -165,6 +169,45 @@ def plot_losses(run: Path) -> None:
     os.replace(tmp, Path(run) / PLOT)
 
 
+class ThreadTuner:
+    """Picks torch's thread count (1 or 2) by the median wall time of short probe windows."""
+
+    WINDOW = 10
+
+    def __init__(self, threads: int, probe_every: int, quiet: bool):
+        self.auto = threads == 0
+        self.current = 1 if self.auto else threads
+        self.probe_every, self.quiet = probe_every, quiet
+        self.next_probe = self.WINDOW
+        self.recent, self.probe, self.base = [], None, None
+        torch.set_num_threads(self.current)
+
+    def after_step(self, step: int, seconds: float) -> None:
+        if not self.auto:
+            return
+        if self.probe is not None:
+            self.probe.append(seconds)
+            # One step at twice the baseline ends the probe early: no need to lose ten.
+            if len(self.probe) == self.WINDOW or seconds > 2 * self.base:
+                alt = sorted(self.probe)[len(self.probe) // 2]
+                keep = alt < self.base and len(self.probe) == self.WINDOW
+                if not self.quiet:
+                    print(f"threads: {self.current} -> {alt:.3f} s/step against {self.base:.3f}: "
+                          f"{'keeping' if keep else 'back to'} {self.current if keep else 3 - self.current}", flush=True)
+                if not keep:
+                    self.current = 3 - self.current
+                    torch.set_num_threads(self.current)
+                self.probe, self.recent = None, []
+                self.next_probe = step + self.probe_every
+            return
+        self.recent = (self.recent + [seconds])[-self.WINDOW :]
+        if step >= self.next_probe and len(self.recent) == self.WINDOW:
+            self.base = sorted(self.recent)[self.WINDOW // 2]
+            self.current = 3 - self.current
+            torch.set_num_threads(self.current)
+            self.probe = []
+
+
 class Trainer:
     def __init__(self, task: Task, cfg: TrainConfig, run: Path, quiet: bool = False):
         self.task, self.cfg, self.run, self.quiet = task, cfg, Path(run), quiet
@@ -247,17 +290,20 @@ class Trainer:
         log = open(self.run / LOG, "a")
         window, t_window, t0 = [], time.time(), time.time()
         code = 0
+        tuner = ThreadTuner(self.cfg.threads, self.cfg.probe_every, self.quiet)
         with StopFlag() as stop:
             while self.step < end:
+                ts = time.time()
                 window.append(self.train_step())
+                tuner.after_step(self.step, time.time() - ts)
                 if self.step % self.cfg.log_every == 0 or self.step == end:
                     dt = (time.time() - t_window) / len(window)
-                    row = {"step": self.step, "loss": sum(window) / len(window), "lr": lr_at(self.cfg, self.step - 1), "s_per_step": dt}
+                    row = {"step": self.step, "loss": sum(window) / len(window), "lr": lr_at(self.cfg, self.step - 1), "s_per_step": dt, "threads": tuner.current}
                     log.write(json.dumps(row) + "\n")
                     log.flush()
                     if not self.quiet:
                         eta = (end - self.step) * dt / 3600
-                        print(f"{self.task.name} step {self.step}/{end} loss {row['loss']:.5f} {dt:.3f} s/step eta {eta:.2f} h", flush=True)
+                        print(f"{self.task.name} step {self.step}/{end} loss {row['loss']:.5f} {dt:.3f} s/step ({tuner.current} threads) eta {eta:.2f} h", flush=True)
                     window, t_window = [], time.time()
                 if self.step % self.cfg.checkpoint_every == 0 or self.step == end:
                     self.save()

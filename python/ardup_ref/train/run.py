@@ -47,6 +47,15 @@ def _need_data(args) -> D.Dataset:
     return ds
 
 
+def _eval_split(ds):
+    """(train, val); a dataset too small for a validation instance is scored on its training clips."""
+    train, val = D.split_indices(ds.instances)
+    if len(val) == 0:
+        print("warning: no validation instance in this dataset; metrics use training clips", flush=True)
+        val = train
+    return train, val
+
+
 def save_atomic(path: Path, model, component: str, dtype: str = "f32") -> None:
     tmp = path.with_name(path.stem + ".tmp.safetensors")
     save_component(tmp, model, component, dtype)
@@ -58,7 +67,8 @@ def _cfg(args):
         args.model, args.config, steps=args.steps, batch=args.batch, lr=args.lr, precision=args.precision,
         threads=args.threads, seed=args.seed, checkpoint_every=args.checkpoint_every,
     )
-    torch.set_num_threads(cfg.threads)
+    # Threads for data preparation; the training loop tunes its own (common.ThreadTuner).
+    torch.set_num_threads(cfg.threads or 2)
     return cfg
 
 
@@ -81,7 +91,7 @@ def run_vae(args) -> int:
 
     cfg = _cfg(args)
     ds = _need_data(args)
-    train, val = D.split_indices(ds.instances)
+    train, val = _eval_split(ds)
     frames = ds.frames[train].reshape(-1, *ds.frames.shape[2:])
     vcfg = tiny_vae_config() if args.tiny else default_vae_config()
     task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)})
@@ -138,7 +148,7 @@ def run_idm(args) -> int:
     cfg = _cfg(args)
     ds = _need_data(args)
     z = _latents(args, ds)
-    train, val = D.split_indices(ds.instances)
+    train, val = _eval_split(ds)
     mean, std = D.action_stats(ds.actions[train])
     task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny)
     run = _run_dir(args)

@@ -1,0 +1,74 @@
+"""Latent inverse dynamics (torch_cpu.md config f): adjacent frame latents -> normalised action.
+
+Pairs are (z_t, z_t+1) with t = 0..5 of each clip, as `ardup-gpu plan` forms them from z0 and
+the six planned latents. The target is (a - mean) / std per dimension, with the training
+split's statistics stored in the config, so the exported file denormalises by itself.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as Fn
+
+from ..data import ACTION_NAMES
+from ..idm import IDMConfig, LatentIDM
+from .common import Task
+
+
+def idm_config(latent_hw, mean, std, tiny: bool = False) -> IDMConfig:
+    """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages)."""
+    return IDMConfig(
+        latent_channels=4,
+        latent_size=[int(latent_hw[0]), int(latent_hw[1])],
+        channels=[8, 8] if tiny else [64, 64, 64],
+        blocks_per_stage=1,
+        norm_groups=8,
+        norm_eps=1e-5,
+        action_dim=len(ACTION_NAMES),
+        action_names=list(ACTION_NAMES),
+        action_mean=list(mean),
+        action_std=list(std),
+    )
+
+
+class IDMTask(Task):
+    name = "idm"
+
+    def __init__(self, z, actions, mean, std, tiny: bool = False):
+        """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units."""
+        self.z = z.float()
+        self.cfg = idm_config(z.shape[-2:], mean, std, tiny)
+        m, s = torch.tensor(mean), torch.tensor(std)
+        self.target = ((actions.float() - m) / s).float()
+
+    def build(self):
+        return LatentIDM(self.cfg)
+
+    def batch(self, gen, size):
+        n, f = self.z.shape[:2]
+        clip = torch.randint(0, n, (size,), generator=gen)
+        t = torch.randint(0, f - 1, (size,), generator=gen)
+        pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
+        return pair, self.target[clip, t]
+
+    def loss(self, model, batch, gen):
+        pair, y = batch
+        return Fn.mse_loss(model(pair).float(), y)
+
+    def summary(self):
+        return {"clips": int(self.z.shape[0]), "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
+
+    @torch.no_grad()
+    def evaluate(self, model, z, actions) -> dict:
+        """Validation: normalised MSE, and mean |error| per action dimension in dataset units."""
+        n, f = z.shape[:2]
+        pairs = torch.stack([z[:, :-1], z[:, 1:]], dim=2).reshape(n * (f - 1), 2, *z.shape[2:])
+        pred = torch.cat([model(pairs[i : i + 1024]) for i in range(0, len(pairs), 1024)])
+        a = actions.reshape(-1, actions.shape[-1]).float()
+        y = model.normalize(a)
+        err = (model.denormalize(pred) - a).abs().mean(0)
+        return {
+            "val_mse_normalised": float(Fn.mse_loss(pred, y)),
+            "val_mae": {k: float(v) for k, v in zip(self.cfg.action_names, err)},
+            "val_pairs": int(len(pairs)),
+        }

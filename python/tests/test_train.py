@@ -1,0 +1,249 @@
+"""Training pipeline: losses fall, resume is exact, signals checkpoint, exports load strictly,
+datasets are read and rejected with clear errors. Tiny configs, one thread, a few seconds."""
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import save_file
+
+from ardup_ref import data as D
+from ardup_ref.export import load_component
+from ardup_ref.train.common import CHECKPOINT, STOPPED_EXIT, TrainConfig, Trainer, lr_at, read_log
+from ardup_ref.train.configs import train_config
+from ardup_ref.train.diffusion import DiffusionTask, unet_config
+from ardup_ref.train.export_all import export_all
+from ardup_ref.train.idm import IDMTask
+from ardup_ref.train.run import save_atomic
+from ardup_ref.train.vae import VAETask, tiny_vae_config
+
+S = 16  # frame side of the synthetic data (latents 4x4)
+
+
+def synthetic_frames(n, seed=0):
+    """Coloured squares on a grey table, u8 [n, S, S, 3]: learnable in a few steps."""
+    g = np.random.default_rng(seed)
+    f = np.full((n, S, S, 3), 128, np.uint8)
+    for i in range(n):
+        y, x = g.integers(0, S - 4, 2)
+        f[i, y : y + 4, x : x + 4] = g.integers(0, 256, 3)
+    return f
+
+
+def latents(n, frames=7, hw=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.randn(n, 1, 4, hw, hw, generator=g)
+    drift = torch.linspace(0, 1, frames).view(1, frames, 1, 1, 1)
+    return base + drift * torch.randn(n, 1, 4, hw, hw, generator=g)
+
+
+def tasks():
+    n = 12
+    z = latents(n)
+    # Actions that the latent pairs determine: the mean latent change per channel.
+    dz = (z[:, 1:] - z[:, :-1]).mean(dim=(-1, -2))
+    acts = torch.cat([dz, torch.zeros(n, 6, 3)], dim=-1)
+    text = torch.nn.functional.normalize(torch.randn(n, 384, generator=torch.Generator().manual_seed(2)), dim=-1)
+    psi = unet_config("active_region", tiny=True)
+    phi = unet_config("planner", tiny=True)
+    phi_no = unet_config("planner_no_ar", tiny=True)
+    return {
+        "vae": VAETask(synthetic_frames(32), tiny_vae_config()),
+        "idm": IDMTask(z, acts, [0.0] * 7, [1.0] * 7, tiny=True),
+        "active_region": DiffusionTask("active_region", psi, z[:, :1], [z[:, 0]], text),
+        "planner": DiffusionTask("planner", phi, z[:, 1:], [z[:, 3], z[:, 0]], text),
+        "planner_no_ar": DiffusionTask("planner_no_ar", phi_no, z[:, 1:], [z[:, 0]], text),
+    }
+
+
+def fixed_loss(task, model, seed=123, size=16):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        return float(task.loss(model, task.batch(g, size), g))
+
+
+def cfg(**kw):
+    base = dict(steps=40, batch=8, lr=3e-3, warmup=5, precision="fp32", checkpoint_every=1000, log_every=5, threads=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.mark.parametrize("name", ["vae", "idm", "active_region", "planner", "planner_no_ar"])
+def test_a_few_steps_reduce_the_loss(tmp_path, name):
+    task = tasks()[name]
+    tr = Trainer(task, cfg(steps=40 if name != "planner" else 30), tmp_path, quiet=True)
+    before = fixed_loss(task, tr.model)
+    assert tr.fit() == 0
+    after = fixed_loss(task, tr.model)
+    assert after < 0.8 * before, (name, before, after)
+    rows = read_log(tmp_path)
+    assert rows[-1]["step"] == tr.cfg.steps and all(np.isfinite(r["loss"]) for r in rows)
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+
+
+def state_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_is_bit_exact_in_fp32(tmp_path):
+    c = cfg(steps=8, lr=1e-3)
+    straight = Trainer(tasks()["planner"], c, tmp_path / "a", quiet=True)
+    straight.fit()
+    first = Trainer(tasks()["planner"], c, tmp_path / "b", quiet=True)
+    first.fit(steps=3)
+    assert (tmp_path / "b" / CHECKPOINT).exists()
+    resumed = Trainer(tasks()["planner"], c, tmp_path / "b", quiet=True)
+    assert resumed.step == 3
+    resumed.fit()
+    assert state_equal(straight.model.state_dict(), resumed.model.state_dict())
+    assert state_equal(straight.ema.model.state_dict(), resumed.ema.model.state_dict())
+    sa, sb = straight.opt.state_dict()["state"], resumed.opt.state_dict()["state"]
+    assert all(state_equal(sa[k], sb[k]) for k in sa)
+    assert torch.equal(straight.gen.get_state(), resumed.gen.get_state())
+    # The log has each step once.
+    steps = [r["step"] for r in read_log(tmp_path / "b")]
+    assert steps == sorted(set(steps))
+
+
+def test_sigterm_checkpoints_and_exits_130(tmp_path):
+    task = tasks()["idm"]
+    real_loss = task.loss
+    calls = []
+
+    def loss_then_signal(model, batch, gen):
+        calls.append(1)
+        if len(calls) == 4:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_loss(model, batch, gen)
+
+    task.loss = loss_then_signal
+    tr = Trainer(task, cfg(steps=50), tmp_path, quiet=True)
+    assert tr.fit() == STOPPED_EXIT
+    ck = torch.load(tmp_path / CHECKPOINT, weights_only=False)
+    assert ck["step"] == 4
+    assert Trainer(tasks()["idm"], cfg(steps=50), tmp_path, quiet=True).step == 4
+
+
+def test_checkpoint_of_another_model_is_refused(tmp_path):
+    Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True).fit()
+    with pytest.raises(ValueError, match="checkpoint is for model 'idm'"):
+        Trainer(tasks()["planner"], cfg(steps=2), tmp_path, quiet=True)
+
+
+def test_bf16_step_runs_and_is_finite(tmp_path):
+    tr = Trainer(tasks()["active_region"], cfg(steps=3, precision="bf16"), tmp_path, quiet=True)
+    assert tr.fit() == 0
+    assert all(torch.isfinite(p).all() for p in tr.model.parameters())
+
+
+def test_lr_schedule_warms_up_then_decays():
+    c = TrainConfig(steps=100, lr=1.0, warmup=10, min_lr_ratio=0.1)
+    assert lr_at(c, 0) == pytest.approx(0.1)
+    assert lr_at(c, 9) == pytest.approx(1.0)
+    assert lr_at(c, 100) == pytest.approx(0.1)
+    assert lr_at(c, 50) < lr_at(c, 20)
+
+
+@pytest.mark.parametrize("dtype", ["f32", "f16"])
+def test_export_round_trips_through_the_strict_loader(tmp_path, dtype):
+    ts, built = tasks(), {}
+    for name in ("vae", "idm", "planner", "planner_no_ar", "active_region"):
+        model = built[name] = ts[name].build()
+        if name == "vae":
+            model.cfg.scaling_factor = 2.5
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        save_atomic(tmp_path / "runs" / name / f"{name}.safetensors", model, "planner" if name.startswith("planner") else name)
+    written = export_all(tmp_path / "runs", tmp_path / "w", dtype)
+    assert set(written) == {"vae", "idm", "active_region", "planner", "planner_no_ar"}
+    vae, meta = load_component(tmp_path / "w" / "vae.safetensors")
+    assert json.loads(meta["config"])["scaling_factor"] == 2.5 and meta["dtype"] == dtype
+    planner, meta = load_component(tmp_path / "w" / "planner_no_ar.safetensors")
+    assert planner.cfg.cond == ["x_t", "x0"] and planner.cfg.in_channels == 8 and meta["component"] == "planner"
+    ref = built["idm"]
+    idm, _ = load_component(tmp_path / "w" / "idm.safetensors")
+    tol = 0 if dtype == "f32" else 1e-3
+    for k, v in idm.state_dict().items():
+        assert torch.allclose(v, ref.state_dict()[k].float(), atol=tol, rtol=tol), k
+
+
+def test_default_configs_match_the_rust_defaults():
+    """DefaultConfigs::ardup() in src/pipeline/models.rs."""
+    psi, phi, no = (unet_config(n) for n in ("active_region", "planner", "planner_no_ar"))
+    assert (psi.in_channels, psi.model_channels, psi.frames, psi.temporal_conv) == (8, 64, 1, False)
+    assert (phi.in_channels, phi.model_channels, phi.frames, phi.temporal_conv) == (12, 32, 6, True)
+    assert (no.in_channels, no.cond) == (8, ["x_t", "x0"])
+    for c in (psi, phi, no):
+        assert (c.objective, c.schedule, c.timesteps, c.text_emb_dim) == ("v", "cosine", 100, 384)
+        assert (c.channel_mult, c.attention_ds, c.num_head_channels, c.norm_groups) == ([1, 2, 2], [2, 4], 32, 32)
+    assert train_config("planner").steps == 16000
+
+
+def test_train_config_file_overrides_and_rejects(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"vae": {"steps": 7, "clips": "all"}}))
+    c = train_config("vae", p, batch=4)
+    assert (c.steps, c.batch, c.extra) == (7, 4, {"clips": "all"})
+    p.write_text("[1]")
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        train_config("vae", p)
+    with pytest.raises(ValueError, match="unknown model"):
+        train_config("vea")
+
+
+# ---------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------
+def write_episode(path, task="stack-block", seed=1, step=0, frames=None, actions=None, size=S):
+    frames = synthetic_frames(7, seed).reshape(7, S, S, 3) if frames is None else frames
+    actions = np.arange(42, dtype=np.float32).reshape(6, 7) if actions is None else actions
+    meta = {"format": "ardup-sim-episode", "version": 1, "task": task, "seed": seed, "step": step,
+            "instruction": f"move the block {seed}", "size": size}
+    save_file({"frames": frames, "actions": actions, "active_mask": np.ones((size, size), np.uint8),
+               "object_ids": np.zeros((size, size), np.uint8)}, str(path), metadata={"episode": json.dumps(meta)})
+
+
+def test_dataset_loads_episodes_labels_and_splits(tmp_path):
+    for s in range(6):
+        write_episode(tmp_path / f"t-s{s:06}-p00.safetensors", seed=s)
+    lab = tmp_path / "labels"
+    lab.mkdir()
+    from PIL import Image
+
+    m = np.zeros((S, S), np.uint8)
+    m[2:5, 3:9] = 255
+    Image.fromarray(m).save(lab / "t-s000002-p00.mask.png")
+    ds = D.load_dataset(tmp_path, [lab])
+    assert len(ds) == 6 and ds.frames.shape == (6, 7, S, S, 3) and ds.has_label.tolist() == [0, 0, 1, 0, 0, 0]
+    assert ds.pseudo_masks[2].sum() == 18 and ds.instances[3] == "stack-block-s000003"
+    o = D.active_images(ds.frames[2:3, 0], ds.pseudo_masks[2:3])
+    assert (o[0][m == 0] == 255).all() and (o[0][m != 0] == ds.frames[2, 0][m != 0]).all()
+    tr, va = D.split_indices([f"inst{i}" for i in range(400)])
+    assert 5 <= len(va) <= 40 and len(set(tr) | set(va)) == 400
+    files = [tmp_path / f"f{i}.safetensors" for i in range(50)]
+    inst = [f"inst{i // 3}" for i in range(50)]
+    small, big = D.label_subset(files, inst, 10), D.label_subset(files, inst, 20)
+    assert big[:10] == small
+
+
+def test_action_stats_floor_the_still_dimensions():
+    a = np.zeros((4, 6, 7), np.float32)
+    a[..., 0] = np.arange(24).reshape(4, 6)
+    mean, std = D.action_stats(a)
+    assert mean[0] == pytest.approx(11.5) and std[1] == D.MIN_ACTION_STD
+
+
+def test_bad_episodes_are_named(tmp_path):
+    write_episode(tmp_path / "a-s000001-p00.safetensors", actions=np.zeros((5, 7), np.float32))
+    with pytest.raises(D.DataError, match=r"a-s000001-p00.safetensors: tensor `actions`: expected float32 \[6, 7\], found float32 \[5, 7\]"):
+        D.load_dataset(tmp_path)
+    (tmp_path / "a-s000001-p00.safetensors").write_bytes(b"not safetensors")
+    with pytest.raises(D.DataError, match="not a readable safetensors file"):
+        D.load_dataset(tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(D.DataError, match="no episode files"):
+        D.load_dataset(tmp_path / "empty")
+    with pytest.raises(D.DataError, match="dataset folder not found"):
+        D.load_dataset(tmp_path / "missing")
