@@ -44,7 +44,7 @@ class TrainConfig:
     # shared 2-core machine at nice 19, 2 threads ran a VAE step 5x slower than 1 while
     # other jobs held the cores (the threads wait on each other), and 1.75x faster when idle.
     threads: int = 0
-    probe_every: int = 1000
+    probe_every: int = 200
     extra: dict = field(default_factory=dict)  # model-specific settings
 
     def to_dict(self) -> dict:
