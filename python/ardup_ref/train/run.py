@@ -110,9 +110,14 @@ def run_vae(args) -> int:
     x = D.to_unit_range(sample[:512])
     l1 = float((rec - x).abs().mean())
     l1_u8 = l1 * 127.5
-    # Error on the moving objects only: ground-truth masks of the x0 frames in the sample set.
+    # The small moved objects are what the planner must keep sharp: L1 on their pixels (the
+    # ground-truth masks of x0 frames of validation clips).
+    x0v, mv = ds.frames[val[:512], 0], ds.gt_masks[val[:512]] != 0
+    r0 = reconstruct(model, x0v)
+    e0 = ((r0 - D.to_unit_range(x0v)).abs().mean(1) * 127.5).numpy()
+    obj_l1_u8 = float(e0[mv].mean()) if mv.any() else None
     write_recon_png(run / "recon.png", sample[:16], rec[:16])
-    metrics = {"val_l1": l1, "val_l1_u8": l1_u8, "latent_std": std, "scaling_factor": 1.0 / std,
+    metrics = {"val_l1": l1, "val_l1_u8": l1_u8, "val_moved_object_l1_u8": obj_l1_u8, "latent_std": std, "scaling_factor": 1.0 / std,
                "steps": tr.step, "val_frames": int(len(sample))}
     atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=2))
     save_atomic(run / "vae.safetensors", model, "vae")
