@@ -94,6 +94,7 @@ def test_resume_is_bit_exact_in_fp32(tmp_path):
     straight.fit()
     first = Trainer(tasks()["planner"], c, tmp_path / "b", quiet=True)
     first.fit(steps=3)
+    first.lock.release()  # as if its process had ended
     assert (tmp_path / "b" / CHECKPOINT).exists()
     resumed = Trainer(tasks()["planner"], c, tmp_path / "b", quiet=True)
     assert resumed.step == 3
@@ -122,13 +123,16 @@ def test_sigterm_checkpoints_and_exits_130(tmp_path):
     task.loss = loss_then_signal
     tr = Trainer(task, cfg(steps=50), tmp_path, quiet=True)
     assert tr.fit() == STOPPED_EXIT
+    tr.lock.release()
     ck = torch.load(tmp_path / CHECKPOINT, weights_only=False)
     assert ck["step"] == 4
     assert Trainer(tasks()["idm"], cfg(steps=50), tmp_path, quiet=True).step == 4
 
 
 def test_checkpoint_of_another_model_is_refused(tmp_path):
-    Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True).fit()
+    first = Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)
+    first.fit()
+    first.lock.release()
     with pytest.raises(ValueError, match="checkpoint is for model 'idm'"):
         Trainer(tasks()["planner"], cfg(steps=2), tmp_path, quiet=True)
 
@@ -247,3 +251,11 @@ def test_bad_episodes_are_named(tmp_path):
         D.load_dataset(tmp_path / "empty")
     with pytest.raises(D.DataError, match="dataset folder not found"):
         D.load_dataset(tmp_path / "missing")
+
+
+def test_a_run_folder_has_one_trainer_at_a_time(tmp_path):
+    first = Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)
+    with pytest.raises(ValueError, match=f"another process \\(pid {os.getpid()}\\) is using this run folder"):
+        Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)
+    first.lock.release()
+    Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)

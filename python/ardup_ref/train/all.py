@@ -53,6 +53,13 @@ def main(argv=None) -> int:
     train = [py, "-m", "ardup_ref.train"]
     common = ["--data", args.data, "--runs", args.runs, "--labels", args.labels, "--config", args.config]
     only = set(args.only.split(",")) if args.only else None
+    from .common import RunLock
+
+    try:
+        lock = RunLock(args.runs).acquire()  # noqa: F841 - held until the driver exits
+    except ValueError as e:
+        log(f"error: {e}: is train_all already running?")
+        return 2
 
     def model_stage(name):
         out = args.runs / name / f"{name}.safetensors"

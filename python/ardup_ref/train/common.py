@@ -111,6 +111,39 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+class RunLock:
+    """An exclusive lock on a folder (flock on FOLDER/.lock), so that two processes never train
+    into the same run (a second `train_all.sh` while the first still runs, for instance)."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / ".lock"
+        self.fd = None
+
+    def acquire(self) -> "RunLock":
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise ValueError(f"{self.path.parent}: another process (pid {holder}) is using this run folder") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def __del__(self):
+        self.release()
+
+
 class StopFlag:
     """SIGTERM/SIGINT set a flag; the loop checkpoints at the end of the current step."""
 
@@ -212,6 +245,8 @@ class Trainer:
     def __init__(self, task: Task, cfg: TrainConfig, run: Path, quiet: bool = False):
         self.task, self.cfg, self.run, self.quiet = task, cfg, Path(run), quiet
         self.run.mkdir(parents=True, exist_ok=True)
+        # Held for the life of the trainer (released by the OS when the process ends).
+        self.lock = RunLock(self.run).acquire()
         torch.manual_seed(cfg.seed)
         self.model = task.build()
         self.ema = EMA(self.model, cfg.ema_decay)

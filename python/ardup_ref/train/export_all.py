@@ -38,6 +38,7 @@ def export_all(runs: Path, out: Path, dtype: str = "f16") -> dict:
         model, _ = load_component(src)
         tmp = out / (fname + ".tmp")
         save_component(tmp, model, component, dtype)
+        os.chmod(tmp, 0o644)  # safetensors writes 0600
         os.replace(tmp, out / fname)
         written[name] = str(out / fname)
     text_src = REPO_WEIGHTS / TEXT_DIR

@@ -59,6 +59,7 @@ def _eval_split(ds):
 def save_atomic(path: Path, model, component: str, dtype: str = "f32") -> None:
     tmp = path.with_name(path.stem + ".tmp.safetensors")
     save_component(tmp, model, component, dtype)
+    os.chmod(tmp, 0o644)  # safetensors writes 0600
     os.replace(tmp, path)
 
 
