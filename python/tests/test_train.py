@@ -259,3 +259,32 @@ def test_a_run_folder_has_one_trainer_at_a_time(tmp_path):
         Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)
     first.lock.release()
     Trainer(tasks()["idm"], cfg(steps=2), tmp_path, quiet=True)
+
+
+def test_label_stage_labels_a_subset_in_chunks_and_resumes(tmp_path, capsys):
+    from ardup_ref.train import label
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for s in range(7):
+        write_episode(data / f"t-s{s:06}-p00.safetensors", seed=s)
+    # A stand-in for `ardup-gpu label DIR`: an empty mask beside every episode, and a call log.
+    fake = tmp_path / "fake-label"
+    calls = tmp_path / "calls"
+    fake.write_text(f"#!/bin/sh\necho \"$2\" >> {calls}\nfor f in \"$2\"/*.safetensors; do : > \"${{f%.safetensors}}.mask.png\"; done\n")
+    fake.chmod(0o755)
+    args = ["--data", str(data), "--labels", str(tmp_path / "lab"), "--n", "5", "--chunk", "2", "--bin", str(fake)]
+    assert label.main(args) == 0
+    dirs = label.chunk_dirs(tmp_path / "lab")
+    assert [d.name for d in dirs] == ["chunk_000", "chunk_001", "chunk_002"]
+    assert sum(1 for d in dirs for p in d.glob("*.safetensors")) == 5
+    assert len(calls.read_text().split()) == 3
+    assert label.main(args) == 0  # every chunk done: nothing relabelled
+    assert len(calls.read_text().split()) == 3
+
+
+def test_cli_reports_a_missing_dataset(tmp_path, capsys):
+    from ardup_ref.train.__main__ import main
+
+    assert main(["vae", "--data", str(tmp_path / "nope"), "--run", str(tmp_path / "vae")]) == 2
+    assert "nope: dataset folder not found" in capsys.readouterr().err

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
             continue
         t = time.time()
         print(f"label: {d} ...", flush=True)
-        r = subprocess.run([args.bin, "label", str(d)], stdout=sys.stdout, stderr=sys.stderr)
+        r = subprocess.run([args.bin, "label", str(d)])
         if r.returncode != 0:
             print(f"label: `{args.bin} label {d}` failed with exit code {r.returncode}", file=sys.stderr)
             return r.returncode

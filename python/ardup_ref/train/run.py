@@ -178,7 +178,7 @@ def run_diffusion(args) -> int:
     cfg = _cfg(args)
     ds = _need_data(args)
     z = _latents(args, ds)
-    train, val = D.split_indices(ds.instances)
+    train, _ = D.split_indices(ds.instances)
     name = args.model
     use_o = name in ("active_region", "planner")
     clips = cfg.extra.get("clips", "labelled")
