@@ -185,6 +185,12 @@ def run_diffusion(args) -> int:
     if clips == "labelled":
         # The planner without o sees the same clips as the one with o (a fair ablation).
         train = train[ds.has_label[train]]
+        # `ardup-gpu label` writes an empty mask where it finds no moving region (about 15 % of
+        # clips here); o would be an all-white image, a label failure rather than a target.
+        min_px = int(cfg.extra.get("min_mask_pixels", 1))
+        pixels = ds.pseudo_masks[train].reshape(len(train), -1).sum(1)
+        print(f"{name}: {int((pixels < min_px).sum())} of {len(train)} labelled clips have masks under {min_px} px: left out", flush=True)
+        train = train[pixels >= min_px]
         if len(train) == 0:
             raise ValueError(f"{name}: no pseudo-labelled training clips; run the label stage (--labels DIR)")
     elif clips != "all" or use_o:
