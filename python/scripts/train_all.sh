@@ -8,7 +8,8 @@
 #
 # PYTHON: an interpreter with torch (default: python/.venv/bin/python, else python3).
 # ARDUP_BIN: the ardup-gpu binary (default: target/release/ardup-gpu, else ardup-gpu on PATH).
-# Extra arguments go to the driver (--data, --labels, --runs, --config, --only, ...).
+# Extra arguments go to the driver (--data, --labels, --runs, --config, --only, ...);
+# `train_all.sh --status` prints each stage's progress and ETA and runs nothing.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"   # python/
 repo="$(dirname "$here")"

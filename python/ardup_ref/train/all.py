@@ -36,6 +36,41 @@ def sh(cmd: list) -> int:
     return subprocess.run([str(c) for c in cmd], env=env).returncode
 
 
+def print_status(args) -> int:
+    """One line per stage: done, or step/steps, loss, s/step (median of the last log rows), ETA."""
+    import json
+    import statistics
+
+    from .common import read_log
+    from .configs import train_config
+    from .label import chunk_dirs
+
+    print(f"collect: {'done' if (args.data / 'index.json').exists() else 'not started'}")
+    for name in ("vae", "idm", "active_region", "planner", "planner_no_ar"):
+        run = args.runs / name
+        if (run / f"{name}.safetensors").exists():
+            m = run / "metrics.json"
+            metrics = json.dumps(json.loads(m.read_text())) if m.exists() else ""
+            print(f"{name}: done {metrics}")
+        elif not read_log(run):
+            print(f"{name}: not started")
+        else:
+            rows = read_log(run)
+            steps = train_config(name, args.config if args.config.exists() else None).steps
+            sps = statistics.median(r["s_per_step"] for r in rows[-8:])
+            last = rows[-1]
+            print(f"{name}: step {last['step']}/{steps} loss {last['loss']:.4f} {sps:.2f} s/step "
+                  f"({last.get('threads', '?')} threads), ETA {(steps - last['step']) * sps / 3600:.1f} h at that rate")
+        if name == "vae":
+            print(f"encode: {'done' if (args.runs / 'latents' / 'frames.pt').exists() else 'not done'}")
+    dirs = chunk_dirs(args.labels)
+    n = sum(1 for d in dirs for p in d.glob("*.mask.png"))
+    total = sum(1 for d in dirs for p in d.glob("*.safetensors"))
+    print(f"label: {n}/{total or args.label_clips} clips labelled")
+    print(json.dumps({"runs": str(args.runs), "data": str(args.data), "labels": str(args.labels)}))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ardup_ref.train.all", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,7 +83,10 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--label-clips", type=int, default=2500)
     ap.add_argument("--only", help="comma-separated stages to run (default: all)")
+    ap.add_argument("--status", action="store_true", help="print each stage's progress and ETA, run nothing")
     args = ap.parse_args(argv)
+    if args.status:
+        return print_status(args)
     py = sys.executable
     train = [py, "-m", "ardup_ref.train"]
     common = ["--data", args.data, "--runs", args.runs, "--labels", args.labels, "--config", args.config]
