@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -30,10 +31,22 @@ def log(msg: str) -> None:
 
 
 def sh(cmd: list) -> int:
+    """Runs one stage; SIGTERM/SIGINT to the driver go on to the stage, which checkpoints and
+    exits 130, so `kill DRIVER_PID` stops the chain cleanly."""
     log("$ " + " ".join(str(c) for c in cmd))
     env = dict(os.environ)
     env["PYTHONPATH"] = str(PY_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return subprocess.run([str(c) for c in cmd], env=env).returncode
+    child = subprocess.Popen([str(c) for c in cmd], env=env)
+
+    def forward(signum, _frame):
+        child.send_signal(signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return child.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def print_status(args) -> int:
@@ -131,6 +144,8 @@ def main(argv=None) -> int:
             continue
         t = time.time()
         code = run()
+        if code < 0:  # killed by a signal before it could checkpoint
+            code = 128 - code
         if code != 0:
             log(f"{name}: exit code {code}; stopping (rerun the same command to resume)")
             return code
