@@ -88,9 +88,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ardup_ref.train.all", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bin", default=os.environ.get("ARDUP_BIN", "ardup-gpu"))
-    ap.add_argument("--data", type=Path, default=Path("/work/data/train"))
-    ap.add_argument("--labels", type=Path, default=Path("/work/data/train_labels"))
-    ap.add_argument("--runs", type=Path, default=Path("/work/runs"))
+    # Data and runs live outside the repository, so they outlast a checkout: by flag, or from
+    # ARDUP_DATA_ROOT (DATA_ROOT/train, DATA_ROOT/train_labels) and ARDUP_RUNS.
+    data_root = os.environ.get("ARDUP_DATA_ROOT")
+    runs = os.environ.get("ARDUP_RUNS")
+    ap.add_argument("--data", type=Path, default=Path(data_root) / "train" if data_root else None)
+    ap.add_argument("--labels", type=Path, default=Path(data_root) / "train_labels" if data_root else None)
+    ap.add_argument("--runs", type=Path, default=Path(runs) if runs else None)
     ap.add_argument("--config", type=Path, default=PY_ROOT / "scripts" / "train_all.json")
     ap.add_argument("--instances", type=int, default=2500, help="task instances to collect")
     ap.add_argument("--size", type=int, default=64)
@@ -98,6 +102,9 @@ def main(argv=None) -> int:
     ap.add_argument("--only", help="comma-separated stages to run (default: all)")
     ap.add_argument("--status", action="store_true", help="print each stage's progress and ETA, run nothing")
     args = ap.parse_args(argv)
+    missing = [f"--{k}" for k in ("data", "labels", "runs") if getattr(args, k) is None]
+    if missing:
+        ap.error(f"{', '.join(missing)} not given: pass them, or set ARDUP_DATA_ROOT and ARDUP_RUNS")
     if args.status:
         return print_status(args)
     py = sys.executable
