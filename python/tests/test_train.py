@@ -288,3 +288,19 @@ def test_cli_reports_a_missing_dataset(tmp_path, capsys):
 
     assert main(["vae", "--data", str(tmp_path / "nope"), "--run", str(tmp_path / "vae")]) == 2
     assert "nope: dataset folder not found" in capsys.readouterr().err
+
+
+def test_edge_term_is_zero_for_a_perfect_reconstruction_and_sees_blur():
+    from ardup_ref.train.vae import edge_l1
+
+    x = torch.from_numpy(synthetic_frames(2)).permute(0, 3, 1, 2).float() / 127.5 - 1
+    blurred = torch.nn.functional.avg_pool2d(x, 3, stride=1, padding=1, count_include_pad=False)
+    assert edge_l1(x, x) == 0
+    assert edge_l1(blurred, x) > 0.01
+    task = VAETask(synthetic_frames(8), tiny_vae_config(), edge_weight=1.0)
+    model = task.build()
+    g = torch.Generator().manual_seed(0)
+    with_edge = task.loss(model, task.batch(g, 4), g)
+    task.edge_weight = 0.0
+    g = torch.Generator().manual_seed(0)
+    assert with_edge > task.loss(model, task.batch(g, 4), g)

@@ -95,7 +95,8 @@ def run_vae(args) -> int:
     train, val = _eval_split(ds)
     frames = ds.frames[train].reshape(-1, *ds.frames.shape[2:])
     vcfg = tiny_vae_config() if args.tiny else default_vae_config()
-    task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)})
+    task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)},
+                   edge_weight=float(cfg.extra.get("edge_weight", 0.0)))
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()

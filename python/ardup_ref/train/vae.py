@@ -23,24 +23,41 @@ def default_vae_config() -> VAEConfig:
     return VAEConfig(block_out_channels=[32, 64, 128], layers_per_block=1, latent_channels=4, scaling_factor=1.0)
 
 
-def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor) -> tuple:
-    """-> (total, l1, kl per image). x [N, 3, S, S] in [-1, 1]; noise like the latent."""
+def edge_l1(rec: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mean |difference| of horizontal and vertical pixel differences: penalises blurred edges."""
+    dx = lambda t: t[..., :, 1:] - t[..., :, :-1]  # noqa: E731
+    dy = lambda t: t[..., 1:, :] - t[..., :-1, :]  # noqa: E731
+    return 0.5 * ((dx(rec) - dx(x)).abs().mean() + (dy(rec) - dy(x)).abs().mean())
+
+
+def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor, edge_weight: float = 0.0) -> tuple:
+    """-> (total, l1, kl per image). x [N, 3, S, S] in [-1, 1]; noise like the latent.
+
+    edge_weight > 0 adds an edge term, the cheap stand-in for LDM's perceptual loss, to be
+    switched on (`"vae": {"edge_weight": 1.0}` in the training config) only if the 6-px objects
+    come out blurred with L1 alone.
+    """
     mean, logvar = model.encode_moments(x)
     z = mean + torch.exp(0.5 * logvar) * noise
-    rec = model.decoder(model.post_quant_conv(z))
-    l1 = (rec.float() - x).abs().mean()
+    rec = model.decoder(model.post_quant_conv(z)).float()
+    l1 = (rec - x).abs().mean()
     mean, logvar = mean.float(), logvar.float()
     kl = 0.5 * (mean.pow(2) + logvar.exp() - 1.0 - logvar).flatten(1).sum(1).mean()
     pixels = x[0].numel()
-    return l1 + KL_WEIGHT * kl / pixels, l1, kl
+    total = l1 + KL_WEIGHT * kl / pixels
+    if edge_weight > 0:
+        total = total + edge_weight * edge_l1(rec, x)
+    return total, l1, kl
 
 
 class VAETask(Task):
     name = "vae"
 
-    def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None):
+    def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None,
+                 edge_weight: float = 0.0):
         """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips)."""
         self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
+        self.edge_weight = edge_weight
         self.cfg = cfg or default_vae_config()
         self._summary = summary or {}
         f = self.cfg.downsample_factor
@@ -57,11 +74,11 @@ class VAETask(Task):
 
     def loss(self, model, batch, gen):
         x, noise = batch
-        total, _, _ = vae_loss(model, x, noise)
+        total, _, _ = vae_loss(model, x, noise, self.edge_weight)
         return total
 
     def summary(self):
-        return {"frames": int(self.frames.shape[0]), **self._summary}
+        return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, **self._summary}
 
 
 @torch.no_grad()
