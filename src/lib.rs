@@ -8,6 +8,7 @@
 pub mod bench;
 pub mod diffusion;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod graph;
 pub mod labels;

@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod eval;
 mod gpu_args;
 mod idm;
 mod info;
@@ -35,6 +36,8 @@ pub enum Command {
     Text(text::TextArgs),
     /// ARDuP plan: active region, six future frames and six actions from an image (or a sim scene).
     Plan(plan::PlanArgs),
+    /// Tables 1/2: success rate (95% CI), mean reward and task loss per variant and held-out task.
+    Eval(eval::EvalArgs),
     /// Label-free active regions for a dataset: GPU point tracking, colour regions, arm removal.
     Label(label::LabelArgs),
     /// KL-VAE alone: encode an image to a latent file, decode one (optionally with TAESD).
@@ -49,6 +52,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Idm(args) => idm::run(args),
         Command::Text(args) => text::run(args),
         Command::Plan(args) => plan::run_cli(args),
+        Command::Eval(args) => eval::run(args),
         Command::Label(args) => label::run(args),
         Command::Vae(args) => vae::run(args),
     }

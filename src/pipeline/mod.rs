@@ -14,6 +14,7 @@
 //! sample with its own noise. Seeds: psi draws from `seed`'s stream 1, phi from stream 2, so a
 //! seed fixes the whole plan on a given adapter.
 
+pub mod batch;
 pub mod models;
 pub mod output;
 pub mod sim;
@@ -190,11 +191,13 @@ pub fn plan(
     let textk = repeat_batch(&text, k)?;
 
     let t = Instant::now();
+    let psi_cond = batch::cond_channels(&models.active_region.cfg, "active-region weights")?;
+    let psi_x_cond = batch::build_x_cond(&psi_cond, None, &z0k)?;
     let (o, mem) = sample(
         gpu,
         &models.active_region,
         opts,
-        &z0k,
+        psi_x_cond.as_ref(),
         &textk,
         mix_seed(opts.seed, 1),
     )?;
@@ -204,12 +207,13 @@ pub fn plan(
     let o = o.reshape([k, l, h, w])?;
 
     let t = Instant::now();
-    let cond = concat_channels(&o, &z0k)?;
+    let phi_cond = batch::cond_channels(&models.planner.cfg, "planner weights")?;
+    let cond = batch::build_x_cond(&phi_cond, Some(&o), &z0k)?;
     let (latents, mem) = sample(
         gpu,
         &models.planner,
         opts,
-        &cond,
+        cond.as_ref(),
         &textk,
         mix_seed(opts.seed, 2),
     )?;
@@ -337,20 +341,31 @@ fn sample(
     gpu: &Gpu,
     unet: &UNet,
     opts: &PlanOptions,
-    x_cond: &HostTensor,
+    x_cond: Option<&HostTensor>,
     text: &HostTensor,
     seed: u64,
 ) -> Result<(HostTensor, u64)> {
     let sampler = sampler_for(unet, opts)?;
     let dtype = unet.dtype;
-    let [k, _, h, w] = x_cond.shape[..]
-        .try_into()
-        .map_err(|_| Error::shape("plan", format!("x_cond rank 4, found {:?}", x_cond.shape)))?;
+    let k = text.shape[0];
+    // A plan always conditions on x0, so x_cond gives the latent size.
+    let (h, w) = match x_cond {
+        Some(c) if c.shape.len() == 4 => (c.shape[2], c.shape[3]),
+        other => {
+            return Err(Error::shape(
+                "plan",
+                format!(
+                    "x_cond: expected [K, C, h, w], found {:?}",
+                    other.map(|c| c.shape.clone())
+                ),
+            ))
+        }
+    };
     let mut g = Graph::new();
-    let c = g.input("x_cond", TensorDesc::new(x_cond.shape.clone(), dtype));
+    let c = x_cond.map(|c| g.input("x_cond", TensorDesc::new(c.shape.clone(), dtype)));
     let e = g.input("text", TensorDesc::new(text.shape.clone(), dtype));
     let cond = UNetCond {
-        x_cond: Some(c),
+        x_cond: c,
         text_emb: Some(e),
         ..UNetCond::default()
     };
@@ -361,7 +376,9 @@ fn sample(
     let (x0, _) = sampler.build(&mut g, &model, x_t, &Noise::Seeded(seed))?;
     g.output("x0", x0);
     let exe = g.compile(gpu)?;
-    exe.set_input(gpu, "x_cond", x_cond)?;
+    if let Some(c) = x_cond {
+        exe.set_input(gpu, "x_cond", c)?;
+    }
     exe.set_input(gpu, "text", text)?;
     exe.run(gpu)?;
     let out = exe.output("x0")?.download(gpu)?;

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 
+use super::batch::{cond_channels, CondInput};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::idm::{IdmConfig, LatentIdm, ARCH as IDM_ARCH};
@@ -20,6 +21,8 @@ use crate::tensor::{DType, HostTensor};
 pub const VAE_FILE: &str = "vae.safetensors";
 pub const ACTIVE_REGION_FILE: &str = "active_region.safetensors";
 pub const PLANNER_FILE: &str = "planner.safetensors";
+/// The ablation planner trained without active regions (`cond` ["x_t", "x0"]).
+pub const PLANNER_NO_AR_FILE: &str = "planner_no_ar.safetensors";
 pub const IDM_FILE: &str = "idm.safetensors";
 pub const TEXT_DIR: &str = "all-minilm-l6-v2";
 
@@ -42,13 +45,30 @@ pub struct DefaultConfigs {
     pub vae: VaeConfig,
     pub active_region: UNetConfig,
     pub planner: UNetConfig,
+    /// The planner of the no-active-region ablation: as `planner` but conditioned on x0 only.
+    pub planner_no_ar: UNetConfig,
     pub idm_channels: Vec<usize>,
     pub idm_blocks: usize,
 }
 
-fn unet_config(base: usize, frames: usize, cond_latents: usize, latent: usize) -> UNetConfig {
+/// Condition lists (the Python reference's names): psi denoises o_t given x0; phi denoises x_t
+/// given the active region and x0; the ablation planner drops the active region.
+pub fn cond_active_region() -> Vec<String> {
+    vec!["o_t".into(), "x0".into()]
+}
+
+pub fn cond_planner() -> Vec<String> {
+    vec!["x_t".into(), "active_region".into(), "x0".into()]
+}
+
+pub fn cond_planner_no_ar() -> Vec<String> {
+    vec!["x_t".into(), "x0".into()]
+}
+
+fn unet_config(base: usize, frames: usize, cond: Vec<String>, latent: usize) -> UNetConfig {
     UNetConfig {
-        in_channels: latent * (1 + cond_latents),
+        in_channels: latent * cond.len(),
+        cond,
         out_channels: latent,
         model_channels: base,
         frames,
@@ -77,8 +97,9 @@ impl DefaultConfigs {
                 scaling_factor: 1.0,
                 ..VaeConfig::sd_vae_ft_mse()
             },
-            active_region: unet_config(64, 1, 1, latent),
-            planner: unet_config(32, HORIZON, 2, latent),
+            active_region: unet_config(64, 1, cond_active_region(), latent),
+            planner: unet_config(32, HORIZON, cond_planner(), latent),
+            planner_no_ar: unet_config(32, HORIZON, cond_planner_no_ar(), latent),
             idm_channels: vec![64, 64, 64],
             idm_blocks: 1,
         }
@@ -87,7 +108,7 @@ impl DefaultConfigs {
     /// A few-kilobyte version of every component on 16x16 frames, for tests on lavapipe.
     pub fn tiny() -> Self {
         let latent = 4;
-        let tiny_unet = |frames: usize, cond: usize| UNetConfig {
+        let tiny_unet = |frames: usize, cond: Vec<String>| UNetConfig {
             channel_mult: vec![1, 2],
             attention_ds: vec![2],
             num_head_channels: 8,
@@ -105,8 +126,9 @@ impl DefaultConfigs {
                 scaling_factor: 1.0,
                 ..VaeConfig::sd_vae_ft_mse()
             },
-            active_region: tiny_unet(1, 1),
-            planner: tiny_unet(HORIZON, 2),
+            active_region: tiny_unet(1, cond_active_region()),
+            planner: tiny_unet(HORIZON, cond_planner()),
+            planner_no_ar: tiny_unet(HORIZON, cond_planner_no_ar()),
             idm_channels: vec![8, 8],
             idm_blocks: 1,
         }
@@ -319,18 +341,11 @@ impl Models {
                 self.path_of(b)
             )))
         };
-        let checks: [(&str, &str, &str, usize, usize); 8] = [
+        // in_channels against `cond` is checked by `cond_channels` below.
+        let checks: [(&str, &str, &str, usize, usize); 6] = [
             ("active_region", "vae", "out_channels", lat, ar.out_channels),
-            (
-                "active_region",
-                "vae",
-                "in_channels",
-                2 * lat,
-                ar.in_channels,
-            ),
             ("active_region", "planner", "frames", 1, ar.frames),
             ("planner", "vae", "out_channels", lat, pl.out_channels),
-            ("planner", "vae", "in_channels", 3 * lat, pl.in_channels),
             ("planner", "idm", "frames", HORIZON, pl.frames),
             ("idm", "vae", "latent_channels", lat, idm.latent_channels),
             ("idm", "planner", "action_dim", ACTION_DIM, idm.action_dim),
@@ -351,6 +366,7 @@ impl Models {
             );
         }
         for (name, cfg) in [("active_region", ar), ("planner", pl)] {
+            cond_channels(cfg, &self.path_of(name))?;
             if cfg.text_emb_dim != TEXT_DIM {
                 return mismatch(
                     name,
@@ -371,6 +387,60 @@ impl Models {
             }
         }
         Ok(())
+    }
+
+    /// The no-active-region planner of `dir` (`planner_no_ar.safetensors`) or, when missing,
+    /// a random one of `defaults.planner_no_ar` (with a warning line). It must share the
+    /// main planner's latent space and horizon, and its `cond` must not name an active region;
+    /// errors name the file and the field.
+    pub fn load_planner_no_ar(
+        &mut self,
+        gpu: &Gpu,
+        dir: &Path,
+        defaults: &DefaultConfigs,
+    ) -> Result<(UNet, Option<String>)> {
+        let path = dir.join(PLANNER_NO_AR_FILE);
+        let random = !path.exists();
+        let unet = if random {
+            UNet::random(gpu, defaults.planner_no_ar.clone(), DType::F32, 0xA5D0_0005)?
+        } else {
+            UNet::load(gpu, &WeightFile::open(&path)?, DType::F32)?
+        };
+        self.provenance.push(Provenance {
+            component: "planner_no_ar".into(),
+            source: if random { "random-init" } else { "file" }.into(),
+            path: path.display().to_string(),
+        });
+        let what = path.display().to_string();
+        let cfg = &unet.cfg;
+        let conds = cond_channels(cfg, &what)?;
+        if conds.contains(&CondInput::ActiveRegion) {
+            return Err(Error::Invalid(format!(
+                "{what}: config field `cond` is {:?}; the no-AR planner must not take an active region (expected [\"x_t\", \"x0\"])",
+                cfg.cond
+            )));
+        }
+        let main = &self.planner.cfg;
+        for (field, want, found) in [
+            ("out_channels", main.out_channels, cfg.out_channels),
+            ("frames", main.frames, cfg.frames),
+            ("text_emb_dim", main.text_emb_dim, cfg.text_emb_dim),
+        ] {
+            if want != found {
+                return Err(Error::Invalid(format!(
+                    "weights disagree: {what} has {field} {found}, but {} has {want}",
+                    self.path_of("planner")
+                )));
+            }
+        }
+        let warning = random.then(|| {
+            format!(
+                "WARNING: {} not found: using a RANDOM-INITIALISED planner_no_ar (default config); \
+                 plans are meaningless until trained weights are supplied",
+                path.display()
+            )
+        });
+        Ok((unet, warning))
     }
 
     /// Component -> "file" or "random-init", for the report.

@@ -1,0 +1,138 @@
+//! `ardup-gpu eval`: success rate, mean reward and task loss per variant and held-out task,
+//! closed-loop in the simulator. See `ardup_gpu::eval`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ardup_gpu::eval::{self, variant, EvalOutcome, EvalRequest};
+use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::gpu_args::GpuArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// `test` (Place Bowl, Pack Object, Pack Pair), another suite, or one task name.
+    #[arg(long, default_value = "test")]
+    pub suite: String,
+    /// Episodes per task and variant (scene seeds 10000.., as `sim eval` uses them).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// `ardup`, `no-ar`, `gt-ar`; repeat the flag or give a comma list (default: all three).
+    #[arg(long = "variant", value_name = "NAME")]
+    pub variants: Vec<String>,
+    /// DDIM steps per sampler.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Classifier-free guidance weight w (0 = off; > 0 doubles the UNet batch).
+    #[arg(long, default_value_t = 0.0)]
+    pub guidance: f64,
+    /// Scenes planned together in one call (one submit per DDIM loop for all of them).
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Noise seed of the planners (scene seeds are fixed, see --episodes).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Folder with vae/active_region/planner/planner_no_ar/idm .safetensors and
+    /// all-minilm-l6-v2/; then every component the variants use must be there. Without it,
+    /// `weights/` is read and missing components are random-initialised (with a warning).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// One JSON object per (variant, task) line, plus an "all" line per variant.
+    #[arg(long)]
+    pub json: bool,
+    /// Folder for success.png (bar chart), results.jsonl, report.json and examples/*.gif.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace an existing non-empty --out folder.
+    #[arg(long)]
+    pub force: bool,
+    /// Episodes per (variant, task) whose first plan is written as a GIF under --out.
+    #[arg(long, default_value_t = 1)]
+    pub examples: usize,
+    #[command(flatten)]
+    pub gpu: GpuArgs,
+}
+
+fn request(args: &EvalArgs) -> anyhow::Result<EvalRequest> {
+    Ok(EvalRequest {
+        suite: args.suite.clone(),
+        episodes: args.episodes,
+        variants: variant::parse_list(&args.variants)?,
+        opts: PlanOptions {
+            steps: args.steps,
+            guidance: args.guidance,
+            seed: args.seed,
+            ..PlanOptions::default()
+        },
+        batch: args.batch,
+        weights: args
+            .weights
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("weights")),
+        strict_weights: args.weights.is_some(),
+        out: args.out.clone(),
+        force: args.force,
+        examples: args.examples,
+        defaults: DefaultConfigs::ardup(),
+    })
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let req = request(&args)?;
+    let tasks = ardup_gpu::sim::tasks::resolve(&req.suite)?.0.len();
+    let total = (req.variants.len() * tasks * req.episodes) as u64;
+    let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{bar:30}] {pos}/{len} episodes {per_sec} eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let gpu = args.gpu.open()?;
+    let mut log = |m: &str| bar.suspend(|| eprintln!("{m}"));
+    let mut progress = |n: usize| bar.set_position(n as u64);
+    let outcome = eval::run(&gpu, &req, &mut log, &mut progress).with_context(|| {
+        format!(
+            "evaluating suite {} ({} episodes per task)",
+            req.suite, req.episodes
+        )
+    })?;
+    bar.finish_and_clear();
+    if args.json {
+        for r in &outcome.rows {
+            println!("{}", serde_json::to_string(r)?);
+        }
+    } else {
+        print!("{}", eval::report::table(&outcome.rows));
+    }
+    speed_summary(&outcome, &req);
+    if let Some(out) = &args.out {
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
+    eprintln!(
+        "adapter {}; steps {}, guidance {}, batch {}",
+        outcome.adapter, req.opts.steps, req.opts.guidance, req.batch
+    );
+    for t in &outcome.timing {
+        eprintln!(
+            "  {:>6}: {} episodes, {} plans in {:.1} s (+ {:.1} s graph build): {:.2} episodes/min",
+            t.variant,
+            t.episodes,
+            t.plans,
+            t.run_ms / 1e3,
+            t.compile_ms / 1e3,
+            t.episodes_per_min
+        );
+        let stages: Vec<String> = t
+            .stage_ms
+            .iter()
+            .map(|(k, ms)| format!("{k} {:.1} s", ms / 1e3))
+            .collect();
+        eprintln!("          stages: {}", stages.join(", "));
+    }
+}

@@ -1,0 +1,126 @@
+//! Result rows (one per variant and task, plus an "all" row per variant), their JSON lines and
+//! the human table laid out like the paper's Table 2 (variants down, tasks across).
+
+use serde::Serialize;
+
+use super::episodes::EpisodeResult;
+use super::stats::{wilson, Z95};
+use super::variant::Variant;
+
+/// Task name of the pooled row.
+pub const ALL: &str = "all";
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Row {
+    pub variant: String,
+    pub task: String,
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// 95 % Wilson interval of the success rate.
+    pub ci95: [f64; 2],
+    pub mean_reward: f64,
+    /// Mean over plans of the mean |IDM action - oracle action| (simulator units); None when
+    /// no plan had an oracle counterpart.
+    pub task_loss: Option<f64>,
+    /// Plans made (pick-and-place steps taken).
+    pub plans: usize,
+}
+
+impl Row {
+    pub fn new(variant: Variant, task: &str, results: &[EpisodeResult]) -> Row {
+        let n = results.len();
+        let successes = results.iter().filter(|r| r.success).count();
+        let reward: f64 = results.iter().map(|r| f64::from(r.reward)).sum();
+        let loss_steps: usize = results.iter().map(|r| r.loss_steps).sum();
+        let loss_sum: f64 = results.iter().map(|r| r.loss_sum).sum();
+        Row {
+            variant: variant.name().to_string(),
+            task: task.to_string(),
+            episodes: n,
+            successes,
+            success_rate: if n == 0 {
+                0.0
+            } else {
+                successes as f64 / n as f64
+            },
+            ci95: wilson(successes, n, Z95),
+            mean_reward: if n == 0 { 0.0 } else { reward / n as f64 },
+            task_loss: (loss_steps > 0).then(|| loss_sum / loss_steps as f64),
+            plans: results.iter().map(|r| r.steps).sum(),
+        }
+    }
+}
+
+/// The paper's short names of the held-out tasks.
+pub fn short_task(name: &str) -> &str {
+    match name {
+        "put-block-in-bowl-seen-colors" => "Place Bowl",
+        "packing-unseen-objects-group" => "Pack Object",
+        "packing-boxes-pairs-unseen-colors" => "Pack Pair",
+        other => other,
+    }
+}
+
+fn cell<'a>(rows: &'a [Row], variant: &str, task: &str) -> Option<&'a Row> {
+    rows.iter().find(|r| r.variant == variant && r.task == task)
+}
+
+/// Three blocks (success rate with CI, mean reward, task loss), variants down, tasks across.
+pub fn table(rows: &[Row]) -> String {
+    let mut variants: Vec<&str> = Vec::new();
+    let mut tasks: Vec<&str> = Vec::new();
+    for r in rows {
+        if !variants.contains(&r.variant.as_str()) {
+            variants.push(&r.variant);
+        }
+        if !tasks.contains(&r.task.as_str()) {
+            tasks.push(&r.task);
+        }
+    }
+    let width = 22;
+    let header = |title: &str| {
+        let mut s = format!("{title}\n{:<8}", "variant");
+        for t in &tasks {
+            s += &format!(" {:>width$}", short_task(t));
+        }
+        s + "\n"
+    };
+    let block = |title: &str, f: &dyn Fn(&Row) -> String| {
+        let mut s = header(title);
+        for v in &variants {
+            s += &format!("{v:<8}");
+            for t in &tasks {
+                let c = cell(rows, v, t).map(f).unwrap_or_else(|| "-".into());
+                s += &format!(" {c:>width$}");
+            }
+            s += "\n";
+        }
+        s
+    };
+    let episodes = rows
+        .iter()
+        .filter(|r| r.task != ALL)
+        .map(|r| r.episodes)
+        .max()
+        .unwrap_or(0);
+    let mut out = block(
+        &format!("success rate % [95% Wilson CI], {episodes} episodes per task"),
+        &|r| {
+            format!(
+                "{:.1} [{:.1}, {:.1}]",
+                100.0 * r.success_rate,
+                100.0 * r.ci95[0],
+                100.0 * r.ci95[1]
+            )
+        },
+    );
+    out += "\n";
+    out += &block("mean reward", &|r| format!("{:.3}", r.mean_reward));
+    out += "\n";
+    out += &block(
+        "task loss (mean L1, IDM actions vs oracle, simulator units)",
+        &|r| r.task_loss.map_or("-".into(), |l| format!("{l:.4}")),
+    );
+    out
+}

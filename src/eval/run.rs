@@ -1,0 +1,363 @@
+//! The whole `eval` run shared by the CLI and the tests: inputs checked, models loaded, one
+//! [`BatchPlanner`] compiled per variant (reused for every task and episode), the episodes run,
+//! rows built, and the optional output folder written and committed.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use serde_json::json;
+
+use super::chart::success_chart;
+use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
+use super::examples::{write_gif, ExampleImages};
+use super::report::{short_task, Row, ALL};
+use super::variant::Variant;
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::models::unet::UNet;
+use crate::pipeline::batch::{BatchPlanner, SceneInput};
+use crate::pipeline::models::{
+    self, DefaultConfigs, Models, ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE,
+    VAE_FILE,
+};
+use crate::pipeline::output::OutDir;
+use crate::pipeline::{tensor_to_rgb, validate, PlanOptions};
+use crate::sim::env::Env;
+use crate::sim::tasks::resolve;
+
+/// First scene seed of the held-out evaluation, as `sim eval` uses it (away from the
+/// collection seeds, which start at 0).
+pub const TEST_SEED: u64 = 10000;
+
+#[derive(Debug, Clone)]
+pub struct EvalRequest {
+    /// `test` (the paper's three held-out tasks), another suite, or one task name.
+    pub suite: String,
+    pub episodes: usize,
+    pub variants: Vec<Variant>,
+    /// Steps, guidance and the noise seed (samples and decode are not used).
+    pub opts: PlanOptions,
+    /// Scenes per plan call.
+    pub batch: usize,
+    pub weights: PathBuf,
+    /// The user named the weights folder: every component the variants use must be in it.
+    pub strict_weights: bool,
+    pub out: Option<PathBuf>,
+    pub force: bool,
+    /// Episodes per (variant, task) whose first plan becomes a GIF under `--out`.
+    pub examples: usize,
+    pub defaults: DefaultConfigs,
+}
+
+/// Speed of one variant: graph building once, then the episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct VariantTiming {
+    pub variant: String,
+    pub episodes: usize,
+    pub plans: usize,
+    pub compile_ms: f64,
+    pub run_ms: f64,
+    /// Episodes per minute of running, compilation excluded.
+    pub episodes_per_min: f64,
+    /// Wall time per plan stage, summed over the variant's plans.
+    pub stage_ms: std::collections::BTreeMap<&'static str, f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct EvalOutcome {
+    /// Per variant: one row per task, then "all".
+    pub rows: Vec<Row>,
+    pub timing: Vec<VariantTiming>,
+    pub adapter: String,
+}
+
+/// Weight files each variant reads.
+fn files_for(v: Variant) -> &'static [&'static str] {
+    match v {
+        Variant::Ardup => &[VAE_FILE, ACTIVE_REGION_FILE, PLANNER_FILE, IDM_FILE],
+        Variant::NoAr => &[VAE_FILE, PLANNER_NO_AR_FILE, IDM_FILE],
+        Variant::GtAr => &[VAE_FILE, PLANNER_FILE, IDM_FILE],
+    }
+}
+
+/// With an explicit folder, a missing file is an error (a table mixing trained and random
+/// components would be meaningless); every missing file is named at once.
+fn check_weight_files(dir: &Path, variants: &[Variant]) -> Result<()> {
+    let mut missing: Vec<String> = Vec::new();
+    for &v in variants {
+        for f in files_for(v) {
+            let entry = format!("{f} (needed by {})", v.name());
+            if !dir.join(f).exists() && !missing.iter().any(|m| m.starts_with(f)) {
+                missing.push(entry);
+            }
+        }
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    Err(Error::file(
+        dir,
+        format!(
+            "weights folder lacks {}; an explicit --weights folder must hold every component the \
+             chosen variants use (leave --weights out to random-initialise missing components, \
+             or choose other variants with --variant)",
+            missing.join(", ")
+        ),
+    ))
+}
+
+/// The checks that need no models, so bad input fails before anything is built.
+fn check_request(req: &EvalRequest) -> Result<()> {
+    if req.episodes == 0 {
+        return Err(Error::Invalid("--episodes must be at least 1".into()));
+    }
+    if req.batch == 0 {
+        return Err(Error::Invalid("--batch must be at least 1".into()));
+    }
+    if req.variants.is_empty() {
+        return Err(Error::Invalid("no variant chosen".into()));
+    }
+    resolve(&req.suite)?;
+    if req.strict_weights {
+        if !req.weights.is_dir() {
+            return Err(Error::file(&req.weights, "weights folder not found"));
+        }
+        check_weight_files(&req.weights, &req.variants)?;
+    }
+    Ok(())
+}
+
+impl ScenePlanner for BatchPlanner<'_> {
+    fn batch(&self) -> usize {
+        BatchPlanner::batch(self)
+    }
+
+    fn plan_scenes(&mut self, scenes: &[SceneInput], _states: &[&Env]) -> Result<Vec<StepPlan>> {
+        Ok(self
+            .plan(scenes)?
+            .into_iter()
+            .map(|p| StepPlan {
+                actions: p.actions.clone(),
+                plan: Some(p),
+            })
+            .collect())
+    }
+}
+
+/// Runs the evaluation. `log` gets warnings; `progress` the number of episodes finished so far
+/// (of `variants x tasks x episodes`).
+pub fn run(
+    gpu: &Gpu,
+    req: &EvalRequest,
+    log: &mut dyn FnMut(&str),
+    progress: &mut dyn FnMut(usize),
+) -> Result<EvalOutcome> {
+    check_request(req)?;
+    let (tasks, split) = resolve(&req.suite)?;
+    let out = req
+        .out
+        .as_ref()
+        .map(|p| OutDir::create(p, req.force))
+        .transpose()?;
+
+    let (mut models, warnings) = models::load(gpu, &req.weights, &req.defaults)?;
+    warnings.iter().for_each(|w| log(w));
+    let opts = PlanOptions {
+        samples: 1,
+        decode: false,
+        ..req.opts.clone()
+    };
+    validate(&models, &opts)?;
+    let no_ar = if req.variants.contains(&Variant::NoAr) {
+        let (unet, warning) = models.load_planner_no_ar(gpu, &req.weights, &req.defaults)?;
+        if let Some(w) = warning {
+            log(&w);
+        }
+        Some(unet)
+    } else {
+        None
+    };
+
+    let mut rows = Vec::new();
+    let mut timing = Vec::new();
+    let mut finished = 0usize;
+    for &variant in &req.variants {
+        let (planner, what) = match variant {
+            Variant::NoAr => (
+                no_ar
+                    .as_ref()
+                    .ok_or_else(|| Error::Invalid("no-AR planner not loaded".into()))?,
+                req.weights.join(PLANNER_NO_AR_FILE),
+            ),
+            _ => (&models.planner, req.weights.join(PLANNER_FILE)),
+        };
+        let t = Instant::now();
+        let mut bp = build_planner(gpu, &models, planner, &what, variant, &opts, req.batch)?;
+        let compile_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let mut pooled: Vec<EpisodeResult> = Vec::new();
+        for &task in &tasks {
+            let spec = EpisodeSpec {
+                task,
+                split,
+                first_seed: TEST_SEED,
+                episodes: req.episodes,
+                noise_seed: opts.seed,
+                image_size: models.image_size,
+                give_region: variant == Variant::GtAr,
+                examples: if out.is_some() { req.examples } else { 0 },
+            };
+            let (results, ex) = run_episodes(&spec, &mut bp, &mut |_| {
+                finished += 1;
+                progress(finished);
+            })?;
+            rows.push(Row::new(variant, &task.name(), &results));
+            pooled.extend(results);
+            if let Some(dir) = out.as_ref() {
+                write_examples(&bp, dir.path(), variant, &task.name(), &ex)?;
+            }
+        }
+        let run_ms = t.elapsed().as_secs_f64() * 1e3;
+        let all = Row::new(variant, ALL, &pooled);
+        timing.push(VariantTiming {
+            variant: variant.name().into(),
+            episodes: all.episodes,
+            plans: all.plans,
+            compile_ms,
+            run_ms,
+            episodes_per_min: all.episodes as f64 / (run_ms / 6e4).max(1e-9),
+            stage_ms: bp.stage_ms.clone(),
+        });
+        rows.push(all);
+    }
+
+    let outcome = EvalOutcome {
+        rows,
+        timing,
+        adapter: gpu.adapter_name(),
+    };
+    if let Some(dir) = out {
+        write_outputs(dir.path(), req, &outcome, &models)?;
+        dir.commit()?;
+    }
+    Ok(outcome)
+}
+
+fn build_planner<'m>(
+    gpu: &'m Gpu,
+    models: &'m Models,
+    planner: &'m UNet,
+    what: &Path,
+    variant: Variant,
+    opts: &PlanOptions,
+    batch: usize,
+) -> Result<BatchPlanner<'m>> {
+    let name = what.display().to_string();
+    BatchPlanner::new(
+        gpu,
+        models,
+        planner,
+        &name,
+        variant.region_source(),
+        opts,
+        batch,
+    )
+}
+
+/// Decodes each example's active region (when psi made it) and frames, and writes its GIF.
+fn write_examples(
+    bp: &BatchPlanner,
+    dir: &Path,
+    variant: Variant,
+    task: &str,
+    examples: &[Example],
+) -> Result<()> {
+    if examples.is_empty() {
+        return Ok(());
+    }
+    let sub = dir.join("examples");
+    std::fs::create_dir_all(&sub).map_err(|e| Error::file(&sub, e.to_string()))?;
+    for ex in examples {
+        let p = &ex.plan;
+        let [f, l, h, w] = p.latents.shape[..]
+            .try_into()
+            .map_err(|_| Error::shape("examples", format!("latents {:?}", p.latents.shape)))?;
+        let mut lat = p.latents.clone().reshape([f, l, h, w])?;
+        let decode_region = ex.given_region.is_none() && p.active_region.is_some();
+        if let (true, Some(o)) = (decode_region, &p.active_region) {
+            let mut data = o.data.clone();
+            data.extend_from_slice(&lat.data);
+            lat = crate::tensor::HostTensor::new([f + 1, l, h, w], data)?;
+        }
+        let images = bp.decode(&lat)?;
+        let first = usize::from(decode_region);
+        let region = match (&ex.given_region, decode_region) {
+            (Some(r), _) => Some(r.clone()),
+            (None, true) => Some(tensor_to_rgb(&images, 0)),
+            (None, false) => None,
+        };
+        let side = images.shape[3];
+        let imgs = ExampleImages {
+            side,
+            x0: ex.x0.clone(),
+            region,
+            frames: (first..first + f)
+                .map(|k| tensor_to_rgb(&images, k))
+                .collect(),
+        };
+        let name = format!(
+            "{}_{}_ep{:03}.gif",
+            variant.name(),
+            short_task(task).replace(' ', "-").to_lowercase(),
+            ex.episode
+        );
+        write_gif(&sub.join(name), &imgs)?;
+    }
+    Ok(())
+}
+
+fn write_outputs(
+    dir: &Path,
+    req: &EvalRequest,
+    outcome: &EvalOutcome,
+    models: &Models,
+) -> Result<()> {
+    let io = |p: &Path, e: &dyn std::fmt::Display| Error::file(p, e.to_string());
+    let lines: Vec<String> = outcome
+        .rows
+        .iter()
+        .map(|r| serde_json::to_string(r).map_err(|e| Error::Invalid(e.to_string())))
+        .collect::<Result<_>>()?;
+    let results = dir.join("results.jsonl");
+    std::fs::write(&results, lines.join("\n") + "\n").map_err(|e| io(&results, &e))?;
+
+    let title = format!(
+        "SUCCESS RATE, {} EPISODES PER TASK, {} STEPS",
+        req.episodes, req.opts.steps
+    );
+    let chart = dir.join("success.png");
+    success_chart(&outcome.rows, &title)
+        .save(&chart)
+        .map_err(|e| io(&chart, &e))?;
+
+    let report = json!({
+        "suite": req.suite,
+        "episodes": req.episodes,
+        "first_seed": TEST_SEED,
+        "variants": req.variants.iter().map(|v| v.name()).collect::<Vec<_>>(),
+        "steps": req.opts.steps,
+        "guidance": req.opts.guidance,
+        "seed": req.opts.seed,
+        "batch": req.batch,
+        "adapter": outcome.adapter,
+        "image_size": models.image_size,
+        "weights": models.sources(),
+        "weight_files": models.provenance,
+        "timing": outcome.timing,
+        "rows": outcome.rows,
+    });
+    let path = dir.join("report.json");
+    let text = serde_json::to_string_pretty(&report).map_err(|e| io(&path, &e))?;
+    std::fs::write(&path, text + "\n").map_err(|e| io(&path, &e))
+}

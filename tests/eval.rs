@@ -1,0 +1,304 @@
+//! `ardup-gpu eval` through the library (`eval::run`), on the tiny random-initialised configs
+//! so each plan takes well under a second on lavapipe; plus the statistics and the closed loop
+//! with injected (oracle) actions, which need no GPU.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use ardup_gpu::eval::episodes::{
+    region_image, run_episodes, EpisodeSpec, OraclePlanner, ScenePlanner, StepPlan,
+};
+use ardup_gpu::eval::stats::{task_loss, wilson, Z95};
+use ardup_gpu::eval::{self, variant, EvalRequest, Row, Variant};
+use ardup_gpu::pipeline::batch::{cond_channels, SceneInput};
+use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use ardup_gpu::sim::env::{Action, Env};
+use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy};
+use ardup_gpu::sim::tasks::{Split, TaskId, TEST_SUITE};
+use serde_json::Value;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ardup_eval_test_{}_{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A weights folder holding only the shipped text encoder.
+fn text_only_weights(root: &Path) -> PathBuf {
+    let w = root.join("weights");
+    if !w.exists() {
+        std::fs::create_dir_all(&w).unwrap();
+        let text = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/all-minilm-l6-v2");
+        std::os::unix::fs::symlink(text, w.join("all-minilm-l6-v2")).unwrap();
+    }
+    w
+}
+
+fn request(root: &Path, suite: &str, variants: Vec<Variant>) -> EvalRequest {
+    EvalRequest {
+        suite: suite.into(),
+        episodes: 2,
+        variants,
+        opts: PlanOptions {
+            steps: 2,
+            seed: 3,
+            ..PlanOptions::default()
+        },
+        batch: 2,
+        weights: text_only_weights(root),
+        strict_weights: false,
+        out: None,
+        force: false,
+        examples: 1,
+        defaults: DefaultConfigs::tiny(),
+    }
+}
+
+fn go(req: &EvalRequest) -> ardup_gpu::Result<eval::EvalOutcome> {
+    eval::run(common::gpu(), req, &mut |_| {}, &mut |_| {})
+}
+
+fn json_lines(rows: &[Row]) -> Vec<Value> {
+    rows.iter()
+        .map(|r| serde_json::from_str(&serde_json::to_string(r).unwrap()).unwrap())
+        .collect()
+}
+
+fn close(a: [f64; 2], b: [f64; 2]) -> bool {
+    (a[0] - b[0]).abs() < 5e-4 && (a[1] - b[1]).abs() < 5e-4
+}
+
+#[test]
+fn wilson_matches_known_intervals() {
+    // Reference values: the Wilson score formula at z = 1.96 (e.g. 0/10 -> [0, 0.2775]).
+    assert!(close(wilson(0, 10, Z95), [0.0, 0.2775]));
+    assert!(close(wilson(5, 10, Z95), [0.2366, 0.7634]));
+    assert!(close(wilson(10, 10, Z95), [0.7225, 1.0]));
+    assert!(close(wilson(1, 10, Z95), [0.0179, 0.4042]));
+    assert_eq!(wilson(0, 0, Z95), [0.0, 1.0]);
+    // Narrower with more episodes at the same rate.
+    let (a, b) = (wilson(5, 10, Z95), wilson(50, 100, Z95));
+    assert!(b[1] - b[0] < a[1] - a[0]);
+}
+
+#[test]
+fn task_loss_is_mean_abs_difference() {
+    let a: Vec<Action> = vec![[0.0; 7]; 6];
+    let mut b = a.clone();
+    assert_eq!(task_loss(&a, &b), Some(0.0));
+    b[2][0] = 0.42;
+    b[5][6] = -0.42;
+    let l = task_loss(&a, &b).unwrap();
+    assert!((l - 0.84 / 42.0).abs() < 1e-7, "{l}");
+    assert_eq!(task_loss(&a, &b[..5]), None);
+}
+
+/// Returns the same wrong chunk for every scene (a broken planner).
+struct StillPlanner;
+
+impl ScenePlanner for StillPlanner {
+    fn batch(&self) -> usize {
+        3
+    }
+    fn plan_scenes(
+        &mut self,
+        scenes: &[SceneInput],
+        _: &[&Env],
+    ) -> ardup_gpu::Result<Vec<StepPlan>> {
+        Ok(scenes
+            .iter()
+            .map(|_| StepPlan {
+                actions: vec![[0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 6],
+                plan: None,
+            })
+            .collect())
+    }
+}
+
+fn spec(task: TaskId, episodes: usize) -> EpisodeSpec {
+    EpisodeSpec {
+        task,
+        split: Split::Test,
+        first_seed: eval::TEST_SEED,
+        episodes,
+        noise_seed: 0,
+        image_size: 32,
+        give_region: true,
+        examples: 0,
+    }
+}
+
+#[test]
+fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
+    for task in TEST_SUITE {
+        let s = spec(task, 5);
+        // Batch 2 over 5 episodes: slots are refilled as episodes finish.
+        let (results, _) = run_episodes(&s, &mut OraclePlanner { batch: 2 }, &mut |_| {}).unwrap();
+        let row = Row::new(Variant::Ardup, &task.name(), &results);
+        assert_eq!(row.episodes, 5);
+        assert_eq!(row.task_loss, Some(0.0), "{}", task.name());
+        let mut make = |env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>;
+        let want = evaluate(task, Split::Test, eval::TEST_SEED, 5, 32, &mut make).unwrap();
+        assert_eq!(row.success_rate, want.success_rate, "{}", task.name());
+        assert!((row.mean_reward - want.mean_reward).abs() < 1e-6);
+        assert!(row.success_rate > 0.5, "the oracle should mostly succeed");
+
+        let (bad, _) = run_episodes(&s, &mut StillPlanner, &mut |_| {}).unwrap();
+        let row = Row::new(Variant::Ardup, &task.name(), &bad);
+        assert!(row.task_loss.unwrap() > 0.01, "{:?}", row.task_loss);
+        assert_eq!(row.success_rate, 0.0);
+        // The budget is spent: every episode took its scene's step limit.
+        for r in &bad {
+            let env = Env::reset(task, Split::Test, r.seed).unwrap();
+            assert_eq!(r.steps, env.scene.max_steps, "seed {}", r.seed);
+        }
+    }
+}
+
+#[test]
+fn region_image_keeps_masked_pixels_and_whitens_the_rest() {
+    let x0 = vec![10, 20, 30, 40, 50, 60];
+    assert_eq!(region_image(&x0, &[0, 1]), vec![255, 255, 255, 40, 50, 60]);
+}
+
+fn has_fields(v: &Value) {
+    for k in ["variant", "task", "episodes", "success_rate", "mean_reward"] {
+        assert!(!v[k].is_null(), "missing {k} in {v}");
+    }
+    let ci = v["ci95"].as_array().expect("ci95 list");
+    assert_eq!(ci.len(), 2);
+    let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+    let p = v["success_rate"].as_f64().unwrap();
+    assert!(
+        lo <= p && p <= hi && (0.0..=1.0).contains(&lo) && hi <= 1.0,
+        "{v}"
+    );
+    assert!(
+        v["task_loss"].as_f64().unwrap() > 0.0,
+        "random planners miss: {v}"
+    );
+}
+
+#[test]
+fn three_variants_run_end_to_end_with_files() {
+    let root = scratch("e2e");
+    let mut req = request(&root, "test", variant::ALL_VARIANTS.to_vec());
+    req.out = Some(root.join("out"));
+    let outcome = go(&req).unwrap();
+    let lines = json_lines(&outcome.rows);
+    // 3 variants x (3 tasks + all).
+    assert_eq!(lines.len(), 12);
+    for v in &lines {
+        has_fields(v);
+    }
+    for var in ["ardup", "no-ar", "gt-ar"] {
+        let all = lines
+            .iter()
+            .find(|l| l["variant"] == var && l["task"] == "all")
+            .unwrap();
+        assert_eq!(all["episodes"], 6);
+    }
+    let out = root.join("out");
+    for f in ["success.png", "results.jsonl", "report.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let chart = image::open(out.join("success.png")).unwrap().to_rgb8();
+    assert!(chart.pixels().any(|p| p.0 == [0, 114, 178]), "bars drawn");
+    let gifs = std::fs::read_dir(out.join("examples")).unwrap().count();
+    assert_eq!(gifs, 9, "one example per variant and task");
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["weights"]["planner_no_ar"], "random-init");
+    for e in std::fs::read_dir(&root).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().to_string();
+        assert!(!name.contains(".tmp-"), "temp folder {name} left behind");
+    }
+}
+
+#[test]
+fn same_seed_gives_identical_json() {
+    let root = scratch("det");
+    let req = request(
+        &root,
+        "put-block-in-bowl-seen-colors",
+        vec![Variant::Ardup, Variant::GtAr],
+    );
+    let a = json_lines(&go(&req).unwrap().rows);
+    let b = json_lines(&go(&req).unwrap().rows);
+    assert_eq!(a, b);
+    let mut other = req.clone();
+    other.opts.seed = 4;
+    let c = json_lines(&go(&other).unwrap().rows);
+    assert_ne!(a, c, "another seed should change the task loss");
+}
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let root = scratch("bad");
+    let e = variant::parse_list(&["ardup,bogus".into()]).unwrap_err();
+    assert!(e.to_string().contains("unknown variant \"bogus\""), "{e}");
+    assert_eq!(
+        variant::parse_list(&["gt-ar".into(), "ardup,gt-ar".into()]).unwrap(),
+        vec![Variant::GtAr, Variant::Ardup]
+    );
+    assert_eq!(variant::parse_list(&[]).unwrap().len(), 3);
+
+    let mut req = request(&root, "test", vec![Variant::Ardup]);
+    req.episodes = 0;
+    let e = go(&req).unwrap_err();
+    assert!(
+        e.to_string().contains("--episodes must be at least 1"),
+        "{e}"
+    );
+
+    let mut req = request(&root, "no-such-suite", vec![Variant::Ardup]);
+    let e = go(&req).unwrap_err();
+    assert!(e.to_string().contains("unknown suite or task"), "{e}");
+    req.suite = "test".into();
+
+    // An explicit folder with every file but the no-AR planner's.
+    let w = root.join("weights");
+    for f in ["vae", "active_region", "planner", "idm"] {
+        std::fs::write(w.join(format!("{f}.safetensors")), b"not used").unwrap();
+    }
+    let mut strict = request(&root, "test", variant::ALL_VARIANTS.to_vec());
+    strict.weights = w.clone();
+    strict.strict_weights = true;
+    let e = go(&strict).unwrap_err().to_string();
+    assert!(
+        e.contains("planner_no_ar.safetensors (needed by no-ar)"),
+        "{e}"
+    );
+    assert!(!e.contains("vae.safetensors"), "{e}");
+
+    let out = root.join("busy");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("keep.txt"), b"x").unwrap();
+    let mut busy = request(&root, "test", vec![Variant::Ardup]);
+    busy.out = Some(out.clone());
+    let e = go(&busy).unwrap_err().to_string();
+    assert!(e.contains("not empty") && e.contains("--force"), "{e}");
+    assert!(out.join("keep.txt").exists());
+}
+
+#[test]
+fn cond_lists_are_checked_against_the_weights() {
+    let d = DefaultConfigs::tiny();
+    assert_eq!(cond_channels(&d.planner, "p").unwrap().len(), 2);
+    assert_eq!(cond_channels(&d.planner_no_ar, "p").unwrap().len(), 1);
+    assert_eq!(d.planner_no_ar.in_channels, 8);
+    let mut bad = d.planner.clone();
+    bad.in_channels = 8;
+    let e = cond_channels(&bad, "w/planner.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("w/planner.safetensors") && e.contains("`in_channels` is 8") && e.contains("12"),
+        "{e}"
+    );
+    bad.cond = vec!["x_t".into(), "depth".into()];
+    let e = cond_channels(&bad, "p").unwrap_err().to_string();
+    assert!(e.contains("unknown condition \"depth\""), "{e}");
+}
