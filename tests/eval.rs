@@ -302,3 +302,47 @@ fn cond_lists_are_checked_against_the_weights() {
     let e = cond_channels(&bad, "p").unwrap_err().to_string();
     assert!(e.contains("unknown condition \"depth\""), "{e}");
 }
+
+fn sim_scene(task: TaskId, seed: u64, size: usize, noise: u64) -> SceneInput {
+    let env = Env::reset(task, Split::Test, seed).unwrap();
+    let frame = env.observe(size);
+    SceneInput {
+        x0: frame.image.data.clone(),
+        instruction: env.instruction().to_string(),
+        region: Some(region_image(&frame.image.data, &vec![1; frame.ids.len()])),
+        seed: noise,
+    }
+}
+
+/// The determinism claim rests on this: a scene's plan does not depend on its place in the
+/// batch or on its neighbours.
+#[test]
+fn a_scenes_plan_is_independent_of_its_batch_neighbours() {
+    use ardup_gpu::pipeline::batch::{BatchPlanner, RegionSource};
+    use ardup_gpu::pipeline::models;
+    let root = scratch("rows");
+    let defaults = DefaultConfigs::tiny();
+    let (m, _) = models::load(common::gpu(), &text_only_weights(&root), &defaults).unwrap();
+    let opts = PlanOptions {
+        steps: 2,
+        guidance: 1.0,
+        ..PlanOptions::default()
+    };
+    let s = m.image_size;
+    let scenes: Vec<SceneInput> = TEST_SUITE
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| sim_scene(t, 10 + i as u64, s, 100 + i as u64))
+        .collect();
+    for source in [RegionSource::Predict, RegionSource::Given] {
+        let mut bp =
+            BatchPlanner::new(common::gpu(), &m, &m.planner, "planner", source, &opts, 3).unwrap();
+        let abc = bp.plan(&scenes).unwrap();
+        let rotated = [scenes[2].clone(), scenes[0].clone()];
+        let ca = bp.plan(&rotated).unwrap();
+        assert_eq!(abc[2].actions, ca[0].actions, "{source:?}: moved to row 0");
+        assert_eq!(abc[0].actions, ca[1].actions, "{source:?}: moved to row 1");
+        assert_eq!(abc[2].latents.data, ca[0].latents.data);
+        assert_ne!(abc[0].actions, abc[1].actions, "scenes differ");
+    }
+}

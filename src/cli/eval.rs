@@ -119,8 +119,17 @@ fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
         outcome.adapter, req.opts.steps, req.opts.guidance, req.batch
     );
     for t in &outcome.timing {
+        let cpu = t
+            .run_cpu_s
+            .map(|c| {
+                format!(
+                    ", CPU {c:.1} s ({:.2} episodes per CPU-minute)",
+                    t.episodes as f64 * 60.0 / c.max(1e-9)
+                )
+            })
+            .unwrap_or_default();
         eprintln!(
-            "  {:>6}: {} episodes, {} plans in {:.1} s (+ {:.1} s graph build): {:.2} episodes/min",
+            "  {:>6}: {} episodes, {} plans in {:.1} s{cpu} (+ {:.1} s graph build): {:.2} episodes/min",
             t.variant,
             t.episodes,
             t.plans,

@@ -18,6 +18,7 @@
 //! the table is bit-identical.
 
 pub mod chart;
+pub mod cputime;
 pub mod episodes;
 pub mod examples;
 pub mod glyphs;

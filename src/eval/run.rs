@@ -9,6 +9,7 @@ use serde::Serialize;
 use serde_json::json;
 
 use super::chart::success_chart;
+use super::cputime::process_cpu_s;
 use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
 use super::examples::{write_gif, ExampleImages};
 use super::report::{short_task, Row, ALL};
@@ -58,6 +59,8 @@ pub struct VariantTiming {
     pub plans: usize,
     pub compile_ms: f64,
     pub run_ms: f64,
+    /// Process CPU seconds while running (None where the OS does not say).
+    pub run_cpu_s: Option<f64>,
     /// Episodes per minute of running, compilation excluded.
     pub episodes_per_min: f64,
     /// Wall time per plan stage, summed over the variant's plans.
@@ -196,6 +199,7 @@ pub fn run(
         let mut bp = build_planner(gpu, &models, planner, &what, variant, &opts, req.batch)?;
         let compile_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
+        let cpu0 = process_cpu_s();
         let mut pooled: Vec<EpisodeResult> = Vec::new();
         for &task in &tasks {
             let spec = EpisodeSpec {
@@ -219,6 +223,7 @@ pub fn run(
             }
         }
         let run_ms = t.elapsed().as_secs_f64() * 1e3;
+        let run_cpu_s = cpu0.zip(process_cpu_s()).map(|(a, b)| b - a);
         let all = Row::new(variant, ALL, &pooled);
         timing.push(VariantTiming {
             variant: variant.name().into(),
@@ -226,6 +231,7 @@ pub fn run(
             plans: all.plans,
             compile_ms,
             run_ms,
+            run_cpu_s,
             episodes_per_min: all.episodes as f64 / (run_ms / 6e4).max(1e-9),
             stage_ms: bp.stage_ms.clone(),
         });
