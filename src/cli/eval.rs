@@ -28,8 +28,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0.0)]
     pub guidance: f64,
     /// Scenes planned together in one call (one submit per DDIM loop for all of them).
-    #[arg(long, default_value_t = 8)]
-    pub batch: usize,
+    /// Default: 1 on lavapipe (fastest there), 8 on a hardware GPU.
+    #[arg(long)]
+    pub batch: Option<usize>,
     /// Noise seed of the planners (scene seeds are fixed, see --episodes).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -54,7 +55,7 @@ pub struct EvalArgs {
     pub gpu: GpuArgs,
 }
 
-fn request(args: &EvalArgs) -> anyhow::Result<EvalRequest> {
+fn request(args: &EvalArgs, batch: usize) -> anyhow::Result<EvalRequest> {
     Ok(EvalRequest {
         suite: args.suite.clone(),
         episodes: args.episodes,
@@ -65,7 +66,7 @@ fn request(args: &EvalArgs) -> anyhow::Result<EvalRequest> {
             seed: args.seed,
             ..PlanOptions::default()
         },
-        batch: args.batch,
+        batch,
         weights: args
             .weights
             .clone()
@@ -79,7 +80,11 @@ fn request(args: &EvalArgs) -> anyhow::Result<EvalRequest> {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let req = request(&args)?;
+    let gpu = args.gpu.open()?;
+    let req = request(
+        &args,
+        args.batch.unwrap_or_else(|| eval::default_batch(&gpu)),
+    )?;
     let tasks = ardup_gpu::sim::tasks::resolve(&req.suite)?.0.len();
     let total = (req.variants.len() * tasks * req.episodes) as u64;
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
@@ -89,7 +94,6 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let gpu = args.gpu.open()?;
     let mut log = |m: &str| bar.suspend(|| eprintln!("{m}"));
     let mut progress = |n: usize| bar.set_position(n as u64);
     let outcome = eval::run(&gpu, &req, &mut log, &mut progress).with_context(|| {

@@ -28,5 +28,5 @@ pub mod stats;
 pub mod variant;
 
 pub use report::Row;
-pub use run::{run, EvalOutcome, EvalRequest, VariantTiming, TEST_SEED};
+pub use run::{default_batch, run, EvalOutcome, EvalRequest, VariantTiming, TEST_SEED};
 pub use variant::Variant;

@@ -15,7 +15,7 @@ use super::examples::{write_gif, ExampleImages};
 use super::report::{short_task, Row, ALL};
 use super::variant::Variant;
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
+use crate::gpu::{AdapterClass, Gpu};
 use crate::models::unet::UNet;
 use crate::pipeline::batch::{BatchPlanner, SceneInput};
 use crate::pipeline::models::{
@@ -73,6 +73,17 @@ pub struct EvalOutcome {
     pub rows: Vec<Row>,
     pub timing: Vec<VariantTiming>,
     pub adapter: String,
+}
+
+/// Scenes per plan call when the user does not say. On lavapipe one scene per call is fastest:
+/// the UNet's activations at batch 1 (about 0.2 MB each) stay in the CPU caches, and at batch 8
+/// the same work per scene took about twice as long (README, Evaluation). Hardware GPUs want
+/// the batch for occupancy.
+pub fn default_batch(gpu: &Gpu) -> usize {
+    match gpu.class {
+        AdapterClass::Lavapipe => 1,
+        _ => 8,
+    }
 }
 
 /// Weight files each variant reads.
