@@ -1,5 +1,5 @@
-//! Registers every `shaders/*.wgsl` file: generates `SHADERS`, a sorted table of
-//! (file stem, source) with the sources embedded by `include_str!`.
+//! Registers every `shaders/*.wgsl` file and every `shaders/include/*.wgsl` snippet: generates
+//! the sorted tables `SHADERS` and `INCLUDES` with the sources embedded by `include_str!`.
 
 use std::{env, fs, path::Path};
 
@@ -13,13 +13,39 @@ fn main() {
 }
 
 fn register_shaders() {
-    let dir = Path::new(&env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("shaders");
+    let root = Path::new(&env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("shaders");
+    let mut out = String::from(
+        "// (file stem, source) of every `shaders/*.wgsl`, sorted.\npub const SHADERS: &[(&str, &str)] = &[\n",
+    );
+    for s in wgsl_stems(&root) {
+        out.push_str(&format!(
+            "    ({s:?}, include_str!(concat!(env!(\"CARGO_MANIFEST_DIR\"), \"/shaders/{s}.wgsl\"))),\n"
+        ));
+    }
+    // Snippets are not shaders: they are only spliced into the files that `#include` them.
+    out.push_str(
+        "];\n// (file name, source) of every `shaders/include/*.wgsl` snippet, sorted.\npub const INCLUDES: &[(&str, &str)] = &[\n",
+    );
+    for s in wgsl_stems(&root.join("include")) {
+        out.push_str(&format!(
+            "    (\"{s}.wgsl\", include_str!(concat!(env!(\"CARGO_MANIFEST_DIR\"), \"/shaders/include/{s}.wgsl\"))),\n"
+        ));
+    }
+    out.push_str("];\n");
+    let dest = Path::new(&env::var("OUT_DIR").expect("cargo sets it")).join("shaders.rs");
+    fs::write(dest, out).expect("write generated shader table");
+}
+
+/// Sorted stems of the `.wgsl` files directly in `dir` (none if it does not exist).
+fn wgsl_stems(dir: &Path) -> Vec<String> {
     println!("cargo:rerun-if-changed={}", dir.display());
-    let mut stems: Vec<String> = fs::read_dir(&dir)
-        .expect("shaders/ exists")
+    let Ok(entries) = fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut stems: Vec<String> = entries
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "wgsl"))
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "wgsl"))
         .map(|p| {
             println!("cargo:rerun-if-changed={}", p.display());
             p.file_stem()
@@ -29,13 +55,5 @@ fn register_shaders() {
         })
         .collect();
     stems.sort();
-    let mut out = String::from("pub const SHADERS: &[(&str, &str)] = &[\n");
-    for s in &stems {
-        out.push_str(&format!(
-            "    ({s:?}, include_str!(concat!(env!(\"CARGO_MANIFEST_DIR\"), \"/shaders/{s}.wgsl\"))),\n"
-        ));
-    }
-    out.push_str("];\n");
-    let dest = Path::new(&env::var("OUT_DIR").expect("cargo sets it")).join("shaders.rs");
-    fs::write(dest, out).expect("write generated shader table");
+    stems
 }

@@ -56,36 +56,11 @@ override HAS_RES: u32 = 0u;
 override PACKED: u32 = 0u;
 override WIN3: u32 = 0u;  // register entry: 3x3 kernel at stride 1 (sliding-window loads)
 
-fn sigmoid(v: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-v));
-}
+// The formulas of elementwise's `unary`, so fused and unfused activations agree.
+#include "activation.wgsl"
 
-// erf by Abramowitz & Stegun 7.1.26, as elementwise.wgsl, so fused and unfused GELU agree.
-fn erf_approx(v: f32) -> f32 {
-    let s = sign(v);
-    let a = abs(v);
-    let t = 1.0 / (1.0 + 0.3275911 * a);
-    let r = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-a * a);
-    return s * r;
-}
-
-// Mirrors apply_unary of elementwise.wgsl (same codes and formulas).
 fn act(v: f32) -> f32 {
-    switch ACT {
-        case 1u: { return v * sigmoid(v); }
-        case 2u: { return 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752)); }
-        case 3u: {
-            let inner = 0.79788456080286536 * (v + 0.044715 * v * v * v);
-            let c = clamp(inner, -15.0, 15.0);
-            let e = exp(2.0 * c);
-            return 0.5 * v * (1.0 + (e - 1.0) / (e + 1.0));
-        }
-        case 4u: { return v * sigmoid(1.702 * v); }
-        case 5u: { return p.alpha * v + p.beta; }
-        case 6u: { return max(v, 0.0); }
-        case 7u: { return sigmoid(v); }
-        default: { return v; }
-    }
+    return unary_act(ACT, v, p.alpha, p.beta);
 }
 
 fn linear_wg(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {

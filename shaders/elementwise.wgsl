@@ -14,17 +14,11 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 
+// The UN_* codes and formulas of `unary`.
+#include "activation.wgsl"
+
 override OP: u32 = 0u;
 override WG: u32 = 256u;
-
-const UN_IDENTITY: u32 = 0u;
-const UN_SILU: u32 = 1u;
-const UN_GELU_ERF: u32 = 2u;
-const UN_GELU_TANH: u32 = 3u;
-const UN_QUICK_GELU: u32 = 4u;
-const UN_AFFINE: u32 = 5u; // alpha * x + beta
-const UN_RELU: u32 = 6u;
-const UN_SIGMOID: u32 = 7u;
 
 const BIN_ADD: u32 = 0u;
 const BIN_SUB: u32 = 1u;
@@ -35,36 +29,8 @@ fn dim_at(a: array<vec4<u32>, 2>, i: u32) -> u32 {
     return a[i / 4u][i % 4u];
 }
 
-// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7), since WGSL has no erf builtin.
-fn erf_approx(x: f32) -> f32 {
-    let s = sign(x);
-    let a = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * a);
-    let y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-a * a);
-    return s * y;
-}
-
-fn sigmoid(x: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-x));
-}
-
 fn apply_unary(x: f32) -> f32 {
-    switch OP {
-        case 1u: { return x * sigmoid(x); }
-        case 2u: { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
-        case 3u: {
-            let inner = 0.79788456080286536 * (x + 0.044715 * x * x * x);
-            // tanh via exp, clamped so large |inner| does not overflow to NaN.
-            let c = clamp(inner, -15.0, 15.0);
-            let e = exp(2.0 * c);
-            return 0.5 * x * (1.0 + (e - 1.0) / (e + 1.0));
-        }
-        case 4u: { return x * sigmoid(1.702 * x); }
-        case 5u: { return p.alpha * x + p.beta; }
-        case 6u: { return max(x, 0.0); }
-        case 7u: { return sigmoid(x); }
-        default: { return x; }
-    }
+    return unary_act(OP, x, p.alpha, p.beta);
 }
 
 fn apply_binary(a: f32, b: f32) -> f32 {

@@ -2,7 +2,7 @@
 // Storage is `elem` (f32 or f16), accumulation is f32. Shapes and batch strides come in the
 // uniform; transposes, bias, activation, vec4 eligibility and block sizes are override constants.
 //
-// Three kernels share the bindings:
+// Three kernels share the bindings (matmul_sg.wgsl has a fourth, for 8-lane subgroups):
 // - `mm_v8` / `mm_v8_scalar`: no workgroup memory; a fixed 8x8 block per invocation in named
 //   vec4 accumulators, every operand read as vec4 (the fast path for CPU Vulkan when K and the
 //   operands' contiguous axes are multiples of 4); stores as vec4 or, for N % 4 != 0, elements;
@@ -10,102 +10,22 @@
 //   reads 4x4 sub-blocks of a and b per K step (any shape; the guarded fallback of `mm_v8`);
 // - `mm_tiled`: 64x64 output tile per workgroup staged through workgroup memory, 4x4 per thread.
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch: u32,
-    tiles_n: u32,
-    tiles_m: u32,
-    batch_rank: u32,
-    _pad0: u32,
-    alpha: f32,
-    act_alpha: f32,
-    act_beta: f32,
-    _pad1: u32,
-    // Output batch dims and a/b batch strides in elements (0 on broadcast dims), four per vec4.
-    out_batch: array<vec4<u32>, 2>,
-    a_bstride: array<vec4<u32>, 2>,
-    b_bstride: array<vec4<u32>, 2>,
-}
+#include "matmul_common.wgsl"
 
-@group(0) @binding(0) var<uniform> p: Params;
-// Inputs are read through vec4 views: aligned quads load in one access, and any single element is
-// `x[o >> 2][o & 3]` (buffers are padded to 16 bytes, so the last quad is always in bounds).
-@group(0) @binding(1) var<storage, read> a4: array<elem4>;
-@group(0) @binding(2) var<storage, read> b4: array<elem4>;
-// Without a bias the op binds `a` here again; HAS_BIAS = false never reads it.
-@group(0) @binding(3) var<storage, read> bias: array<elem>;
-@group(0) @binding(4) var<storage, read_write> c: array<elem>;
 // mm_v8's view of c (N a multiple of 4), so row quads store in one access. One entry point may
 // not use both views, hence `mm_v8_scalar` for other N.
 @group(0) @binding(4) var<storage, read_write> c4: array<elem4>;
-
-override TRANS_A: bool = false;
-override TRANS_B: bool = false;
-override HAS_BIAS: bool = false;
-override ACT: u32 = 0u;
 // The operand's contiguous axis is a multiple of 4 (a: K, or M when transposed; b: N, or K when
 // transposed), so its quads are aligned and can be loaded as one vec4.
 override A_VEC: bool = false;
 override B_VEC: bool = false;
-// mm_reg: workgroup size, invocations across column blocks, row quads and column quads per
+// mm_reg: invocations across column blocks, row quads and column quads per
 // invocation (RQ * CQ <= 8).
-override WG: u32 = 64u;
 override WG_X: u32 = 1u;
 override RQ: u32 = 2u;
 override CQ: u32 = 2u;
 
-// ---- activation epilogue: the formulas of elementwise.wgsl ----
-
-fn erf_approx(x: f32) -> f32 {
-    let s = sign(x);
-    let a = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * a);
-    let y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * exp(-a * a);
-    return s * y;
-}
-
-fn sigmoid(x: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-x));
-}
-
-fn activate(x: f32) -> f32 {
-    switch ACT {
-        case 1u: { return x * sigmoid(x); }
-        case 2u: { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
-        case 3u: {
-            let inner = 0.79788456080286536 * (x + 0.044715 * x * x * x);
-            let cl = clamp(inner, -15.0, 15.0);
-            let e = exp(2.0 * cl);
-            return 0.5 * x * (1.0 + (e - 1.0) / (e + 1.0));
-        }
-        case 4u: { return x * sigmoid(1.702 * x); }
-        case 5u: { return p.act_alpha * x + p.act_beta; }
-        case 6u: { return max(x, 0.0); }
-        case 7u: { return sigmoid(x); }
-        default: { return x; }
-    }
-}
-
 // ---- indexing ----
-
-fn dim_at(v: array<vec4<u32>, 2>, i: u32) -> u32 {
-    return v[i / 4u][i % 4u];
-}
-
-// Element offsets of batch `bi`'s a and b matrices.
-fn batch_offsets(bi: u32) -> vec2<u32> {
-    var rem = bi;
-    var off = vec2<u32>(0u, 0u);
-    for (var d = i32(p.batch_rank) - 1; d >= 0; d--) {
-        let size = dim_at(p.out_batch, u32(d));
-        let idx = rem % size;
-        rem = rem / size;
-        off += idx * vec2<u32>(dim_at(p.a_bstride, u32(d)), dim_at(p.b_bstride, u32(d)));
-    }
-    return off;
-}
 
 fn a_at(o: u32) -> f32 {
     return f32(a4[o >> 2u][o & 3u]);
@@ -187,10 +107,6 @@ fn store(cbase: u32, i: u32, j: u32, acc: f32) {
     var v = p.alpha * acc;
     if (HAS_BIAS) { v += f32(bias[j]); }
     c[cbase + i * p.n + j] = elem(activate(v));
-}
-
-fn linear_wg(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y;
 }
 
 // ---- register-blocked kernel ----
@@ -275,14 +191,6 @@ fn mm_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
 struct Panel {
     lo: mat4x4<f32>,
     hi: mat4x4<f32>,
-}
-
-fn a_vec4(o: u32) -> vec4<f32> {
-    return vec4<f32>(a4[o >> 2u]);
-}
-
-fn b_vec4(o: u32) -> vec4<f32> {
-    return vec4<f32>(b4[o >> 2u]);
 }
 
 // lo[r] = a[i0 + r, k..k+3], hi[r] = a[i0 + 4 + r, k..k+3].
@@ -440,7 +348,6 @@ fn mm_v8_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
     store_row1(cb, t.i0 + 6u, t.j0, b.r6l, b.r6h);
     store_row1(cb, t.i0 + 7u, t.j0, b.r7l, b.r7h);
 }
-
 // ---- workgroup-memory tiled kernel ----
 
 const TM: u32 = 64u;

@@ -16,6 +16,10 @@ use crate::tensor::{HostTensor, TensorDesc};
 // Links the system OpenBLAS for the bench baseline.
 
 const SHADER: &str = "matmul";
+/// The subgroup kernel's module: it only compiles where subgroups are enabled.
+const SUBGROUP_SHADER: &str = "matmul_sg";
+/// Lanes `Tiles::Subgroup8` is written for.
+const SUBGROUP_LANES: u32 = 8;
 const MAX_BATCH_RANK: usize = 8;
 
 #[repr(C)]
@@ -39,9 +43,14 @@ struct Params {
 }
 
 /// Which kernel and blocking a matmul uses (`mm_v8` / `mm_reg` / `mm_tiled` in
-/// shaders/matmul.wgsl).
+/// shaders/matmul.wgsl, `mm_sg8` in shaders/matmul_sg.wgsl).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tiles {
+    /// Subgroups of exactly 8 lanes each compute a 32x64 block, a's rows loaded once per subgroup
+    /// and broadcast to the lanes; `sg_x` x `sg_y` subgroups per workgroup. Needs the same vec4
+    /// alignment as `Vec8`; without 8-lane subgroups (or with `ARDUP_NO_SUBGROUPS=1`) it runs
+    /// `Vec8 { wg: 64, wg_x: 8 }`, and on shapes without the vec4 path that kernel's fallback.
+    Subgroup8 { sg_x: u32, sg_y: u32 },
     /// No workgroup memory, a fixed 8x8 block per invocation with every operand read as vec4;
     /// `wg` invocations per workgroup, `wg_x` of them across column blocks. Needs K and both
     /// operands' contiguous axes to be multiples of 4; other shapes run `Register` with the same
@@ -66,15 +75,18 @@ const TILED_INVOCATIONS: u32 = 256;
 const TILED_EDGE: usize = 64;
 
 impl Tiles {
-    /// The tile table: CPU Vulkan wants fixed 8x8 vec4 register blocks and no barriers (its lanes
-    /// are 8 consecutive invocations, here along a block row, so a's quads are shared); GPUs want
-    /// shared tiles.
+    /// The tile table: CPU Vulkan wants register blocks, no barriers and as few storage loads as
+    /// possible (each is a loop over its 8 SIMD lanes, while a subgroup broadcast is one shuffle);
+    /// GPUs want shared tiles.
     pub fn for_class(class: AdapterClass) -> Tiles {
         match class {
-            AdapterClass::Lavapipe => Tiles::Vec8 { wg: 64, wg_x: 8 },
+            AdapterClass::Lavapipe => Tiles::Subgroup8 { sg_x: 4, sg_y: 2 },
             _ => Tiles::Workgroup,
         }
     }
+
+    /// What the lavapipe table used before subgroups, and `Subgroup8`'s fallback.
+    const VEC8_DEFAULT: Tiles = Tiles::Vec8 { wg: 64, wg_x: 8 };
 
     /// Steps down to what the device allows: the shared tile needs 256 invocations and 8 KiB.
     fn fit(self, gpu: &Gpu) -> Tiles {
@@ -108,10 +120,28 @@ impl Tiles {
                 let (wg, wg_x) = fit_workgroup(wg, wg_x, invocations);
                 Tiles::Vec8 { wg, wg_x }
             }
+            Tiles::Subgroup8 { sg_x, sg_y } => {
+                let (sg_x, sg_y) = (sg_x.max(1), sg_y.max(1));
+                if has_8_lane_subgroups(gpu) && SUBGROUP_LANES * sg_x * sg_y <= invocations {
+                    Tiles::Subgroup8 { sg_x, sg_y }
+                } else {
+                    Tiles::VEC8_DEFAULT.fit(gpu)
+                }
+            }
         }
     }
 
-    /// `Vec8` becomes the guarded register kernel when the shape has no aligned vec4 path.
+    /// Invocations per workgroup of the register and subgroup kernels.
+    fn workgroup_size(self) -> Option<u32> {
+        match self {
+            Tiles::Register { wg, .. } | Tiles::Vec8 { wg, .. } => Some(wg),
+            Tiles::Subgroup8 { sg_x, sg_y } => Some(SUBGROUP_LANES * sg_x * sg_y),
+            Tiles::Workgroup => None,
+        }
+    }
+
+    /// `Vec8` and `Subgroup8` become the guarded register kernel when the shape has no aligned
+    /// vec4 path.
     fn for_shape(self, vec4_ok: bool) -> Tiles {
         match self {
             Tiles::Vec8 { wg, wg_x } if !vec4_ok => Tiles::Register {
@@ -120,6 +150,7 @@ impl Tiles {
                 rq: 2,
                 cq: 2,
             },
+            Tiles::Subgroup8 { .. } if !vec4_ok => Tiles::VEC8_DEFAULT.for_shape(false),
             _ => self,
         }
     }
@@ -131,9 +162,17 @@ impl Tiles {
                 (((wg / wg_x) * rq * 4) as usize, (wg_x * cq * 4) as usize)
             }
             Tiles::Vec8 { wg, wg_x } => (((wg / wg_x) * 8) as usize, (wg_x * 8) as usize),
+            Tiles::Subgroup8 { sg_x, sg_y } => ((sg_y * 32) as usize, (sg_x * 64) as usize),
             Tiles::Workgroup => (TILED_EDGE, TILED_EDGE),
         }
     }
+}
+
+/// Subgroups are enabled and always exactly 8 lanes wide (lavapipe at 256 bits: one SIMD vector).
+fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
+    gpu.supports_subgroups()
+        && gpu.info.subgroup_min_size == SUBGROUP_LANES
+        && gpu.info.subgroup_max_size == SUBGROUP_LANES
 }
 
 /// Workgroup size within the device's invocation limit, a multiple of the column count.
@@ -347,29 +386,34 @@ impl Op for Matmul {
             .for_shape(a_vec && b_vec && g.k % 4 == 0);
         let params = self.params(&g, tiles);
         let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
-        let entry = match tiles {
-            Tiles::Vec8 { .. } if g.n % 4 == 0 => "mm_v8",
-            Tiles::Vec8 { .. } => "mm_v8_scalar",
-            Tiles::Register { .. } => "mm_reg",
-            Tiles::Workgroup => "mm_tiled",
+        let (shader, entry) = match tiles {
+            Tiles::Subgroup8 { .. } => (SUBGROUP_SHADER, "mm_sg8"),
+            Tiles::Vec8 { .. } if g.n % 4 == 0 => (SHADER, "mm_v8"),
+            Tiles::Vec8 { .. } => (SHADER, "mm_v8_scalar"),
+            Tiles::Register { .. } => (SHADER, "mm_reg"),
+            Tiles::Workgroup => (SHADER, "mm_tiled"),
         };
-        let mut d = Dispatch::new(SHADER, entry, outputs[0].dtype)
+        let mut d = Dispatch::new(shader, entry, outputs[0].dtype)
             .params(&params)
             .constant("TRANS_A", self.trans_a as u8 as f64)
             .constant("TRANS_B", self.trans_b as u8 as f64)
             .constant("HAS_BIAS", self.bias as u8 as f64)
             .constant("ACT", self.act.code() as f64);
-        if let Tiles::Register { wg, wg_x, rq, cq } = tiles {
-            d = d
-                .constant("A_VEC", a_vec as u8 as f64)
-                .constant("B_VEC", b_vec as u8 as f64)
-                .constant("WG", wg as f64)
-                .constant("WG_X", wg_x as f64)
-                .constant("RQ", rq as f64)
-                .constant("CQ", cq as f64);
+        if let Some(wg) = tiles.workgroup_size() {
+            d = d.constant("WG", wg as f64);
         }
-        if let Tiles::Vec8 { wg, wg_x } = tiles {
-            d = d.constant("WG", wg as f64).constant("WG_X", wg_x as f64);
+        match tiles {
+            Tiles::Register { wg_x, rq, cq, .. } => {
+                d = d
+                    .constant("A_VEC", a_vec as u8 as f64)
+                    .constant("B_VEC", b_vec as u8 as f64)
+                    .constant("WG_X", wg_x as f64)
+                    .constant("RQ", rq as f64)
+                    .constant("CQ", cq as f64);
+            }
+            Tiles::Vec8 { wg_x, .. } => d = d.constant("WG_X", wg_x as f64),
+            Tiles::Subgroup8 { sg_x, .. } => d = d.constant("SG_X", sg_x as f64),
+            Tiles::Workgroup => {}
         }
         let bias = if self.bias { 2 } else { 0 };
         Ok(KernelPlan::single(

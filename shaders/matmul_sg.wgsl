@@ -1,0 +1,241 @@
+// Batched matmul for adapters whose subgroups are exactly 8 lanes: the same op, bindings and
+// uniform as matmul.wgsl (from matmul_common.wgsl); a separate file because a module that uses
+// subgroup builtins does not compile on devices without them.
+
+#include "matmul_common.wgsl"
+
+// On CPU Vulkan each storage load is a loop over the SIMD lanes, while `subgroupBroadcast` from a
+// constant lane is one extract and splat. So one subgroup computes a 32x64 block: lane l owns its
+// columns 8l..8l+7 (two quads of b it loads itself) across all 32 rows, and a's 32 rows are loaded
+// once per subgroup, four vec4 per lane, and broadcast to every lane. Per 4-deep K step a lane does
+// 32 x 8 x 4 FMAs for 12 vec4 loads (mm_v8: 8 x 8 x 4 for 16). The plan picks it only where
+// subgroups are exactly 8 lanes and, as for mm_v8, every quad is aligned; the lanes' blocks are
+// written longhand because a broadcast's lane must be a constant. Rows and columns past the matrix
+// are clamped on load and skipped on store, so all lanes stay active for the broadcasts.
+
+// Subgroups across column blocks (the workgroup holds WG / 8 of them).
+override SG_X: u32 = 4u;
+
+// The four vec4 this lane loads of a's rows r0..r0+31 at K step k: column g is row
+// r0 + 8 g + lane (k..k+3); transposed (stored [K, M]), column t is rows r0 + 4 lane.. at k + t.
+fn sg_a(base: u32, r0: u32, k: u32, lane: u32) -> mat4x4<f32> {
+    if (TRANS_A) {
+        let q = base + min(r0 + 4u * lane, p.m - 4u) + k * p.m;
+        return mat4x4<f32>(a_vec4(q), a_vec4(q + p.m), a_vec4(q + 2u * p.m), a_vec4(q + 3u * p.m));
+    }
+    let last = p.m - 1u;
+    let r = base + k;
+    return mat4x4<f32>(a_vec4(r + min(r0 + lane, last) * p.k),
+                       a_vec4(r + min(r0 + 8u + lane, last) * p.k),
+                       a_vec4(r + min(r0 + 16u + lane, last) * p.k),
+                       a_vec4(r + min(r0 + 24u + lane, last) * p.k));
+}
+
+// Column t is b[k + t, j..j+3], so `sg_b(..) * a_row` is a row's update of that quad.
+fn sg_b(base: u32, k: u32, j: u32) -> mat4x4<f32> {
+    if (TRANS_B) {
+        let last = p.n - 1u;
+        let r = base + k;
+        return transpose(mat4x4<f32>(b_vec4(r + min(j, last) * p.k),
+                                     b_vec4(r + min(j + 1u, last) * p.k),
+                                     b_vec4(r + min(j + 2u, last) * p.k),
+                                     b_vec4(r + min(j + 3u, last) * p.k)));
+    }
+    let q = base + min(j, p.n - 4u) + k * p.n;
+    return mat4x4<f32>(b_vec4(q), b_vec4(q + p.n), b_vec4(q + 2u * p.n), b_vec4(q + 3u * p.n));
+}
+
+fn bias_at(j: u32) -> f32 {
+    if (HAS_BIAS) { return f32(bias[min(j, p.n - 1u)]); }
+    return 0.0;
+}
+
+struct Quads2 {
+    lo: vec4<f32>,
+    hi: vec4<f32>,
+}
+
+// The bias of this lane's eight columns, loaded once for all rows.
+fn sg_bias(j: u32) -> Quads2 {
+    return Quads2(vec4<f32>(bias_at(j), bias_at(j + 1u), bias_at(j + 2u), bias_at(j + 3u)),
+                  vec4<f32>(bias_at(j + 4u), bias_at(j + 5u), bias_at(j + 6u), bias_at(j + 7u)));
+}
+
+// Row i, columns j..j+7 through the epilogue, element by element (any N).
+fn sg_store_row(cbase: u32, i: u32, j: u32, lo: vec4<f32>, hi: vec4<f32>, b8: Quads2) {
+    if (i >= p.m) { return; }
+    let o = cbase + i * p.n;
+    var v = array<vec4<f32>, 2>(p.alpha * lo + b8.lo, p.alpha * hi + b8.hi);
+    for (var s = 0u; s < 8u; s++) {
+        if (j + s < p.n) { c[o + j + s] = elem(activate(v[s / 4u][s % 4u])); }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn mm_sg8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(subgroup_id) sg: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    // Uniform per workgroup, so the broadcasts below stay in uniform control flow.
+    let w = linear_wg(wg, nwg);
+    let tiles = p.tiles_n * p.tiles_m;
+    if (w >= tiles * p.batch) { return; }
+    let bi = w / tiles;
+    let tn = w % tiles % p.tiles_n;
+    let tm = w % tiles / p.tiles_n;
+    let r0 = (tm * (WG / 8u / SG_X) + sg / SG_X) * 32u;
+    let j0 = (tn * SG_X + sg % SG_X) * 64u + 8u * lane;
+    let off = batch_offsets(bi);
+
+    var c0l = vec4<f32>(0.0); var c0h = vec4<f32>(0.0); var c1l = vec4<f32>(0.0); var c1h = vec4<f32>(0.0);
+    var c2l = vec4<f32>(0.0); var c2h = vec4<f32>(0.0); var c3l = vec4<f32>(0.0); var c3h = vec4<f32>(0.0);
+    var c4l = vec4<f32>(0.0); var c4h = vec4<f32>(0.0); var c5l = vec4<f32>(0.0); var c5h = vec4<f32>(0.0);
+    var c6l = vec4<f32>(0.0); var c6h = vec4<f32>(0.0); var c7l = vec4<f32>(0.0); var c7h = vec4<f32>(0.0);
+    var c8l = vec4<f32>(0.0); var c8h = vec4<f32>(0.0); var c9l = vec4<f32>(0.0); var c9h = vec4<f32>(0.0);
+    var c10l = vec4<f32>(0.0); var c10h = vec4<f32>(0.0); var c11l = vec4<f32>(0.0); var c11h = vec4<f32>(0.0);
+    var c12l = vec4<f32>(0.0); var c12h = vec4<f32>(0.0); var c13l = vec4<f32>(0.0); var c13h = vec4<f32>(0.0);
+    var c14l = vec4<f32>(0.0); var c14h = vec4<f32>(0.0); var c15l = vec4<f32>(0.0); var c15h = vec4<f32>(0.0);
+    var c16l = vec4<f32>(0.0); var c16h = vec4<f32>(0.0); var c17l = vec4<f32>(0.0); var c17h = vec4<f32>(0.0);
+    var c18l = vec4<f32>(0.0); var c18h = vec4<f32>(0.0); var c19l = vec4<f32>(0.0); var c19h = vec4<f32>(0.0);
+    var c20l = vec4<f32>(0.0); var c20h = vec4<f32>(0.0); var c21l = vec4<f32>(0.0); var c21h = vec4<f32>(0.0);
+    var c22l = vec4<f32>(0.0); var c22h = vec4<f32>(0.0); var c23l = vec4<f32>(0.0); var c23h = vec4<f32>(0.0);
+    var c24l = vec4<f32>(0.0); var c24h = vec4<f32>(0.0); var c25l = vec4<f32>(0.0); var c25h = vec4<f32>(0.0);
+    var c26l = vec4<f32>(0.0); var c26h = vec4<f32>(0.0); var c27l = vec4<f32>(0.0); var c27h = vec4<f32>(0.0);
+    var c28l = vec4<f32>(0.0); var c28h = vec4<f32>(0.0); var c29l = vec4<f32>(0.0); var c29h = vec4<f32>(0.0);
+    var c30l = vec4<f32>(0.0); var c30h = vec4<f32>(0.0); var c31l = vec4<f32>(0.0); var c31h = vec4<f32>(0.0);
+    var q: mat4x4<f32>;
+    for (var k = 0u; k < p.k; k += 4u) {
+        let x = sg_a(off.x, r0, k, lane);
+        let bl = sg_b(off.y, k, j0);
+        let bh = sg_b(off.y, k, j0 + 4u);
+        // rows 0..3
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 0u), subgroupBroadcast(x[1], 0u),
+                                      subgroupBroadcast(x[2], 0u), subgroupBroadcast(x[3], 0u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[0], 0u), subgroupBroadcast(x[0], 1u),
+                            subgroupBroadcast(x[0], 2u), subgroupBroadcast(x[0], 3u));
+        }
+        c0l += bl * q[0]; c0h += bh * q[0];
+        c1l += bl * q[1]; c1h += bh * q[1];
+        c2l += bl * q[2]; c2h += bh * q[2];
+        c3l += bl * q[3]; c3h += bh * q[3];
+        // rows 4..7
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 1u), subgroupBroadcast(x[1], 1u),
+                                      subgroupBroadcast(x[2], 1u), subgroupBroadcast(x[3], 1u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[0], 4u), subgroupBroadcast(x[0], 5u),
+                            subgroupBroadcast(x[0], 6u), subgroupBroadcast(x[0], 7u));
+        }
+        c4l += bl * q[0]; c4h += bh * q[0];
+        c5l += bl * q[1]; c5h += bh * q[1];
+        c6l += bl * q[2]; c6h += bh * q[2];
+        c7l += bl * q[3]; c7h += bh * q[3];
+        // rows 8..11
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 2u), subgroupBroadcast(x[1], 2u),
+                                      subgroupBroadcast(x[2], 2u), subgroupBroadcast(x[3], 2u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[1], 0u), subgroupBroadcast(x[1], 1u),
+                            subgroupBroadcast(x[1], 2u), subgroupBroadcast(x[1], 3u));
+        }
+        c8l += bl * q[0]; c8h += bh * q[0];
+        c9l += bl * q[1]; c9h += bh * q[1];
+        c10l += bl * q[2]; c10h += bh * q[2];
+        c11l += bl * q[3]; c11h += bh * q[3];
+        // rows 12..15
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 3u), subgroupBroadcast(x[1], 3u),
+                                      subgroupBroadcast(x[2], 3u), subgroupBroadcast(x[3], 3u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[1], 4u), subgroupBroadcast(x[1], 5u),
+                            subgroupBroadcast(x[1], 6u), subgroupBroadcast(x[1], 7u));
+        }
+        c12l += bl * q[0]; c12h += bh * q[0];
+        c13l += bl * q[1]; c13h += bh * q[1];
+        c14l += bl * q[2]; c14h += bh * q[2];
+        c15l += bl * q[3]; c15h += bh * q[3];
+        // rows 16..19
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 4u), subgroupBroadcast(x[1], 4u),
+                                      subgroupBroadcast(x[2], 4u), subgroupBroadcast(x[3], 4u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[2], 0u), subgroupBroadcast(x[2], 1u),
+                            subgroupBroadcast(x[2], 2u), subgroupBroadcast(x[2], 3u));
+        }
+        c16l += bl * q[0]; c16h += bh * q[0];
+        c17l += bl * q[1]; c17h += bh * q[1];
+        c18l += bl * q[2]; c18h += bh * q[2];
+        c19l += bl * q[3]; c19h += bh * q[3];
+        // rows 20..23
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 5u), subgroupBroadcast(x[1], 5u),
+                                      subgroupBroadcast(x[2], 5u), subgroupBroadcast(x[3], 5u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[2], 4u), subgroupBroadcast(x[2], 5u),
+                            subgroupBroadcast(x[2], 6u), subgroupBroadcast(x[2], 7u));
+        }
+        c20l += bl * q[0]; c20h += bh * q[0];
+        c21l += bl * q[1]; c21h += bh * q[1];
+        c22l += bl * q[2]; c22h += bh * q[2];
+        c23l += bl * q[3]; c23h += bh * q[3];
+        // rows 24..27
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 6u), subgroupBroadcast(x[1], 6u),
+                                      subgroupBroadcast(x[2], 6u), subgroupBroadcast(x[3], 6u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[3], 0u), subgroupBroadcast(x[3], 1u),
+                            subgroupBroadcast(x[3], 2u), subgroupBroadcast(x[3], 3u));
+        }
+        c24l += bl * q[0]; c24h += bh * q[0];
+        c25l += bl * q[1]; c25h += bh * q[1];
+        c26l += bl * q[2]; c26h += bh * q[2];
+        c27l += bl * q[3]; c27h += bh * q[3];
+        // rows 28..31
+        if (TRANS_A) {
+            q = transpose(mat4x4<f32>(subgroupBroadcast(x[0], 7u), subgroupBroadcast(x[1], 7u),
+                                      subgroupBroadcast(x[2], 7u), subgroupBroadcast(x[3], 7u)));
+        } else {
+            q = mat4x4<f32>(subgroupBroadcast(x[3], 4u), subgroupBroadcast(x[3], 5u),
+                            subgroupBroadcast(x[3], 6u), subgroupBroadcast(x[3], 7u));
+        }
+        c28l += bl * q[0]; c28h += bh * q[0];
+        c29l += bl * q[1]; c29h += bh * q[1];
+        c30l += bl * q[2]; c30h += bh * q[2];
+        c31l += bl * q[3]; c31h += bh * q[3];
+    }
+
+    let cb = bi * p.m * p.n;
+    let b8 = sg_bias(j0);
+    sg_store_row(cb, r0, j0, c0l, c0h, b8);
+    sg_store_row(cb, r0 + 1u, j0, c1l, c1h, b8);
+    sg_store_row(cb, r0 + 2u, j0, c2l, c2h, b8);
+    sg_store_row(cb, r0 + 3u, j0, c3l, c3h, b8);
+    sg_store_row(cb, r0 + 4u, j0, c4l, c4h, b8);
+    sg_store_row(cb, r0 + 5u, j0, c5l, c5h, b8);
+    sg_store_row(cb, r0 + 6u, j0, c6l, c6h, b8);
+    sg_store_row(cb, r0 + 7u, j0, c7l, c7h, b8);
+    sg_store_row(cb, r0 + 8u, j0, c8l, c8h, b8);
+    sg_store_row(cb, r0 + 9u, j0, c9l, c9h, b8);
+    sg_store_row(cb, r0 + 10u, j0, c10l, c10h, b8);
+    sg_store_row(cb, r0 + 11u, j0, c11l, c11h, b8);
+    sg_store_row(cb, r0 + 12u, j0, c12l, c12h, b8);
+    sg_store_row(cb, r0 + 13u, j0, c13l, c13h, b8);
+    sg_store_row(cb, r0 + 14u, j0, c14l, c14h, b8);
+    sg_store_row(cb, r0 + 15u, j0, c15l, c15h, b8);
+    sg_store_row(cb, r0 + 16u, j0, c16l, c16h, b8);
+    sg_store_row(cb, r0 + 17u, j0, c17l, c17h, b8);
+    sg_store_row(cb, r0 + 18u, j0, c18l, c18h, b8);
+    sg_store_row(cb, r0 + 19u, j0, c19l, c19h, b8);
+    sg_store_row(cb, r0 + 20u, j0, c20l, c20h, b8);
+    sg_store_row(cb, r0 + 21u, j0, c21l, c21h, b8);
+    sg_store_row(cb, r0 + 22u, j0, c22l, c22h, b8);
+    sg_store_row(cb, r0 + 23u, j0, c23l, c23h, b8);
+    sg_store_row(cb, r0 + 24u, j0, c24l, c24h, b8);
+    sg_store_row(cb, r0 + 25u, j0, c25l, c25h, b8);
+    sg_store_row(cb, r0 + 26u, j0, c26l, c26h, b8);
+    sg_store_row(cb, r0 + 27u, j0, c27l, c27h, b8);
+    sg_store_row(cb, r0 + 28u, j0, c28l, c28h, b8);
+    sg_store_row(cb, r0 + 29u, j0, c29l, c29h, b8);
+    sg_store_row(cb, r0 + 30u, j0, c30l, c30h, b8);
+    sg_store_row(cb, r0 + 31u, j0, c31l, c31h, b8);
+}
