@@ -1,5 +1,6 @@
 mod common;
 
+use ardup_gpu::gpu::{Gpu, GpuOptions};
 use ardup_gpu::ops::elementwise::UnaryKind;
 use ardup_gpu::ops::matmul::{Matmul, Tiles};
 use ardup_gpu::ops::{self, Op};
@@ -252,9 +253,17 @@ fn many_workgroups_fold_into_the_grid() {
 
 /// The entry point the plan picks for this op and shape.
 fn planned_entry(op: Matmul, a: &[usize], b: &[usize]) -> &'static str {
-    let descs = vec![TensorDesc::f32(a.to_vec()), TensorDesc::f32(b.to_vec())];
+    planned_entry_on(common::gpu(), op, a, b)
+}
+
+fn planned_entry_on(gpu: &Gpu, op: Matmul, a: &[usize], b: &[usize]) -> &'static str {
+    let mut descs = vec![TensorDesc::f32(a.to_vec()), TensorDesc::f32(b.to_vec())];
+    if op.bias {
+        let n = if op.trans_b { b[b.len() - 2] } else { b[b.len() - 1] };
+        descs.push(TensorDesc::f32(vec![n]));
+    }
     let out = op.infer(&descs).unwrap();
-    let plan = op.plan(common::gpu(), &descs, &out).unwrap();
+    let plan = op.plan(gpu, &descs, &out).unwrap();
     plan.dispatches[0].entry
 }
 
@@ -325,4 +334,105 @@ fn vec4_kernel_epilogue_and_batches() {
     check_with(vec8, op, &[], &[], 9, 13, 8);
     check_with(vec8, transposed(true, false), &[3], &[1], 12, 16, 8);
     check_with(vec8, Matmul::default(), &[2, 1], &[1, 2], 9, 8, 4);
+}
+
+const SG_TABLE: Tiles = Tiles::Subgroup8 { sg_x: 4, sg_y: 2 };
+
+/// The subgroup kernel as the lavapipe table has it, and with one subgroup per workgroup (more
+/// workgroups, each block edge inside the matrix).
+fn subgroup(op: Matmul) -> Vec<(String, Matmul)> {
+    vec![
+        ("sg 4x2".into(), op.with_tiles(SG_TABLE)),
+        (
+            "sg 1x1".into(),
+            op.with_tiles(Tiles::Subgroup8 { sg_x: 1, sg_y: 1 }),
+        ),
+    ]
+}
+
+fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
+    gpu.supports_subgroups() && gpu.info.subgroup_min_size == 8 && gpu.info.subgroup_max_size == 8
+}
+
+#[test]
+fn subgroup_kernel_edges_and_transposes() {
+    // Whole blocks, ragged row and column blocks (M, N not multiples of 32 / 64, N % 8 == 4),
+    // single rows, and K one quad deep.
+    let sizes = [(64, 128, 8), (61, 36, 20), (1, 4, 4), (33, 68, 12)];
+    for (m, n, k) in sizes {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            check_with(subgroup, transposed(ta, tb), &[], &[], m, n, k);
+        }
+    }
+}
+
+#[test]
+fn subgroup_kernel_epilogue_and_batches() {
+    let op = Matmul {
+        alpha: 0.5,
+        ..Matmul::linear().with_act(UnaryKind::GeluTanh)
+    };
+    // Bias + activation with N % 4 == 0 and N = 13 (the Linear layout reads b along K).
+    check_with(subgroup, op, &[2], &[], 19, 24, 12);
+    check_with(subgroup, op, &[], &[], 40, 13, 8);
+    let affine = Matmul::linear().with_act(UnaryKind::Affine {
+        alpha: -1.5,
+        beta: 0.25,
+    });
+    check_with(subgroup, affine, &[], &[], 9, 72, 16);
+    // Broadcast batch dims on both sides, and a transposed batched a.
+    check_with(subgroup, Matmul::default(), &[2, 1], &[1, 3], 36, 8, 4);
+    check_with(subgroup, transposed(true, false), &[3], &[1], 12, 16, 8);
+}
+
+#[test]
+fn subgroup_kernel_only_with_8_lane_subgroups_and_aligned_quads() {
+    let sg = Matmul::default().with_tiles(SG_TABLE);
+    let g = common::gpu();
+    let aligned = if has_8_lane_subgroups(g) {
+        "mm_sg8"
+    } else {
+        "mm_v8"
+    };
+    assert_eq!(planned_entry(sg, &[16, 8], &[8, 16]), aligned);
+    assert_eq!(planned_entry(Matmul::default(), &[16, 8], &[8, 16]), {
+        if g.class == ardup_gpu::gpu::AdapterClass::Lavapipe {
+            aligned
+        } else {
+            "mm_tiled"
+        }
+    });
+    // No aligned vec4 path: mm_v8's guarded fallback.
+    assert_eq!(planned_entry(sg, &[16, 6], &[6, 16]), "mm_reg");
+    assert_eq!(planned_entry(sg, &[16, 8], &[8, 18]), "mm_reg");
+}
+
+#[test]
+fn without_subgroups_the_subgroup_entry_runs_the_vec4_kernel() {
+    // What ARDUP_NO_SUBGROUPS=1 gives: a device without the SUBGROUP feature, where matmul_sg.wgsl
+    // would not compile; the same product must still be right.
+    let options = GpuOptions {
+        no_subgroups: true,
+        ..GpuOptions::from_env()
+    };
+    let g = Gpu::new(&options).expect("a wgpu adapter");
+    assert!(!g.supports_subgroups());
+    let op = Matmul::linear().with_tiles(SG_TABLE);
+    assert_eq!(planned_entry_on(&g, op, &[37, 12], &[20, 12]), "mm_v8");
+    let mut rng = Rng::new(11);
+    let inputs = [
+        HostTensor::random([37, 12], rng.next_u64(), 1.0),
+        HostTensor::random([20, 12], rng.next_u64(), 1.0),
+        HostTensor::random([20], rng.next_u64(), 1.0),
+    ];
+    let t: Vec<Tensor> = inputs
+        .iter()
+        .map(|h| Tensor::upload(&g, h, DType::F32).unwrap())
+        .collect();
+    let y = ops::run(&g, op, &[&t[0], &t[1], &t[2]]).unwrap();
+    let got = y[0].download(&g).unwrap();
+    let refs: Vec<&HostTensor> = inputs.iter().collect();
+    let want = ops::run_cpu(&op, &refs).unwrap();
+    let (atol, rtol) = tol(DType::F32, 12);
+    common::assert_close(&got, &want[0], atol, rtol, "no subgroups");
 }

@@ -29,8 +29,13 @@ pub fn source(name: &str) -> Result<&'static str> {
 
 /// The source as compiled for storage dtype `dtype`, with its includes spliced in.
 pub fn instantiate(name: &str, dtype: DType) -> Result<String> {
+    instantiate_source(name, source(name)?, dtype)
+}
+
+/// `instantiate` for a source given as text; `name` (a file stem) is only for error messages.
+pub fn instantiate_source(name: &str, src: &str, dtype: DType) -> Result<String> {
     let mut snippets = String::new();
-    let body = splice_includes(name, source(name)?, &mut Vec::new(), &mut snippets)?;
+    let body = splice_includes(name, src, &mut Vec::new(), &mut snippets)?;
     let scalar = match dtype {
         DType::F32 => "f32",
         DType::F16 => "f16",
