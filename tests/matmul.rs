@@ -259,7 +259,11 @@ fn planned_entry(op: Matmul, a: &[usize], b: &[usize]) -> &'static str {
 fn planned_entry_on(gpu: &Gpu, op: Matmul, a: &[usize], b: &[usize]) -> &'static str {
     let mut descs = vec![TensorDesc::f32(a.to_vec()), TensorDesc::f32(b.to_vec())];
     if op.bias {
-        let n = if op.trans_b { b[b.len() - 2] } else { b[b.len() - 1] };
+        let n = if op.trans_b {
+            b[b.len() - 2]
+        } else {
+            b[b.len() - 1]
+        };
         descs.push(TensorDesc::f32(vec![n]));
     }
     let out = op.infer(&descs).unwrap();

@@ -96,7 +96,10 @@ fn every_include_is_spliced_into_some_shader_and_none_is_left() {
         // Each snippet once, even where two includes share one (matmul_common pulls in activation).
         for (include, _) in INCLUDES {
             let marker = format!("// ---- shaders/include/{include} ----");
-            assert!(text.matches(&marker).count() <= 1, "{name}: {include} twice");
+            assert!(
+                text.matches(&marker).count() <= 1,
+                "{name}: {include} twice"
+            );
         }
     }
 }

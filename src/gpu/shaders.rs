@@ -41,7 +41,11 @@ pub fn instantiate_source(name: &str, src: &str, dtype: DType) -> Result<String>
         DType::F16 => "f16",
         DType::U32 => "u32",
     };
-    let enable = if dtype == DType::F16 { "enable f16; " } else { "" };
+    let enable = if dtype == DType::F16 {
+        "enable f16; "
+    } else {
+        ""
+    };
     Ok(format!(
         "{enable}{body}\nalias elem = {scalar};\nalias elem2 = vec2<{scalar}>;\nalias elem4 = vec4<{scalar}>;\n{snippets}"
     ))
@@ -65,7 +69,9 @@ fn splice_includes(
             continue;
         };
         let include = include_name(file, i + 1, rest)?;
-        body.push_str(&format!("// {INCLUDE_DIRECTIVE} {include} (spliced at the end)\n"));
+        body.push_str(&format!(
+            "// {INCLUDE_DIRECTIVE} {include} (spliced at the end)\n"
+        ));
         if done.iter().any(|d| d == include) {
             continue;
         }
@@ -74,9 +80,13 @@ fn splice_includes(
             .iter()
             .find(|(n, _)| *n == include)
             .map(|(_, s)| *s)
-            .ok_or_else(|| include_error(file, i + 1, format!("no snippet shaders/include/{include}")))?;
+            .ok_or_else(|| {
+                include_error(file, i + 1, format!("no snippet shaders/include/{include}"))
+            })?;
         let spliced = splice_includes(&format!("include/{include}"), text, done, snippets)?;
-        snippets.push_str(&format!("// ---- shaders/include/{include} ----\n{spliced}"));
+        snippets.push_str(&format!(
+            "// ---- shaders/include/{include} ----\n{spliced}"
+        ));
     }
     Ok(body)
 }
