@@ -21,10 +21,11 @@ fn tol(dtype: DType, k: usize) -> (f32, f32) {
     }
 }
 
-const TILES: [ConvTile; 3] = [
+const TILES: [ConvTile; 4] = [
     ConvTile::Register { tp: 8, tc4: 2 },
     ConvTile::Register { tp: 4, tc4: 1 },
     ConvTile::Workgroup,
+    ConvTile::Subgroup8,
 ];
 
 struct Case {

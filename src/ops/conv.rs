@@ -20,6 +20,12 @@ use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "conv";
+/// The subgroup entry's module: it only compiles where subgroups are enabled.
+const SUBGROUP_SHADER: &str = "conv_sg";
+/// Subgroup entry: pixels x output channels per 8-lane subgroup, 8 subgroups per workgroup.
+const SG_PX: usize = 32;
+const SG_CO: usize = 64;
+const SG_WG: u32 = 64;
 const WG: u32 = 64;
 /// Workgroup entry: tile sizes fixed in conv.wgsl (BM x BN, 256 invocations, 8 KiB staged).
 const WG_BM: usize = 64;
@@ -66,6 +72,10 @@ pub enum ConvTile {
     Register { tp: u32, tc4: u32 },
     /// 64 x 64 output tile per workgroup staged through workgroup memory.
     Workgroup,
+    /// 32 pixels x 64 channels per subgroup of exactly 8 lanes, the pixels' inputs loaded once
+    /// and broadcast to the lanes. Without 8-lane subgroups (or with `ARDUP_NO_SUBGROUPS`) it
+    /// runs `Register { tp: 8, tc4: 2 }`.
+    Subgroup8,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -273,15 +283,22 @@ impl Conv2d {
     }
 
     fn choose_tile(&self, gpu: &Gpu) -> ConvTile {
-        if let Some(t) = self.tile {
-            return t;
+        const LAVAPIPE_REGISTER: ConvTile = ConvTile::Register { tp: 8, tc4: 2 };
+        let subgroups = super::matmul::has_8_lane_subgroups(gpu)
+            && gpu.limits.max_compute_invocations_per_workgroup >= SG_WG
+            && gpu.limits.max_compute_workgroup_size_x >= SG_WG;
+        match self.tile {
+            Some(ConvTile::Subgroup8) if !subgroups => return LAVAPIPE_REGISTER,
+            Some(t) => return t,
+            None => {}
         }
         let l = &gpu.limits;
         let wg_fits = l.max_compute_workgroup_storage_size >= WG_SHARED_BYTES
             && l.max_compute_invocations_per_workgroup >= WG_THREADS
             && l.max_compute_workgroup_size_x >= WG_THREADS;
         match gpu.class {
-            AdapterClass::Lavapipe => ConvTile::Register { tp: 8, tc4: 2 },
+            AdapterClass::Lavapipe if subgroups => ConvTile::Subgroup8,
+            AdapterClass::Lavapipe => LAVAPIPE_REGISTER,
             _ if wg_fits => ConvTile::Workgroup,
             _ => ConvTile::Register { tp: 4, tc4: 2 },
         }
@@ -623,8 +640,25 @@ impl Conv2d {
                 p.tiles = tiles as u32;
                 ("conv_wg", grid(gpu, tiles), vec![])
             }
+            ConvTile::Subgroup8 => {
+                p.m_tiles = (nb * g.ho * g.wo).div_ceil(SG_PX) as u32;
+                p.co_tiles = g.cout.div_ceil(SG_CO) as u32;
+                let tiles = p.m_tiles as u64 * p.co_tiles as u64;
+                p.tiles = tiles as u32;
+                let per_wg = (SG_WG / 8) as u64;
+                (
+                    "conv_sg8",
+                    grid(gpu, tiles.div_ceil(per_wg)),
+                    vec![("WG", SG_WG)],
+                )
+            }
         };
-        let mut d = Dispatch::new(SHADER, entry, dtype)
+        let shader = if tile == ConvTile::Subgroup8 {
+            SUBGROUP_SHADER
+        } else {
+            SHADER
+        };
+        let mut d = Dispatch::new(shader, entry, dtype)
             .params(&p)
             .workgroups(workgroups)
             .label(entry);

@@ -169,7 +169,7 @@ impl Tiles {
 }
 
 /// Subgroups are enabled and always exactly 8 lanes wide (lavapipe at 256 bits: one SIMD vector).
-fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
+pub(crate) fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
     gpu.supports_subgroups()
         && gpu.info.subgroup_min_size == SUBGROUP_LANES
         && gpu.info.subgroup_max_size == SUBGROUP_LANES
