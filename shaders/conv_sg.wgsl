@@ -12,6 +12,11 @@
 
 #include "conv_common.wgsl"
 
+// Kernel size when the plan knows it is square and small (1 or 3), else 0 (read p.kh, p.kw): a
+// constant trip count lets the compiler unroll the tap loops, whose per-iteration mask
+// bookkeeping is otherwise a large share of a tap's cost on CPU Vulkan.
+override KSIZE: u32 = 0u;
+
 // Pixel geometry of the four pixels (m0 + 8 g + lane, g < 4) this lane loads.
 struct SgPix {
     img: vec4<u32>,  // image index
@@ -28,6 +33,22 @@ fn sg_pixels(m0: u32, lane: u32) -> SgPix {
     let oy = pix / p.wo;
     let ox = pix % p.wo;
     return SgPix(img, vec4<i32>(oy * p.stride) - i32(p.pad_t), vec4<i32>(ox * p.stride) - i32(p.pad_l));
+}
+
+// Branch-free loads: on CPU Vulkan a branch whose condition the compiler cannot prove uniform
+// runs both sides under a lane mask, and each side's loads still loop over the lanes.
+
+// Input element i of source src; with HAS_X2 = 0 the condition folds to the x load alone.
+fn sg_x(src: u32, i: u32) -> f32 {
+    if (HAS_X2 == 0u || src == 0u) { return f32(x[p.x_off + i]); }
+    return f32(x2[p.x2_off + i]);
+}
+
+// load_w4 for the packed layout with the past-Cout check as a select.
+fn sg_w4(k: u32, q: u32) -> vec4<f32> {
+    if (PACKED == 0u) { return load_w4(k, q); }
+    let w = vec4<f32>(wt[k * p.cout4 + min(q, p.cout4 - 1u)]);
+    return select(vec4<f32>(0.0), w, q < p.cout4);
 }
 
 struct Taps {
@@ -47,8 +68,8 @@ fn sg_taps(px: SgPix, src: u32, cs: u32, c: u32, ky: u32, kx: u32) -> Taps {
     let cy = vec4<u32>(clamp(iy, vec4<i32>(0), vec4<i32>(i32(p.h) - 1)));
     let cx = vec4<u32>(clamp(ix, vec4<i32>(0), vec4<i32>(i32(p.w) - 1)));
     let i = ((px.img * cs + c) * p.h + cy) * p.w + cx;
-    return Taps(select(0.0, load_x(src, i.x), inside.x), select(0.0, load_x(src, i.y), inside.y),
-                select(0.0, load_x(src, i.z), inside.z), select(0.0, load_x(src, i.w), inside.w));
+    return Taps(select(0.0, sg_x(src, i.x), inside.x), select(0.0, sg_x(src, i.y), inside.y),
+                select(0.0, sg_x(src, i.z), inside.z), select(0.0, sg_x(src, i.w), inside.w));
 }
 
 // Flat pixel m's outputs for channels co0..co0+7, if the pixel and channels exist.
@@ -87,15 +108,17 @@ fn conv_sg8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
     var a26l = vec4<f32>(0.0); var a26h = vec4<f32>(0.0); var a27l = vec4<f32>(0.0); var a27h = vec4<f32>(0.0);
     var a28l = vec4<f32>(0.0); var a28h = vec4<f32>(0.0); var a29l = vec4<f32>(0.0); var a29h = vec4<f32>(0.0);
     var a30l = vec4<f32>(0.0); var a30h = vec4<f32>(0.0); var a31l = vec4<f32>(0.0); var a31h = vec4<f32>(0.0);
+    let kh = select(p.kh, KSIZE, KSIZE != 0u);
+    let kw = select(p.kw, KSIZE, KSIZE != 0u);
     for (var src = 0u; src <= HAS_X2; src++) {
         let cs = select(p.c1, p.c2, src == 1u);
         let cbase = select(0u, p.c1, src == 1u);
         for (var c = 0u; c < cs; c++) {
-            for (var ky = 0u; ky < p.kh; ky++) {
-                for (var kx = 0u; kx < p.kw; kx++) {
-                    let k = ((cbase + c) * p.kh + ky) * p.kw + kx;
-                    let w0 = load_w4(k, q0);
-                    let w1 = load_w4(k, q0 + 1u);
+            for (var ky = 0u; ky < kh; ky++) {
+                for (var kx = 0u; kx < kw; kx++) {
+                    let k = ((cbase + c) * kh + ky) * kw + kx;
+                    let w0 = sg_w4(k, q0);
+                    let w1 = sg_w4(k, q0 + 1u);
                     let v = sg_taps(px, src, cs, c, ky, kx);
                     let e0 = subgroupBroadcast(v.x0, 0u); a0l += e0 * w0; a0h += e0 * w1;
                     let e1 = subgroupBroadcast(v.x0, 1u); a1l += e1 * w0; a1h += e1 * w1;

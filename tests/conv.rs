@@ -369,3 +369,35 @@ fn temporal_conv_splits_clips_and_rejects_bad_shapes() {
         .to_string();
     assert!(e.contains("[B, F, C, H, W]"), "{e}");
 }
+
+/// The entry the plan picks on `g` for a 3x3 conv of [1, 8, 6, 6] to 16 channels.
+fn planned_entry(g: &ardup_gpu::gpu::Gpu, op: Conv2d) -> &'static str {
+    let descs = vec![
+        TensorDesc::f32(vec![1, 8, 6, 6]),
+        TensorDesc::f32(vec![16, 8, 3, 3]),
+    ];
+    let out = op.infer(&descs).unwrap();
+    op.plan(g, &descs, &out).unwrap().dispatches[0].entry
+}
+
+#[test]
+fn conv2d_subgroup_entry_needs_8_lane_subgroups() {
+    use ardup_gpu::gpu::{AdapterClass, Gpu, GpuOptions};
+    let g = gpu();
+    let eight =
+        g.supports_subgroups() && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
+    let mut forced = Conv2d::new(1, Padding::Pad(1));
+    forced.tile = Some(ConvTile::Subgroup8);
+    let sg_or_reg = if eight { "conv_sg8" } else { "conv_reg" };
+    assert_eq!(planned_entry(g, forced), sg_or_reg);
+    if g.class == AdapterClass::Lavapipe {
+        assert_eq!(planned_entry(g, Conv2d::new(1, Padding::Pad(1))), sg_or_reg);
+    }
+    // ARDUP_NO_SUBGROUPS: conv_sg.wgsl would not compile there; the forced tile runs conv_reg.
+    let options = GpuOptions {
+        no_subgroups: true,
+        ..GpuOptions::from_env()
+    };
+    let plain = Gpu::new(&options).expect("a wgpu adapter");
+    assert_eq!(planned_entry(&plain, forced), "conv_reg");
+}

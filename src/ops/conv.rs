@@ -646,10 +646,11 @@ impl Conv2d {
                 let tiles = p.m_tiles as u64 * p.co_tiles as u64;
                 p.tiles = tiles as u32;
                 let per_wg = (SG_WG / 8) as u64;
+                let ksize = if matches!(g.k, 1 | 3) { g.k as u32 } else { 0 };
                 (
                     "conv_sg8",
                     grid(gpu, tiles.div_ceil(per_wg)),
-                    vec![("WG", SG_WG)],
+                    vec![("WG", SG_WG), ("KSIZE", ksize)],
                 )
             }
         };
