@@ -52,6 +52,9 @@ const MAX_C: u32 = 3u;
 // Squared colour differences are truncated here so partial occlusion (the arm entering a patch)
 // cannot outweigh the rest of the patch.
 const TRUNC: f32 = 0.09;
+// Summed squared difference under which a patch counts as unchanged: below one 8-bit step on a
+// single value, so only identical pixels pass.
+const STILL_COST: f32 = 4e-6;
 
 @group(0) @binding(0) var<uniform> pp: PyrParams;
 @group(0) @binding(0) var<uniform> tp: TrackParams;
@@ -194,6 +197,14 @@ struct Match {
 
 // Finds the patch of frame fa at pa in frame fb, starting from the prediction `init`.
 fn match_point(fa: u32, pa: vec2<f32>, fb: u32, init: vec2<f32>) -> Match {
+    // Most of a scene does not change between frames: a patch found unchanged at a whole-pixel
+    // prediction is the search's answer anyway (zero cost, zero prior), so skip the search.
+    let still = vec2<i32>(round(init));
+    if (all(vec2<f32>(still) == init)) {
+        load_template(0u, fa, pa);
+        let s = patch_cost(0u, fb, still.x, still.y);
+        if (s <= STILL_COST) { return Match(init, s); }
+    }
     var est = init;
     var best_cost = 0.0;
     for (var li = i32(tp.levels) - 1; li >= 0; li--) {

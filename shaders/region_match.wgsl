@@ -3,8 +3,8 @@
 // that carries its label) whose colour in frame f at p + d is within `thresh` of the region's
 // mean colour on every channel. Out-of-frame targets count as no match.
 //
-// One invocation per output element (f, k, d), looping over the region's sampled box: regions
-// of flat-coloured objects are small, and the displacement axis is what makes the work parallel.
+// The displacement axis is what makes the work parallel: regions of flat-coloured objects are
+// small, so each invocation's loops are short.
 
 struct Params {
     frames: u32,
@@ -17,7 +17,9 @@ struct Params {
     step: u32,
     _pad0: u32,
     thresh: f32,
-    _pad1: f32,
+    // Fraction of a region's sampled pixels that must match at zero displacement for the region
+    // to count as still in place.
+    still_fraction: f32,
     _pad2: f32,
     _pad3: f32,
 }
@@ -32,6 +34,8 @@ override WG: u32 = 64u;
 @group(0) @binding(2) var<storage, read> labels: array<elem>;
 @group(0) @binding(3) var<storage, read> table: array<elem>;
 @group(0) @binding(4) var<storage, read_write> counts: array<elem>;
+// Scratch [T, K, 2]: in-place count, and 1 when the region is still in place.
+@group(0) @binding(5) var<storage, read_write> in_place: array<u32>;
 
 fn linear_index(wg: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y) * WG + lid;
@@ -47,33 +51,78 @@ fn colour_matches(f: u32, x: i32, y: i32, c: vec3<f32>) -> bool {
     return max(d.x, max(d.y, d.z)) <= p.thresh;
 }
 
+struct Box {
+    x0: u32,
+    y0: u32,
+    x1: u32,
+    y1: u32,
+    c: vec3<f32>,
+}
+
+fn region_box(k: u32) -> Box {
+    let t = k * 8u;
+    return Box(u32(f32(table[t])), u32(f32(table[t + 1u])), min(u32(f32(table[t + 2u])), p.w),
+               min(u32(f32(table[t + 3u])), p.h),
+               vec3<f32>(f32(table[t + 4u]), f32(table[t + 5u]), f32(table[t + 6u])));
+}
+
+// Sampled pixels of region k whose colour matches in frame f displaced by (dx, dy); with
+// `all_sampled`, every sampled pixel counts (the region's size on the lattice).
+fn count_matches(k: u32, f: u32, dx: i32, dy: i32, all_sampled: bool) -> u32 {
+    let b = region_box(k);
+    let want = f32(k + 1u);
+    var n = 0u;
+    for (var y = b.y0; y < b.y1; y += p.step) {
+        for (var x = b.x0; x < b.x1; x += p.step) {
+            if (f32(labels[y * p.w + x]) == want
+                && (all_sampled || colour_matches(f, i32(x) + dx, i32(y) + dy, b.c))) {
+                n += 1u;
+            }
+        }
+    }
+    return n;
+}
+
+// Pass 1, one invocation per (frame, region): the in-place count, and whether the region still
+// shows in place (at least `still_fraction` of its sampled pixels match at zero displacement).
+@compute @workgroup_size(WG)
+fn region_still(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_index) lid: u32) {
+    let o = linear_index(wg, nwg, lid);
+    if (o >= p.frames * p.regions) { return; }
+    let k = o % p.regions;
+    let f = o / p.regions;
+    let n = count_matches(k, f, 0, 0, false);
+    let total = count_matches(k, f, 0, 0, true);
+    in_place[2u * o] = n;
+    in_place[2u * o + 1u] = select(0u, 1u, total > 0u && f32(n) >= p.still_fraction * f32(total));
+}
+
+// Pass 2, one invocation per (frame, displacement), looping over every region: a scene has a
+// handful of candidate regions in a table padded to a fixed size, and padded rows (empty boxes)
+// cost one bounds check each. A region still in place in this frame or in the last one is not
+// searched (its displacement is zero either way): only regions that left are, which is what
+// keeps the volume cheap. Skipped entries hold 0 except the in-place count.
 @compute @workgroup_size(WG)
 fn region_match(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) lid: u32) {
     let o = linear_index(wg, nwg, lid);
     let d_count = p.side * p.side;
-    if (o >= p.frames * p.regions * d_count) { return; }
+    if (o >= p.frames * d_count) { return; }
     let di = o % d_count;
-    let k = (o / d_count) % p.regions;
-    let f = o / (d_count * p.regions);
+    let f = o / d_count;
     let s = i32(p.step);
     let dx = (i32(di % p.side) - i32(p.radius)) * s;
     let dy = (i32(di / p.side) - i32(p.radius)) * s;
-    let t = k * 8u;
-    let x0 = u32(f32(table[t]));
-    let y0 = u32(f32(table[t + 1u]));
-    let x1 = min(u32(f32(table[t + 2u])), p.w);
-    let y1 = min(u32(f32(table[t + 3u])), p.h);
-    let c = vec3<f32>(f32(table[t + 4u]), f32(table[t + 5u]), f32(table[t + 6u]));
-    let want = f32(k + 1u);
-    var n = 0u;
-    for (var y = y0; y < y1; y += p.step) {
-        for (var x = x0; x < x1; x += p.step) {
-            if (f32(labels[y * p.w + x]) == want
-                && colour_matches(f, i32(x) + dx, i32(y) + dy, c)) {
-                n += 1u;
-            }
+    let last = p.frames - 1u;
+    for (var k = 0u; k < p.regions; k++) {
+        let here = f * p.regions + k;
+        var n = 0u;
+        if (dx == 0 && dy == 0) {
+            n = in_place[2u * here];
+        } else if (in_place[2u * here + 1u] == 0u && in_place[2u * (last * p.regions + k) + 1u] == 0u) {
+            n = count_matches(k, f, dx, dy, false);
         }
+        counts[here * d_count + di] = elem(f32(n));
     }
-    counts[o] = elem(f32(n));
 }

@@ -316,6 +316,7 @@ fn region_match_matches_cpu() {
                 radius,
                 step,
                 thresh: 0.1,
+                still_fraction: 0.5,
             };
             check_op(
                 op,
@@ -353,6 +354,7 @@ fn region_match_finds_a_known_move() {
         radius: 8,
         step: 1,
         thresh: 0.05,
+        still_fraction: 0.5,
     };
     let counts = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap();
     let t = Tensor::upload(gpu(), &frames, DType::F32).unwrap();
@@ -377,6 +379,7 @@ fn region_match_rejects_bad_shapes() {
         radius: 2,
         step: 1,
         thresh: 0.1,
+        still_fraction: 0.5,
     };
     let f = TensorDesc::f32([2, 3, 8, 8]);
     let err = op

@@ -12,9 +12,6 @@ use crate::ops::region_match::{RegionMatch, TABLE_COLS};
 /// Most regions matched per clip; the table is padded to this so one compiled graph serves every
 /// clip of a shape. Larger regions win when a scene has more.
 pub const MAX_REGIONS: usize = 64;
-/// Fraction of a region's sampled pixels that must match for the region to count as seen in a
-/// frame: the arm's cup covers part of a grasped object, and a placed object may be rotated.
-const VISIBLE_FRACTION: f32 = 0.5;
 
 /// Candidate regions (dense ids from the caller) packed for [`RegionMatch`].
 #[derive(Debug, Clone)]
@@ -111,7 +108,7 @@ fn settle(per: Vec<Option<[f32; 2]>>) -> Vec<Option<[f32; 2]>> {
 /// otherwise jump to an uncovered twin.
 fn best_displacement(row: &[f32], op: &RegionMatch, n: usize) -> Option<[f32; 2]> {
     let zero = op.radius * op.side() + op.radius;
-    if n > 0 && row[zero] >= VISIBLE_FRACTION * n as f32 {
+    if n > 0 && row[zero] >= op.still_fraction * n as f32 {
         return Some([0.0, 0.0]);
     }
     let key = |di: usize| {
@@ -122,7 +119,7 @@ fn best_displacement(row: &[f32], op: &RegionMatch, n: usize) -> Option<[f32; 2]
         let (ka, kb) = (key(a), key(b));
         ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
     })?;
-    if n == 0 || row[best] < VISIBLE_FRACTION * n as f32 {
+    if n == 0 || row[best] < op.still_fraction * n as f32 {
         return None;
     }
     let [x, y] = op.displacement(best);

@@ -20,6 +20,9 @@ const SHADER: &str = "flow";
 pub const MAX_LEVELS: usize = 8;
 const PR: i32 = 1;
 const TRUNC: f32 = 0.09;
+/// Summed squared patch difference under which a patch counts as unchanged (below one 8-bit
+/// step on one value): such a point keeps its whole-pixel prediction without a search.
+const STILL_COST: f32 = 4e-6;
 const MAX_C: usize = 3;
 
 /// Level sizes of a pyramid over [planes, h, w]: (offset, w, h) per level, and the total length.
@@ -434,6 +437,14 @@ impl CpuTracker<'_> {
     }
 
     fn match_point(&self, fa: usize, pa: [f32; 2], fb: usize, init: [f32; 2]) -> ([f32; 2], f32) {
+        let still = [init[0].round(), init[1].round()];
+        if still == init {
+            let tpl = self.template(0, fa, pa);
+            let s = self.patch_cost(&tpl, 0, fb, still[0] as i32, still[1] as i32);
+            if s <= STILL_COST {
+                return (init, s);
+            }
+        }
         let mut est = init;
         let mut best_cost = 0.0;
         for l in (0..self.op.levels).rev() {

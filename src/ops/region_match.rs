@@ -30,12 +30,17 @@ struct Params {
     step: u32,
     _pad0: u32,
     thresh: f32,
-    _pad1: [f32; 3],
+    still_fraction: f32,
+    _pad1: [f32; 2],
 }
 
 /// Inputs: frames [T, 3, H, W] in [0, 1]; labels [H, W] (0 = no region, k + 1 = region k);
 /// region table [K, 8] (see [`TABLE_COLS`]). Output: counts [T, K, D] with D = side^2, side =
 /// 2 * radius + 1, displacement index (iy * side + ix) for d = step * (ix - radius, iy - radius).
+///
+/// A region is *still* in a frame when at least `still_fraction` of its sampled pixels match at
+/// zero displacement. Regions still in frame f or in the last frame are not searched in frame f:
+/// their counts there are 0 except at zero displacement (the caller reads them as not moved).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RegionMatch {
     /// Displacement search radius, in steps.
@@ -44,6 +49,8 @@ pub struct RegionMatch {
     pub step: usize,
     /// Per-channel colour distance (same units as the frames) that still counts as a match.
     pub thresh: f32,
+    /// Fraction of sampled pixels matching in place for a region to count as still.
+    pub still_fraction: f32,
 }
 
 impl RegionMatch {
@@ -57,6 +64,9 @@ impl RegionMatch {
             radius: (long * 5 / 8).div_ceil(step),
             step,
             thresh: 6.0 / 255.0,
+            // The arm's cup covers part of a grasped object, and a placed object may be
+            // rotated: half the region's pixels matching means it is seen.
+            still_fraction: 0.5,
         }
     }
 
@@ -117,7 +127,7 @@ impl Op for RegionMatch {
         Ok(vec![TensorDesc::new([t, k, d], dtype)])
     }
 
-    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
         let (t, k, h, w) = dims(self, inputs)?;
         let params = Params {
             frames: t as u32,
@@ -128,25 +138,35 @@ impl Op for RegionMatch {
             side: self.side() as u32,
             step: self.step as u32,
             thresh: self.thresh,
+            still_fraction: self.still_fraction,
             ..Zeroable::zeroed()
         };
-        // Every invocation runs a loop of similar length; lavapipe maps a workgroup to one
-        // thread's SIMD lanes, so a small group spreads the cost volume over both cores.
+        // One invocation per (frame, displacement), each looping over all regions, so every loop
+        // has about the same length; lavapipe maps a workgroup to one thread's SIMD lanes, so a
+        // small group spreads the volume over all cores.
         let wg: u32 = match gpu.class {
             AdapterClass::Lavapipe => 32,
             _ => 128,
         };
-        let n = outputs[0].numel().max(1);
-        Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "region_match", inputs[0].dtype)
+        let dispatch = |entry: &'static str, n: usize| {
+            Dispatch::new(SHADER, entry, inputs[0].dtype)
                 .params(&params)
                 .constant("WG", wg as f64)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::input(2))
                 .bind(Bind::output(0))
-                .workgroups(grid(gpu, n.div_ceil(wg as usize) as u64)),
-        ))
+                .bind(Bind::scratch(0))
+                .workgroups(grid(gpu, n.max(1).div_ceil(wg as usize) as u64))
+                .label(entry)
+        };
+        Ok(KernelPlan {
+            scratch: vec![(8 * t * k).max(4) as u64],
+            dispatches: vec![
+                dispatch("region_still", t * k),
+                dispatch("region_match", t * self.side() * self.side()),
+            ],
+        })
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
@@ -156,13 +176,26 @@ impl Op for RegionMatch {
             .collect();
         let (t, k, h, w) = dims(self, &descs)?;
         let d = self.side() * self.side();
+        let zero = self.radius * self.side() + self.radius;
+        let row = |r: usize| &inputs[2].data[r * TABLE_COLS..(r + 1) * TABLE_COLS];
+        let count = |r: usize, f: usize, di: usize| {
+            self.count(inputs[0], inputs[1], (r, row(r)), f, (h, w), di)
+        };
+        let still = |r: usize, f: usize| {
+            let n = self.sampled(inputs[1], (r, row(r)), (h, w));
+            n > 0 && count(r, f, zero) as f32 >= self.still_fraction * n as f32
+        };
         let mut out = vec![0.0f32; t * k * d];
-        for f in 0..t {
-            for r in 0..k {
-                let row = &inputs[2].data[r * TABLE_COLS..(r + 1) * TABLE_COLS];
-                for di in 0..d {
-                    let c = self.count(inputs[0], inputs[1], (r, row), f, (h, w), di);
-                    out[(f * k + r) * d + di] = c as f32;
+        for r in 0..k {
+            let still_at_end = t > 0 && still(r, t - 1);
+            for f in 0..t {
+                let o = (f * k + r) * d;
+                out[o + zero] = count(r, f, zero) as f32;
+                if still_at_end || still(r, f) {
+                    continue;
+                }
+                for di in (0..d).filter(|&di| di != zero) {
+                    out[o + di] = count(r, f, di) as f32;
                 }
             }
         }
@@ -184,6 +217,18 @@ impl Op for RegionMatch {
 }
 
 impl RegionMatch {
+    /// Sampled pixels of region k (lattice points of its box carrying its label).
+    fn sampled(&self, labels: &HostTensor, (k, row): (usize, &[f32]), (h, w): (usize, usize)) -> usize {
+        let want = (k + 1) as f32;
+        let bx = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
+        let (x0, y0, x1, y1) = (bx(row[0], w), bx(row[1], h), bx(row[2], w), bx(row[3], h));
+        (y0..y1)
+            .step_by(self.step)
+            .flat_map(|y| (x0..x1).step_by(self.step).map(move |x| y * w + x))
+            .filter(|&i| labels.data[i] == want)
+            .count()
+    }
+
     /// One cost-volume entry, the kernel's loop in plain Rust.
     fn count(
         &self,
