@@ -1,7 +1,9 @@
-// Region-level matching: for every x0 colour region k, frame f and displacement d on a lattice of
-// step `step`, count the region's sampled pixels p (every `step`-th pixel of its bounding box
-// that carries its label) whose colour in frame f at p + d is within `thresh` of the region's
-// mean colour on every channel. Out-of-frame targets count as no match.
+// Region-level matching: for every x0 region k, frame f and displacement d on a lattice of step
+// `step`, count the region's sampled pixels p (every `step`-th pixel of its bounding box that
+// carries its label) whose x0 colour shows in frame f at p + d (within `thresh` on every
+// channel); for d != 0 the frame must also differ from x0 at p + d. Out-of-frame targets count
+// as no match. Comparing pixel to pixel rather than to a region's mean colour keeps shaded and
+// textured regions matchable.
 //
 // The displacement axis is what makes the work parallel: regions of flat-coloured objects are
 // small, so each invocation's loops are short.
@@ -29,7 +31,7 @@ struct Params {
 override WG: u32 = 64u;
 
 // Frames [T, 3, H, W]; labels [H, W] with 0 = no region and k + 1 = region k; region table
-// [K, 8] as (x0, y0, x1, y1 of the half-open bounding box, r, g, b, unused).
+// [K, 8] as (x0, y0, x1, y1 of the half-open bounding box, then 4 columns the kernel ignores).
 @group(0) @binding(1) var<storage, read> frames: array<elem>;
 @group(0) @binding(2) var<storage, read> labels: array<elem>;
 @group(0) @binding(3) var<storage, read> table: array<elem>;
@@ -41,14 +43,27 @@ fn linear_index(wg: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y) * WG + lid;
 }
 
-fn colour_matches(f: u32, x: i32, y: i32, c: vec3<f32>) -> bool {
-    if (x < 0 || y < 0 || x >= i32(p.w) || y >= i32(p.h)) { return false; }
+// Channels of frame f at pixel i as one colour.
+fn colour(f: u32, i: u32) -> vec3<f32> {
     let hw = p.h * p.w;
-    let i = u32(y) * p.w + u32(x);
     let base = f * 3u * hw + i;
-    let v = vec3<f32>(f32(frames[base]), f32(frames[base + hw]), f32(frames[base + 2u * hw]));
-    let d = abs(v - c);
+    return vec3<f32>(f32(frames[base]), f32(frames[base + hw]), f32(frames[base + 2u * hw]));
+}
+
+fn close(a: vec3<f32>, b: vec3<f32>) -> bool {
+    let d = abs(a - b);
     return max(d.x, max(d.y, d.z)) <= p.thresh;
+}
+
+// Whether x0's pixel i shows at (x, y) in frame f. Away from its place (`moved`) it must also
+// land where frame f differs from x0: an object that moved covers something new, while a
+// look-alike that was there all along (twin bowls, repeated boxes) is no evidence of motion.
+fn pixel_matches(f: u32, i: u32, x: i32, y: i32, moved: bool) -> bool {
+    if (x < 0 || y < 0 || x >= i32(p.w) || y >= i32(p.h)) { return false; }
+    let j = u32(y) * p.w + u32(x);
+    let v = colour(f, j);
+    if (!close(v, colour(0u, i))) { return false; }
+    return !moved || !close(v, colour(0u, j));
 }
 
 struct Box {
@@ -56,18 +71,16 @@ struct Box {
     y0: u32,
     x1: u32,
     y1: u32,
-    c: vec3<f32>,
 }
 
 fn region_box(k: u32) -> Box {
     let t = k * 8u;
     return Box(u32(f32(table[t])), u32(f32(table[t + 1u])), min(u32(f32(table[t + 2u])), p.w),
-               min(u32(f32(table[t + 3u])), p.h),
-               vec3<f32>(f32(table[t + 4u]), f32(table[t + 5u]), f32(table[t + 6u])));
+               min(u32(f32(table[t + 3u])), p.h));
 }
 
-// Sampled pixels of region k whose colour matches in frame f displaced by (dx, dy); with
-// `all_sampled`, every sampled pixel counts (the region's size on the lattice).
+// Sampled pixels of region k that show in frame f displaced by (dx, dy); with `all_sampled`,
+// every sampled pixel counts (the region's size on the lattice).
 fn count_matches(k: u32, f: u32, dx: i32, dy: i32, all_sampled: bool) -> u32 {
     let b = region_box(k);
     let want = f32(k + 1u);
@@ -75,7 +88,8 @@ fn count_matches(k: u32, f: u32, dx: i32, dy: i32, all_sampled: bool) -> u32 {
     for (var y = b.y0; y < b.y1; y += p.step) {
         for (var x = b.x0; x < b.x1; x += p.step) {
             if (f32(labels[y * p.w + x]) == want
-                && (all_sampled || colour_matches(f, i32(x) + dx, i32(y) + dy, b.c))) {
+                && (all_sampled || pixel_matches(f, y * p.w + x, i32(x) + dx, i32(y) + dy,
+                                                 dx != 0 || dy != 0))) {
                 n += 1u;
             }
         }
@@ -83,8 +97,8 @@ fn count_matches(k: u32, f: u32, dx: i32, dy: i32, all_sampled: bool) -> u32 {
     return n;
 }
 
-// Pass 1, one invocation per (frame, region): the in-place count, and whether the region still
-// shows in place (at least `still_fraction` of its sampled pixels match at zero displacement).
+// Pass 1, one invocation per (frame, region): the in-place count (pixels unchanged from x0), and
+// whether the region is still in place (at least `still_fraction` of its sampled pixels).
 @compute @workgroup_size(WG)
 fn region_still(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                 @builtin(local_invocation_index) lid: u32) {

@@ -16,7 +16,7 @@ pub struct LabelArgs {
     /// Query grid side M (M x M points).
     #[arg(long, default_value_t = 60)]
     pub grid: usize,
-    /// Mean per-frame displacement threshold, in pixels at 64x64 (scaled by max(H, W) / 64).
+    /// Mean per-frame displacement threshold, in pixels at 256x256 (scaled by max(H, W) / 256).
     #[arg(long, default_value_t = 2.0)]
     pub tau: f32,
     /// Imported tracks instead of the GPU tracker: .safetensors with `<stem>/tracks` [T, N, 2]

@@ -7,8 +7,13 @@
 //! ([`region`]). Import routes: tracks from Co-Tracker or any tracker, masks from SAM or any
 //! segmenter ([`io`]).
 //!
-//! tau is given in pixels at the 64 x 64 reference resolution (the suite's default) and scales
-//! linearly with the clip's longer side: tau_eff = tau * max(H, W) / 64.
+//! tau is given in pixels at a 256 x 256 reference resolution and scales linearly with the clip's
+//! longer side: tau_eff = tau * max(H, W) / 256 (0.5 px at the suite's default 64 x 64). The
+//! suite's clips are 7 frames, one per coarse action, and the object moves in only one or two of
+//! the 6 steps, so its mean per-frame displacement is its move over 6; at 2 px per step at 64 px
+//! a move to the next peg or pad (about 10 px) would not count. Stating tau at 256 px keeps the
+//! paper's 2 px at a size near its frames and lets such moves through; selection does not rest on
+//! tau alone (regions must leave their place and reappear where the frame changed).
 //!
 //! No moving point (or nothing left after dropping the arm) gives an empty mask and an all-white
 //! o, with a warning. The trainer treats an all-white o as "no active region": the active-region
@@ -29,7 +34,7 @@ use clip::{grid_points, Clip};
 use track::{GpuLabeller, Tracks};
 
 /// Reference resolution (longer side, px) at which tau is stated.
-pub const TAU_REFERENCE: usize = 64;
+pub const TAU_REFERENCE: usize = 256;
 
 #[derive(Debug, Clone)]
 pub struct LabelConfig {

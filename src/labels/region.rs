@@ -47,15 +47,29 @@ pub struct Candidates {
 
 /// Regions of x0 that could be a moved object.
 pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
-    let (h, w) = (clip.h, clip.w);
     let (ids, k) = dense_ids(labels);
     let regions = stats(clip, &ids, k, &[], &[]);
+    let ok = object_like(&regions, &ids, clip.h, clip.w);
+    let mut keep: Vec<usize> = (0..k).filter(|&c| ok[c]).collect();
+    keep.sort_by_key(|&c| std::cmp::Reverse(regions[c].area));
+    Candidates {
+        ids,
+        colours: regions.iter().map(|g| g.rgb).collect(),
+        ids_to_match: keep,
+    }
+}
+
+/// Regions that could be an object: not the table (the largest region), not background-sized,
+/// not an anti-aliased rim, not a cast shadow. Only these can be prompted, so motion seen on
+/// anything else (the tracker following a passing shadow) never selects it.
+fn object_like(regions: &[Region], ids: &[usize], h: usize, w: usize) -> Vec<bool> {
+    let k = regions.len();
     let table = (0..k).max_by_key(|&c| regions[c].area).unwrap_or(0);
     let limit = (MAX_AREA * (h * w) as f32) as usize;
-    let min = MIN_MATCH_AREA * (h * w) as f32 / (TAU_AREA as f32);
-    let shadowed = shadows_on_neighbours(&regions, &ids, h, w);
-    let mut keep: Vec<usize> = (0..k)
-        .filter(|&c| {
+    let min = MIN_MATCH_AREA * (h * w) as f32 / (AREA_REFERENCE as f32);
+    let shadowed = shadows_on_neighbours(regions, ids, h, w);
+    (0..k)
+        .map(|c| {
             let g = &regions[c];
             c != table
                 && g.area <= limit
@@ -63,13 +77,7 @@ pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
                 && !shadowed[c]
                 && !is_shadow(g.rgb, regions[table].rgb)
         })
-        .collect();
-    keep.sort_by_key(|&c| std::cmp::Reverse(regions[c].area));
-    Candidates {
-        ids,
-        colours: regions.iter().map(|g| g.rgb).collect(),
-        ids_to_match: keep,
-    }
+        .collect()
 }
 
 /// Regions that are a darkened copy of a larger neighbour: shadows cast inside bowls and onto
@@ -86,7 +94,8 @@ fn shadows_on_neighbours(regions: &[Region], ids: &[usize], h: usize, w: usize) 
     out
 }
 
-const TAU_AREA: usize = super::TAU_REFERENCE * super::TAU_REFERENCE;
+/// The area [`MIN_MATCH_AREA`] is stated at (64 x 64, the suite's default size).
+const AREA_REFERENCE: usize = 64 * 64;
 
 fn dense_ids(labels: &[u32]) -> (Vec<usize>, usize) {
     let mut map = std::collections::HashMap::new();
@@ -176,16 +185,12 @@ pub fn active_mask(
     let (ids, k) = dense_ids(labels);
     let regions = stats(clip, &ids, k, points, moving);
     let table = (0..k).max_by_key(|&c| regions[c].area).unwrap_or(0);
-    let limit = (MAX_AREA * (h * w) as f32) as usize;
+    let ok = object_like(&regions, &ids, h, w);
     let prompted: Vec<bool> = regions
         .iter()
         .enumerate()
         .map(|(c, g)| {
-            c != table
-                && g.area <= limit
-                && g.moving > 0
-                && g.moving as f32 >= MOVING_FRACTION * g.seeds as f32
-                && !is_shadow(g.rgb, regions[table].rgb)
+            ok[c] && g.moving > 0 && g.moving as f32 >= MOVING_FRACTION * g.seeds as f32
         })
         .collect();
     let arm = arm_regions(&regions, &prompted, table, &ids, h, w);

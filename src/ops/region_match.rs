@@ -3,9 +3,10 @@
 //!
 //! On small clips the manipulated objects are a few pixels wide and flat-coloured, so a patch
 //! around a point sees only its own colour (or the table) and cannot tell where it went. Matching
-//! the whole region (its pixels' mean colour laid out in its own shape) over the full plausible
+//! the whole region (its x0 pixels laid out in its own shape) over the full plausible
 //! displacement range finds long moves in one pass, and the count at zero displacement is plain
-//! frame differencing against x0.
+//! frame differencing against x0. A displaced match only counts where the frame changed from x0,
+//! so an identical twin standing still elsewhere never passes for the region having moved.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -15,7 +16,8 @@ use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "region_match";
-/// Columns of the region table: half-open bounding box x0, y0, x1, y1, mean r, g, b, unused.
+/// Columns of the region table: half-open bounding box x0, y0, x1, y1, then four the kernel does
+/// not read (the caller keeps the region's mean colour there for its own use).
 pub const TABLE_COLS: usize = 8;
 
 #[repr(C)]
@@ -254,9 +256,12 @@ impl RegionMatch {
                 if tx < 0 || ty < 0 || tx >= w as i64 || ty >= h as i64 {
                     continue;
                 }
-                let i = f * 3 * hw + ty as usize * w + tx as usize;
-                let close =
-                    (0..3).all(|c| (frames.data[i + c * hw] - row[4 + c]).abs() <= self.thresh);
+                let (src, dst) = (y * w + x, ty as usize * w + tx as usize);
+                let px = |f: usize, i: usize| [0, 1, 2].map(|c| frames.data[f * 3 * hw + c * hw + i]);
+                let near = |a: [f32; 3], b: [f32; 3]| (0..3).all(|c| (a[c] - b[c]).abs() <= self.thresh);
+                let v = px(f, dst);
+                let moved = dx != 0 || dy != 0;
+                let close = near(v, px(0, src)) && (!moved || !near(v, px(0, dst)));
                 n += close as usize;
             }
         }
