@@ -12,6 +12,11 @@ use crate::ops::region_match::{RegionMatch, TABLE_COLS};
 /// Most regions matched per clip; the table is padded to this so one compiled graph serves every
 /// clip of a shape. Larger regions win when a scene has more.
 pub const MAX_REGIONS: usize = 64;
+/// Fraction of a region's sampled pixels that must line up at a displacement for the region to
+/// count as seen there. Lower than the in-place fraction: a placed object is often rotated to
+/// fit its slot or box, and only its core then overlaps its x0 shape (the destination must also
+/// have changed from x0, which keeps look-alikes out at this level).
+const SEEN_FRACTION: f32 = 0.35;
 
 /// Candidate regions (dense ids from the caller) packed for [`RegionMatch`].
 #[derive(Debug, Clone)]
@@ -119,7 +124,7 @@ fn best_displacement(row: &[f32], op: &RegionMatch, n: usize) -> Option<[f32; 2]
         let (ka, kb) = (key(a), key(b));
         ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
     })?;
-    if n == 0 || row[best] < op.still_fraction * n as f32 {
+    if n == 0 || row[best] < SEEN_FRACTION * n as f32 {
         return None;
     }
     let [x, y] = op.displacement(best);
