@@ -3,10 +3,9 @@
 // carries its label) whose x0 colour shows in frame f at p + d (within `thresh` on every
 // channel); for d != 0 the frame must also differ from x0 at p + d. Out-of-frame targets count
 // as no match. Comparing pixel to pixel rather than to a region's mean colour keeps shaded and
-// textured regions matchable.
+// textured regions matchable. The op reduces those counts to the best displacement per region
+// and frame on the GPU, so only [T, K, 3] numbers come back rather than the whole volume.
 //
-// The displacement axis is what makes the work parallel: regions of flat-coloured objects are
-// small, so each invocation's loops are short.
 
 struct Params {
     frames: u32,
@@ -35,9 +34,11 @@ override WG: u32 = 64u;
 @group(0) @binding(1) var<storage, read> frames: array<elem>;
 @group(0) @binding(2) var<storage, read> labels: array<elem>;
 @group(0) @binding(3) var<storage, read> table: array<elem>;
-@group(0) @binding(4) var<storage, read_write> counts: array<elem>;
+@group(0) @binding(4) var<storage, read_write> best: array<f32>;
 // Scratch [T, K, 2]: in-place count, and 1 when the region is still in place.
 @group(0) @binding(5) var<storage, read_write> in_place: array<u32>;
+// Scratch [T, K, side, 2]: best count and displacement index per displacement row.
+@group(0) @binding(6) var<storage, read_write> rows: array<u32>;
 
 fn linear_index(wg: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wg.x + wg.y * nwg.x + wg.z * nwg.x * nwg.y) * WG + lid;
@@ -112,31 +113,83 @@ fn region_still(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
     in_place[2u * o + 1u] = select(0u, 1u, total > 0u && f32(n) >= p.still_fraction * f32(total));
 }
 
-// Pass 2, one invocation per (frame, displacement), looping over every region: a scene has a
-// handful of candidate regions in a table padded to a fixed size, and padded rows (empty boxes)
-// cost one bounds check each. A region still in place in this frame or in the last one is not
-// searched (its displacement is zero either way): only regions that left are, which is what
-// keeps the volume cheap. Skipped entries hold 0 except the in-place count.
-@compute @workgroup_size(WG)
-fn region_match(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                @builtin(local_invocation_index) lid: u32) {
-    let o = linear_index(wg, nwg, lid);
-    let d_count = p.side * p.side;
-    if (o >= p.frames * d_count) { return; }
-    let di = o % d_count;
-    let f = o / d_count;
-    let s = i32(p.step);
-    let dx = (i32(di % p.side) - i32(p.radius)) * s;
-    let dy = (i32(di / p.side) - i32(p.radius)) * s;
+const NONE: u32 = 0xffffffffu;
+
+fn dist2(di: u32) -> u32 {
+    let ix = i32(di % p.side) - i32(p.radius);
+    let iy = i32(di / p.side) - i32(p.radius);
+    return u32(ix * ix + iy * iy);
+}
+
+// The search's order: more matched pixels first, then the smaller displacement, then the lower
+// index, so the best displacement is unique and the same whatever order rows are reduced in.
+fn better(n: u32, di: u32, best_n: u32, best_di: u32) -> bool {
+    if (best_di == NONE) { return true; }
+    if (n != best_n) { return n > best_n; }
+    let a = dist2(di);
+    let b = dist2(best_di);
+    if (a != b) { return a < b; }
+    return di < best_di;
+}
+
+fn searched(f: u32, k: u32) -> bool {
     let last = p.frames - 1u;
-    for (var k = 0u; k < p.regions; k++) {
-        let here = f * p.regions + k;
-        var n = 0u;
-        if (dx == 0 && dy == 0) {
-            n = in_place[2u * here];
-        } else if (in_place[2u * here + 1u] == 0u && in_place[2u * (last * p.regions + k) + 1u] == 0u) {
-            n = count_matches(k, f, dx, dy, false);
+    return in_place[2u * (f * p.regions + k) + 1u] == 0u
+        && in_place[2u * (last * p.regions + k) + 1u] == 0u;
+}
+
+// Pass 2, one invocation per (frame, region, displacement row): the best nonzero displacement of
+// that row. A region still in place in this frame or in the last one is not searched (its
+// displacement is zero either way): only regions that left are, which keeps the search cheap,
+// and padded table rows (empty boxes) end at once.
+@compute @workgroup_size(WG)
+fn region_rows(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let o = linear_index(wg, nwg, lid);
+    if (o >= p.frames * p.regions * p.side) { return; }
+    let iy = o % p.side;
+    let here = o / p.side;
+    let k = here % p.regions;
+    let f = here / p.regions;
+    var best_n = 0u;
+    var best_di = NONE;
+    if (searched(f, k)) {
+        let s = i32(p.step);
+        let dy = (i32(iy) - i32(p.radius)) * s;
+        for (var ix = 0u; ix < p.side; ix++) {
+            let dx = (i32(ix) - i32(p.radius)) * s;
+            if (dx == 0 && dy == 0) { continue; }
+            let di = iy * p.side + ix;
+            let n = count_matches(k, f, dx, dy, false);
+            if (better(n, di, best_n, best_di)) {
+                best_n = n;
+                best_di = di;
+            }
         }
-        counts[here * d_count + di] = elem(f32(n));
     }
+    rows[2u * o] = best_n;
+    rows[2u * o + 1u] = best_di;
+}
+
+// Pass 3, one invocation per (frame, region): zero displacement (the in-place count) against the
+// rows' bests. Output [T, K, 3]: in-place count, best count, best displacement index.
+@compute @workgroup_size(WG)
+fn region_best(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let here = linear_index(wg, nwg, lid);
+    if (here >= p.frames * p.regions) { return; }
+    let still = in_place[2u * here];
+    var best_n = still;
+    var best_di = p.radius * p.side + p.radius;
+    for (var iy = 0u; iy < p.side; iy++) {
+        let r = here * p.side + iy;
+        let di = rows[2u * r + 1u];
+        if (di != NONE && better(rows[2u * r], di, best_n, best_di)) {
+            best_n = rows[2u * r];
+            best_di = di;
+        }
+    }
+    best[3u * here] = f32(still);
+    best[3u * here + 1u] = f32(best_n);
+    best[3u * here + 2u] = f32(best_di);
 }

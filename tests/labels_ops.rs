@@ -356,21 +356,67 @@ fn region_match_finds_a_known_move() {
         thresh: 0.05,
         still_fraction: 0.5,
     };
-    let counts = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap();
+    let want = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap();
     let t = Tensor::upload(gpu(), &frames, DType::F32).unwrap();
     let l = Tensor::upload(gpu(), &labels, DType::F32).unwrap();
     let tb = Tensor::upload(gpu(), &table, DType::F32).unwrap();
     let got = ops::run(gpu(), op, &[&t, &l, &tb]).unwrap()[0]
         .download(gpu())
         .unwrap();
-    assert_eq!(got.data, counts[0].data);
-    let d = op.side() * op.side();
-    let zero = 8 * op.side() + 8;
-    assert_eq!(got.data[zero], 6.0, "frame 0 matches itself in place");
-    let f1 = &got.data[d..2 * d];
-    let best = (0..d).max_by(|&a, &b| f1[a].total_cmp(&f1[b])).unwrap();
-    assert_eq!(op.displacement(best), [5, -3]);
-    assert_eq!(f1[best], 6.0);
+    assert_eq!(got.shape, [2, 1, 3]);
+    assert_eq!(got.data, want[0].data);
+    let zero = (8 * op.side() + 8) as f32;
+    assert_eq!(&got.data[..3], &[6.0, 6.0, zero], "frame 0 matches itself in place");
+    assert_eq!(got.data[3], 0.0, "nothing is left in place in frame 1");
+    assert_eq!(got.data[4], 6.0, "every pixel found at the move");
+    assert_eq!(op.displacement(got.data[5] as usize), [5, -3]);
+}
+
+// Two identical blocks; block A moves by (+12, +12) in frame 1 while twin B stays. A's best
+// displacement is its move, found only where frame 1 changed: B's unchanged pixels, at the
+// shorter offset (+11, +9), would win the tie otherwise. B, still in place, is not searched: its
+// best is zero displacement.
+#[test]
+fn region_match_ignores_still_twins_and_unchanged_look_alikes() {
+    let (h, w) = (20, 24);
+    let mut frames = HostTensor::from_fn([2, 3, h, w], |_| 0.25);
+    let mut labels = HostTensor::from_fn([h, w], |_| 0.0);
+    let paint = |frames: &mut HostTensor, f: usize, x: usize, y: usize| {
+        for c in 0..3 {
+            frames.data[(f * 3 + c) * h * w + y * w + x] = 0.75;
+        }
+    };
+    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+        let (ax, ay, bx, by) = (3 + dx, 3 + dy, 14 + dx, 12 + dy);
+        labels.data[ay * w + ax] = 1.0;
+        labels.data[by * w + bx] = 2.0;
+        paint(&mut frames, 0, ax, ay);
+        paint(&mut frames, 0, bx, by);
+        paint(&mut frames, 1, ax + 12, ay + 12);
+        paint(&mut frames, 1, bx, by);
+    }
+    let table = HostTensor::new(
+        [2, TABLE_COLS],
+        vec![
+            3.0, 3.0, 5.0, 5.0, 0.0, 0.0, 0.0, 0.0, 14.0, 12.0, 16.0, 14.0, 0.0, 0.0, 0.0, 0.0,
+        ],
+    )
+    .unwrap();
+    let op = RegionMatch {
+        radius: 12,
+        step: 1,
+        thresh: 0.05,
+        still_fraction: 0.5,
+    };
+    for dtype in dtypes() {
+        check_op(op, &[frames.clone(), labels.clone(), table.clone()], dtype, 0.0, 0.0, "twins");
+    }
+    let got = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap()[0].clone();
+    let zero = (12 * op.side() + 12) as f32;
+    let (a1, b1) = (&got.data[6..9], &got.data[9..12]);
+    assert_eq!(a1[1], 4.0);
+    assert_eq!(op.displacement(a1[2] as usize), [12, 12]);
+    assert_eq!(b1, &[4.0, 4.0, zero]);
 }
 
 #[test]

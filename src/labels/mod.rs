@@ -89,8 +89,8 @@ fn track_with_regions(
     let cand = region::candidates(clip, labels);
     let op = RegionMatch::for_size(clip.h, clip.w);
     let tbl = motion::region_table(&cand.ids, clip.w, &cand.ids_to_match, &cand.colours, &op);
-    let counts = gpu.match_regions(clip, &tbl)?;
-    let motions = motion::region_motions(&counts, clip.t, &tbl, &op);
+    let best = gpu.match_regions(clip, &tbl)?;
+    let motions = motion::region_motions(&best, clip.t, &tbl, &op);
     motion::inherit(&mut tracks, clip, &tbl, &motions);
     Ok(tracks)
 }

@@ -1,5 +1,5 @@
-//! Region-level motion: which way each x0 colour region went in every frame, from the GPU cost
-//! volume of [`RegionMatch`], and how grid points inside a region inherit that motion.
+//! Region-level motion: which way each x0 colour region went in every frame, from the GPU
+//! search of [`RegionMatch`], and how grid points inside a region inherit that motion.
 //!
 //! Selection rests on this rather than on per-point patch tracking: an object's region either
 //! stays (its pixels still show its colour in place: frame differencing against x0) or leaves and
@@ -75,21 +75,20 @@ pub fn region_table(
     }
 }
 
-/// Per row and frame: the best displacement (most matches, nearest to zero on ties) when the
-/// region is seen, else None. `counts` is [T, MAX_REGIONS, D].
+/// Per row and frame: the best displacement when the region is seen, else None. `best` is the
+/// [`RegionMatch`] summary [T, MAX_REGIONS, 3].
 pub fn region_motions(
-    counts: &[f32],
+    best: &[f32],
     t: usize,
     tbl: &RegionTable,
     op: &RegionMatch,
 ) -> Vec<Vec<Option<[f32; 2]>>> {
-    let d = op.side() * op.side();
     (0..tbl.rows.len())
         .map(|r| {
             let per: Vec<Option<[f32; 2]>> = (0..t)
                 .map(|f| {
-                    let row = &counts[(f * MAX_REGIONS + r) * d..(f * MAX_REGIONS + r + 1) * d];
-                    best_displacement(row, op, tbl.sampled[r])
+                    let k = 3 * (f * MAX_REGIONS + r);
+                    seen_at(&best[k..k + 3], op, tbl.sampled[r])
                 })
                 .collect();
             settle(per)
@@ -110,24 +109,18 @@ fn settle(per: Vec<Option<[f32; 2]>>) -> Vec<Option<[f32; 2]>> {
 
 /// A region that still shows in place stays, whatever else matches: scenes repeat objects of one
 /// colour and shape (bowls, boxes), and a region partly covered by a newly placed object would
-/// otherwise jump to an uncovered twin.
-fn best_displacement(row: &[f32], op: &RegionMatch, n: usize) -> Option<[f32; 2]> {
-    let zero = op.radius * op.side() + op.radius;
-    if n > 0 && row[zero] >= op.still_fraction * n as f32 {
-        return Some([0.0, 0.0]);
-    }
-    let key = |di: usize| {
-        let [x, y] = op.displacement(di);
-        (row[di], -(x * x + y * y))
-    };
-    let best = (0..row.len()).max_by(|&a, &b| {
-        let (ka, kb) = (key(a), key(b));
-        ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
-    })?;
-    if n == 0 || row[best] < SEEN_FRACTION * n as f32 {
+/// otherwise jump to an uncovered twin. `s` is (in-place count, best count, best index).
+fn seen_at(s: &[f32], op: &RegionMatch, n: usize) -> Option<[f32; 2]> {
+    if n == 0 {
         return None;
     }
-    let [x, y] = op.displacement(best);
+    if s[0] >= op.still_fraction * n as f32 {
+        return Some([0.0, 0.0]);
+    }
+    if s[1] < SEEN_FRACTION * n as f32 {
+        return None;
+    }
+    let [x, y] = op.displacement(s[2] as usize);
     Some([x as f32, y as f32])
 }
 

@@ -126,13 +126,13 @@ impl<'a> GpuLabeller<'a> {
             let table = g.input("table", TensorDesc::f32([MAX_REGIONS, TABLE_COLS]));
             let op = RegionMatch::for_size(h, w);
             let counts = g.op("match", op, &[frames, labels, table])?;
-            g.output("counts", counts);
+            g.output("best", counts);
             self.matchers.insert((t, h, w), g.compile(self.gpu)?);
         }
         Ok(&self.matchers[&(t, h, w)])
     }
 
-    /// The [`RegionMatch`] cost volume [T, MAX_REGIONS, D] of `tbl`'s regions through the clip.
+    /// The [`RegionMatch`] summary [T, MAX_REGIONS, 3] of `tbl`'s regions through the clip.
     pub fn match_regions(&mut self, clip: &Clip, tbl: &RegionTable) -> Result<Vec<f32>> {
         let gpu = self.gpu;
         let (h, w) = (clip.h, clip.w);
@@ -142,7 +142,7 @@ impl<'a> GpuLabeller<'a> {
         let table = HostTensor::new([MAX_REGIONS, TABLE_COLS], tbl.table.clone())?;
         exec.set_input(gpu, "table", &table)?;
         exec.run(gpu)?;
-        Ok(exec.output("counts")?.download(gpu)?.data)
+        Ok(exec.output("best")?.download(gpu)?.data)
     }
 
     /// Tracks `points` (x0 positions) through the clip.

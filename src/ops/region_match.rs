@@ -13,12 +13,14 @@ use bytemuck::{Pod, Zeroable};
 use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterClass, Gpu};
-use crate::tensor::{HostTensor, TensorDesc};
+use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "region_match";
 /// Columns of the region table: half-open bounding box x0, y0, x1, y1, then four the kernel does
 /// not read (the caller keeps the region's mean colour there for its own use).
 pub const TABLE_COLS: usize = 8;
+/// Largest search radius (in steps): the kernel's tie-break keys stay exact far beyond it.
+pub const MAX_RADIUS: usize = 255;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -37,12 +39,14 @@ struct Params {
 }
 
 /// Inputs: frames [T, 3, H, W] in [0, 1]; labels [H, W] (0 = no region, k + 1 = region k);
-/// region table [K, 8] (see [`TABLE_COLS`]). Output: counts [T, K, D] with D = side^2, side =
-/// 2 * radius + 1, displacement index (iy * side + ix) for d = step * (ix - radius, iy - radius).
+/// region table [K, 8] (see [`TABLE_COLS`]). Output: f32 [T, K, 3] per frame and region: the
+/// in-place count, the best count and the best displacement index over the D = side^2
+/// displacements (side = 2 * radius + 1; index iy * side + ix for d = step * (ix - radius,
+/// iy - radius)). Best means most matched pixels, then the smaller |d|, then the lower index.
 ///
 /// A region is *still* in a frame when at least `still_fraction` of its sampled pixels match at
 /// zero displacement. Regions still in frame f or in the last frame are not searched in frame f:
-/// their counts there are 0 except at zero displacement (the caller reads them as not moved).
+/// their best is zero displacement (the caller reads them as not moved).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RegionMatch {
     /// Displacement search radius, in steps.
@@ -125,8 +129,14 @@ impl Op for RegionMatch {
         expect_inputs(self.name(), inputs, 3)?;
         let dtype = common_dtype(self.name(), inputs)?;
         let (t, k, _, _) = dims(self, inputs)?;
-        let d = self.side() * self.side();
-        Ok(vec![TensorDesc::new([t, k, d], dtype)])
+        let _ = dtype;
+        if self.radius > MAX_RADIUS {
+            return Err(Error::shape(
+                self.name(),
+                format!("expects radius <= {MAX_RADIUS}, found {}", self.radius),
+            ));
+        }
+        Ok(vec![TensorDesc::new([t, k, 3], DType::F32)])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
@@ -159,14 +169,16 @@ impl Op for RegionMatch {
                 .bind(Bind::input(2))
                 .bind(Bind::output(0))
                 .bind(Bind::scratch(0))
+                .bind(Bind::scratch(1))
                 .workgroups(grid(gpu, n.max(1).div_ceil(wg as usize) as u64))
                 .label(entry)
         };
         Ok(KernelPlan {
-            scratch: vec![(8 * t * k).max(4) as u64],
+            scratch: vec![(8 * t * k).max(4) as u64, (8 * t * k * self.side()).max(4) as u64],
             dispatches: vec![
                 dispatch("region_still", t * k),
-                dispatch("region_match", t * self.side() * self.side()),
+                dispatch("region_rows", t * k * self.side()),
+                dispatch("region_best", t * k),
             ],
         })
     }
@@ -202,23 +214,49 @@ impl Op for RegionMatch {
             }
         }
         Ok(vec![HostTensor {
-            shape: vec![t, k, d],
-            data: out,
+            shape: vec![t, k, 3],
+            data: self.best_of(&out, t * k),
         }])
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
-        // Each output visits its region's sampled box; assume boxes average 1/16 of the image.
+        // Every (frame, region, displacement) visits its region's sampled box at worst; assume
+        // boxes average 1/16 of the image.
         let (h, w) = (inputs[1].shape[0], inputs[1].shape[1]);
         let sampled = (h * w) as f64 / (self.step * self.step) as f64 / 16.0;
+        let volume = (outputs[0].numel() / 3 * self.side() * self.side()) as f64;
         Cost {
-            flops: outputs[0].numel() as f64 * sampled * 8.0,
+            flops: volume * sampled * 8.0,
             ..Cost::memory(inputs, outputs)
         }
     }
 }
 
 impl RegionMatch {
+    /// The kernel's reduction of a cost volume [T * K rows, D]: in-place count, best count, best
+    /// index per row, scanning zero first and taking only strictly better displacements.
+    fn best_of(&self, volume: &[f32], rows: usize) -> Vec<f32> {
+        let d = self.side() * self.side();
+        let zero = self.radius * self.side() + self.radius;
+        let dist2 = |di: usize| {
+            let [x, y] = self.displacement(di);
+            (x * x + y * y) / (self.step * self.step) as i64
+        };
+        let mut out = Vec::with_capacity(3 * rows);
+        for row in volume.chunks_exact(d).take(rows) {
+            let mut best = zero;
+            for di in (0..d).filter(|&di| di != zero) {
+                let (n, b) = (row[di], row[best]);
+                let wins = n > b || (n == b && (dist2(di), di) < (dist2(best), best));
+                if wins {
+                    best = di;
+                }
+            }
+            out.extend([row[zero], row[best], best as f32]);
+        }
+        out
+    }
+
     /// Sampled pixels of region k (lattice points of its box carrying its label).
     fn sampled(&self, labels: &HostTensor, (k, row): (usize, &[f32]), (h, w): (usize, usize)) -> usize {
         let want = (k + 1) as f32;
