@@ -253,6 +253,15 @@ fn track(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec
     tracks[2u * out] = elem(p0.x);
     tracks[2u * out + 1u] = elem(p0.y);
     vis[out] = elem(1.0);
+    // Padding (negative x): a fixed-size point list serves clips with fewer points to track.
+    if (p0.x < 0.0) {
+        for (var f = 1u; f < tp.frames; f++) {
+            tracks[2u * (out + f)] = elem(p0.x);
+            tracks[2u * (out + f) + 1u] = elem(p0.y);
+            vis[out + f] = elem(0.0);
+        }
+        return;
+    }
     var last = p0;
     for (var f = 1u; f < tp.frames; f++) {
         let fwd = match_point(0u, p0, f, last);

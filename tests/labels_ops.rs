@@ -243,6 +243,45 @@ fn tracker_matches_cpu_reference() {
     check_op(op, &[pyr_host, pts], DType::F32, 1e-3, 0.0, "patch_track");
 }
 
+// A scene whose left half stands still while the right half moves by (+1.5, -0.5) px per
+// frame (odd size, 23 x 17): points on the still half keep their exact x0 position, visible (the
+// unchanged-patch shortcut), moving points follow (within 0.25 px), padding (negative x) stays
+// put and invisible, and the GPU agrees with the CPU reference on all of them.
+#[test]
+fn tracker_keeps_still_points_and_padding() {
+    let (t, h, w) = (3, 17, 23);
+    let moving = |x: f32| x >= 12.0;
+    let fr = frames(t, h, w, |f, x, y| {
+        if moving(x) {
+            (x - 1.5 * f as f32, y + 0.5 * f as f32)
+        } else {
+            (x, y)
+        }
+    });
+    let points = [[3.0, 4.0], [6.0, 12.0], [17.0, 8.0], [-1.0, -1.0]];
+    let (tr, vis) = track(&fr, &points);
+    for f in 0..t {
+        for (i, p) in points.iter().enumerate().take(2) {
+            let k = i * t + f;
+            assert_eq!(&tr.data[2 * k..2 * k + 2], p, "still point {i} frame {f}");
+            assert_eq!(vis.data[k], 1.0, "still point {i} visible in frame {f}");
+        }
+        let k = 2 * t + f;
+        let want = [17.0 + 1.5 * f as f32, 8.0 - 0.5 * f as f32];
+        let err = ((tr.data[2 * k] - want[0]).powi(2) + (tr.data[2 * k + 1] - want[1]).powi(2)).sqrt();
+        assert!(err < 0.25, "moving point frame {f}: error {err}");
+        let k = 3 * t + f;
+        assert_eq!(&tr.data[2 * k..2 * k + 2], &[-1.0, -1.0]);
+        assert_eq!(vis.data[k], if f == 0 { 1.0 } else { 0.0 });
+    }
+    let op = PatchTrack::new(t, 3, h, w);
+    let g = gpu();
+    let f = Tensor::upload(g, &fr, DType::F32).unwrap();
+    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f]).unwrap().remove(0);
+    let pts = HostTensor::new([4, 2], points.iter().flatten().copied().collect()).unwrap();
+    check_op(op, &[pyr.download(g).unwrap(), pts], DType::F32, 1e-3, 0.0, "still + padding");
+}
+
 #[test]
 fn bad_shapes_are_errors() {
     let op = PatchTrack::new(3, 3, 8, 8);

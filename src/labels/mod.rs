@@ -78,15 +78,25 @@ pub fn moving_points(tracks: &Tracks, tau_px: f32) -> Vec<bool> {
 }
 
 /// The grid's trajectories: the point tracker's, replaced by region motion inside every x0
-/// region that could be an object.
+/// region that could be an object. Points on the table are not tracked: the table is never
+/// prompted, so their tracks could not change the mask (they are reported standing still),
+/// and leaving them out packs the tracker's work into few workgroups.
 fn track_with_regions(
     gpu: &mut GpuLabeller,
     clip: &Clip,
     cfg: &LabelConfig,
     labels: &[u32],
 ) -> Result<Tracks> {
-    let mut tracks = gpu.track(clip, &grid_points(cfg.grid, clip.h, clip.w))?;
+    let grid = grid_points(cfg.grid, clip.h, clip.w);
     let cand = region::candidates(clip, labels);
+    let on_table = |p: &[f32; 2]| cand.ids[p[1] as usize * clip.w + p[0] as usize] == cand.table;
+    let off_table: Vec<usize> = (0..grid.len()).filter(|&i| !on_table(&grid[i])).collect();
+    let queries: Vec<[f32; 2]> = off_table.iter().map(|&i| grid[i]).collect();
+    let tracked = gpu.track(clip, &queries, grid.len())?;
+    let mut tracks = Tracks::still(&grid, clip.t);
+    for (j, &i) in off_table.iter().enumerate() {
+        tracks.set_point(i, &tracked, j);
+    }
     let op = RegionMatch::for_size(clip.h, clip.w);
     let tbl = motion::region_table(&cand.ids, clip.w, &cand.ids_to_match, &cand.colours, &op);
     let best = gpu.match_regions(clip, &tbl)?;

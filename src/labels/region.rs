@@ -43,6 +43,8 @@ pub struct Candidates {
     pub colours: Vec<[f32; 3]>,
     /// Dense ids worth matching (not the table, a shadow, a rim or background), largest first.
     pub ids_to_match: Vec<usize>,
+    /// Dense id of the table (the largest region).
+    pub table: usize,
 }
 
 /// Regions of x0 that could be a moved object.
@@ -56,6 +58,7 @@ pub fn candidates(clip: &Clip, labels: &[u32]) -> Candidates {
         ids,
         colours: regions.iter().map(|g| g.rgb).collect(),
         ids_to_match: keep,
+        table: (0..k).max_by_key(|&c| regions[c].area).unwrap_or(0),
     }
 }
 

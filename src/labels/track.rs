@@ -46,6 +46,23 @@ impl Tracks {
         path / (self.t.max(2) - 1) as f32
     }
 
+    /// Every point standing still and visible throughout `t` frames.
+    pub fn still(points: &[[f32; 2]], t: usize) -> Tracks {
+        Tracks {
+            n: points.len(),
+            t,
+            xy: points.iter().flat_map(|&p| std::iter::repeat_n(p, t)).collect(),
+            vis: vec![true; points.len() * t],
+        }
+    }
+
+    /// Copies point `j` of `from` into point `i`.
+    pub fn set_point(&mut self, i: usize, from: &Tracks, j: usize) {
+        let t = self.t;
+        self.xy[i * t..(i + 1) * t].copy_from_slice(&from.xy[j * t..(j + 1) * t]);
+        self.vis[i * t..(i + 1) * t].copy_from_slice(&from.vis[j * t..(j + 1) * t]);
+    }
+
     fn from_host(tr: &HostTensor, vis: &HostTensor) -> Tracks {
         let (n, t) = (vis.shape[0], vis.shape[1]);
         Tracks {
@@ -145,13 +162,14 @@ impl<'a> GpuLabeller<'a> {
         Ok(exec.output("best")?.download(gpu)?.data)
     }
 
-    /// Tracks `points` (x0 positions) through the clip.
-    pub fn track(&mut self, clip: &Clip, points: &[[f32; 2]]) -> Result<Tracks> {
+    /// Tracks `points` (x0 positions) through the clip, on a graph for `capacity` points (at
+    /// least `points.len()`; the rest is padding), so clips tracking fewer points share it.
+    pub fn track(&mut self, clip: &Clip, points: &[[f32; 2]], capacity: usize) -> Result<Tracks> {
         let gpu = self.gpu;
-        let n = points.len().max(1);
+        let n = capacity.max(points.len()).max(1);
         let exec = self.tracker(clip.t, clip.h, clip.w, n)?;
         let mut pts: Vec<f32> = points.iter().flatten().copied().collect();
-        pts.resize(2 * n, 0.0);
+        pts.resize(2 * n, -1.0);
         exec.set_input(gpu, "frames", &clip.planar())?;
         exec.set_input(gpu, "points", &HostTensor::new([n, 2], pts)?)?;
         exec.run(gpu)?;

@@ -213,6 +213,7 @@ struct TrackParams {
 /// Tracks query points through a clip. Inputs: the flat pyramid of [`Pyramid`] over frames
 /// [frames, channels, h, w], and points [N, 2] as (x, y) in frame 0 pixel-index coordinates.
 /// Outputs: tracks [N, frames, 2] and visibility [N, frames] (1 visible, 0 not; frame 0 is 1).
+/// A point with negative x is padding: its track repeats it, not visible after frame 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PatchTrack {
     pub frames: usize,
@@ -486,6 +487,11 @@ impl CpuTracker<'_> {
     }
 
     fn track(&self, p0: [f32; 2]) -> (Vec<f32>, Vec<f32>) {
+        if p0[0] < 0.0 {
+            let mut vi = vec![0.0; self.op.frames];
+            vi[0] = 1.0;
+            return (p0.repeat(self.op.frames), vi);
+        }
         let npx = ((2 * PR + 1) * (2 * PR + 1)) as f32 * self.op.channels.min(MAX_C) as f32;
         let mut tr = vec![p0[0], p0[1]];
         let mut vi = vec![1.0];
