@@ -268,7 +268,8 @@ fn tracker_keeps_still_points_and_padding() {
         }
         let k = 2 * t + f;
         let want = [17.0 + 1.5 * f as f32, 8.0 - 0.5 * f as f32];
-        let err = ((tr.data[2 * k] - want[0]).powi(2) + (tr.data[2 * k + 1] - want[1]).powi(2)).sqrt();
+        let err =
+            ((tr.data[2 * k] - want[0]).powi(2) + (tr.data[2 * k + 1] - want[1]).powi(2)).sqrt();
         assert!(err < 0.25, "moving point frame {f}: error {err}");
         let k = 3 * t + f;
         assert_eq!(&tr.data[2 * k..2 * k + 2], &[-1.0, -1.0]);
@@ -277,9 +278,18 @@ fn tracker_keeps_still_points_and_padding() {
     let op = PatchTrack::new(t, 3, h, w);
     let g = gpu();
     let f = Tensor::upload(g, &fr, DType::F32).unwrap();
-    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f]).unwrap().remove(0);
+    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+        .unwrap()
+        .remove(0);
     let pts = HostTensor::new([4, 2], points.iter().flatten().copied().collect()).unwrap();
-    check_op(op, &[pyr.download(g).unwrap(), pts], DType::F32, 1e-3, 0.0, "still + padding");
+    check_op(
+        op,
+        &[pyr.download(g).unwrap(), pts],
+        DType::F32,
+        1e-3,
+        0.0,
+        "still + padding",
+    );
 }
 
 #[test]
@@ -405,7 +415,11 @@ fn region_match_finds_a_known_move() {
     assert_eq!(got.shape, [2, 1, 3]);
     assert_eq!(got.data, want[0].data);
     let zero = (8 * op.side() + 8) as f32;
-    assert_eq!(&got.data[..3], &[6.0, 6.0, zero], "frame 0 matches itself in place");
+    assert_eq!(
+        &got.data[..3],
+        &[6.0, 6.0, zero],
+        "frame 0 matches itself in place"
+    );
     assert_eq!(got.data[3], 0.0, "nothing is left in place in frame 1");
     assert_eq!(got.data[4], 6.0, "every pixel found at the move");
     assert_eq!(op.displacement(got.data[5] as usize), [5, -3]);
@@ -448,7 +462,14 @@ fn region_match_ignores_still_twins_and_unchanged_look_alikes() {
         still_fraction: 0.5,
     };
     for dtype in dtypes() {
-        check_op(op, &[frames.clone(), labels.clone(), table.clone()], dtype, 0.0, 0.0, "twins");
+        check_op(
+            op,
+            &[frames.clone(), labels.clone(), table.clone()],
+            dtype,
+            0.0,
+            0.0,
+            "twins",
+        );
     }
     let got = ops::run_cpu(&op, &[&frames, &labels, &table]).unwrap()[0].clone();
     let zero = (12 * op.side() + 12) as f32;

@@ -2,10 +2,11 @@
 //! Fig. 5-style pictures and scores against the episodes' ground truth.
 
 use anyhow::{bail, Context};
+use ardup_gpu::labels::clip::Clip;
 use ardup_gpu::labels::io::{self, LabelInput};
 use ardup_gpu::labels::score::{agreement, Scoreboard};
 use ardup_gpu::labels::track::GpuLabeller;
-use ardup_gpu::labels::{label_clip, viz, LabelConfig, TAU_REFERENCE};
+use ardup_gpu::labels::{label_batch, label_clip, viz, LabelConfig, Labelled, TAU_REFERENCE};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -68,30 +69,30 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
     );
     let mut board = Scoreboard::default();
     let start = Instant::now();
-    for f in &files {
-        let input = io::load_episode(f)?;
-        if args.score && input.gt.is_none() {
-            bail!(
-                "{}: no `active_mask` ground truth to score against (--score)",
-                f.display()
-            );
+    for chunk in files.chunks(BATCH) {
+        let inputs = chunk
+            .iter()
+            .map(|f| load_checked(f, args.score))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let labelled = label_inputs(&mut labeller, &inputs, &cfg, &args)?;
+        for (input, l) in inputs.iter().zip(&labelled) {
+            write_outputs(input, l, &args)?;
+            if l.is_empty() {
+                bar.suspend(|| {
+                    eprintln!(
+                        "warning: {}: no moving region found (tau {} px at {}x{}); wrote an empty mask",
+                        input.path.display(),
+                        cfg.tau_px(input.clip.h, input.clip.w),
+                        input.clip.w,
+                        input.clip.h
+                    )
+                });
+            }
+            if let Some(gt) = &input.gt {
+                board.add(&input.family, agreement(&l.mask, gt));
+            }
+            bar.inc(1);
         }
-        let labelled = label_one(&mut labeller, &input, &cfg, &args)?;
-        if labelled.is_empty() {
-            bar.suspend(|| {
-                eprintln!(
-                    "warning: {}: no moving region found (tau {} px at {}x{}); wrote an empty mask",
-                    f.display(),
-                    cfg.tau_px(input.clip.h, input.clip.w),
-                    input.clip.w,
-                    input.clip.h
-                )
-            });
-        }
-        if let Some(gt) = &input.gt {
-            board.add(&input.family, agreement(&labelled.mask, gt));
-        }
-        bar.inc(1);
     }
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
@@ -108,12 +109,54 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn label_one(
+/// Episodes per GPU batch: enough to amortise the submits and readbacks, few enough that the
+/// per-batch graphs stay small (tens of MB at 256 x 256).
+const BATCH: usize = 8;
+
+fn load_checked(f: &Path, score: bool) -> anyhow::Result<LabelInput> {
+    let input = io::load_episode(f)?;
+    if score && input.gt.is_none() {
+        bail!(
+            "{}: no `active_mask` ground truth to score against (--score)",
+            f.display()
+        );
+    }
+    Ok(input)
+}
+
+/// Labels a batch: with imported tracks or masks one clip at a time, otherwise every run of
+/// same-shape clips in one GPU batch.
+fn label_inputs(
+    labeller: &mut GpuLabeller,
+    inputs: &[LabelInput],
+    cfg: &LabelConfig,
+    args: &LabelArgs,
+) -> anyhow::Result<Vec<Labelled>> {
+    let mut out = Vec::with_capacity(inputs.len());
+    if args.tracks.is_some() || args.masks.is_some() {
+        for input in inputs {
+            out.push(label_imported(labeller, input, cfg, args)?);
+        }
+        return Ok(out);
+    }
+    let shape = |i: &LabelInput| (i.clip.t, i.clip.h, i.clip.w);
+    for run in inputs.chunk_by(|a, b| shape(a) == shape(b)) {
+        let clips: Vec<&Clip> = run.iter().map(|i| &i.clip).collect();
+        let names: Vec<String> = run.iter().map(|i| i.path.display().to_string()).collect();
+        out.extend(
+            label_batch(labeller, &clips, cfg)
+                .with_context(|| format!("labelling {}", names.join(", ")))?,
+        );
+    }
+    Ok(out)
+}
+
+fn label_imported(
     labeller: &mut GpuLabeller,
     input: &LabelInput,
     cfg: &LabelConfig,
     args: &LabelArgs,
-) -> anyhow::Result<ardup_gpu::labels::Labelled> {
+) -> anyhow::Result<Labelled> {
     let clip = &input.clip;
     let tracks = match &args.tracks {
         Some(t) => Some(io::import_tracks(t, &input.path)?),
@@ -123,9 +166,12 @@ fn label_one(
         Some(d) => Some(io::import_masks(d, &input.path, clip.h, clip.w)?),
         None => None,
     };
-    let l = label_clip(labeller, clip, cfg, tracks, masks)
-        .with_context(|| format!("labelling {}", input.path.display()))?;
-    let p = input.path.as_path();
+    label_clip(labeller, clip, cfg, tracks, masks)
+        .with_context(|| format!("labelling {}", input.path.display()))
+}
+
+fn write_outputs(input: &LabelInput, l: &Labelled, args: &LabelArgs) -> anyhow::Result<()> {
+    let (clip, p) = (&input.clip, input.path.as_path());
     io::write_png_rgb(
         &io::output_path(p, None, "active.png"),
         clip.w,
@@ -139,7 +185,7 @@ fn label_one(
         &l.mask,
     )?;
     if let Some(dir) = &args.viz {
-        let (w, h, rgb) = viz::render(clip, &l);
+        let (w, h, rgb) = viz::render(clip, l);
         io::write_png_rgb(
             &io::output_path(p, Some(Path::new(dir)), "viz.png"),
             w,
@@ -147,7 +193,7 @@ fn label_one(
             rgb,
         )?;
     }
-    Ok(l)
+    Ok(())
 }
 
 fn print_scores(board: &Scoreboard, json: bool) -> anyhow::Result<()> {

@@ -31,7 +31,7 @@ pub mod viz;
 use crate::error::Result;
 use crate::ops::region_match::RegionMatch;
 use clip::{grid_points, Clip};
-use track::{GpuLabeller, Tracks};
+use track::{GpuLabeller, Motion, MotionJob, Tracks};
 
 /// Reference resolution (longer side, px) at which tau is stated.
 pub const TAU_REFERENCE: usize = 256;
@@ -77,32 +77,92 @@ pub fn moving_points(tracks: &Tracks, tau_px: f32) -> Vec<bool> {
         .collect()
 }
 
-/// The grid's trajectories: the point tracker's, replaced by region motion inside every x0
-/// region that could be an object. Points on the table are not tracked: the table is never
-/// prompted, so their tracks could not change the mask (they are reported standing still),
-/// and leaving them out packs the tracker's work into few workgroups.
-fn track_with_regions(
-    gpu: &mut GpuLabeller,
-    clip: &Clip,
-    cfg: &LabelConfig,
-    labels: &[u32],
-) -> Result<Tracks> {
+/// What a clip needs from the GPU, prepared from its x0 regions: the grid, which grid points are
+/// tracked, and the regions to match.
+struct Prepared {
+    grid: Vec<[f32; 2]>,
+    off_table: Vec<usize>,
+    op: RegionMatch,
+    table: motion::RegionTable,
+}
+
+/// Points on the table are not tracked: the table is never prompted, so their tracks could not
+/// change the mask (they are reported standing still), and leaving them out packs the
+/// tracker's work into few workgroups.
+fn prepare(clip: &Clip, cfg: &LabelConfig, labels: &[u32]) -> Prepared {
     let grid = grid_points(cfg.grid, clip.h, clip.w);
     let cand = region::candidates(clip, labels);
     let on_table = |p: &[f32; 2]| cand.ids[p[1] as usize * clip.w + p[0] as usize] == cand.table;
-    let off_table: Vec<usize> = (0..grid.len()).filter(|&i| !on_table(&grid[i])).collect();
-    let queries: Vec<[f32; 2]> = off_table.iter().map(|&i| grid[i]).collect();
-    let tracked = gpu.track(clip, &queries, grid.len())?;
-    let mut tracks = Tracks::still(&grid, clip.t);
-    for (j, &i) in off_table.iter().enumerate() {
-        tracks.set_point(i, &tracked, j);
-    }
+    let off_table = (0..grid.len()).filter(|&i| !on_table(&grid[i])).collect();
     let op = RegionMatch::for_size(clip.h, clip.w);
-    let tbl = motion::region_table(&cand.ids, clip.w, &cand.ids_to_match, &cand.colours, &op);
-    let best = gpu.match_regions(clip, &tbl)?;
-    let motions = motion::region_motions(&best, clip.t, &tbl, &op);
-    motion::inherit(&mut tracks, clip, &tbl, &motions);
-    Ok(tracks)
+    let table = motion::region_table(&cand.ids, clip.w, &cand.ids_to_match, &cand.colours, &op);
+    Prepared {
+        grid,
+        off_table,
+        op,
+        table,
+    }
+}
+
+/// The grid's trajectories: the point tracker's, replaced by region motion inside every x0
+/// region that could be an object.
+fn grid_tracks(clip: &Clip, p: &Prepared, m: &Motion) -> Tracks {
+    let mut tracks = Tracks::still(&p.grid, clip.t);
+    for (j, &i) in p.off_table.iter().enumerate() {
+        tracks.set_point(i, &m.tracks, j);
+    }
+    let motions = motion::region_motions(&m.best, clip.t, &p.table, &p.op);
+    motion::inherit(&mut tracks, clip, &p.table, &motions);
+    tracks
+}
+
+fn job<'c>(clip: &'c Clip, p: &Prepared) -> MotionJob<'c> {
+    MotionJob {
+        clip,
+        queries: p.off_table.iter().map(|&i| p.grid[i]).collect(),
+        table: p.table.clone(),
+    }
+}
+
+fn select(clip: &Clip, cfg: &LabelConfig, labels: &[u32], tracks: Tracks) -> Labelled {
+    let points: Vec<[f32; 2]> = (0..tracks.n).map(|i| tracks.at(i, 0)).collect();
+    let moving = moving_points(&tracks, cfg.tau_px(clip.h, clip.w));
+    let r = region::active_mask(clip, labels, &points, &moving);
+    Labelled {
+        points,
+        tracks,
+        moving,
+        mask: r.mask,
+        arm: r.arm,
+    }
+}
+
+/// Labels clips of one shape with the GPU tracker and segmenter, two submits for the whole batch
+/// (regions, then tracking and matching) whatever its size.
+pub fn label_batch(
+    gpu: &mut GpuLabeller,
+    clips: &[&Clip],
+    cfg: &LabelConfig,
+) -> Result<Vec<Labelled>> {
+    let labels = gpu.regions(clips)?;
+    let prepared: Vec<Prepared> = clips
+        .iter()
+        .zip(&labels)
+        .map(|(c, l)| prepare(c, cfg, l))
+        .collect();
+    let jobs: Vec<MotionJob> = clips
+        .iter()
+        .zip(&prepared)
+        .map(|(c, p)| job(c, p))
+        .collect();
+    let capacity = cfg.grid * cfg.grid;
+    let motions = gpu.motions(&jobs, capacity)?;
+    Ok(clips
+        .iter()
+        .zip(&labels)
+        .zip(prepared.iter().zip(&motions))
+        .map(|((c, l), (p, m))| select(c, cfg, l, grid_tracks(c, p, m)))
+        .collect())
 }
 
 /// Labels one clip. `tracks` and `labels` replace the GPU tracker and segmenter when given.
@@ -115,20 +175,17 @@ pub fn label_clip(
 ) -> Result<Labelled> {
     let labels = match labels {
         Some(l) => l,
-        None => gpu.regions(clip)?,
+        None => gpu.regions(&[clip])?.remove(0),
     };
     let tracks = match tracks {
         Some(t) => t,
-        None => track_with_regions(gpu, clip, cfg, &labels)?,
+        None => {
+            let p = prepare(clip, cfg, &labels);
+            let m = gpu
+                .motions(&[job(clip, &p)], cfg.grid * cfg.grid)?
+                .remove(0);
+            grid_tracks(clip, &p, &m)
+        }
     };
-    let points: Vec<[f32; 2]> = (0..tracks.n).map(|i| tracks.at(i, 0)).collect();
-    let moving = moving_points(&tracks, cfg.tau_px(clip.h, clip.w));
-    let r = region::active_mask(clip, &labels, &points, &moving);
-    Ok(Labelled {
-        points,
-        tracks,
-        moving,
-        mask: r.mask,
-        arm: r.arm,
-    })
+    Ok(select(clip, cfg, &labels, tracks))
 }

@@ -192,9 +192,7 @@ pub fn active_mask(
     let prompted: Vec<bool> = regions
         .iter()
         .enumerate()
-        .map(|(c, g)| {
-            ok[c] && g.moving > 0 && g.moving as f32 >= MOVING_FRACTION * g.seeds as f32
-        })
+        .map(|(c, g)| ok[c] && g.moving > 0 && g.moving as f32 >= MOVING_FRACTION * g.seeds as f32)
         .collect();
     let arm = arm_regions(&regions, &prompted, table, &ids, h, w);
     let keep: Vec<bool> = (0..k).map(|c| prompted[c] && !arm[c]).collect();

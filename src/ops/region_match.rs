@@ -174,7 +174,10 @@ impl Op for RegionMatch {
                 .label(entry)
         };
         Ok(KernelPlan {
-            scratch: vec![(8 * t * k).max(4) as u64, (8 * t * k * self.side()).max(4) as u64],
+            scratch: vec![
+                (8 * t * k).max(4) as u64,
+                (8 * t * k * self.side()).max(4) as u64,
+            ],
             dispatches: vec![
                 dispatch("region_still", t * k),
                 dispatch("region_rows", t * k * self.side()),
@@ -258,7 +261,12 @@ impl RegionMatch {
     }
 
     /// Sampled pixels of region k (lattice points of its box carrying its label).
-    fn sampled(&self, labels: &HostTensor, (k, row): (usize, &[f32]), (h, w): (usize, usize)) -> usize {
+    fn sampled(
+        &self,
+        labels: &HostTensor,
+        (k, row): (usize, &[f32]),
+        (h, w): (usize, usize),
+    ) -> usize {
         let want = (k + 1) as f32;
         let bx = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
         let (x0, y0, x1, y1) = (bx(row[0], w), bx(row[1], h), bx(row[2], w), bx(row[3], h));
@@ -295,8 +303,10 @@ impl RegionMatch {
                     continue;
                 }
                 let (src, dst) = (y * w + x, ty as usize * w + tx as usize);
-                let px = |f: usize, i: usize| [0, 1, 2].map(|c| frames.data[f * 3 * hw + c * hw + i]);
-                let near = |a: [f32; 3], b: [f32; 3]| (0..3).all(|c| (a[c] - b[c]).abs() <= self.thresh);
+                let px =
+                    |f: usize, i: usize| [0, 1, 2].map(|c| frames.data[f * 3 * hw + c * hw + i]);
+                let near =
+                    |a: [f32; 3], b: [f32; 3]| (0..3).all(|c| (a[c] - b[c]).abs() <= self.thresh);
                 let v = px(f, dst);
                 let moved = dx != 0 || dy != 0;
                 let close = near(v, px(0, src)) && (!moved || !near(v, px(0, dst)));
