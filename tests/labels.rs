@@ -4,7 +4,7 @@ use ardup_gpu::labels::clip::Clip;
 use ardup_gpu::labels::io;
 use ardup_gpu::labels::score::agreement;
 use ardup_gpu::labels::track::GpuLabeller;
-use ardup_gpu::labels::{label_clip, LabelConfig};
+use ardup_gpu::labels::{label_batch, label_clip, LabelConfig};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::tasks::{resolve, Split};
 use std::path::Path;
@@ -57,17 +57,14 @@ fn scores_count_empty_as_perfect_and_disjoint_as_zero() {
     assert!((a.iou - 1.0 / 3.0).abs() < 1e-12 && a.precision == 0.5 && a.recall == 0.5);
 }
 
-// Quality floor on generated put-block-in-bowl clips at the suite's 64 px: the mean IoU against
-// the simulator's masks must stay at or above 0.35. These clips measure 0.43 now (bowls' inner
-// shading regions are still claimed with the block); patch-tracking selection scored under 0.1,
-// so the floor fails if selection regresses to it. Every clip must also find something.
-#[test]
-fn end_to_end_quality_floor_on_put_block_in_bowl() {
-    let task = resolve("put-block-in-bowl-seen-colors").unwrap().0[0];
+/// Mean IoU against the simulator's masks over the first clips of two seeds of `task` at the
+/// suite's 64 px; every clip must find something.
+fn mean_iou(task: &str, seeds: [u64; 2]) -> (f64, Vec<f64>) {
+    let task = resolve(task).unwrap().0[0];
     let mut lab = GpuLabeller::new(common::gpu());
     let cfg = LabelConfig { grid: 30, tau: 2.0 };
     let mut ious = Vec::new();
-    for seed in [5, 6] {
+    for seed in seeds {
         let (eps, _) = demonstrate(task, Split::Train, seed, 64).unwrap();
         for ep in eps.iter().take(2) {
             let clip = Clip::from_episode(Path::new("mem"), ep).unwrap();
@@ -80,6 +77,49 @@ fn end_to_end_quality_floor_on_put_block_in_bowl() {
             ious.push(agreement(&l.mask, &ep.active_mask).iou);
         }
     }
-    let mean = ious.iter().sum::<f64>() / ious.len() as f64;
-    assert!(mean >= 0.35, "mean IoU {mean:.3} over {ious:?}");
+    (ious.iter().sum::<f64>() / ious.len() as f64, ious)
+}
+
+// Quality floors at the suite's 64 px on the two families that were weakest. Put-block-in-bowl
+// clips measure 0.865 now and scored 0.43 when the bowls' shading regions were claimed with the
+// block; towers-of-hanoi clips measure 0.642 (three near 0.85, one at 0: the mask lands on the
+// wrong ring) and scored about 0.3 when moves to the next peg fell under tau. Floors sit 0.1
+// below what is measured, so either regression fails them.
+#[test]
+fn end_to_end_quality_floor_on_put_block_in_bowl() {
+    let (mean, ious) = mean_iou("put-block-in-bowl-seen-colors", [5, 6]);
+    assert!(mean >= 0.76, "mean IoU {mean:.3} over {ious:?}");
+}
+
+#[test]
+fn end_to_end_quality_floor_on_towers_of_hanoi() {
+    let (mean, ious) = mean_iou("towers-of-hanoi-seq-seen-colors", [5, 6]);
+    assert!(mean >= 0.54, "mean IoU {mean:.3} over {ious:?}");
+}
+
+// Batching is only a speed-up: labelling several generated clips in one GPU batch gives exactly
+// what labelling each alone gives, and a batch mixing clip sizes is an error, not a panic.
+#[test]
+fn batch_labels_equal_single_labels() {
+    let task = resolve("stack-block-pyramid-seq-seen-colors").unwrap().0[0];
+    let (eps, _) = demonstrate(task, Split::Train, 2, 32).unwrap();
+    let clips: Vec<Clip> = eps
+        .iter()
+        .take(3)
+        .map(|ep| Clip::from_episode(Path::new("mem"), ep).unwrap())
+        .collect();
+    let mut lab = GpuLabeller::new(common::gpu());
+    let cfg = LabelConfig { grid: 20, tau: 2.0 };
+    let refs: Vec<&Clip> = clips.iter().collect();
+    let batch = label_batch(&mut lab, &refs, &cfg).unwrap();
+    assert_eq!(batch.len(), clips.len());
+    for (clip, b) in clips.iter().zip(&batch) {
+        let one = label_clip(&mut lab, clip, &cfg, None, None).unwrap();
+        assert_eq!(one.mask, b.mask);
+        assert_eq!(one.tracks, b.tracks);
+    }
+    let (small, _) = demonstrate(task, Split::Train, 2, 16).unwrap();
+    let other = Clip::from_episode(Path::new("mem"), &small[0]).unwrap();
+    let err = label_batch(&mut lab, &[&clips[0], &other], &cfg).unwrap_err();
+    assert!(err.to_string().contains("share a shape"), "{err}");
 }
