@@ -2,10 +2,12 @@
 //! the points whose mean per-frame displacement exceeds tau, prompt a segmentation of x0 with
 //! them, drop the robot arm, and write o = x0 * M + white * (1 - M).
 //!
-//! Default route, all from the video: GPU patch tracking ([`crate::ops::flow`]), GPU colour
-//! region labelling by union-find ([`crate::ops::ccl`]), and region selection on the CPU
-//! ([`region`]). Import routes: tracks from Co-Tracker or any tracker, masks from SAM or any
-//! segmenter ([`io`]).
+//! Default route, all from the video, in two GPU submits per batch of clips ([`label_batch`]):
+//! colour region labelling of x0 by union-find ([`crate::ops::ccl`]); then, from the regions,
+//! patch tracking of the grid points off the table ([`crate::ops::flow`]) and region matching
+//! ([`crate::ops::region_match`]) in one graph; region selection runs on the CPU ([`region`]).
+//! Import routes: tracks from Co-Tracker or any tracker, masks from SAM or any segmenter
+//! ([`io`]).
 //!
 //! tau is given in pixels at a 256 x 256 reference resolution and scales linearly with the clip's
 //! longer side: tau_eff = tau * max(H, W) / 256 (0.5 px at the suite's default 64 x 64). The
