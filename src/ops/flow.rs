@@ -20,6 +20,9 @@ const SHADER: &str = "flow";
 pub const MAX_LEVELS: usize = 8;
 const PR: i32 = 1;
 const TRUNC: f32 = 0.09;
+/// Summed squared patch difference under which a patch counts as unchanged (below one 8-bit
+/// step on one value): such a point keeps its whole-pixel prediction without a search.
+const STILL_COST: f32 = 4e-6;
 const MAX_C: usize = 3;
 
 /// Level sizes of a pyramid over [planes, h, w]: (offset, w, h) per level, and the total length.
@@ -210,6 +213,7 @@ struct TrackParams {
 /// Tracks query points through a clip. Inputs: the flat pyramid of [`Pyramid`] over frames
 /// [frames, channels, h, w], and points [N, 2] as (x, y) in frame 0 pixel-index coordinates.
 /// Outputs: tracks [N, frames, 2] and visibility [N, frames] (1 visible, 0 not; frame 0 is 1).
+/// A point with negative x is padding: its track repeats it, not visible after frame 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PatchTrack {
     pub frames: usize,
@@ -434,6 +438,14 @@ impl CpuTracker<'_> {
     }
 
     fn match_point(&self, fa: usize, pa: [f32; 2], fb: usize, init: [f32; 2]) -> ([f32; 2], f32) {
+        let still = [init[0].round(), init[1].round()];
+        if still == init {
+            let tpl = self.template(0, fa, pa);
+            let s = self.patch_cost(&tpl, 0, fb, still[0] as i32, still[1] as i32);
+            if s <= STILL_COST {
+                return (init, s);
+            }
+        }
         let mut est = init;
         let mut best_cost = 0.0;
         for l in (0..self.op.levels).rev() {
@@ -475,6 +487,11 @@ impl CpuTracker<'_> {
     }
 
     fn track(&self, p0: [f32; 2]) -> (Vec<f32>, Vec<f32>) {
+        if p0[0] < 0.0 {
+            let mut vi = vec![0.0; self.op.frames];
+            vi[0] = 1.0;
+            return (p0.repeat(self.op.frames), vi);
+        }
         let npx = ((2 * PR + 1) * (2 * PR + 1)) as f32 * self.op.channels.min(MAX_C) as f32;
         let mut tr = vec![p0[0], p0[1]];
         let mut vi = vec![1.0];

@@ -3,20 +3,24 @@
 //!
 //! On small clips the manipulated objects are a few pixels wide and flat-coloured, so a patch
 //! around a point sees only its own colour (or the table) and cannot tell where it went. Matching
-//! the whole region (its pixels' mean colour laid out in its own shape) over the full plausible
+//! the whole region (its x0 pixels laid out in its own shape) over the full plausible
 //! displacement range finds long moves in one pass, and the count at zero displacement is plain
-//! frame differencing against x0.
+//! frame differencing against x0. A displaced match only counts where the frame changed from x0,
+//! so an identical twin standing still elsewhere never passes for the region having moved.
 
 use bytemuck::{Pod, Zeroable};
 
 use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterClass, Gpu};
-use crate::tensor::{HostTensor, TensorDesc};
+use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "region_match";
-/// Columns of the region table: half-open bounding box x0, y0, x1, y1, mean r, g, b, unused.
+/// Columns of the region table: half-open bounding box x0, y0, x1, y1, then four the kernel does
+/// not read (the caller keeps the region's mean colour there for its own use).
 pub const TABLE_COLS: usize = 8;
+/// Largest search radius (in steps): the kernel's tie-break keys stay exact far beyond it.
+pub const MAX_RADIUS: usize = 255;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -30,12 +34,19 @@ struct Params {
     step: u32,
     _pad0: u32,
     thresh: f32,
-    _pad1: [f32; 3],
+    still_fraction: f32,
+    _pad1: [f32; 2],
 }
 
 /// Inputs: frames [T, 3, H, W] in [0, 1]; labels [H, W] (0 = no region, k + 1 = region k);
-/// region table [K, 8] (see [`TABLE_COLS`]). Output: counts [T, K, D] with D = side^2, side =
-/// 2 * radius + 1, displacement index (iy * side + ix) for d = step * (ix - radius, iy - radius).
+/// region table [K, 8] (see [`TABLE_COLS`]). Output: f32 [T, K, 3] per frame and region: the
+/// in-place count, the best count and the best displacement index over the D = side^2
+/// displacements (side = 2 * radius + 1; index iy * side + ix for d = step * (ix - radius,
+/// iy - radius)). Best means most matched pixels, then the smaller |d|, then the lower index.
+///
+/// A region is *still* in a frame when at least `still_fraction` of its sampled pixels match at
+/// zero displacement. Regions still in frame f or in the last frame are not searched in frame f:
+/// their best is zero displacement (the caller reads them as not moved).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RegionMatch {
     /// Displacement search radius, in steps.
@@ -44,6 +55,8 @@ pub struct RegionMatch {
     pub step: usize,
     /// Per-channel colour distance (same units as the frames) that still counts as a match.
     pub thresh: f32,
+    /// Fraction of sampled pixels matching in place for a region to count as still.
+    pub still_fraction: f32,
 }
 
 impl RegionMatch {
@@ -57,6 +70,9 @@ impl RegionMatch {
             radius: (long * 5 / 8).div_ceil(step),
             step,
             thresh: 6.0 / 255.0,
+            // The arm's cup covers part of a grasped object, and a placed object may be
+            // rotated: half the region's pixels matching means it is seen.
+            still_fraction: 0.5,
         }
     }
 
@@ -113,11 +129,17 @@ impl Op for RegionMatch {
         expect_inputs(self.name(), inputs, 3)?;
         let dtype = common_dtype(self.name(), inputs)?;
         let (t, k, _, _) = dims(self, inputs)?;
-        let d = self.side() * self.side();
-        Ok(vec![TensorDesc::new([t, k, d], dtype)])
+        let _ = dtype;
+        if self.radius > MAX_RADIUS {
+            return Err(Error::shape(
+                self.name(),
+                format!("expects radius <= {MAX_RADIUS}, found {}", self.radius),
+            ));
+        }
+        Ok(vec![TensorDesc::new([t, k, 3], DType::F32)])
     }
 
-    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
         let (t, k, h, w) = dims(self, inputs)?;
         let params = Params {
             frames: t as u32,
@@ -128,25 +150,40 @@ impl Op for RegionMatch {
             side: self.side() as u32,
             step: self.step as u32,
             thresh: self.thresh,
+            still_fraction: self.still_fraction,
             ..Zeroable::zeroed()
         };
-        // Every invocation runs a loop of similar length; lavapipe maps a workgroup to one
-        // thread's SIMD lanes, so a small group spreads the cost volume over both cores.
+        // One invocation per (frame, displacement), each looping over all regions, so every loop
+        // has about the same length; lavapipe maps a workgroup to one thread's SIMD lanes, so a
+        // small group spreads the volume over all cores.
         let wg: u32 = match gpu.class {
             AdapterClass::Lavapipe => 32,
             _ => 128,
         };
-        let n = outputs[0].numel().max(1);
-        Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "region_match", inputs[0].dtype)
+        let dispatch = |entry: &'static str, n: usize| {
+            Dispatch::new(SHADER, entry, inputs[0].dtype)
                 .params(&params)
                 .constant("WG", wg as f64)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
                 .bind(Bind::input(2))
                 .bind(Bind::output(0))
-                .workgroups(grid(gpu, n.div_ceil(wg as usize) as u64)),
-        ))
+                .bind(Bind::scratch(0))
+                .bind(Bind::scratch(1))
+                .workgroups(grid(gpu, n.max(1).div_ceil(wg as usize) as u64))
+                .label(entry)
+        };
+        Ok(KernelPlan {
+            scratch: vec![
+                (8 * t * k).max(4) as u64,
+                (8 * t * k * self.side()).max(4) as u64,
+            ],
+            dispatches: vec![
+                dispatch("region_still", t * k),
+                dispatch("region_rows", t * k * self.side()),
+                dispatch("region_best", t * k),
+            ],
+        })
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
@@ -156,34 +193,90 @@ impl Op for RegionMatch {
             .collect();
         let (t, k, h, w) = dims(self, &descs)?;
         let d = self.side() * self.side();
+        let zero = self.radius * self.side() + self.radius;
+        let row = |r: usize| &inputs[2].data[r * TABLE_COLS..(r + 1) * TABLE_COLS];
+        let count = |r: usize, f: usize, di: usize| {
+            self.count(inputs[0], inputs[1], (r, row(r)), f, (h, w), di)
+        };
+        let still = |r: usize, f: usize| {
+            let n = self.sampled(inputs[1], (r, row(r)), (h, w));
+            n > 0 && count(r, f, zero) as f32 >= self.still_fraction * n as f32
+        };
         let mut out = vec![0.0f32; t * k * d];
-        for f in 0..t {
-            for r in 0..k {
-                let row = &inputs[2].data[r * TABLE_COLS..(r + 1) * TABLE_COLS];
-                for di in 0..d {
-                    let c = self.count(inputs[0], inputs[1], (r, row), f, (h, w), di);
-                    out[(f * k + r) * d + di] = c as f32;
+        for r in 0..k {
+            let still_at_end = t > 0 && still(r, t - 1);
+            for f in 0..t {
+                let o = (f * k + r) * d;
+                out[o + zero] = count(r, f, zero) as f32;
+                if still_at_end || still(r, f) {
+                    continue;
+                }
+                for di in (0..d).filter(|&di| di != zero) {
+                    out[o + di] = count(r, f, di) as f32;
                 }
             }
         }
         Ok(vec![HostTensor {
-            shape: vec![t, k, d],
-            data: out,
+            shape: vec![t, k, 3],
+            data: self.best_of(&out, t * k),
         }])
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
-        // Each output visits its region's sampled box; assume boxes average 1/16 of the image.
+        // Every (frame, region, displacement) visits its region's sampled box at worst; assume
+        // boxes average 1/16 of the image.
         let (h, w) = (inputs[1].shape[0], inputs[1].shape[1]);
         let sampled = (h * w) as f64 / (self.step * self.step) as f64 / 16.0;
+        let volume = (outputs[0].numel() / 3 * self.side() * self.side()) as f64;
         Cost {
-            flops: outputs[0].numel() as f64 * sampled * 8.0,
+            flops: volume * sampled * 8.0,
             ..Cost::memory(inputs, outputs)
         }
     }
 }
 
 impl RegionMatch {
+    /// The kernel's reduction of a cost volume [T * K rows, D]: in-place count, best count, best
+    /// index per row, scanning zero first and taking only strictly better displacements.
+    fn best_of(&self, volume: &[f32], rows: usize) -> Vec<f32> {
+        let d = self.side() * self.side();
+        let zero = self.radius * self.side() + self.radius;
+        let dist2 = |di: usize| {
+            let [x, y] = self.displacement(di);
+            (x * x + y * y) / (self.step * self.step) as i64
+        };
+        let mut out = Vec::with_capacity(3 * rows);
+        for row in volume.chunks_exact(d).take(rows) {
+            let mut best = zero;
+            for di in (0..d).filter(|&di| di != zero) {
+                let (n, b) = (row[di], row[best]);
+                let wins = n > b || (n == b && (dist2(di), di) < (dist2(best), best));
+                if wins {
+                    best = di;
+                }
+            }
+            out.extend([row[zero], row[best], best as f32]);
+        }
+        out
+    }
+
+    /// Sampled pixels of region k (lattice points of its box carrying its label).
+    fn sampled(
+        &self,
+        labels: &HostTensor,
+        (k, row): (usize, &[f32]),
+        (h, w): (usize, usize),
+    ) -> usize {
+        let want = (k + 1) as f32;
+        let bx = |v: f32, hi: usize| (v.max(0.0) as usize).min(hi);
+        let (x0, y0, x1, y1) = (bx(row[0], w), bx(row[1], h), bx(row[2], w), bx(row[3], h));
+        (y0..y1)
+            .step_by(self.step)
+            .flat_map(|y| (x0..x1).step_by(self.step).map(move |x| y * w + x))
+            .filter(|&i| labels.data[i] == want)
+            .count()
+    }
+
     /// One cost-volume entry, the kernel's loop in plain Rust.
     fn count(
         &self,
@@ -209,9 +302,14 @@ impl RegionMatch {
                 if tx < 0 || ty < 0 || tx >= w as i64 || ty >= h as i64 {
                     continue;
                 }
-                let i = f * 3 * hw + ty as usize * w + tx as usize;
-                let close =
-                    (0..3).all(|c| (frames.data[i + c * hw] - row[4 + c]).abs() <= self.thresh);
+                let (src, dst) = (y * w + x, ty as usize * w + tx as usize);
+                let px =
+                    |f: usize, i: usize| [0, 1, 2].map(|c| frames.data[f * 3 * hw + c * hw + i]);
+                let near =
+                    |a: [f32; 3], b: [f32; 3]| (0..3).all(|c| (a[c] - b[c]).abs() <= self.thresh);
+                let v = px(f, dst);
+                let moved = dx != 0 || dy != 0;
+                let close = near(v, px(0, src)) && (!moved || !near(v, px(0, dst)));
                 n += close as usize;
             }
         }
