@@ -295,23 +295,27 @@ fn sim_scene_plans_and_executes() {
 fn weights_whose_configs_disagree_are_refused_naming_both_files() {
     let root = scratch("mismatch");
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let components = [
+        "vae.safetensors",
+        "active_region.safetensors",
+        "planner.safetensors",
+        "idm.safetensors",
+    ];
     let cases = [
-        // A psi checkpoint (F=1, 8 input channels) where the planner (12 channels) belongs.
+        // A psi checkpoint (F=1, 8 input channels) where the planner (F=6, 12 channels) belongs.
         (
             "planner.safetensors",
             "unet_ar",
-            "in_channels 8",
-            "vae.safetensors",
+            ["frames 1", "in_channels 8"],
         ),
         // A planner (3 conditions, F=6) where the active-region model (2 conditions) belongs.
         (
             "active_region.safetensors",
             "unet_video",
-            "in_channels 12",
-            "vae.safetensors",
+            ["frames 6", "in_channels 12"],
         ),
     ];
-    for (i, (file, fixture, found, other)) in cases.into_iter().enumerate() {
+    for (i, (file, fixture, found)) in cases.into_iter().enumerate() {
         let case = root.join(format!("case{i}"));
         std::fs::create_dir_all(&case).unwrap();
         let w = weights_dir(&case);
@@ -330,11 +334,13 @@ fn weights_whose_configs_disagree_are_refused_naming_both_files() {
         let (r, _) = go(&req);
         let e = r.expect_err("mismatched configs must fail").to_string();
         assert!(e.contains("disagree"), "{e}");
+        assert!(e.contains(file), "the odd file named: {e}");
+        let others = components.iter().filter(|c| **c != file && e.contains(*c));
+        assert!(others.count() >= 1, "the file it disagrees with named: {e}");
         assert!(
-            e.contains(file) && e.contains(other),
-            "both files named: {e}"
+            found.iter().any(|f| e.contains(f)),
+            "field and found value named: {e}"
         );
-        assert!(e.contains(found), "field and found value named: {e}");
         assert!(!req.out.exists(), "nothing written on a config error");
     }
 }

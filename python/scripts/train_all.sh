@@ -25,5 +25,15 @@ export ARDUP_BIN
 # Mesa's lavapipe warns without a runtime dir; the label stage runs on it.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 export PYTHONPATH="$here${PYTHONPATH:+:$PYTHONPATH}"
+# With the kernel's autogroup scheduler (sched_autogroup_enabled=1), `nice` only ranks processes
+# inside one session: a job started with nohup/setsid still takes a full share of the cores from
+# interactive builds. Lowering the autogroup's nice as well lets training yield for real.
+# The chain runs in a session of its own (re-exec under setsid), so that only it is lowered.
+if [[ "$(cat /proc/sys/kernel/sched_autogroup_enabled 2>/dev/null || echo 0)" == 1 ]]; then
+  if [[ "$(ps -o sid= -p $$ | tr -d ' ')" != "$$" ]]; then
+    exec setsid -w "${BASH_SOURCE[0]}" "$@"
+  fi
+  echo 19 > /proc/self/autogroup 2>/dev/null || true
+fi
 cd "$here"
 exec "$PYTHON" -m ardup_ref.train.all "$@"
