@@ -69,6 +69,11 @@ fn binary(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
           @builtin(local_invocation_index) lid: u32) {
     let i = linear_index(wg, nwg, lid);
     if (i >= p.n) { return; }
+    // Rank 1 after the host's dim collapsing (same shapes): no index division at all.
+    if (p.rank == 1u) {
+        out[i] = elem(apply_binary(f32(lhs[i * p.a_strides[0].x]), f32(rhs[i * p.b_strides[0].x])));
+        return;
+    }
     var rem = i;
     var ia = 0u;
     var ib = 0u;

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use crate::error::Result;
-use crate::gpu::Gpu;
+use crate::gpu::{Gpu, ProfileReport};
 use crate::graph::Executable;
 use crate::ops::Cost;
 
@@ -110,6 +110,28 @@ pub fn time_executable(
 
 pub fn run_case(gpu: &Gpu, case: &BenchCase, runs: usize, budget_s: f64) -> Result<BenchResult> {
     let prepared = (case.prepare)(gpu)?;
+    measure(gpu, case, &prepared, runs, budget_s)
+}
+
+/// [`run_case`] plus one extra run under timestamp queries: where the case's time goes, per op.
+pub fn run_case_profiled(
+    gpu: &Gpu,
+    case: &BenchCase,
+    runs: usize,
+    budget_s: f64,
+) -> Result<(BenchResult, ProfileReport)> {
+    let prepared = (case.prepare)(gpu)?;
+    let result = measure(gpu, case, &prepared, runs, budget_s)?;
+    Ok((result, prepared.exec.profile(gpu)?))
+}
+
+fn measure(
+    gpu: &Gpu,
+    case: &BenchCase,
+    prepared: &Prepared,
+    runs: usize,
+    budget_s: f64,
+) -> Result<BenchResult> {
     let mut times = time_executable(gpu, &prepared.exec, runs, budget_s)?;
     let n = times.len();
     let min_ms = times.iter().cloned().fold(f64::INFINITY, f64::min);

@@ -56,6 +56,11 @@ fn binary_ops_broadcast_like_numpy() {
         (&[1], &[2, 3, 5]),
         (&[2, 6, 1, 1], &[2, 6, 9, 11]),
         (&[2, 1, 3, 1, 5, 1, 1, 2], &[1, 4, 1, 2, 1, 3, 1, 1]),
+        // Shapes the host collapses: all size-1, a UNet embedding over [B, F, C, H, W], and a
+        // same-shape residual (rank 1 on the GPU, the division-free path).
+        (&[1, 1], &[1, 1]),
+        (&[1, 1, 12, 1, 1], &[1, 3, 12, 5, 7]),
+        (&[2, 3, 17, 5], &[2, 3, 17, 5]),
     ];
     let mut rng = Rng::new(2);
     for dtype in dtypes() {

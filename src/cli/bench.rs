@@ -19,6 +19,10 @@ pub struct BenchArgs {
     /// Stop repeating a case after this many seconds (at least min(runs, 3) runs are always made).
     #[arg(long, default_value_t = 10.0)]
     pub budget_s: f64,
+    /// After timing, one more run under timestamp queries: a per-op table (count, total, mean,
+    /// GFLOP/s, GB/s) for each case, on stderr with --json so stdout stays one object per line.
+    #[arg(long)]
+    pub profile: bool,
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -44,7 +48,17 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         );
     }
     for case in &cases {
-        let r = bench::run_case(&gpu, case, args.runs, args.budget_s)?;
+        let (r, profile) = if args.profile {
+            let (r, p) = bench::run_case_profiled(&gpu, case, args.runs, args.budget_s)?;
+            (r, Some(p))
+        } else {
+            (bench::run_case(&gpu, case, args.runs, args.budget_s)?, None)
+        };
+        if let Some(p) = &profile {
+            if args.json {
+                eprintln!("{p}");
+            }
+        }
         if args.json {
             println!("{}", serde_json::to_string(&r)?);
         } else {
@@ -63,6 +77,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 opt(r.baseline_gflops, 1),
                 opt(r.ratio, 3)
             );
+            if let Some(p) = &profile {
+                println!("{p}");
+            }
         }
     }
     Ok(())

@@ -217,6 +217,39 @@ fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
     strides
 }
 
+/// Merges adjacent output dims wherever both inputs continue contiguously (or both broadcast)
+/// across them and drops size-1 dims, so the kernel's per-element index loop (one integer
+/// division per dim, which lavapipe does lane by lane) runs over as few dims as possible: a
+/// same-shape add becomes rank 1, an embedding broadcast over [B, F, C, H, W] rank 3.
+fn collapse_dims(
+    out: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let (mut shape, mut a, mut b): (Vec<usize>, Vec<usize>, Vec<usize>) = (vec![], vec![], vec![]);
+    for d in 0..out.len() {
+        if out[d] == 1 {
+            continue;
+        }
+        if let (Some(&la), Some(&lb)) = (a.last(), b.last()) {
+            if la == sa[d] * out[d] && lb == sb[d] * out[d] {
+                let n = shape.len() - 1;
+                shape[n] *= out[d];
+                a[n] = sa[d];
+                b[n] = sb[d];
+                continue;
+            }
+        }
+        shape.push(out[d]);
+        a.push(sa[d]);
+        b.push(sb[d]);
+    }
+    if shape.is_empty() {
+        return (vec![1], vec![0], vec![0]);
+    }
+    (shape, a, b)
+}
+
 fn pack(v: &[usize]) -> [u32; 8] {
     let mut a = [0u32; 8];
     for (d, x) in a.iter_mut().zip(v) {
@@ -246,14 +279,19 @@ impl Op for Binary {
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let out = &outputs[0].shape;
         let n = outputs[0].numel();
+        let (shape, sa, sb) = collapse_dims(
+            out,
+            &broadcast_strides(&inputs[0].shape, out),
+            &broadcast_strides(&inputs[1].shape, out),
+        );
         let params = Params {
             n: n as u32,
-            rank: out.len() as u32,
+            rank: shape.len() as u32,
             alpha: 1.0,
             beta: 0.0,
-            out_shape: pack(out),
-            a_strides: pack(&broadcast_strides(&inputs[0].shape, out)),
-            b_strides: pack(&broadcast_strides(&inputs[1].shape, out)),
+            out_shape: pack(&shape),
+            a_strides: pack(&sa),
+            b_strides: pack(&sb),
         };
         Ok(KernelPlan::single(
             Dispatch::new(SHADER, "binary", outputs[0].dtype)
