@@ -31,40 +31,25 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ardup_ref.diffusion import ddim_sample, make_schedule  # noqa: E402
 from ardup_ref.export import load_component, save_component  # noqa: E402
-from ardup_ref.idm import IDMConfig, LatentIDM  # noqa: E402
+from ardup_ref.idm import LatentIDM  # noqa: E402
 from ardup_ref.text import load_minilm, tokenize  # noqa: E402
-from ardup_ref.unet import UNet, UNetConfig, build_input  # noqa: E402
-from ardup_ref.vae import AutoencoderKL, VAEConfig  # noqa: E402
+from ardup_ref.train.diffusion import unet_config  # noqa: E402
+from ardup_ref.train.idm import idm_config  # noqa: E402
+from ardup_ref.train.vae import default_vae_config  # noqa: E402
+from ardup_ref.unet import UNet, build_input  # noqa: E402
+from ardup_ref.vae import AutoencoderKL  # noqa: E402
 
-TEXT_DIM = 384
 INSTRUCTION = "put the red block in the green bowl"
 REPO = Path(__file__).resolve().parents[2]
 
 
-def default_unet(base: int, frames: int, conds: list[str]) -> UNetConfig:
-    """DefaultConfigs::ardup()'s UNets (src/pipeline/models.rs `unet_config`)."""
-    return UNetConfig(
-        in_channels=4 * len(conds),
-        out_channels=4,
-        model_channels=base,
-        frames=frames,
-        temporal_conv=frames > 1,
-        text_emb_dim=TEXT_DIM,
-        num_head_channels=min(32, base),
-        norm_groups=min(32, base),
-        cond=conds,
-        objective="v",
-    )
-
-
 def export_defaults(out: Path, seed: int) -> None:
     torch.manual_seed(seed)
-    vae = AutoencoderKL(VAEConfig(block_out_channels=[32, 64, 128], layers_per_block=1,
-                                  latent_channels=4, scaling_factor=1.0))
-    psi = UNet(default_unet(64, 1, ["o_t", "x0"]))
-    phi = UNet(default_unet(32, 6, ["x_t", "active_region", "x0"]))
-    idm = LatentIDM(IDMConfig(latent_channels=4, latent_size=[16, 16], channels=[64, 64, 64],
-                              blocks_per_stage=1, norm_groups=8, norm_eps=1e-5, action_dim=7))
+    # The training package's configs are the ones equal to DefaultConfigs::ardup().
+    vae = AutoencoderKL(default_vae_config())
+    psi = UNet(unet_config("active_region"))
+    phi = UNet(unet_config("planner"))
+    idm = LatentIDM(idm_config((16, 16), [0.0] * 7, [1.0] * 7))
     for name, model in [("vae", vae), ("active_region", psi), ("planner", phi), ("idm", idm)]:
         save_component(out / f"{name}.safetensors", model.eval(), name)
     text = out / "all-minilm-l6-v2"
