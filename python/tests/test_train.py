@@ -304,3 +304,24 @@ def test_edge_term_is_zero_for_a_perfect_reconstruction_and_sees_blur():
     task.edge_weight = 0.0
     g = torch.Generator().manual_seed(0)
     assert with_edge > task.loss(model, task.batch(g, 4), g)
+
+
+def test_foreground_weight_marks_objects_and_raises_the_cost_of_losing_them():
+    from ardup_ref.train.vae import foreground_mask
+
+    x = torch.full((1, 3, 16, 16), -0.6)
+    x[:, 0, 4:7, 4:7] = 0.9  # a red 3x3 block on the table
+    m = foreground_mask(x)
+    assert m.shape == (1, 1, 16, 16)
+    assert m.sum() == 9 and m[0, 0, 5, 5] == 1 and m[0, 0, 0, 0] == 0
+    table_only = torch.full_like(x, -0.6)  # the block decoded as table
+    err = (table_only - x).abs()
+    plain = err.mean()
+    w = 1.0 + 10.0 * m
+    weighted = (err * w).mean() / w.mean()
+    assert weighted > 5 * plain
+    task = VAETask(synthetic_frames(8), tiny_vae_config(), fg_weight=10.0)
+    assert task.summary()["fg_weight"] == 10.0
+    model = task.build()
+    g = torch.Generator().manual_seed(0)
+    assert torch.isfinite(task.loss(model, task.batch(g, 4), g))

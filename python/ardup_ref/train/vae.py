@@ -30,17 +30,32 @@ def edge_l1(rec: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((dx(rec) - dx(x)).abs().mean() + (dy(rec) - dy(x)).abs().mean())
 
 
-def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor, edge_weight: float = 0.0) -> tuple:
+def foreground_mask(x: torch.Tensor, threshold: float = 0.1) -> torch.Tensor:
+    """[N, 1, S, S] 1.0 where a pixel differs from its frame's per-channel median (the table) by
+    more than `threshold` (in [-1, 1] units) in any channel: objects, bowls, boxes and the arm."""
+    bg = x.flatten(2).median(dim=2).values[..., None, None]
+    return ((x - bg).abs().amax(1, keepdim=True) > threshold).to(x.dtype)
+
+
+def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor, edge_weight: float = 0.0,
+             fg_weight: float = 0.0) -> tuple:
     """-> (total, l1, kl per image). x [N, 3, S, S] in [-1, 1]; noise like the latent.
 
-    edge_weight > 0 adds an edge term, the cheap stand-in for LDM's perceptual loss, to be
-    switched on (`"vae": {"edge_weight": 1.0}` in the training config) only if the 6-px objects
-    come out blurred with L1 alone.
+    fg_weight > 0 weights the L1 of non-table pixels (1 + fg_weight) times, normalised so the
+    loss stays a per-pixel mean. The scenes are mostly empty table, so a plain L1 is satisfied
+    by blurred, desaturated 6-px objects (step 2000: 1.7 levels over frames, 28.7 on the moved
+    objects, red blocks decoded orange); the instructions name objects by colour.
+    edge_weight > 0 adds an edge term, the cheap stand-in for LDM's perceptual loss.
     """
     mean, logvar = model.encode_moments(x)
     z = mean + torch.exp(0.5 * logvar) * noise
     rec = model.decoder(model.post_quant_conv(z)).float()
-    l1 = (rec - x).abs().mean()
+    err = (rec - x).abs()
+    if fg_weight > 0:
+        w = 1.0 + fg_weight * foreground_mask(x)
+        l1 = (err * w).mean() / w.mean()
+    else:
+        l1 = err.mean()
     mean, logvar = mean.float(), logvar.float()
     kl = 0.5 * (mean.pow(2) + logvar.exp() - 1.0 - logvar).flatten(1).sum(1).mean()
     pixels = x[0].numel()
@@ -54,10 +69,11 @@ class VAETask(Task):
     name = "vae"
 
     def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None,
-                 edge_weight: float = 0.0):
+                 edge_weight: float = 0.0, fg_weight: float = 0.0):
         """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips)."""
         self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
         self.edge_weight = edge_weight
+        self.fg_weight = fg_weight
         self.cfg = cfg or default_vae_config()
         self._summary = summary or {}
         f = self.cfg.downsample_factor
@@ -74,11 +90,11 @@ class VAETask(Task):
 
     def loss(self, model, batch, gen):
         x, noise = batch
-        total, _, _ = vae_loss(model, x, noise, self.edge_weight)
+        total, _, _ = vae_loss(model, x, noise, self.edge_weight, self.fg_weight)
         return total
 
     def summary(self):
-        return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, **self._summary}
+        return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, "fg_weight": self.fg_weight, **self._summary}
 
 
 @torch.no_grad()
