@@ -177,7 +177,9 @@ fn conv_wg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
 }
 
 // Temporal conv1d along frames of a [B, F, C, H, W] clip: per (b, f) a GEMM of HW pixels x Cout
-// over Cin * kt. Weight is PyTorch Conv1d [Cout, Cin, kt]. Bindings: x, weight, bias, y.
+// over Cin * kt. Weight is PyTorch Conv1d [Cout, Cin, kt], or with PACKED [Cin * kt, round4(Cout)].
+// Bias is [Cout], or [B, Cout] with bias_per_clip. Bindings: x, weight, bias, residual, y.
+// (Adapters with 8-lane subgroups run conv_sg.wgsl's GEMM with FRAMES_OUTER instead.)
 struct TParams {
     b: u32,
     f: u32,
@@ -191,18 +193,40 @@ struct TParams {
     tiles: u32,
     x_off: u32,
     y_off: u32,
+    res_off: u32,
+    clip0: u32,   // this dispatch's first clip in the whole batch (bias rows)
+    cout4: u32,
+    bias_per_clip: u32,
 }
 
 @group(0) @binding(0) var<uniform> tp: TParams;
 @group(0) @binding(1) var<storage, read> tx: array<elem>;
 @group(0) @binding(2) var<storage, read> tw: array<elem>;
 @group(0) @binding(3) var<storage, read> tbias: array<elem>;
-@group(0) @binding(4) var<storage, read_write> ty: array<elem>;
+@group(0) @binding(4) var<storage, read> tres: array<elem>;
+@group(0) @binding(5) var<storage, read_write> ty: array<elem>;
 
 const TCO: u32 = 4u; // output channels per invocation (4 pixels x 4 channels, named registers)
 
 fn tx_at(i: u32, ok: bool) -> f32 {
     return select(0.0, f32(tx[tp.x_off + select(0u, i, ok)]), ok);
+}
+
+// Weights of output channels co0..co0+3 at input channel ci, tap dt; zero past Cout.
+fn tw4(co0: u32, ci: u32, dt: u32) -> vec4<f32> {
+    if (PACKED != 0u) {
+        // Packed rows are zero-padded to round4(Cout) and co0 is a multiple of 4.
+        let i = (ci * tp.kt + dt) * tp.cout4 * 4u + co0;
+        return vec4<f32>(f32(tw[i]), f32(tw[i + 1u]), f32(tw[i + 2u]), f32(tw[i + 3u]));
+    }
+    var wv = vec4<f32>(0.0);
+    let wi = (co0 * tp.cin + ci) * tp.kt + dt;
+    let wstep = tp.cin * tp.kt;
+    if (co0 < tp.cout) { wv.x = f32(tw[wi]); }
+    if (co0 + 1u < tp.cout) { wv.y = f32(tw[wi + wstep]); }
+    if (co0 + 2u < tp.cout) { wv.z = f32(tw[wi + 2u * wstep]); }
+    if (co0 + 3u < tp.cout) { wv.w = f32(tw[wi + 3u * wstep]); }
+    return wv;
 }
 
 fn tstore(clip: u32, fr: u32, co0: u32, px: u32, a: vec4<f32>) {
@@ -212,8 +236,12 @@ fn tstore(clip: u32, fr: u32, co0: u32, px: u32, a: vec4<f32>) {
         let co = co0 + i;
         if (co >= tp.cout) { return; }
         var r = v[i];
-        if (HAS_BIAS != 0u) { r += f32(tbias[co]); }
-        ty[tp.y_off + ((clip * tp.f + fr) * tp.cout + co) * tp.hw + px] = elem(r);
+        if (HAS_BIAS != 0u) {
+            r += f32(tbias[select(co, (tp.clip0 + clip) * tp.cout + co, tp.bias_per_clip != 0u)]);
+        }
+        let o = ((clip * tp.f + fr) * tp.cout + co) * tp.hw + px;
+        if (HAS_RES != 0u) { r += f32(tres[tp.res_off + o]); }
+        ty[tp.y_off + o] = elem(r);
     }
 }
 
@@ -234,13 +262,7 @@ fn temporal(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
         let fi = i32(fr + dt) - i32(tp.pad);
         if (fi < 0 || fi >= i32(tp.f)) { continue; }
         for (var ci = 0u; ci < tp.cin; ci++) {
-            var wv = vec4<f32>(0.0);
-            let wi = (co0 * tp.cin + ci) * tp.kt + dt;
-            let wstep = tp.cin * tp.kt;
-            if (co0 < tp.cout) { wv.x = f32(tw[wi]); }
-            if (co0 + 1u < tp.cout) { wv.y = f32(tw[wi + wstep]); }
-            if (co0 + 2u < tp.cout) { wv.z = f32(tw[wi + 2u * wstep]); }
-            if (co0 + 3u < tp.cout) { wv.w = f32(tw[wi + 3u * wstep]); }
+            let wv = tw4(co0, ci, dt);
             let base = ((clip * tp.f + u32(fi)) * tp.cin + ci) * tp.hw + px0;
             a0 += tx_at(base, ok0) * wv;
             a1 += tx_at(base + 1u, ok1) * wv;

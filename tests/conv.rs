@@ -136,6 +136,56 @@ fn conv2d_random_shapes_match_cpu() {
 }
 
 #[test]
+fn conv2d_wide_layers_and_per_clip_bias_on_every_tile() {
+    let mut rng = Rng::new(16);
+    for tile in TILES {
+        // Both subgroup blocks (64 and 32 channels) with ragged pixel and channel tails.
+        for (cout, n, h, w) in [(64, 2, 9, 7), (96, 1, 5, 5), (70, 3, 4, 3), (128, 1, 3, 11)] {
+            let mut op = Conv2d::new(1, Padding::Pad(1));
+            (op.bias, op.residual, op.tile) = (true, true, Some(tile));
+            op.weight = WeightLayout::Packed { cout };
+            let c = Case {
+                n,
+                c1: 5,
+                c2: 0,
+                cout,
+                h,
+                w,
+                k: 3,
+            };
+            run_case(op, &c, &mut rng, DType::F32);
+        }
+        // A bias row per clip of 3 frames (the ResBlock's embedding), split over dispatches too.
+        for split in [None, Some(3 * 4 * 5 * 6 * 4 + 256)] {
+            let mut op = Conv2d::new(1, Padding::Pad(1));
+            (op.bias, op.bias_frames, op.tile) = (true, 3, Some(tile));
+            op.max_binding_bytes = split;
+            let (n, cin, cout, h, w) = (6, 3, 4, 5, 6);
+            let inputs = vec![
+                HostTensor::random([n, cin, h, w], rng.next_u64(), 1.0),
+                HostTensor::random([cout, cin, 3, 3], rng.next_u64(), 1.0),
+                HostTensor::random([2, cout], rng.next_u64(), 1.0),
+            ];
+            let (atol, rtol) = tol(DType::F32, cin * 9);
+            let ctx = format!("per-clip bias {tile:?} split {split:?}");
+            check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
+        }
+    }
+    let mut op = Conv2d::new(1, Padding::Pad(1));
+    (op.bias, op.bias_frames) = (true, 4);
+    let descs = [
+        TensorDesc::f32([6, 3, 5, 5]),
+        TensorDesc::f32([4, 3, 3, 3]),
+        TensorDesc::f32([1, 4]),
+    ];
+    let e = op.infer(&descs).unwrap_err().to_string();
+    assert!(e.contains("divisible") && e.contains("N = 6"), "{e}");
+    op.bias_frames = 3;
+    let e = op.infer(&descs).unwrap_err().to_string();
+    assert!(e.contains("[2, 4]") && e.contains("[1, 4]"), "{e}");
+}
+
+#[test]
 fn conv2d_unet_and_vae_shapes_on_every_tile() {
     let mut rng = Rng::new(12);
     for tile in TILES {
@@ -306,10 +356,7 @@ fn temporal_conv_matches_cpu() {
     let mut rng = Rng::new(14);
     for dtype in dtypes() {
         for f in [1, 2, 6] {
-            let op = TemporalConv1d {
-                bias: f != 2,
-                max_binding_bytes: None,
-            };
+            let op = TemporalConv1d::new(f != 2);
             let (b, cin, cout) = (rng.range(1, 2), rng.range(1, 7), rng.range(1, 9));
             let (h, w) = (rng.range(1, 5), rng.range(1, 7));
             let kt = if f == 6 { 5 } else { 3 };
@@ -328,13 +375,62 @@ fn temporal_conv_matches_cpu() {
 }
 
 #[test]
+fn temporal_conv_fused_epilogue_and_packed_weights_on_both_kernels() {
+    use ardup_gpu::ops::conv::pack_temporal_weight;
+    let mut rng = Rng::new(17);
+    for tile in [ConvTile::Subgroup8, ConvTile::Register { tp: 8, tc4: 2 }] {
+        for (i, &(b, f, cin, cout, h, w)) in [
+            (1, 6, 32, 32, 4, 4),
+            (2, 6, 7, 70, 3, 5),
+            (2, 3, 5, 9, 2, 3),
+            (1, 1, 4, 3, 1, 1),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let packed = i % 2 == 0;
+            let per_clip = i != 2;
+            let w_torch = HostTensor::random([cout, cin, 3], rng.next_u64(), 1.0);
+            let mut op = TemporalConv1d {
+                bias_per_clip: per_clip,
+                residual: true,
+                tile: Some(tile),
+                ..TemporalConv1d::new(true)
+            };
+            let weight = if packed {
+                op.weight = WeightLayout::Packed { cout };
+                pack_temporal_weight(&w_torch).unwrap()
+            } else {
+                w_torch
+            };
+            let bias_shape = if per_clip { vec![b, cout] } else { vec![cout] };
+            let inputs = vec![
+                HostTensor::random([b, f, cin, h, w], rng.next_u64(), 1.0),
+                weight,
+                HostTensor::random(bias_shape, rng.next_u64(), 1.0),
+                HostTensor::random([b, f, cout, h, w], rng.next_u64(), 1.0),
+            ];
+            let (atol, rtol) = tol(DType::F32, cin * 3);
+            let ctx = format!("temporal {tile:?} b{b} f{f} {cin}->{cout} packed {packed}");
+            check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
+        }
+    }
+    // The packed temporal weight equals the packed [Cout, Cin, kt, 1] conv weight.
+    let w = HostTensor::random([5, 3, 3], 3, 1.0);
+    let p = pack_temporal_weight(&w).unwrap();
+    assert_eq!(p.shape, vec![3, 3, 1, 8]);
+    assert_eq!(p.data[(2 * 3 + 1) * 8 + 4], w.data[(4 * 3 + 2) * 3 + 1]);
+    assert!(pack_temporal_weight(&HostTensor::zeros([5, 3])).is_err());
+}
+
+#[test]
 fn temporal_conv_splits_clips_and_rejects_bad_shapes() {
     let mut rng = Rng::new(15);
     let (b, f, c, h, w) = (3, 4, 3, 3, 5);
     let per_clip = (f * c * h * w * 4) as u64;
     let op = TemporalConv1d {
-        bias: true,
         max_binding_bytes: Some(per_clip + 256),
+        ..TemporalConv1d::new(true)
     };
     let inputs = vec![
         HostTensor::random([b, f, c, h, w], rng.next_u64(), 1.0),
@@ -346,6 +442,28 @@ fn temporal_conv_splits_clips_and_rejects_bad_shapes() {
     assert_eq!(op.plan(gpu(), &descs, &outs).unwrap().dispatches.len(), 3);
     let (atol, rtol) = tol(DType::F32, c * 3);
     check_op(op, &inputs, DType::F32, atol, rtol, "temporal split");
+    for tile in [ConvTile::Subgroup8, ConvTile::Register { tp: 8, tc4: 2 }] {
+        let fused = TemporalConv1d {
+            bias_per_clip: true,
+            residual: true,
+            tile: Some(tile),
+            ..op
+        };
+        let fused_inputs = vec![
+            inputs[0].clone(),
+            inputs[1].clone(),
+            HostTensor::random([b, c], rng.next_u64(), 1.0),
+            HostTensor::random([b, f, c, h, w], rng.next_u64(), 1.0),
+        ];
+        let descs: Vec<_> = fused_inputs.iter().map(|h| h.desc(DType::F32)).collect();
+        let outs = fused.infer(&descs).unwrap();
+        assert_eq!(
+            fused.plan(gpu(), &descs, &outs).unwrap().dispatches.len(),
+            3
+        );
+        let ctx = format!("temporal split, per-clip bias + residual, {tile:?}");
+        check_op(fused, &fused_inputs, DType::F32, atol, rtol, &ctx);
+    }
 
     let e = op
         .infer(&[
@@ -372,9 +490,13 @@ fn temporal_conv_splits_clips_and_rejects_bad_shapes() {
 
 /// The entry the plan picks on `g` for a 3x3 conv of [1, 8, 6, 6] to 16 channels.
 fn planned_entry(g: &ardup_gpu::gpu::Gpu, op: Conv2d) -> &'static str {
+    planned_entry_for(g, op, 16)
+}
+
+fn planned_entry_for(g: &ardup_gpu::gpu::Gpu, op: Conv2d, cout: usize) -> &'static str {
     let descs = vec![
         TensorDesc::f32(vec![1, 8, 6, 6]),
-        TensorDesc::f32(vec![16, 8, 3, 3]),
+        TensorDesc::f32(vec![cout, 8, 3, 3]),
     ];
     let out = op.infer(&descs).unwrap();
     op.plan(g, &descs, &out).unwrap().dispatches[0].entry
@@ -388,8 +510,15 @@ fn conv2d_subgroup_entry_needs_8_lane_subgroups() {
         g.supports_subgroups() && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
     let mut forced = Conv2d::new(1, Padding::Pad(1));
     forced.tile = Some(ConvTile::Subgroup8);
-    let sg_or_reg = if eight { "conv_sg8" } else { "conv_reg" };
+    // 16 output channels fit the 32-channel block; 64 and 128 the 64-channel one, 96 the
+    // 32-channel one again (no idle channels against 32).
+    let sg_or_reg = if eight { "conv_sg8_c32" } else { "conv_reg" };
     assert_eq!(planned_entry(g, forced), sg_or_reg);
+    if eight {
+        for (cout, entry) in [(64, "conv_sg8"), (128, "conv_sg8"), (96, "conv_sg8_c32")] {
+            assert_eq!(planned_entry_for(g, forced, cout), entry, "cout {cout}");
+        }
+    }
     if g.class == AdapterClass::Lavapipe {
         assert_eq!(planned_entry(g, Conv2d::new(1, Padding::Pad(1))), sg_or_reg);
     }

@@ -27,8 +27,8 @@ struct Params {
     y_off: u32,
     alpha: f32,
     beta: f32,
-    _p0: u32,
-    _p1: u32,
+    bias_frames: u32, // 0: bias [Cout]; f > 0: bias [N / f, Cout], a row per f images (per clip)
+    img0: u32,        // this dispatch's first image in the whole batch (bias rows)
     _p2: u32,
 }
 
@@ -49,6 +49,10 @@ override HAS_BIAS: u32 = 0u;
 override HAS_RES: u32 = 0u;
 override PACKED: u32 = 0u;
 override WIN3: u32 = 0u;  // register entry: 3x3 kernel at stride 1 (sliding-window loads)
+// Subgroup entries only: tensors are [N, H, C, W] instead of [N, C, H, W]. A clip [B, F, C, h, w]
+// is such a tensor with H = F frames and W = h*w pixels, so a (kt x 1) kernel over it is the
+// AVDC temporal conv, run by the same implicit GEMM as the spatial one.
+override FRAMES_OUTER: u32 = 0u;
 
 // The formulas of elementwise's `unary`, so fused and unfused activations agree.
 #include "activation.wgsl"
@@ -91,12 +95,25 @@ fn load_x(src: u32, i: u32) -> f32 {
     return f32(x2[p.x2_off + i]);
 }
 
+fn bias_at(img: u32, co: u32) -> f32 {
+    if (p.bias_frames == 0u) { return f32(bias[co]); }
+    return f32(bias[((p.img0 + img) / p.bias_frames) * p.cout + co]);
+}
+
+// Element index of output (img, co, pix) within this dispatch's sub-range.
+fn out_index(img: u32, co: u32, pix: u32) -> u32 {
+    if (FRAMES_OUTER != 0u) {
+        return ((img * p.ho + pix / p.wo) * p.cout + co) * p.wo + pix % p.wo;
+    }
+    return (img * p.cout + co) * p.ho * p.wo + pix;
+}
+
 // out = act(acc + bias) + residual: the ResBlock order (conv, then activation, then skip add).
 fn store(img: u32, co: u32, pix: u32, acc: f32) {
     var v = acc;
-    if (HAS_BIAS != 0u) { v += f32(bias[co]); }
+    if (HAS_BIAS != 0u) { v += bias_at(img, co); }
     v = act(v);
-    let i = (img * p.cout + co) * p.ho * p.wo + pix;
+    let i = out_index(img, co, pix);
     if (HAS_RES != 0u) { v += f32(res[p.res_off + i]); }
     y[p.y_off + i] = elem(v);
 }

@@ -35,6 +35,9 @@ impl OpTiming {
     }
 }
 
+/// How many single dispatches the table lists after the per-op rows.
+const SLOWEST_SHOWN: usize = 12;
+
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct ProfileReport {
     pub adapter: String,
@@ -81,6 +84,14 @@ impl ProfileReport {
         rows
     }
 
+    /// The `n` slowest dispatches, slowest first: (node name, op, ns).
+    pub fn slowest(&self, n: usize) -> Vec<(String, String, f64)> {
+        let mut d = self.dispatches.clone();
+        d.sort_by(|a, b| b.2.total_cmp(&a.2));
+        d.truncate(n);
+        d
+    }
+
     /// Merges another report (e.g. of a later chunk of dispatches) into this one.
     pub fn merge(&mut self, other: ProfileReport) {
         let mut by_op: BTreeMap<String, OpTiming> =
@@ -122,13 +133,23 @@ impl fmt::Display for ProfileReport {
                 r.gbps()
             )?;
         }
-        write!(
+        writeln!(
             f,
             "{:<28} {:>7} {:>11.3}",
             "total",
             self.dispatches.len(),
             total / 1e6
-        )
+        )?;
+        write!(f, "slowest dispatches:")?;
+        for (node, op, ns) in self.slowest(SLOWEST_SHOWN) {
+            write!(
+                f,
+                "\n  {:>9.1} us {:>5.1}%  {op:<24} {node}",
+                ns / 1e3,
+                100.0 * ns / total.max(1.0)
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -149,5 +170,10 @@ mod tests {
         assert!((rows[0].mean_ns() - 2000.0).abs() < 1e-9);
         assert!((p.total_ns() - 4500.0).abs() < 1e-9);
         assert!(p.to_string().contains("matmul"));
+        let slow = p.slowest(2);
+        assert_eq!(slow.len(), 2);
+        assert_eq!(slow[0].0, "b");
+        assert_eq!(slow[1].0, "a");
+        assert!(p.to_string().contains("slowest dispatches"));
     }
 }

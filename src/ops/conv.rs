@@ -2,7 +2,9 @@
 //!
 //! Conv2d inputs, in this order: `x` [N, C1, H, W], then `x2` [N, C2, H, W] if `concat` (the
 //! conv runs over the channel concat [x, x2] without materialising it), then the weight, then
-//! `bias` [Cout] if `bias`, then `residual` (shaped like the output) if `residual`.
+//! `bias` [Cout] if `bias` ([N / f, Cout] with `bias_frames = f`: one row per clip of f frames,
+//! how a ResBlock's timestep embedding joins the conv bias), then `residual` (shaped like the
+//! output) if `residual`.
 //! Epilogue order: out = act(conv + bias) + residual, as UNet/VAE ResBlocks need.
 //!
 //! The weight is PyTorch's [Cout, Cin, kh, kw], or the packed [Cin, kh, kw, round4(Cout)] from
@@ -22,9 +24,10 @@ use crate::tensor::{HostTensor, TensorDesc};
 const SHADER: &str = "conv";
 /// The subgroup entry's module: it only compiles where subgroups are enabled.
 const SUBGROUP_SHADER: &str = "conv_sg";
-/// Subgroup entry: pixels x output channels per 8-lane subgroup, 8 subgroups per workgroup.
-const SG_PX: usize = 32;
-const SG_CO: usize = 64;
+/// Subgroup entries (pixels x output channels per 8-lane subgroup): conv_sg8 and, for layers of
+/// at most 32 channels, conv_sg8_c32.
+const SG_BLOCKS: [(&str, usize, usize); 2] = [("conv_sg8", 32, 64), ("conv_sg8_c32", 64, 32)];
+/// Most invocations per subgroup-entry workgroup (8 subgroups).
 const SG_WG: u32 = 64;
 const WG: u32 = 64;
 /// Workgroup entry: tile sizes fixed in conv.wgsl (BM x BN, 256 invocations, 8 KiB staged).
@@ -87,6 +90,8 @@ pub struct Conv2d {
     pub residual: bool,
     pub act: UnaryKind,
     pub weight: WeightLayout,
+    /// 0: bias [Cout]. f > 0: bias [N / f, Cout], row n / f for image n.
+    pub bias_frames: usize,
     /// Tile override (tests, tuning).
     pub tile: Option<ConvTile>,
     /// Lowers the binding limit used for batch splitting below the adapter's (tests).
@@ -103,6 +108,7 @@ impl Conv2d {
             residual: false,
             act: UnaryKind::Identity,
             weight: WeightLayout::Torch,
+            bias_frames: 0,
             tile: None,
             max_binding_bytes: None,
         }
@@ -139,6 +145,24 @@ pub fn pack_conv_weight(w: &HostTensor) -> Result<HostTensor> {
         }
     }
     Ok(out)
+}
+
+/// The bias shape for `n` images: [cout], or [n / frames, cout] (empty if `frames` does not
+/// divide `n`).
+fn bias_shape(n: usize, cout: usize, frames: usize) -> Vec<usize> {
+    match frames {
+        0 => vec![cout],
+        f if n.is_multiple_of(f) => vec![n / f, cout],
+        _ => Vec::new(),
+    }
+}
+
+/// Bias of output channel `co` of image `n` in a bias of `bias_shape`.
+fn bias_value(bias: &HostTensor, n: usize, co: usize, cout: usize, frames: usize) -> f32 {
+    match frames {
+        0 => bias.data[co],
+        f => bias.data[(n / f) * cout + co],
+    }
 }
 
 fn dims4(op: &str, s: &[usize]) -> Result<[usize; 4]> {
@@ -249,10 +273,20 @@ impl Conv2d {
         let ho = (h + pt + pb - k) / self.stride + 1;
         let wo = (w + pl + pr - k) / self.stride + 1;
         if let Some(i) = self.bias_index() {
-            if inputs[i].shape != [cout] {
+            let want = bias_shape(n, cout, self.bias_frames);
+            if want.is_empty() {
                 return Err(Error::shape(
                     op,
-                    format!("bias must be [{cout}], found {:?}", inputs[i].shape),
+                    format!(
+                        "a bias row per {} images needs N divisible by it, found N = {n}",
+                        self.bias_frames
+                    ),
+                ));
+            }
+            if inputs[i].shape != want {
+                return Err(Error::shape(
+                    op,
+                    format!("bias must be {want:?}, found {:?}", inputs[i].shape),
                 ));
             }
         }
@@ -283,25 +317,30 @@ impl Conv2d {
     }
 
     fn choose_tile(&self, gpu: &Gpu) -> ConvTile {
-        const LAVAPIPE_REGISTER: ConvTile = ConvTile::Register { tp: 8, tc4: 2 };
-        let subgroups = super::matmul::has_8_lane_subgroups(gpu)
-            && gpu.limits.max_compute_invocations_per_workgroup >= SG_WG
-            && gpu.limits.max_compute_workgroup_size_x >= SG_WG;
-        match self.tile {
-            Some(ConvTile::Subgroup8) if !subgroups => return LAVAPIPE_REGISTER,
-            Some(t) => return t,
-            None => {}
-        }
-        let l = &gpu.limits;
-        let wg_fits = l.max_compute_workgroup_storage_size >= WG_SHARED_BYTES
-            && l.max_compute_invocations_per_workgroup >= WG_THREADS
-            && l.max_compute_workgroup_size_x >= WG_THREADS;
-        match gpu.class {
-            AdapterClass::Lavapipe if subgroups => ConvTile::Subgroup8,
-            AdapterClass::Lavapipe => LAVAPIPE_REGISTER,
-            _ if wg_fits => ConvTile::Workgroup,
-            _ => ConvTile::Register { tp: 4, tc4: 2 },
-        }
+        choose_tile(gpu, self.tile)
+    }
+}
+
+/// The conv kernel for this adapter, or the forced one where it can run.
+fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>) -> ConvTile {
+    const LAVAPIPE_REGISTER: ConvTile = ConvTile::Register { tp: 8, tc4: 2 };
+    let subgroups = super::matmul::has_8_lane_subgroups(gpu)
+        && gpu.limits.max_compute_invocations_per_workgroup >= SG_WG
+        && gpu.limits.max_compute_workgroup_size_x >= SG_WG;
+    match forced {
+        Some(ConvTile::Subgroup8) if !subgroups => return LAVAPIPE_REGISTER,
+        Some(t) => return t,
+        None => {}
+    }
+    let l = &gpu.limits;
+    let wg_fits = l.max_compute_workgroup_storage_size >= WG_SHARED_BYTES
+        && l.max_compute_invocations_per_workgroup >= WG_THREADS
+        && l.max_compute_workgroup_size_x >= WG_THREADS;
+    match gpu.class {
+        AdapterClass::Lavapipe if subgroups => ConvTile::Subgroup8,
+        AdapterClass::Lavapipe => LAVAPIPE_REGISTER,
+        _ if wg_fits => ConvTile::Workgroup,
+        _ => ConvTile::Register { tp: 4, tc4: 2 },
     }
 }
 
@@ -333,7 +372,9 @@ struct Params {
     y_off: u32,
     alpha: f32,
     beta: f32,
-    _pad: [u32; 3],
+    bias_frames: u32,
+    img0: u32,
+    _pad: u32,
 }
 
 /// One dispatch's share of the batch and, per split tensor, its binding sub-range.
@@ -472,7 +513,7 @@ impl Op for Conv2d {
             let bbias = self.bias_index().map_or(Bind::input(wi), Bind::input);
             let offs = [x_off, x2_off, res_off, by.1];
             dispatches.push(
-                self.dispatch(gpu, &g, c.nb, tile, offs, dtype)
+                self.dispatch(gpu, &g, (c.n0, c.nb), tile, offs, dtype)
                     .bind(bx)
                     .bind(bx2)
                     .bind(Bind::input(wi))
@@ -526,7 +567,7 @@ impl Op for Conv2d {
                             }
                         }
                         if let Some(b) = self.bias_index() {
-                            acc += inputs[b].data[co];
+                            acc += bias_value(inputs[b], n, co, g.cout, self.bias_frames);
                         }
                         let mut v = self.act.apply(acc);
                         let i = ((n * g.cout + co) * g.ho + oy) * g.wo + ox;
@@ -572,12 +613,12 @@ impl Conv2d {
         }
     }
 
-    /// The dispatch for `nb` images with its params and constants, bindings still to add.
+    /// The dispatch for images n0..n0 + nb with its params and constants, bindings still to add.
     fn dispatch(
         &self,
         gpu: &Gpu,
         g: &Geom,
-        nb: usize,
+        (n0, nb): (usize, usize),
         tile: ConvTile,
         offs: [u32; 4],
         dtype: crate::tensor::DType,
@@ -608,6 +649,8 @@ impl Conv2d {
             y_off: offs[3],
             alpha,
             beta,
+            bias_frames: self.bias_frames as u32,
+            img0: n0 as u32,
             ..Zeroable::zeroed()
         };
         let flags = [
@@ -641,16 +684,12 @@ impl Conv2d {
                 ("conv_wg", grid(gpu, tiles), vec![])
             }
             ConvTile::Subgroup8 => {
-                p.m_tiles = (nb * g.ho * g.wo).div_ceil(SG_PX) as u32;
-                p.co_tiles = g.cout.div_ceil(SG_CO) as u32;
-                let tiles = p.m_tiles as u64 * p.co_tiles as u64;
-                p.tiles = tiles as u32;
-                let per_wg = (SG_WG / 8) as u64;
                 let ksize = if matches!(g.k, 1 | 3) { g.k as u32 } else { 0 };
+                let (entry, workgroups, wg) = subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
                 (
-                    "conv_sg8",
-                    grid(gpu, tiles.div_ceil(per_wg)),
-                    vec![("WG", SG_WG), ("KSIZE", ksize)],
+                    entry,
+                    workgroups,
+                    vec![("WG", wg), ("KH", ksize), ("KW", ksize)],
                 )
             }
         };
@@ -670,26 +709,107 @@ impl Conv2d {
     }
 
     fn act_code(&self) -> u32 {
-        match self.act {
-            UnaryKind::Identity => 0,
-            UnaryKind::Silu => 1,
-            UnaryKind::GeluErf => 2,
-            UnaryKind::GeluTanh => 3,
-            UnaryKind::QuickGelu => 4,
-            UnaryKind::Affine { .. } => 5,
-            UnaryKind::Relu => 6,
-            UnaryKind::Sigmoid => 7,
-        }
+        act_code(self.act)
+    }
+}
+
+/// Picks the subgroup entry for `pixels` x `cout` outputs (the block that wastes fewest channels,
+/// conv_sg8 on ties: it loads fewer inputs per FMA) and a workgroup size that gives the two or
+/// more CPU threads of lavapipe several workgroups each even on deep 4x4 layers; fills the
+/// tile counts of `p`. Returns (entry, workgroups, invocations per workgroup).
+fn subgroup_grid(
+    gpu: &Gpu,
+    p: &mut Params,
+    pixels: usize,
+    cout: usize,
+) -> (&'static str, [u32; 3], u32) {
+    let waste = |co: usize| cout.div_ceil(co) * co - cout;
+    let &(entry, px, co) = SG_BLOCKS
+        .iter()
+        .min_by_key(|&&(_, _, co)| waste(co))
+        .expect("two blocks");
+    p.m_tiles = pixels.div_ceil(px) as u32;
+    p.co_tiles = cout.div_ceil(co) as u32;
+    let tiles = p.m_tiles as u64 * p.co_tiles as u64;
+    p.tiles = tiles as u32;
+    let per_wg = sg_per_workgroup(tiles);
+    (entry, grid(gpu, tiles.div_ceil(per_wg as u64)), 8 * per_wg)
+}
+
+/// Subgroups per workgroup: 8 on large layers, fewer when that would leave under about 8
+/// workgroups.
+fn sg_per_workgroup(tiles: u64) -> u32 {
+    let mut per = SG_WG / 8;
+    while per > 1 && tiles < 8 * per as u64 {
+        per /= 2;
+    }
+    per
+}
+
+fn act_code(act: UnaryKind) -> u32 {
+    match act {
+        UnaryKind::Identity => 0,
+        UnaryKind::Silu => 1,
+        UnaryKind::GeluErf => 2,
+        UnaryKind::GeluTanh => 3,
+        UnaryKind::QuickGelu => 4,
+        UnaryKind::Affine { .. } => 5,
+        UnaryKind::Relu => 6,
+        UnaryKind::Sigmoid => 7,
     }
 }
 
 /// AVDC pseudo-3D conv, temporal half: x [B, F, C, H, W], weight [Cout, Cin, kt] (PyTorch
-/// Conv1d), optional bias [Cout]; zero padding kt/2 along F; output [B, F, Cout, H, W].
-/// Inputs: x, weight, [bias]. Clips over the binding limit are split over B.
+/// Conv1d) or packed [Cin, kt, 1, round4(Cout)] ([`pack_conv_weight`] of the [Cout, Cin, kt, 1]
+/// view), optional bias [Cout] (or [B, Cout] with `bias_per_clip`), optional residual shaped like
+/// the output; zero padding kt/2 along F; output [B, F, Cout, H, W] = conv + bias + residual.
+/// Inputs: x, weight, [bias], [residual]. Clips over the binding limit are split over B.
+///
+/// With 8-lane subgroups it runs conv2d's subgroup GEMM over the clip read as [B, F, C, H*W]
+/// ("frames outer"), the (kt x 1) kernel sliding over frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TemporalConv1d {
     pub bias: bool,
+    pub bias_per_clip: bool,
+    pub residual: bool,
+    pub weight: WeightLayout,
+    /// `Some(Subgroup8)` or `Some(other)` forces the subgroup GEMM or the plain kernel (tests);
+    /// `None` picks by adapter as conv2d does.
+    pub tile: Option<ConvTile>,
     pub max_binding_bytes: Option<u64>,
+}
+
+impl TemporalConv1d {
+    /// PyTorch weight layout, no residual, bias [Cout] if `bias`.
+    pub fn new(bias: bool) -> Self {
+        TemporalConv1d {
+            bias,
+            bias_per_clip: false,
+            residual: false,
+            weight: WeightLayout::Torch,
+            tile: None,
+            max_binding_bytes: None,
+        }
+    }
+
+    fn n_inputs(&self) -> usize {
+        2 + self.bias as usize + self.residual as usize
+    }
+
+    fn residual_index(&self) -> Option<usize> {
+        self.residual.then_some(2 + self.bias as usize)
+    }
+}
+
+/// Packs a PyTorch Conv1d weight [Cout, Cin, kt] for `WeightLayout::Packed` temporal convs.
+pub fn pack_temporal_weight(w: &HostTensor) -> Result<HostTensor> {
+    match w.shape.as_slice() {
+        &[co, ci, kt] => pack_conv_weight(&w.clone().reshape([co, ci, kt, 1])?),
+        s => Err(Error::shape(
+            "pack_temporal_weight",
+            format!("expected [Cout, Cin, kt], found {s:?}"),
+        )),
+    }
 }
 
 #[repr(C)]
@@ -707,21 +827,34 @@ struct TParams {
     tiles: u32,
     x_off: u32,
     y_off: u32,
+    res_off: u32,
+    clip0: u32,
+    cout4: u32,
+    bias_per_clip: u32,
 }
 
-/// (B, F, Cin, Cout, H*W, kt).
-type TGeom = (usize, usize, usize, usize, usize, usize);
+/// Sizes of a temporal conv.
+#[derive(Debug, Clone, Copy)]
+struct TGeom {
+    b: usize,
+    f: usize,
+    cin: usize,
+    cout: usize,
+    hw: usize,
+    kt: usize,
+}
 
 impl TemporalConv1d {
     fn geom(&self, inputs: &[TensorDesc]) -> Result<TGeom> {
         let op = self.name();
-        let want = 2 + self.bias as usize;
+        let want = self.n_inputs();
         if inputs.len() != want {
             return Err(Error::shape(
                 op,
                 format!(
-                    "expects {want} inputs (x, weight{}), got {}",
+                    "expects {want} inputs (x, weight{}{}), got {}",
                     if self.bias { ", bias" } else { "" },
+                    if self.residual { ", residual" } else { "" },
                     inputs.len()
                 ),
             ));
@@ -735,22 +868,176 @@ impl TemporalConv1d {
                 ))
             }
         };
-        let (cout, kt) = match inputs[1].shape.as_slice() {
-            &[co, ci, kt] if ci == c && kt % 2 == 1 => (co, kt),
-            s => {
+        let (cout, kt) = match (self.weight, inputs[1].shape.as_slice()) {
+            (WeightLayout::Torch, &[co, ci, kt]) if ci == c && kt % 2 == 1 => (co, kt),
+            (WeightLayout::Packed { cout }, &[ci, kt, 1, c4])
+                if ci == c && kt % 2 == 1 && c4 == cout.div_ceil(4) * 4 =>
+            {
+                (cout, kt)
+            }
+            (layout, s) => {
+                let want = match layout {
+                    WeightLayout::Torch => format!("[Cout, {c}, kt]"),
+                    WeightLayout::Packed { cout } => {
+                        format!("[{c}, kt, 1, {}] (packed)", cout.div_ceil(4) * 4)
+                    }
+                };
                 return Err(Error::shape(
                     op,
-                    format!("weight must be [Cout, {c}, kt] with odd kt, found {s:?}"),
-                ))
+                    format!("weight must be {want} with odd kt, found {s:?}"),
+                ));
             }
         };
-        if self.bias && inputs[2].shape != [cout] {
-            return Err(Error::shape(
-                op,
-                format!("bias must be [{cout}], found {:?}", inputs[2].shape),
-            ));
+        if self.bias {
+            let want = if self.bias_per_clip {
+                vec![b, cout]
+            } else {
+                vec![cout]
+            };
+            if inputs[2].shape != want {
+                return Err(Error::shape(
+                    op,
+                    format!("bias must be {want:?}, found {:?}", inputs[2].shape),
+                ));
+            }
         }
-        Ok((b, f, c, cout, h * w, kt))
+        if let Some(i) = self.residual_index() {
+            let want = [b, f, cout, h, w];
+            if inputs[i].shape != want {
+                return Err(Error::shape(
+                    op,
+                    format!(
+                        "residual must match the output {want:?}, found {:?}",
+                        inputs[i].shape
+                    ),
+                ));
+            }
+        }
+        Ok(TGeom {
+            b,
+            f,
+            cin: c,
+            cout,
+            hw: h * w,
+            kt,
+        })
+    }
+
+    /// The subgroup GEMM's dispatch for clips c.n0.. (frames outer, kernel kt x 1).
+    fn subgroup_dispatch(
+        &self,
+        gpu: &Gpu,
+        g: &TGeom,
+        c: &Chunk,
+        offs: [u32; 3],
+        dtype: crate::tensor::DType,
+    ) -> Dispatch {
+        let mut p = Params {
+            n: c.nb as u32,
+            c1: g.cin as u32,
+            h: g.f as u32,
+            w: g.hw as u32,
+            cout: g.cout as u32,
+            ho: g.f as u32,
+            wo: g.hw as u32,
+            kh: g.kt as u32,
+            kw: 1,
+            stride: 1,
+            pad_t: (g.kt / 2) as u32,
+            ktot: (g.cin * g.kt) as u32,
+            cout4: g.cout.div_ceil(4) as u32,
+            x_off: offs[0],
+            x2_off: offs[0],
+            res_off: offs[1],
+            y_off: offs[2],
+            alpha: 1.0,
+            bias_frames: self.bias_per_clip as u32,
+            img0: c.n0 as u32,
+            ..Zeroable::zeroed()
+        };
+        let (entry, workgroups, wg) = subgroup_grid(gpu, &mut p, c.nb * g.f * g.hw, g.cout);
+        let kh = if matches!(g.kt, 1 | 3) {
+            g.kt as u32
+        } else {
+            0
+        };
+        let constants = [
+            ("WG", wg),
+            ("KH", kh),
+            ("KW", 1),
+            ("FRAMES_OUTER", 1),
+            ("HAS_BIAS", self.bias as u32),
+            ("HAS_RES", self.residual as u32),
+            (
+                "PACKED",
+                matches!(self.weight, WeightLayout::Packed { .. }) as u32,
+            ),
+        ];
+        let mut d = Dispatch::new(SUBGROUP_SHADER, entry, dtype)
+            .params(&p)
+            .workgroups(workgroups)
+            .label("temporal_sg8");
+        for (k, v) in constants {
+            d = d.constant(k, v as f64);
+        }
+        d
+    }
+
+    fn plain_dispatch(
+        &self,
+        gpu: &Gpu,
+        g: &TGeom,
+        c: &Chunk,
+        offs: [u32; 3],
+        dtype: crate::tensor::DType,
+    ) -> Dispatch {
+        let hw_tiles = g.hw.div_ceil(T_PX);
+        let co_tiles = g.cout.div_ceil(T_CO);
+        let tiles = (c.nb * g.f * hw_tiles * co_tiles) as u64;
+        let p = TParams {
+            b: c.nb as u32,
+            f: g.f as u32,
+            cin: g.cin as u32,
+            cout: g.cout as u32,
+            hw: g.hw as u32,
+            kt: g.kt as u32,
+            pad: (g.kt / 2) as u32,
+            hw_tiles: hw_tiles as u32,
+            co_tiles: co_tiles as u32,
+            tiles: tiles as u32,
+            x_off: offs[0],
+            res_off: offs[1],
+            y_off: offs[2],
+            clip0: c.n0 as u32,
+            cout4: g.cout.div_ceil(4) as u32,
+            bias_per_clip: self.bias_per_clip as u32,
+        };
+        let packed = matches!(self.weight, WeightLayout::Packed { .. });
+        Dispatch::new(SHADER, "temporal", dtype)
+            .params(&p)
+            .constant("WG", WG as f64)
+            .constant("HAS_BIAS", self.bias as u32 as f64)
+            .constant("HAS_RES", self.residual as u32 as f64)
+            .constant("PACKED", packed as u32 as f64)
+            .workgroups(grid(gpu, tiles.div_ceil(WG as u64)))
+    }
+
+    /// The weight in PyTorch layout [Cout, Cin, kt], flat.
+    fn torch_weight(&self, w: &HostTensor, g: &TGeom) -> Vec<f32> {
+        match self.weight {
+            WeightLayout::Torch => w.data.clone(),
+            WeightLayout::Packed { cout } => {
+                let k = g.cin * g.kt;
+                let c4 = cout.div_ceil(4) * 4;
+                let mut t = vec![0.0; cout * k];
+                for co in 0..cout {
+                    for r in 0..k {
+                        t[co * k + r] = w.data[r * c4 + co];
+                    }
+                }
+                t
+            }
+        }
     }
 }
 
@@ -760,71 +1047,67 @@ impl Op for TemporalConv1d {
     }
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        self.geom(inputs)?;
+        let g = self.geom(inputs)?;
         let dtype = common_dtype(self.name(), inputs)?;
         let s = &inputs[0].shape;
-        let cout = inputs[1].shape[0];
-        Ok(vec![TensorDesc::new([s[0], s[1], cout, s[3], s[4]], dtype)])
+        Ok(vec![TensorDesc::new(
+            [s[0], s[1], g.cout, s[3], s[4]],
+            dtype,
+        )])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
-        let (b, f, cin, cout, hw, kt) = self.geom(inputs)?;
+        let g = self.geom(inputs)?;
         let dtype = outputs[0].dtype;
         let es = dtype.size() as u64;
-        let x_clip = (f * cin * hw) as u64 * es;
-        let y_clip = (f * cout * hw) as u64 * es;
+        let x_clip = (g.f * g.cin * g.hw) as u64 * es;
+        let y_clip = (g.f * g.cout * g.hw) as u64 * es;
         let limit = binding_limit(gpu, self.max_binding_bytes);
         let align = gpu.limits.min_storage_buffer_offset_alignment.max(4) as u64;
-        let split = [
+        let mut split = vec![
             ("x", x_clip, inputs[0].bytes()),
             ("output", y_clip, outputs[0].bytes()),
         ];
-        let chunks = split_batch(b, &split, limit, align)?;
+        if let Some(i) = self.residual_index() {
+            split.push(("residual", y_clip, inputs[i].bytes()));
+        }
+        let chunks = split_batch(g.b, &split, limit, align)?;
         let whole = chunks.len() == 1;
-        let hw_tiles = hw.div_ceil(T_PX);
-        let co_tiles = cout.div_ceil(T_CO);
+        let subgroup = choose_tile(gpu, self.tile) == ConvTile::Subgroup8;
         let mut dispatches = Vec::new();
         for c in &chunks {
-            let (mut bx, mut by) = (Bind::input(0), Bind::output(0));
-            let (mut x_off, mut y_off) = (0, 0);
-            if !whole {
-                let rx = sub_range(x_clip, es, c, align);
-                let ry = sub_range(y_clip, es, c, align);
-                bx = bx.range(rx.offset, rx.size);
-                by = by.range(ry.offset, ry.size);
-                (x_off, y_off) = (rx.shift, ry.shift);
-            }
-            let tiles = (c.nb * f * hw_tiles * co_tiles) as u64;
-            let p = TParams {
-                b: c.nb as u32,
-                f: f as u32,
-                cin: cin as u32,
-                cout: cout as u32,
-                hw: hw as u32,
-                kt: kt as u32,
-                pad: (kt / 2) as u32,
-                hw_tiles: hw_tiles as u32,
-                co_tiles: co_tiles as u32,
-                tiles: tiles as u32,
-                x_off,
-                y_off,
+            let bind = |b: Bind, per: u64| {
+                if whole {
+                    return (b, 0);
+                }
+                let r = sub_range(per, es, c, align);
+                (b.range(r.offset, r.size), r.shift)
             };
-            let bias = if self.bias {
-                Bind::input(2)
-            } else {
-                Bind::input(1)
+            let (bx, x_off) = bind(Bind::input(0), x_clip);
+            let (bres, res_off) = match self.residual_index() {
+                Some(i) => bind(Bind::input(i), y_clip),
+                None => (bx.clone(), 0),
             };
-            dispatches.push(
-                Dispatch::new(SHADER, "temporal", dtype)
-                    .params(&p)
-                    .constant("WG", WG as f64)
-                    .constant("HAS_BIAS", self.bias as u32 as f64)
+            let (by, y_off) = bind(Bind::output(0), y_clip);
+            let bias = Bind::input(if self.bias { 2 } else { 1 });
+            let offs = [x_off, res_off, y_off];
+            let d = if subgroup {
+                self.subgroup_dispatch(gpu, &g, c, offs, dtype)
+                    .bind(bx.clone())
                     .bind(bx)
                     .bind(Bind::input(1))
                     .bind(bias)
+                    .bind(bres)
                     .bind(by)
-                    .workgroups(grid(gpu, tiles.div_ceil(WG as u64))),
-            );
+            } else {
+                self.plain_dispatch(gpu, &g, c, offs, dtype)
+                    .bind(bx)
+                    .bind(Bind::input(1))
+                    .bind(bias)
+                    .bind(bres)
+                    .bind(by)
+            };
+            dispatches.push(d);
         }
         Ok(KernelPlan {
             scratch: Vec::new(),
@@ -837,15 +1120,21 @@ impl Op for TemporalConv1d {
             .iter()
             .map(|t| t.desc(crate::tensor::DType::F32))
             .collect();
-        let (b, f, cin, cout, hw, kt) = self.geom(&descs)?;
-        let (x, w) = (inputs[0], inputs[1]);
+        let g = self.geom(&descs)?;
+        let x = inputs[0];
+        let w = self.torch_weight(inputs[1], &g);
         let s = &x.shape;
-        let mut out = HostTensor::zeros([b, f, cout, s[3], s[4]]);
+        let (f, cin, cout, hw, kt) = (g.f, g.cin, g.cout, g.hw, g.kt);
+        let mut out = HostTensor::zeros([g.b, f, cout, s[3], s[4]]);
         let pad = kt / 2;
-        for bi in 0..b {
+        for bi in 0..g.b {
             for fo in 0..f {
                 for co in 0..cout {
-                    let bias = if self.bias { inputs[2].data[co] } else { 0.0 };
+                    let bias = match (self.bias, self.bias_per_clip) {
+                        (false, _) => 0.0,
+                        (true, false) => inputs[2].data[co],
+                        (true, true) => inputs[2].data[bi * cout + co],
+                    };
                     for px in 0..hw {
                         let mut acc = 0.0f32;
                         for dt in 0..kt {
@@ -855,10 +1144,12 @@ impl Op for TemporalConv1d {
                             }
                             for ci in 0..cin {
                                 let xv = x.data[((bi * f + fi as usize) * cin + ci) * hw + px];
-                                acc += w.data[(co * cin + ci) * kt + dt] * xv;
+                                acc += w[(co * cin + ci) * kt + dt] * xv;
                             }
                         }
-                        out.data[((bi * f + fo) * cout + co) * hw + px] = acc + bias;
+                        let i = ((bi * f + fo) * cout + co) * hw + px;
+                        let res = self.residual_index().map_or(0.0, |r| inputs[r].data[i]);
+                        out.data[i] = acc + bias + res;
                     }
                 }
             }
@@ -869,7 +1160,7 @@ impl Op for TemporalConv1d {
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
         let flops = self
             .geom(inputs)
-            .map(|(b, f, cin, cout, hw, kt)| 2.0 * (b * f * hw) as f64 * (cout * cin * kt) as f64)
+            .map(|g| 2.0 * (g.b * g.f * g.hw) as f64 * (g.cout * g.cin * g.kt) as f64)
             .unwrap_or(0.0);
         Cost {
             flops,
@@ -878,7 +1169,6 @@ impl Op for TemporalConv1d {
     }
 }
 
-/// Benchmark cases of this family (see `crate::bench`).
 pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
     use crate::bench::{BenchCase, Prepared};
     use crate::graph::Graph;
@@ -939,12 +1229,12 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
     let temporal = case(
         "temporal k3 [1, 6, 128, 32, 32] -> 128 +bias f32".into(),
         TemporalConv1d {
-            bias: true,
-            max_binding_bytes: None,
+            weight: WeightLayout::Packed { cout: 128 },
+            ..TemporalConv1d::new(true)
         },
         vec![
             TensorDesc::f32([1, 6, 128, 32, 32]),
-            TensorDesc::f32([128, 128, 3]),
+            TensorDesc::f32([128, 3, 1, 128]),
             TensorDesc::f32([128]),
         ],
     );

@@ -9,7 +9,9 @@ use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::ops::attention::{Attention, PrefixLayout, QkvOrder};
-use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, TemporalConv1d, WeightLayout};
+use crate::ops::conv::{
+    pack_conv_weight, pack_temporal_weight, Conv2d, Padding, TemporalConv1d, WeightLayout,
+};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
 use crate::ops::norm::{GroupNorm, GroupNormMode};
 use crate::ops::tensor::{Concat, ScaleShift, Upsample2x};
@@ -100,9 +102,41 @@ impl Loader<'_> {
 
     /// nn.Linear [out, in] as a 1x1 conv over [N, in, 1, 1].
     pub fn linear(&self, prefix: &str, cin: usize, cout: usize) -> Result<Conv> {
+        self.linear_plus_bias(prefix, cin, cout, None)
+    }
+
+    /// `linear` with `extra` [out] added to its bias.
+    fn linear_plus_bias(
+        &self,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+        extra: Option<&HostTensor>,
+    ) -> Result<Conv> {
         let w = self.host(&format!("{prefix}.weight"), &[cout, cin])?;
-        let b = self.host(&format!("{prefix}.bias"), &[cout])?;
+        let mut b = self.host(&format!("{prefix}.bias"), &[cout])?;
+        if let Some(e) = extra {
+            for (v, x) in b.data.iter_mut().zip(&e.data) {
+                *v += x;
+            }
+        }
         self.conv_from(w.reshape([cout, cin, 1, 1])?, b, 1)
+    }
+
+    /// The bias [cout] of a `video_conv`'s last layer (temporal if it has one).
+    fn video_conv_last_bias(
+        &self,
+        prefix: &str,
+        cout: usize,
+        k: usize,
+        temporal: bool,
+    ) -> Result<HostTensor> {
+        let key = match (temporal, k > 1) {
+            (false, _) => format!("{prefix}.bias"),
+            (true, true) => format!("{prefix}.temporal_conv.bias"),
+            (true, false) => format!("{prefix}.spatial_conv.bias"),
+        };
+        self.host(&key, &[cout])
     }
 
     /// nn.Conv1d(k=1) [out, in, 1] with its rows picked (and reordered) by `rows`.
@@ -142,8 +176,9 @@ impl Loader<'_> {
             let w = self.host(&format!("{p}.weight"), &[cout, cout, 3])?;
             let b = self.host(&format!("{p}.bias"), &[cout])?;
             Some(TConv {
-                w: self.upload(&w)?,
+                w: self.upload(&pack_temporal_weight(&w)?)?,
                 b: self.upload(&b)?,
+                cout,
             })
         } else {
             None
@@ -187,8 +222,10 @@ pub(crate) struct Conv {
 }
 
 pub(crate) struct TConv {
+    /// Packed [Cin, 3, 1, round4(Cout)].
     w: Tensor,
     b: Tensor,
+    cout: usize,
 }
 
 pub(crate) struct VideoConv {
@@ -236,6 +273,22 @@ impl Fwd<'_> {
         residual: Option<ValueId>,
         act: UnaryKind,
     ) -> Result<ValueId> {
+        self.conv2d_biased(name, c, x, x2, residual, act, None)
+    }
+
+    /// `conv2d` whose bias is `clip_bias` [B, Cout] (one row per clip of the frames view)
+    /// instead of the layer's own, when given.
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_biased(
+        &mut self,
+        name: &str,
+        c: &Conv,
+        x: ValueId,
+        x2: Option<ValueId>,
+        residual: Option<ValueId>,
+        act: UnaryKind,
+        clip_bias: Option<ValueId>,
+    ) -> Result<ValueId> {
         let mut op = Conv2d::new(c.stride, Padding::Pad(c.k / 2));
         op.bias = true;
         op.concat = x2.is_some();
@@ -243,7 +296,14 @@ impl Fwd<'_> {
         op.act = act;
         op.weight = WeightLayout::Packed { cout: c.cout };
         let w = self.constant(&format!("{name}.weight"), &c.w);
-        let b = self.constant(&format!("{name}.bias"), &c.b);
+        let b = match clip_bias {
+            Some(cb) => {
+                let rows = self.g.desc(cb).shape[0];
+                op.bias_frames = self.g.desc(x).shape[0] / rows.max(1);
+                cb
+            }
+            None => self.constant(&format!("{name}.bias"), &c.b),
+        };
         let mut inputs = vec![x];
         inputs.extend(x2);
         inputs.extend([w, b]);
@@ -282,7 +342,8 @@ impl Fwd<'_> {
     }
 
     /// PseudoConv3d / FrameConv2d on a clip; `x2` is virtually concatenated on channels.
-    /// `residual` (a clip shaped like the output) is added after the last conv.
+    /// `residual` (a clip shaped like the output) is added after the last conv, and
+    /// `clip_bias` [B, Cout], if given, replaces the last conv's bias (both fused into it).
     pub fn video_conv(
         &mut self,
         name: &str,
@@ -290,6 +351,7 @@ impl Fwd<'_> {
         x: ValueId,
         x2: Option<ValueId>,
         residual: Option<ValueId>,
+        clip_bias: Option<ValueId>,
     ) -> Result<ValueId> {
         let b = self.shape(x)[0];
         let xf = self.frames_view(x)?;
@@ -302,7 +364,8 @@ impl Fwd<'_> {
                 Some(r) => Some(self.frames_view(r)?),
                 None => None,
             };
-            let y = self.conv2d(name, &c.spatial, xf, x2f, rf, UnaryKind::Identity)?;
+            let act = UnaryKind::Identity;
+            let y = self.conv2d_biased(name, &c.spatial, xf, x2f, rf, act, clip_bias)?;
             return self.clip_view(y, b);
         };
         let sname = format!("{name}.spatial_conv");
@@ -310,16 +373,19 @@ impl Fwd<'_> {
         let y = self.clip_view(y, b)?;
         let tname = format!("{name}.temporal_conv");
         let w = self.constant(&format!("{tname}.weight"), &t.w);
-        let bias = self.constant(&format!("{tname}.bias"), &t.b);
-        let op = TemporalConv1d {
-            bias: true,
-            max_binding_bytes: None,
+        let bias = match clip_bias {
+            Some(cb) => cb,
+            None => self.constant(&format!("{tname}.bias"), &t.b),
         };
-        let y = self.g.op(&tname, op, &[y, w, bias])?;
-        match residual {
-            Some(r) => self.add(&format!("{name}.residual"), r, y),
-            None => Ok(y),
-        }
+        let op = TemporalConv1d {
+            bias_per_clip: clip_bias.is_some(),
+            residual: residual.is_some(),
+            weight: WeightLayout::Packed { cout: t.cout },
+            ..TemporalConv1d::new(true)
+        };
+        let mut inputs = vec![y, w, bias];
+        inputs.extend(residual);
+        self.g.op(&tname, op, &inputs)
     }
 
     pub fn add(&mut self, name: &str, a: ValueId, b: ValueId) -> Result<ValueId> {
@@ -394,11 +460,20 @@ impl ResBlock {
         cfg: &super::UNetConfig,
     ) -> Result<Self> {
         let tc = cfg.temporal_conv;
-        let emb_out = if cfg.scale_shift_norm { 2 * out } else { out };
+        let emb_key = format!("{p}.emb_layers.1");
+        let in_key = format!("{p}.in_layers.2");
+        let emb = if cfg.scale_shift_norm {
+            l.linear(&emb_key, emb_ch, 2 * out)?
+        } else {
+            // h + emb == conv(x) + (conv bias + emb): the embedding becomes the in conv's
+            // per-clip bias, so no separate broadcast add runs.
+            let conv_bias = l.video_conv_last_bias(&in_key, out, 3, tc)?;
+            l.linear_plus_bias(&emb_key, emb_ch, out, Some(&conv_bias))?
+        };
         Ok(ResBlock {
             in_norm: l.norm(&format!("{p}.in_layers.0"), ch)?,
-            in_conv: l.video_conv(&format!("{p}.in_layers.2"), ch, out, 3, 1, tc)?,
-            emb: l.linear(&format!("{p}.emb_layers.1"), emb_ch, emb_out)?,
+            in_conv: l.video_conv(&in_key, ch, out, 3, 1, tc)?,
+            emb,
             out_norm: l.norm(&format!("{p}.out_layers.0"), out)?,
             out_conv: l.video_conv(&format!("{p}.out_layers.3"), out, out, 3, 1, tc)?,
             // AVDC's k=1 skip has no temporal part, hence a plain conv whatever the config.
@@ -432,7 +507,6 @@ impl ResBlock {
             None => x,
         };
         let h = f.group_norm(&format!("{p}.in_layers.0"), &self.in_norm, xin, true, true)?;
-        let h = f.video_conv(&format!("{p}.in_layers.2"), &self.in_conv, h, None, None)?;
         let emb_silu = f.emb_silu;
         let e = f.linear(
             &format!("{p}.emb_layers.1"),
@@ -441,7 +515,9 @@ impl ResBlock {
             UnaryKind::Identity,
             None,
         )?;
+        let in_name = format!("{p}.in_layers.2");
         let h = if self.scale_shift {
+            let h = f.video_conv(&in_name, &self.in_conv, h, None, None, None)?;
             let n = f.group_norm(&format!("{p}.out_layers.0"), &self.out_norm, h, true, false)?;
             let n = f.g.op(
                 &format!("{p}.scale_shift"),
@@ -450,9 +526,8 @@ impl ResBlock {
             )?;
             f.silu(&format!("{p}.out_layers.1"), n)?
         } else {
-            let c = f.g.desc(e).shape[1];
-            let e5 = f.g.reshape(e, [b, 1, c, 1, 1])?;
-            let h = f.add(&format!("{p}.add_emb"), h, e5)?;
+            // e already holds the in conv's bias (see `load`).
+            let h = f.video_conv(&in_name, &self.in_conv, h, None, None, Some(e))?;
             f.group_norm(&format!("{p}.out_layers.0"), &self.out_norm, h, true, true)?
         };
         let skip = match &self.skip {
@@ -480,6 +555,7 @@ impl ResBlock {
             h,
             None,
             Some(skip),
+            None,
         )
     }
 }
@@ -651,17 +727,17 @@ impl Layer {
         skip: Option<ValueId>,
     ) -> Result<ValueId> {
         match self {
-            Layer::Conv(c) => f.video_conv(p, c, x, skip, None),
+            Layer::Conv(c) => f.video_conv(p, c, x, skip, None, None),
             Layer::Res(r) => r.forward(f, p, x, skip),
             Layer::Attn(a) => a.forward(f, p, x),
             Layer::TemporalAttn(a) => a.forward(f, p, x),
-            Layer::Down(c) => f.video_conv(&format!("{p}.op"), c, x, None, None),
+            Layer::Down(c) => f.video_conv(&format!("{p}.op"), c, x, None, None, None),
             Layer::Up(c) => {
                 let b = f.g.desc(x).shape[0];
                 let xf = f.frames_view(x)?;
                 let u = f.g.op(&format!("{p}.upsample"), Upsample2x, &[xf])?;
                 let u = f.clip_view(u, b)?;
-                f.video_conv(&format!("{p}.conv"), c, u, None, None)
+                f.video_conv(&format!("{p}.conv"), c, u, None, None, None)
             }
         }
     }

@@ -453,7 +453,7 @@ impl UNet {
             h = run_seq(&mut f, seq, h, Some(skip))?;
         }
         let h = f.group_norm("out.0", &self.out_norm, h, true, true)?;
-        f.video_conv("out.2", &self.out_conv, h, None, None)
+        f.video_conv("out.2", &self.out_conv, h, None, None, None)
     }
 }
 
