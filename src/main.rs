@@ -16,12 +16,20 @@ fn main() -> std::process::ExitCode {
 
 /// Mesa's Vulkan WSI probes libwayland, which prints "XDG_RUNTIME_DIR is invalid" about ten
 /// times on headless machines. Pointing it at a private directory silences that; nothing else
-/// reads it. Runs before any thread exists, so setting the variable is sound.
+/// reads it, so one empty directory per user is reused by every run instead of one per process
+/// left behind in /tmp. Runs before any thread exists, so setting the variable is sound.
 fn quiet_wayland_probe() {
     if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
         return;
     }
-    let dir = std::env::temp_dir().join(format!("ardup-gpu-xdg-{}", std::process::id()));
+    let user = std::env::var("USER")
+        .or_else(|_| std::env::var("LOGNAME"))
+        .unwrap_or_else(|_| "user".into());
+    let safe: String = user
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_')
+        .collect();
+    let dir = std::env::temp_dir().join(format!("ardup-gpu-xdg-{safe}"));
     if std::fs::create_dir_all(&dir).is_ok() {
         #[cfg(unix)]
         {

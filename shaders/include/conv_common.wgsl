@@ -29,7 +29,7 @@ struct Params {
     beta: f32,
     bias_frames: u32, // 0: bias [Cout]; f > 0: bias [N / f, Cout], a row per f images (per clip)
     img0: u32,        // this dispatch's first image in the whole batch (bias rows)
-    _p2: u32,
+    epilogue: u32,    // RUNTIME_EPILOGUE: activation code | 256 (bias) | 512 (residual)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -53,12 +53,31 @@ override WIN3: u32 = 0u;  // register entry: 3x3 kernel at stride 1 (sliding-win
 // is such a tensor with H = F frames and W = h*w pixels, so a (kt x 1) kernel over it is the
 // AVDC temporal conv, run by the same implicit GEMM as the spatial one.
 override FRAMES_OUTER: u32 = 0u;
+// Read the epilogue (activation, bias, residual) from p.epilogue instead of ACT, HAS_BIAS and
+// HAS_RES. The subgroup entries do: creating one of their large pipelines costs lavapipe about
+// 0.5 s, and an epilogue branch on a uniform costs nothing next to the reduction.
+override RUNTIME_EPILOGUE: u32 = 0u;
+
+fn epi_act() -> u32 {
+    if (RUNTIME_EPILOGUE != 0u) { return p.epilogue & 255u; }
+    return ACT;
+}
+
+fn epi_bias() -> bool {
+    if (RUNTIME_EPILOGUE != 0u) { return (p.epilogue & 256u) != 0u; }
+    return HAS_BIAS != 0u;
+}
+
+fn epi_res() -> bool {
+    if (RUNTIME_EPILOGUE != 0u) { return (p.epilogue & 512u) != 0u; }
+    return HAS_RES != 0u;
+}
 
 // The formulas of elementwise's `unary`, so fused and unfused activations agree.
 #include "activation.wgsl"
 
 fn act(v: f32) -> f32 {
-    return unary_act(ACT, v, p.alpha, p.beta);
+    return unary_act(epi_act(), v, p.alpha, p.beta);
 }
 
 fn linear_wg(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -111,10 +130,10 @@ fn out_index(img: u32, co: u32, pix: u32) -> u32 {
 // out = act(acc + bias) + residual: the ResBlock order (conv, then activation, then skip add).
 fn store(img: u32, co: u32, pix: u32, acc: f32) {
     var v = acc;
-    if (HAS_BIAS != 0u) { v += bias_at(img, co); }
+    if (epi_bias()) { v += bias_at(img, co); }
     v = act(v);
     let i = out_index(img, co, pix);
-    if (HAS_RES != 0u) { v += f32(res[p.res_off + i]); }
+    if (epi_res()) { v += f32(res[p.res_off + i]); }
     y[p.y_off + i] = elem(v);
 }
 

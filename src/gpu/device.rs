@@ -213,7 +213,7 @@ impl Gpu {
             features,
             limits,
             report,
-            pipelines: PipelineCache::default(),
+            pipelines: PipelineCache::from_env(),
             pool: Mutex::new(BufferPool::default()),
             shader_checks,
         })

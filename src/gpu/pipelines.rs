@@ -37,9 +37,22 @@ pub(crate) struct CompiledPipeline {
 pub struct PipelineCache {
     modules: Mutex<HashMap<(&'static str, DType), Arc<wgpu::ShaderModule>>>,
     pipelines: Mutex<HashMap<PipelineKey, Arc<CompiledPipeline>>>,
+    /// Print each pipeline's creation time on stderr (`ARDUP_LOG_PIPELINES=1`): on lavapipe a
+    /// large unrolled kernel takes most of a second to create even from Mesa's shader cache.
+    log_creation: bool,
 }
 
 impl PipelineCache {
+    /// An empty cache; `log_creation` from the environment.
+    pub fn from_env() -> Self {
+        let log_creation = std::env::var("ARDUP_LOG_PIPELINES")
+            .is_ok_and(|v| !v.is_empty() && v != "0" && !v.eq_ignore_ascii_case("false"));
+        PipelineCache {
+            log_creation,
+            ..Default::default()
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.pipelines.lock().map(|p| p.len()).unwrap_or(0)
     }
@@ -137,6 +150,7 @@ impl Gpu {
         if let Some(p) = self.pipelines.pipelines.lock().expect("poisoned").get(key) {
             return Ok(p.clone());
         }
+        let started = std::time::Instant::now();
         let module = self.module(key.shader, key.dtype, key.entry)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let layout = self
@@ -176,6 +190,20 @@ impl Gpu {
                 entry: key.entry.into(),
                 message: err.to_string(),
             });
+        }
+        if self.pipelines.log_creation {
+            let constants: Vec<String> = key
+                .constants
+                .iter()
+                .map(|(k, v)| format!("{k}={}", f64::from_bits(*v)))
+                .collect();
+            eprintln!(
+                "pipeline {}::{} [{}] created in {:.1} ms",
+                key.shader,
+                key.entry,
+                constants.join(","),
+                started.elapsed().as_secs_f64() * 1e3
+            );
         }
         let compiled = Arc::new(CompiledPipeline { pipeline, layout });
         self.pipelines

@@ -22,11 +22,13 @@ use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "conv";
-/// The subgroup entry's module: it only compiles where subgroups are enabled.
-const SUBGROUP_SHADER: &str = "conv_sg";
-/// Subgroup entries (pixels x output channels per 8-lane subgroup): conv_sg8 and, for layers of
-/// at most 32 channels, conv_sg8_c32.
-const SG_BLOCKS: [(&str, usize, usize); 2] = [("conv_sg8", 32, 64), ("conv_sg8_c32", 64, 32)];
+/// Subgroup entries as (module, entry, pixels, output channels per 8-lane subgroup): conv_sg8
+/// and, for layers of at most 32 channels, conv_sg8_c32. The modules only compile where
+/// subgroups are enabled.
+const SG_BLOCKS: [(&str, &str, usize, usize); 2] = [
+    ("conv_sg", "conv_sg8", 32, 64),
+    ("conv_sg32", "conv_sg8_c32", 64, 32),
+];
 /// Most invocations per subgroup-entry workgroup (8 subgroups).
 const SG_WG: u32 = 64;
 const WG: u32 = 64;
@@ -374,7 +376,13 @@ struct Params {
     beta: f32,
     bias_frames: u32,
     img0: u32,
-    _pad: u32,
+    /// `epilogue_bits` for kernels with RUNTIME_EPILOGUE.
+    epilogue: u32,
+}
+
+/// The conv epilogue as one uniform word: activation code, then bias (bit 8) and residual (9).
+fn epilogue_bits(act: u32, bias: bool, residual: bool) -> u32 {
+    act | (bias as u32) << 8 | (residual as u32) << 9
 }
 
 /// One dispatch's share of the batch and, per split tensor, its binding sub-range.
@@ -653,16 +661,24 @@ impl Conv2d {
             img0: n0 as u32,
             ..Zeroable::zeroed()
         };
-        let flags = [
-            ("ACT", self.act_code()),
+        let mut flags = vec![
             ("HAS_X2", self.concat as u32),
-            ("HAS_BIAS", self.bias as u32),
-            ("HAS_RES", self.residual as u32),
             (
                 "PACKED",
                 matches!(self.weight, WeightLayout::Packed { .. }) as u32,
             ),
         ];
+        if tile == ConvTile::Subgroup8 {
+            p.epilogue = epilogue_bits(self.act_code(), self.bias, self.residual);
+            flags.push(("RUNTIME_EPILOGUE", 1));
+        } else {
+            flags.extend([
+                ("ACT", self.act_code()),
+                ("HAS_BIAS", self.bias as u32),
+                ("HAS_RES", self.residual as u32),
+            ]);
+        }
+        let mut shader = SHADER;
         let (entry, workgroups, tiles) = match tile {
             ConvTile::Register { tp, tc4 } => {
                 let (tp, tc4) = (if tp > 4 { 8 } else { 4 }, tc4.clamp(1, 2));
@@ -685,18 +701,15 @@ impl Conv2d {
             }
             ConvTile::Subgroup8 => {
                 let ksize = if matches!(g.k, 1 | 3) { g.k as u32 } else { 0 };
-                let (entry, workgroups, wg) = subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
+                let (module, entry, workgroups, wg) =
+                    subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
+                shader = module;
                 (
                     entry,
                     workgroups,
                     vec![("WG", wg), ("KH", ksize), ("KW", ksize)],
                 )
             }
-        };
-        let shader = if tile == ConvTile::Subgroup8 {
-            SUBGROUP_SHADER
-        } else {
-            SHADER
         };
         let mut d = Dispatch::new(shader, entry, dtype)
             .params(&p)
@@ -714,36 +727,41 @@ impl Conv2d {
 }
 
 /// Picks the subgroup entry for `pixels` x `cout` outputs (the block that wastes fewest channels,
-/// conv_sg8 on ties: it loads fewer inputs per FMA) and a workgroup size that gives the two or
-/// more CPU threads of lavapipe several workgroups each even on deep 4x4 layers; fills the
-/// tile counts of `p`. Returns (entry, workgroups, invocations per workgroup).
+/// conv_sg8 on ties: it loads fewer inputs per FMA) and the workgroup size; fills the tile counts
+/// of `p`. Returns (module, entry, workgroups, invocations per workgroup).
 fn subgroup_grid(
     gpu: &Gpu,
     p: &mut Params,
     pixels: usize,
     cout: usize,
-) -> (&'static str, [u32; 3], u32) {
+) -> (&'static str, &'static str, [u32; 3], u32) {
     let waste = |co: usize| cout.div_ceil(co) * co - cout;
-    let &(entry, px, co) = SG_BLOCKS
+    let &(module, entry, px, co) = SG_BLOCKS
         .iter()
-        .min_by_key(|&&(_, _, co)| waste(co))
+        .min_by_key(|&&(_, _, _, co)| waste(co))
         .expect("two blocks");
     p.m_tiles = pixels.div_ceil(px) as u32;
     p.co_tiles = cout.div_ceil(co) as u32;
     let tiles = p.m_tiles as u64 * p.co_tiles as u64;
     p.tiles = tiles as u32;
     let per_wg = sg_per_workgroup(tiles);
-    (entry, grid(gpu, tiles.div_ceil(per_wg as u64)), 8 * per_wg)
+    (
+        module,
+        entry,
+        grid(gpu, tiles.div_ceil(per_wg as u64)),
+        8 * per_wg,
+    )
 }
 
-/// Subgroups per workgroup: 8 on large layers, fewer when that would leave under about 8
-/// workgroups.
+/// Subgroups per workgroup: 8, or 1 on layers with fewer than 32 blocks (deep 4x4 and 8x8
+/// layers), so that lavapipe's threads each get several workgroups. Only these two sizes, since
+/// every size is another pipeline to create (about 0.7 s each for these unrolled kernels).
 fn sg_per_workgroup(tiles: u64) -> u32 {
-    let mut per = SG_WG / 8;
-    while per > 1 && tiles < 8 * per as u64 {
-        per /= 2;
+    if tiles < 32 {
+        1
+    } else {
+        SG_WG / 8
     }
-    per
 }
 
 fn act_code(act: UnaryKind) -> u32 {
@@ -953,9 +971,10 @@ impl TemporalConv1d {
             alpha: 1.0,
             bias_frames: self.bias_per_clip as u32,
             img0: c.n0 as u32,
+            epilogue: epilogue_bits(0, self.bias, self.residual),
             ..Zeroable::zeroed()
         };
-        let (entry, workgroups, wg) = subgroup_grid(gpu, &mut p, c.nb * g.f * g.hw, g.cout);
+        let (module, entry, workgroups, wg) = subgroup_grid(gpu, &mut p, c.nb * g.f * g.hw, g.cout);
         let kh = if matches!(g.kt, 1 | 3) {
             g.kt as u32
         } else {
@@ -966,14 +985,13 @@ impl TemporalConv1d {
             ("KH", kh),
             ("KW", 1),
             ("FRAMES_OUTER", 1),
-            ("HAS_BIAS", self.bias as u32),
-            ("HAS_RES", self.residual as u32),
+            ("RUNTIME_EPILOGUE", 1),
             (
                 "PACKED",
                 matches!(self.weight, WeightLayout::Packed { .. }) as u32,
             ),
         ];
-        let mut d = Dispatch::new(SUBGROUP_SHADER, entry, dtype)
+        let mut d = Dispatch::new(module, entry, dtype)
             .params(&p)
             .workgroups(workgroups)
             .label("temporal_sg8");
@@ -1238,5 +1256,16 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             TensorDesc::f32([128]),
         ],
     );
-    vec![conv3(6, 128, 16), conv3(6, 128, 64), down, temporal]
+    // The default UNets' layers: psi (one 16x16 frame, 64 channels) and phi (six frames).
+    vec![
+        conv3(1, 32, 64),
+        conv3(1, 64, 16),
+        conv3(6, 64, 16),
+        conv3(6, 32, 16),
+        conv3(6, 64, 8),
+        conv3(6, 128, 16),
+        conv3(6, 128, 64),
+        down,
+        temporal,
+    ]
 }

@@ -88,7 +88,18 @@ pub fn bench_cases() -> Vec<BenchCase> {
         text_emb_dim: 384,
         ..UNetConfig::default()
     };
+    // The active-region generator psi: one frame, base 64, [noisy o, x0] latents in.
+    let psi = UNetConfig {
+        in_channels: 8,
+        model_channels: 64,
+        frames: 1,
+        temporal_conv: false,
+        text_emb_dim: 384,
+        cond: vec!["x_t".into(), "x0".into()],
+        ..UNetConfig::default()
+    };
     vec![
+        case("unet_psi", psi, 16, 16),
         case("unet_phi", phi, 16, 16),
         case("unet_bridge", bridge(), 48, 64),
     ]
