@@ -1,6 +1,7 @@
 mod common;
 
-use ardup_gpu::ops::attention::{Attention, AttnKernel, PrefixLayout, QkvOrder};
+use ardup_gpu::gpu::AdapterClass;
+use ardup_gpu::ops::attention::{Attention, AttnKernel, PrefixLayout, QkvOrder, SelfLayout};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{assert_close, check_op, dtypes, gpu, Rng};
@@ -17,7 +18,7 @@ fn tol(dtype: DType) -> (f32, f32) {
     }
 }
 
-const KERNELS: [AttnKernel; 2] = [AttnKernel::Rows, AttnKernel::Tiled];
+const KERNELS: [AttnKernel; 3] = [AttnKernel::Rows, AttnKernel::Subgroup8, AttnKernel::Tiled];
 
 /// (kernel, storage) pairs of the layout and option tests. Each distinct pipeline costs a cold
 /// lavapipe JIT (~0.5 s CPU), so the tiled kernel, whose storage handling is the rows kernel's
@@ -25,10 +26,42 @@ const KERNELS: [AttnKernel; 2] = [AttnKernel::Rows, AttnKernel::Tiled];
 fn variants() -> Vec<(AttnKernel, DType)> {
     let mut v: Vec<_> = dtypes()
         .into_iter()
-        .map(|d| (AttnKernel::Rows, d))
+        .flat_map(|d| [(AttnKernel::Rows, d), (AttnKernel::Subgroup8, d)])
         .collect();
     v.push((AttnKernel::Tiled, DType::F32));
     v
+}
+
+fn has_8_lane_subgroups(gpu: &ardup_gpu::gpu::Gpu) -> bool {
+    gpu.supports_subgroups() && gpu.info.subgroup_min_size == 8 && gpu.info.subgroup_max_size == 8
+}
+
+fn planned_entry(op: Attention, inputs: &[Vec<usize>]) -> &'static str {
+    let descs: Vec<TensorDesc> = inputs.iter().map(|s| TensorDesc::f32(s.clone())).collect();
+    let out = op.infer(&descs).expect("infer");
+    op.plan(gpu(), &descs, &out).expect("plan").dispatches[0].entry
+}
+
+#[test]
+fn subgroup_rows_where_8_lane_subgroups_and_shared_keys() {
+    let sg = if has_8_lane_subgroups(gpu()) {
+        "rows_sg8"
+    } else {
+        "rows"
+    };
+    let forced = |layout| Attention::new(2, layout).kernel(AttnKernel::Subgroup8);
+    let adm = vec![vec![6, 64, 192]];
+    assert_eq!(planned_entry(forced(SelfLayout::TokenQkv(QkvOrder::Legacy)), &adm), sg);
+    let tokens = vec![vec![1, 7, 64]; 3];
+    assert_eq!(planned_entry(forced(SelfLayout::Tokens), &tokens), sg);
+    // Neighbouring temporal queries (pixels) have different keys: nothing to broadcast.
+    let clip = vec![vec![1, 6, 64, 2, 2]; 3];
+    assert_eq!(planned_entry(forced(SelfLayout::Temporal), &clip), "rows");
+    if gpu().class == AdapterClass::Lavapipe {
+        let default = Attention::adm_tokens(2, QkvOrder::Legacy);
+        assert_eq!(planned_entry(default, &adm), sg);
+        assert_eq!(planned_entry(Attention::temporal(2), &clip), "rows");
+    }
 }
 
 /// One attention sequence problem, gathered explicitly: q [Tq][D], keys and values [Tk][D], and
@@ -435,6 +468,72 @@ fn glide_encoder_kv_prefix_on_adm_qkv() {
     }
 }
 
+/// [N, 3*H*D, T] -> [N, T, 3*H*D].
+fn token_major(x: &HostTensor) -> HostTensor {
+    let (n, c3, t) = (x.shape[0], x.shape[1], x.shape[2]);
+    HostTensor::from_fn(vec![n, t, c3], |i| {
+        let (b, s, ch) = (i / (t * c3), i / c3 % t, i % c3);
+        x.data[(b * c3 + ch) * t + s]
+    })
+}
+
+#[test]
+fn token_qkv_matches_cpu_and_channel_first_layout() {
+    let mut rng = Rng::new(18);
+    // (n, heads, d, t, prefix tokens (0: none), prefix masked); odd T, D % 4 != 0 (no vector
+    // loads), T of one token and of several query tiles.
+    for (case, (n, heads, d, t, l, masked)) in [
+        (2, 2, 32, 16, 0, false),
+        (1, 3, 8, 33, 0, false),
+        (2, 2, 6, 7, 5, true),
+        (1, 1, 40, 64, 3, false),
+        (3, 4, 8, 1, 4, true),
+        (1, 2, 12, 130, 6, true),
+        (2, 1, 5, 9, 0, false),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let order = [QkvOrder::Legacy, QkvOrder::New][case % 2];
+        let c = heads * d;
+        let cf = rand(&[n, 3 * c, t], &mut rng, 1.0);
+        let mut extra = Vec::new();
+        let mut op_t = Attention::adm_tokens(heads, order);
+        let mut op_c = Attention::adm(heads, order);
+        if l > 0 {
+            extra.push(rand(&[n, 2 * c, l], &mut rng, 1.0));
+            if masked {
+                // Batch b keeps its first b + 1 text tokens (at least one hidden where l > b + 1).
+                extra.push(HostTensor::from_fn(vec![n, l], |i| {
+                    ((i % l) <= i / l) as u32 as f32
+                }));
+            }
+            op_t = op_t.with_prefix(PrefixLayout::ChannelFirstKv, masked);
+            op_c = op_c.with_prefix(PrefixLayout::ChannelFirstKv, masked);
+        }
+        let mut x_t = vec![token_major(&cf)];
+        x_t.extend(extra.iter().cloned());
+        let mut x_c = vec![cf.clone()];
+        x_c.extend(extra.iter().cloned());
+        let ctx = format!("token qkv {order:?} n={n} heads={heads} d={d} t={t} l={l} masked={masked}");
+        // The CPU reference reads the same numbers through either view, in the same order.
+        let cpu_t = ops::run_cpu(&op_t, &x_t.iter().collect::<Vec<_>>()).expect("cpu")[0].clone();
+        let cpu_c = ops::run_cpu(&op_c, &x_c.iter().collect::<Vec<_>>()).expect("cpu")[0].clone();
+        assert_close(&cpu_t, &cpu_c, 0.0, 0.0, &format!("{ctx} cpu token vs channel-first"));
+        if l == 0 {
+            let want = adm_reference(&cf, heads, order);
+            assert_close(&cpu_t, &want, 2e-5, 2e-5, &format!("{ctx} cpu vs pytorch"));
+        }
+        for (kernel, dtype) in variants() {
+            let (atol, rtol) = tol(dtype);
+            check_op(op_t.kernel(kernel), &x_t, dtype, atol, rtol, &format!("{ctx} {kernel:?}"));
+        }
+        let got_t = run_gpu(op_t, &x_t, DType::F32);
+        let got_c = run_gpu(op_c, &x_c, DType::F32);
+        assert_close(&got_t, &got_c, 2e-5, 2e-5, &format!("{ctx} gpu token vs channel-first"));
+    }
+}
+
 #[test]
 fn large_logits_stay_finite_and_accurate() {
     let mut rng = Rng::new(17);
@@ -499,6 +598,8 @@ fn shape_errors_are_reported_not_panics() {
     );
     let e = msg(Attention::adm(2, QkvOrder::Legacy), &[d(&[1, 16, 4])]);
     assert!(e.contains("3*H*D"), "{e}");
+    let e = msg(Attention::adm_tokens(2, QkvOrder::New), &[d(&[1, 4, 16])]);
+    assert!(e.contains("qkv [N, T, 3*H*D]"), "{e}");
     let e = msg(Attention::tokens(1), &[d(&[1, 4, 16]), d(&[1, 5, 16])]);
     assert!(e.contains("expects 3 inputs"), "{e}");
     let e = msg(

@@ -3,7 +3,8 @@
 //!
 //! Inputs, in order (only the parts the op is configured for are present):
 //! 1. self q, k, v, by [`SelfLayout`]: `Tokens` and `Temporal` take three tensors q, k, v;
-//!    `ChannelFirstQkv` takes one `qkv` tensor that is read as q, k and v at different offsets;
+//!    `ChannelFirstQkv` and `TokenQkv` take one `qkv` tensor that is read as q, k and v at
+//!    different offsets;
 //! 2. `bias` [heads, Tq, Tk] if [`Attention::with_bias`], added to the self logits of every batch;
 //! 3. the prefix if [`Attention::with_prefix`]: `Tokens` takes prefix_k and prefix_v
 //!    [B, L, H*D]; `ChannelFirstKv` takes one `encoder_kv` [B, 2*H*D, L] (GLIDE, per head [k; v]);
@@ -14,12 +15,17 @@
 
 use bytemuck::{Pod, Zeroable};
 
+use super::matmul::has_8_lane_subgroups;
 use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "attention";
+/// The subgroup kernel's module: it only compiles where subgroups are enabled.
+const SUBGROUP_SHADER: &str = "attention_sg";
+/// Lanes `rows_sg8` is written for.
+const SUBGROUP_LANES: u32 = 8;
 /// Private accumulator vec4s in the shader (`MAX_D4`), so the largest head dim is 128.
 pub const MAX_HEAD_DIM: usize = 128;
 /// Workgroup vec4<f32> slots per shared tile (`TILE4`); two tiles = 16 KiB.
@@ -57,7 +63,8 @@ impl Strided {
     }
 }
 
-/// Channel order of ADM's fused qkv (a 1x1 conv output [N, 3*H*D, T]).
+/// Channel order of ADM's fused qkv (a 1x1 conv output [N, 3*H*D, T], or the same channels
+/// token-major from a matmul).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum QkvOrder {
     /// QKVAttentionLegacy: per head, channels [q(D), k(D), v(D)] (reshape(N*H, 3*D, T)).
@@ -73,6 +80,9 @@ pub enum SelfLayout {
     Tokens,
     /// One tensor qkv [N, 3*H*D, T]; output [N, H*D, T] (channel = head * D + dim).
     ChannelFirstQkv(QkvOrder),
+    /// One tensor qkv [N, T, 3*H*D] (the same channels token-major, so head rows are
+    /// contiguous and load as vectors); output channel-first [N, H*D, T] as `ChannelFirstQkv`.
+    TokenQkv(QkvOrder),
     /// q, k, v [B, F, H*D, Hh, W] (clip layout), attention over F for every (b, pixel); output
     /// the same shape.
     Temporal,
@@ -108,11 +118,15 @@ pub struct Attention {
     pub kernel: Option<AttnKernel>,
 }
 
-/// The two kernels of the family.
+/// The kernels of the family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AttnKernel {
-    /// One query row per invocation, K/V read from storage (lavapipe, short sequences).
+    /// One query row per invocation, K/V read from storage (short sequences).
     Rows,
+    /// `Rows` with a workgroup per (batch, head) whose 8-lane subgroups load eight keys at once
+    /// and broadcast them (lavapipe). Runs `Rows` without 8-lane subgroups and on the temporal
+    /// layout, whose neighbouring queries have different keys.
+    Subgroup8,
     /// A workgroup of query rows shares K/V tiles in workgroup memory (GPUs, long sequences).
     Tiled,
 }
@@ -170,9 +184,14 @@ impl Attention {
         self
     }
 
+    /// ADM AttentionBlock on a token-major qkv [N, T, 3*H*D] (a matmul of the frames).
+    pub fn adm_tokens(heads: usize, order: QkvOrder) -> Self {
+        Self::new(heads, SelfLayout::TokenQkv(order))
+    }
+
     fn self_inputs(&self) -> usize {
         match self.layout {
-            SelfLayout::ChannelFirstQkv(_) => 1,
+            SelfLayout::ChannelFirstQkv(_) | SelfLayout::TokenQkv(_) => 1,
             _ => 3,
         }
     }
@@ -257,7 +276,8 @@ impl Attention {
         common_dtype(op, inputs)?;
         let mut r = match self.layout {
             SelfLayout::Tokens => self.resolve_tokens(inputs)?,
-            SelfLayout::ChannelFirstQkv(order) => self.resolve_adm(&inputs[0], order)?,
+            SelfLayout::ChannelFirstQkv(order) => self.resolve_adm(&inputs[0], order, false)?,
+            SelfLayout::TokenQkv(order) => self.resolve_adm(&inputs[0], order, true)?,
             SelfLayout::Temporal => self.resolve_temporal(inputs)?,
         };
         let mut next = self.self_inputs();
@@ -320,30 +340,43 @@ impl Attention {
         })
     }
 
-    fn resolve_adm(&self, qkv: &TensorDesc, order: QkvOrder) -> Result<Resolved> {
+    /// `tokens`: qkv is [N, T, 3*H*D] instead of [N, 3*H*D, T]; the output is channel-first
+    /// either way.
+    fn resolve_adm(&self, qkv: &TensorDesc, order: QkvOrder, tokens: bool) -> Result<Resolved> {
         let op = "attention";
-        expect_rank(op, "qkv [N, 3*H*D, T]", qkv, 3)?;
-        let (n, c3, t) = (qkv.shape[0], qkv.shape[1], qkv.shape[2]);
+        let what = if tokens {
+            "qkv [N, T, 3*H*D]"
+        } else {
+            "qkv [N, 3*H*D, T]"
+        };
+        expect_rank(op, what, qkv, 3)?;
+        let (n, c3, t) = if tokens {
+            (qkv.shape[0], qkv.shape[2], qkv.shape[1])
+        } else {
+            (qkv.shape[0], qkv.shape[1], qkv.shape[2])
+        };
         if c3 % 3 != 0 {
             return Err(Error::shape(
                 op,
-                format!("qkv channels must be 3*H*D, found {:?}", qkv.shape),
+                format!("qkv channels must be 3*H*D, found {what} = {:?}", qkv.shape),
             ));
         }
         let c = c3 / 3;
         let d = head_dim(op, "qkv (per third)", c, self.heads)?;
         // Channel of (part, head, dim): legacy interleaves per head, new groups by part.
-        let (part_stride, head_stride) = match order {
-            QkvOrder::Legacy => (d * t, 3 * d * t),
-            QkvOrder::New => (c * t, d * t),
+        let (part_ch, head_ch) = match order {
+            QkvOrder::Legacy => (d, 3 * d),
+            QkvOrder::New => (c, d),
         };
+        // Element strides of one channel and one token.
+        let (ch, tok) = if tokens { (1, c3) } else { (t, 1) };
         let view = |part: usize| Strided {
-            offset: part * part_stride,
+            offset: part * part_ch * ch,
             batch1: c3 * t,
             batch2: 0,
-            head: head_stride,
-            token: 1,
-            dim: t,
+            head: head_ch * ch,
+            token: tok,
+            dim: ch,
         };
         Ok(Resolved {
             n_b1: n,
@@ -523,6 +556,7 @@ struct Params {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kernel {
     Rows { wg: u32 },
+    RowsSg8 { wg: u32 },
     Tiled { wg: u32, bk: u32 },
 }
 
@@ -538,14 +572,22 @@ fn choose_kernel(gpu: &Gpu, forced: Option<AttnKernel>, r: &Resolved, d4: usize)
         wg,
         bk: ((TILE4 / d4) / 4 * 4).max(4) as u32,
     };
+    // Queries of one (batch, head) per workgroup, in whole subgroups, so short sequences leave
+    // few lanes idle; it needs the workgroups' queries to share keys (no second batch axis).
+    let lanes = SUBGROUP_LANES;
+    let sg8 = (has_8_lane_subgroups(gpu) && r.n_b2 == 1 && wg >= lanes).then(|| Kernel::RowsSg8 {
+        wg: ((r.tq as u32).div_ceil(lanes) * lanes).clamp(lanes, wg / lanes * lanes),
+    });
+    let rows = Kernel::Rows { wg };
     match (forced, gpu.class) {
         (Some(AttnKernel::Tiled), _) if shared_ok => tiled,
-        (Some(_), _) => Kernel::Rows { wg },
+        (Some(AttnKernel::Subgroup8), _) => sg8.unwrap_or(rows),
+        (Some(_), _) => rows,
         // Shared memory and barriers cost more than they save on llvmpipe; its SIMD lanes want
-        // independent rows and wide loads.
-        (None, AdapterClass::Lavapipe) => Kernel::Rows { wg },
+        // independent rows and few storage loads.
+        (None, AdapterClass::Lavapipe) => sg8.unwrap_or(rows),
         (None, _) if shared_ok && r.tq >= MIN_TILED_TQ => tiled,
-        (None, _) => Kernel::Rows { wg },
+        (None, _) => rows,
     }
 }
 
@@ -599,16 +641,20 @@ impl Op for Attention {
         }
         let vec = r.d % 4 == 0 && views.iter().all(Strided::vec4_rows);
         let kernel = choose_kernel(gpu, self.kernel, &r, d4);
-        let (entry, wg, bk, workgroups) = match kernel {
-            Kernel::Rows { wg } => ("rows", wg, 4, (rows as u64).div_ceil(wg as u64)),
-            Kernel::Tiled { wg, bk } => {
-                let groups = (r.n_b1 * r.n_b2 * self.heads) as u64;
-                ("tiled", wg, bk, groups * (r.tq as u64).div_ceil(wg as u64))
-            }
+        let groups = (r.n_b1 * r.n_b2 * self.heads) as u64;
+        let per_group = |wg: u32| groups * (r.tq as u64).div_ceil(wg as u64);
+        let (shader, entry, wg, workgroups) = match kernel {
+            Kernel::Rows { wg } => (SHADER, "rows", wg, (rows as u64).div_ceil(wg as u64)),
+            Kernel::RowsSg8 { wg } => (SUBGROUP_SHADER, "rows_sg8", wg, per_group(wg)),
+            Kernel::Tiled { wg, .. } => (SHADER, "tiled", wg, per_group(wg)),
         };
         let opt = |i: Option<usize>| Bind::input(i.unwrap_or(r.q_in));
+        let mut dispatch = Dispatch::new(shader, entry, outputs[0].dtype).label(entry);
+        if let Kernel::Tiled { bk, .. } = kernel {
+            dispatch = dispatch.constant("BK", bk as f64);
+        }
         Ok(KernelPlan::single(
-            Dispatch::new(SHADER, entry, outputs[0].dtype)
+            dispatch
                 .params(&params)
                 .constant("WG", wg as f64)
                 .constant("D4", d4 as f64)
@@ -617,7 +663,6 @@ impl Op for Attention {
                 .constant("HAS_BIAS", self.bias as u32 as f64)
                 .constant("HAS_PREFIX", self.prefix.is_some() as u32 as f64)
                 .constant("HAS_MASK", r.mask_in.is_some() as u32 as f64)
-                .constant("BK", bk as f64)
                 .bind(Bind::input(r.q_in))
                 .bind(Bind::input(r.k_in))
                 .bind(Bind::input(r.v_in))
@@ -715,8 +760,9 @@ impl Attention {
     }
 }
 
-/// Benchmarks: transformer self-attention at 256 and 4096 tokens (4 heads x 64) and ADM-style
-/// temporal attention over a [1, 6, 256, 32, 32] clip (4 heads x 64).
+/// Benchmarks: transformer self-attention at 256 and 4096 tokens (4 heads x 64), ADM-style
+/// temporal attention over a [1, 6, 256, 32, 32] clip (4 heads x 64), and the phi UNet's spatial
+/// attention (6 frames, 2 heads x 32, 8x8 and 4x4 tokens) on both fused qkv layouts.
 pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
     use crate::bench::{BenchCase, Prepared};
     use crate::graph::Graph;
@@ -752,6 +798,18 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             vec![vec![1, t, 256]; 3],
         )
     };
+    let adm = |t: usize, token_major: bool| {
+        let (name, op, shape) = if token_major {
+            ("tokens", Attention::adm_tokens(2, QkvOrder::Legacy), vec![6, t, 192])
+        } else {
+            ("channels", Attention::adm(2, QkvOrder::Legacy), vec![6, 192, t])
+        };
+        case(
+            format!("adm qkv {name} {shape:?} 2 heads f32"),
+            op,
+            vec![shape],
+        )
+    };
     vec![
         tokens(256),
         tokens(4096),
@@ -760,5 +818,9 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             Attention::temporal(4),
             vec![vec![1, 6, 256, 32, 32]; 3],
         ),
+        adm(64, false),
+        adm(64, true),
+        adm(16, false),
+        adm(16, true),
     ]
 }
