@@ -390,6 +390,35 @@ fn subgroup_kernel_epilogue_and_batches() {
 }
 
 #[test]
+fn table_subgroup_tiles_shrink_to_small_outputs() {
+    // The UNet's token-major qkv: frames [6, C = 64, T] read transposed, times the packed weight
+    // [64, 192], at T = 16 and 64 tokens; then a matrix smaller than one subgroup's block.
+    let op = Matmul {
+        trans_a: true,
+        bias: true,
+        ..Matmul::default()
+    };
+    let g = common::gpu();
+    let table = g.class == ardup_gpu::gpu::AdapterClass::Lavapipe && has_8_lane_subgroups(g);
+    for (m, n, k, subgroups) in [(16, 192, 64, 3), (64, 192, 64, 6), (12, 20, 8, 1)] {
+        let descs = [
+            TensorDesc::f32([6, k, m]),
+            TensorDesc::f32([k, n]),
+            TensorDesc::f32([n]),
+        ];
+        let out = op.infer(&descs).unwrap();
+        let plan = op.plan(g, &descs, &out).unwrap();
+        let d = &plan.dispatches[0];
+        if table && m % 4 == 0 {
+            let wg = d.constants.iter().find(|(c, _)| c == "WG").map(|c| c.1);
+            assert_eq!(d.entry, "mm_sg8", "M={m} N={n}");
+            assert_eq!(wg, Some(8.0 * subgroups as f64), "M={m} N={n}: 8 lanes x {subgroups}");
+        }
+        check(op, &[6], &[], m, n, k);
+    }
+}
+
+#[test]
 fn subgroup_kernel_only_with_8_lane_subgroups_and_aligned_quads() {
     let sg = Matmul::default().with_tiles(SG_TABLE);
     let g = common::gpu();

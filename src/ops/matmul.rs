@@ -155,6 +155,19 @@ impl Tiles {
         }
     }
 
+    /// No more subgroups per workgroup than an m x n output needs: on a small matrix the others
+    /// would only compute clamped copies of its last rows and columns (the phi UNet's qkv of 16
+    /// tokens x 192 channels: 3 of `for_class`'s 8 subgroups, 2.5x faster on lavapipe).
+    fn within(self, m: usize, n: usize) -> Tiles {
+        match self {
+            Tiles::Subgroup8 { sg_x, sg_y } => Tiles::Subgroup8 {
+                sg_x: sg_x.min(n.div_ceil(64).max(1) as u32),
+                sg_y: sg_y.min(m.div_ceil(32).max(1) as u32),
+            },
+            _ => self,
+        }
+    }
+
     /// Output rows x columns one workgroup covers.
     fn edge(self) -> (usize, usize) {
         match self {
@@ -379,11 +392,14 @@ impl Op for Matmul {
         let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
         let a_vec = if self.trans_a { g.m } else { g.k } % 4 == 0;
         let b_vec = if self.trans_b { g.k } else { g.n } % 4 == 0;
-        let tiles = self
+        let mut tiles = self
             .tiles
             .unwrap_or_else(|| Tiles::for_class(gpu.class))
             .fit(gpu)
             .for_shape(a_vec && b_vec && g.k % 4 == 0);
+        if self.tiles.is_none() {
+            tiles = tiles.within(g.m, g.n);
+        }
         let params = self.params(&g, tiles);
         let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
         let (shader, entry) = match tiles {

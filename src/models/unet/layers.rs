@@ -11,6 +11,7 @@ use crate::graph::{Graph, ValueId};
 use crate::ops::attention::{Attention, PrefixLayout, QkvOrder};
 use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, TemporalConv1d, WeightLayout};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
+use crate::ops::matmul::Matmul;
 use crate::ops::norm::{GroupNorm, GroupNormMode};
 use crate::ops::tensor::{Concat, ScaleShift, Upsample2x};
 use crate::tensor::{DType, HostTensor, Tensor};
@@ -526,17 +527,37 @@ impl AttnBlock {
         let (n, c, hw) = (s[0] * s[1], s[2], s[3] * s[4]);
         let xn = f.group_norm(&format!("{p}.norm"), &self.norm, x, false, false)?;
         let xf = f.frames_view(xn)?;
-        let qkv = f.conv2d(
-            &format!("{p}.qkv"),
-            &self.qkv,
-            xf,
-            None,
-            None,
-            UnaryKind::Identity,
-        )?;
-        let qkv = f.g.reshape(qkv, [n, 3 * c, hw])?;
+        // Token-major qkv lets attention load head rows as vectors (3-4x faster on lavapipe at
+        // 16-100 tokens), but the matmul then runs its vec4 kernels only when T (its M, read
+        // transposed) is a multiple of 4; at T = 25 the 1x1 conv + channel-first attention was
+        // the faster pair. The packed conv weight [C, 1, 1, 3C] is the matmul's [K, N] when
+        // 3C needs no padding.
+        let token_major = hw % 4 == 0 && self.qkv.cout % 4 == 0;
         // ADM scales q and k by ch^-1/4 each: the default 1/sqrt(D) on the logits.
-        let mut op = Attention::adm(self.heads, self.order);
+        let (qkv, mut op) = if token_major {
+            let x3 = f.g.reshape(xf, [n, c, hw])?;
+            let w = f.constant(&format!("{p}.qkv.weight"), &self.qkv.w);
+            let w = f.g.reshape(w, [c, self.qkv.cout])?;
+            let b = f.constant(&format!("{p}.qkv.bias"), &self.qkv.b);
+            let mm = Matmul {
+                trans_a: true,
+                bias: true,
+                ..Matmul::default()
+            };
+            let qkv = f.g.op(&format!("{p}.qkv"), mm, &[x3, w, b])?;
+            (qkv, Attention::adm_tokens(self.heads, self.order))
+        } else {
+            let qkv = f.conv2d(
+                &format!("{p}.qkv"),
+                &self.qkv,
+                xf,
+                None,
+                None,
+                UnaryKind::Identity,
+            )?;
+            let qkv = f.g.reshape(qkv, [n, 3 * c, hw])?;
+            (qkv, Attention::adm(self.heads, self.order))
+        };
         let mut inputs = vec![qkv];
         if let (Some(ekv), Some((tokens, mask))) = (&self.encoder_kv, f.text) {
             let kv = f.conv2d(
