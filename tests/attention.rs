@@ -1,6 +1,6 @@
 mod common;
 
-use ardup_gpu::gpu::AdapterClass;
+use ardup_gpu::gpu::{AdapterClass, Gpu, GpuOptions};
 use ardup_gpu::ops::attention::{Attention, AttnKernel, PrefixLayout, QkvOrder, SelfLayout};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
@@ -32,7 +32,7 @@ fn variants() -> Vec<(AttnKernel, DType)> {
     v
 }
 
-fn has_8_lane_subgroups(gpu: &ardup_gpu::gpu::Gpu) -> bool {
+fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
     gpu.supports_subgroups() && gpu.info.subgroup_min_size == 8 && gpu.info.subgroup_max_size == 8
 }
 
@@ -51,7 +51,10 @@ fn subgroup_rows_where_8_lane_subgroups_and_shared_keys() {
     };
     let forced = |layout| Attention::new(2, layout).kernel(AttnKernel::Subgroup8);
     let adm = vec![vec![6, 64, 192]];
-    assert_eq!(planned_entry(forced(SelfLayout::TokenQkv(QkvOrder::Legacy)), &adm), sg);
+    assert_eq!(
+        planned_entry(forced(SelfLayout::TokenQkv(QkvOrder::Legacy)), &adm),
+        sg
+    );
     let tokens = vec![vec![1, 7, 64]; 3];
     assert_eq!(planned_entry(forced(SelfLayout::Tokens), &tokens), sg);
     // Neighbouring temporal queries (pixels) have different keys: nothing to broadcast.
@@ -468,6 +471,31 @@ fn glide_encoder_kv_prefix_on_adm_qkv() {
     }
 }
 
+#[test]
+fn without_subgroups_the_subgroup_kernel_runs_rows() {
+    // ARDUP_NO_SUBGROUPS=1: attention_sg.wgsl would not compile; the plain rows kernel serves.
+    let options = GpuOptions {
+        no_subgroups: true,
+        ..GpuOptions::from_env()
+    };
+    let g = Gpu::new(&options).expect("a wgpu adapter");
+    assert!(!g.supports_subgroups());
+    let op = Attention::adm_tokens(2, QkvOrder::New).kernel(AttnKernel::Subgroup8);
+    let qkv = rand(&[2, 9, 3 * 2 * 8], &mut Rng::new(19), 1.0);
+    let descs = [qkv.desc(DType::F32)];
+    let out = op.infer(&descs).expect("infer");
+    assert_eq!(
+        op.plan(&g, &descs, &out).expect("plan").dispatches[0].entry,
+        "rows"
+    );
+    let t = Tensor::upload(&g, &qkv, DType::F32).expect("upload");
+    let got = ops::run(&g, op, &[&t]).expect("run")[0]
+        .download(&g)
+        .expect("download");
+    let want = ops::run_cpu(&op, &[&qkv]).expect("cpu")[0].clone();
+    assert_close(&got, &want, 2e-5, 2e-5, "no subgroups");
+}
+
 /// [N, 3*H*D, T] -> [N, T, 3*H*D].
 fn token_major(x: &HostTensor) -> HostTensor {
     let (n, c3, t) = (x.shape[0], x.shape[1], x.shape[2]);
@@ -515,22 +543,42 @@ fn token_qkv_matches_cpu_and_channel_first_layout() {
         x_t.extend(extra.iter().cloned());
         let mut x_c = vec![cf.clone()];
         x_c.extend(extra.iter().cloned());
-        let ctx = format!("token qkv {order:?} n={n} heads={heads} d={d} t={t} l={l} masked={masked}");
+        let ctx =
+            format!("token qkv {order:?} n={n} heads={heads} d={d} t={t} l={l} masked={masked}");
         // The CPU reference reads the same numbers through either view, in the same order.
         let cpu_t = ops::run_cpu(&op_t, &x_t.iter().collect::<Vec<_>>()).expect("cpu")[0].clone();
         let cpu_c = ops::run_cpu(&op_c, &x_c.iter().collect::<Vec<_>>()).expect("cpu")[0].clone();
-        assert_close(&cpu_t, &cpu_c, 0.0, 0.0, &format!("{ctx} cpu token vs channel-first"));
+        assert_close(
+            &cpu_t,
+            &cpu_c,
+            0.0,
+            0.0,
+            &format!("{ctx} cpu token vs channel-first"),
+        );
         if l == 0 {
             let want = adm_reference(&cf, heads, order);
             assert_close(&cpu_t, &want, 2e-5, 2e-5, &format!("{ctx} cpu vs pytorch"));
         }
         for (kernel, dtype) in variants() {
             let (atol, rtol) = tol(dtype);
-            check_op(op_t.kernel(kernel), &x_t, dtype, atol, rtol, &format!("{ctx} {kernel:?}"));
+            check_op(
+                op_t.kernel(kernel),
+                &x_t,
+                dtype,
+                atol,
+                rtol,
+                &format!("{ctx} {kernel:?}"),
+            );
         }
         let got_t = run_gpu(op_t, &x_t, DType::F32);
         let got_c = run_gpu(op_c, &x_c, DType::F32);
-        assert_close(&got_t, &got_c, 2e-5, 2e-5, &format!("{ctx} gpu token vs channel-first"));
+        assert_close(
+            &got_t,
+            &got_c,
+            2e-5,
+            2e-5,
+            &format!("{ctx} gpu token vs channel-first"),
+        );
     }
 }
 

@@ -412,7 +412,11 @@ fn table_subgroup_tiles_shrink_to_small_outputs() {
         if table && m % 4 == 0 {
             let wg = d.constants.iter().find(|(c, _)| c == "WG").map(|c| c.1);
             assert_eq!(d.entry, "mm_sg8", "M={m} N={n}");
-            assert_eq!(wg, Some(8.0 * subgroups as f64), "M={m} N={n}: 8 lanes x {subgroups}");
+            assert_eq!(
+                wg,
+                Some(8.0 * subgroups as f64),
+                "M={m} N={n}: 8 lanes x {subgroups}"
+            );
         }
         check(op, &[6], &[], m, n, k);
     }

@@ -800,9 +800,17 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
     };
     let adm = |t: usize, token_major: bool| {
         let (name, op, shape) = if token_major {
-            ("tokens", Attention::adm_tokens(2, QkvOrder::Legacy), vec![6, t, 192])
+            (
+                "tokens",
+                Attention::adm_tokens(2, QkvOrder::Legacy),
+                vec![6, t, 192],
+            )
         } else {
-            ("channels", Attention::adm(2, QkvOrder::Legacy), vec![6, 192, t])
+            (
+                "channels",
+                Attention::adm(2, QkvOrder::Legacy),
+                vec![6, 192, t],
+            )
         };
         case(
             format!("adm qkv {name} {shape:?} 2 heads f32"),

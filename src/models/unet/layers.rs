@@ -527,12 +527,12 @@ impl AttnBlock {
         let (n, c, hw) = (s[0] * s[1], s[2], s[3] * s[4]);
         let xn = f.group_norm(&format!("{p}.norm"), &self.norm, x, false, false)?;
         let xf = f.frames_view(xn)?;
-        // Token-major qkv lets attention load head rows as vectors (3-4x faster on lavapipe at
-        // 16-100 tokens), but the matmul then runs its vec4 kernels only when T (its M, read
-        // transposed) is a multiple of 4; at T = 25 the 1x1 conv + channel-first attention was
-        // the faster pair. The packed conv weight [C, 1, 1, 3C] is the matmul's [K, N] when
-        // 3C needs no padding.
-        let token_major = hw % 4 == 0 && self.qkv.cout % 4 == 0;
+        // Token-major qkv lets attention load head rows as vectors: on lavapipe matmul +
+        // attention took about half the time of conv + channel-first attention at 64 and 100
+        // tokens, 15% less at 16. The matmul runs its vec4 kernels only when T (its M, read
+        // transposed) is a multiple of 4; at T = 25 the conv pair was the faster. The packed
+        // conv weight [C, 1, 1, 3C] is the matmul's [K, N] when 3C needs no padding.
+        let token_major = hw.is_multiple_of(4) && self.qkv.cout.is_multiple_of(4);
         // ADM scales q and k by ch^-1/4 each: the default 1/sqrt(D) on the logits.
         let (qkv, mut op) = if token_major {
             let x3 = f.g.reshape(xf, [n, c, hw])?;
