@@ -206,36 +206,28 @@ fn mm_sg8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
 
     let cb = bi * p.m * p.n;
     let b8 = sg_bias(j0);
-    sg_store_row(cb, r0, j0, c0l, c0h, b8);
-    sg_store_row(cb, r0 + 1u, j0, c1l, c1h, b8);
-    sg_store_row(cb, r0 + 2u, j0, c2l, c2h, b8);
-    sg_store_row(cb, r0 + 3u, j0, c3l, c3h, b8);
-    sg_store_row(cb, r0 + 4u, j0, c4l, c4h, b8);
-    sg_store_row(cb, r0 + 5u, j0, c5l, c5h, b8);
-    sg_store_row(cb, r0 + 6u, j0, c6l, c6h, b8);
-    sg_store_row(cb, r0 + 7u, j0, c7l, c7h, b8);
-    sg_store_row(cb, r0 + 8u, j0, c8l, c8h, b8);
-    sg_store_row(cb, r0 + 9u, j0, c9l, c9h, b8);
-    sg_store_row(cb, r0 + 10u, j0, c10l, c10h, b8);
-    sg_store_row(cb, r0 + 11u, j0, c11l, c11h, b8);
-    sg_store_row(cb, r0 + 12u, j0, c12l, c12h, b8);
-    sg_store_row(cb, r0 + 13u, j0, c13l, c13h, b8);
-    sg_store_row(cb, r0 + 14u, j0, c14l, c14h, b8);
-    sg_store_row(cb, r0 + 15u, j0, c15l, c15h, b8);
-    sg_store_row(cb, r0 + 16u, j0, c16l, c16h, b8);
-    sg_store_row(cb, r0 + 17u, j0, c17l, c17h, b8);
-    sg_store_row(cb, r0 + 18u, j0, c18l, c18h, b8);
-    sg_store_row(cb, r0 + 19u, j0, c19l, c19h, b8);
-    sg_store_row(cb, r0 + 20u, j0, c20l, c20h, b8);
-    sg_store_row(cb, r0 + 21u, j0, c21l, c21h, b8);
-    sg_store_row(cb, r0 + 22u, j0, c22l, c22h, b8);
-    sg_store_row(cb, r0 + 23u, j0, c23l, c23h, b8);
-    sg_store_row(cb, r0 + 24u, j0, c24l, c24h, b8);
-    sg_store_row(cb, r0 + 25u, j0, c25l, c25h, b8);
-    sg_store_row(cb, r0 + 26u, j0, c26l, c26h, b8);
-    sg_store_row(cb, r0 + 27u, j0, c27l, c27h, b8);
-    sg_store_row(cb, r0 + 28u, j0, c28l, c28h, b8);
-    sg_store_row(cb, r0 + 29u, j0, c29l, c29h, b8);
-    sg_store_row(cb, r0 + 30u, j0, c30l, c30h, b8);
-    sg_store_row(cb, r0 + 31u, j0, c31l, c31h, b8);
+    // One store loop instead of 32 inlined epilogues (activation switch included): inlined, they
+    // made creating this pipeline several times slower on lavapipe. The trip count is dynamic
+    // so the loop is not unrolled back.
+    var acc: array<vec4<f32>, 64>;
+    acc[0] = c0l; acc[1] = c0h; acc[2] = c1l; acc[3] = c1h;
+    acc[4] = c2l; acc[5] = c2h; acc[6] = c3l; acc[7] = c3h;
+    acc[8] = c4l; acc[9] = c4h; acc[10] = c5l; acc[11] = c5h;
+    acc[12] = c6l; acc[13] = c6h; acc[14] = c7l; acc[15] = c7h;
+    acc[16] = c8l; acc[17] = c8h; acc[18] = c9l; acc[19] = c9h;
+    acc[20] = c10l; acc[21] = c10h; acc[22] = c11l; acc[23] = c11h;
+    acc[24] = c12l; acc[25] = c12h; acc[26] = c13l; acc[27] = c13h;
+    acc[28] = c14l; acc[29] = c14h; acc[30] = c15l; acc[31] = c15h;
+    acc[32] = c16l; acc[33] = c16h; acc[34] = c17l; acc[35] = c17h;
+    acc[36] = c18l; acc[37] = c18h; acc[38] = c19l; acc[39] = c19h;
+    acc[40] = c20l; acc[41] = c20h; acc[42] = c21l; acc[43] = c21h;
+    acc[44] = c22l; acc[45] = c22h; acc[46] = c23l; acc[47] = c23h;
+    acc[48] = c24l; acc[49] = c24h; acc[50] = c25l; acc[51] = c25h;
+    acc[52] = c26l; acc[53] = c26h; acc[54] = c27l; acc[55] = c27h;
+    acc[56] = c28l; acc[57] = c28h; acc[58] = c29l; acc[59] = c29h;
+    acc[60] = c30l; acc[61] = c30h; acc[62] = c31l; acc[63] = c31h;
+    let rows = min(32u, p.m - min(r0, p.m));
+    for (var i = 0u; i < rows; i++) {
+        sg_store_row(cb, r0 + i, j0, acc[2u * i], acc[2u * i + 1u], b8);
+    }
 }
