@@ -23,9 +23,82 @@ pub struct BenchArgs {
     /// GFLOP/s, GB/s) for each case, on stderr with --json so stdout stays one object per line.
     #[arg(long)]
     pub profile: bool,
+    /// Time whole plans instead of kernels: every graph compiled once, one warm-up plan, then
+    /// the median per stage over --runs plans (what `python/scripts/bench_plan.py` measures).
+    #[arg(long)]
+    pub plan: bool,
+    /// With --plan: the weights folder (missing components are random-initialised).
+    #[arg(long, default_value = "weights", requires = "plan")]
+    pub weights: std::path::PathBuf,
+    /// With --plan: x0 (PNG); without it a plain table-coloured frame.
+    #[arg(long, requires = "plan")]
+    pub image: Option<std::path::PathBuf>,
+    /// With --plan: the instruction.
+    #[arg(
+        long,
+        default_value = "put the red block in the green bowl",
+        requires = "plan"
+    )]
+    pub task: String,
+    /// With --plan: DDIM steps per sampler.
+    #[arg(long, default_value_t = 20, requires = "plan")]
+    pub steps: usize,
+}
+
+fn run_plan(args: &BenchArgs) -> anyhow::Result<()> {
+    use ardup_gpu::pipeline::batch::SceneInput;
+    use ardup_gpu::pipeline::{bench::time_plans, models, output::read_image, DefaultConfigs};
+    let gpu = args.gpu.open()?;
+    let (models, warnings) = models::load(&gpu, &args.weights, &DefaultConfigs::ardup())?;
+    for w in warnings {
+        eprintln!("{w}");
+    }
+    let side = models.image_size;
+    let x0 = match &args.image {
+        Some(path) => {
+            let (rgb, note) = read_image(path, side)?;
+            if let Some(n) = note {
+                eprintln!("{n}");
+            }
+            rgb
+        }
+        None => [46u8, 50, 60].repeat(side * side),
+    };
+    let scene = SceneInput {
+        x0,
+        instruction: args.task.clone(),
+        region: None,
+        seed: 0,
+    };
+    let t = time_plans(&gpu, &models, &scene, args.steps, args.runs)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&t)?);
+        return Ok(());
+    }
+    println!(
+        "plan on {}: {} DDIM steps per sampler, median of {} warm plans (graphs built in {:.0} ms)",
+        t.adapter, t.steps, t.runs, t.compile_ms
+    );
+    for stage in [
+        "encode",
+        "text",
+        "active_region",
+        "planner",
+        "idm",
+        "decode",
+    ] {
+        if let Some(ms) = t.stage_ms.get(stage) {
+            println!("  {stage:<14} {ms:>9.1} ms");
+        }
+    }
+    println!("  {:<14} {:>9.1} ms", "total", t.total_ms);
+    Ok(())
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    if args.plan {
+        return run_plan(&args);
+    }
     let gpu = args.gpu.open()?;
     let cases: Vec<_> = bench::cases()
         .into_iter()

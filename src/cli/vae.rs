@@ -45,6 +45,12 @@ pub struct BenchArgs {
     pub runs: usize,
     #[arg(long)]
     pub f16: bool,
+    /// The default ARDuP VAE (f=4, 32/64/128 channels) instead of sd-vae-ft-mse's shape.
+    #[arg(long)]
+    pub ardup: bool,
+    /// Images per run (the plan decodes 7: the active region and six frames).
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
     /// Print per-op timings (one extra profiled run of each half).
     #[arg(long)]
     pub profile: bool,
@@ -238,23 +244,27 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         dtype,
         ..Default::default()
     };
-    let cfg = ardup_gpu::models::vae::VaeConfig::sd_vae_ft_mse();
+    let cfg = if a.ardup {
+        ardup_gpu::pipeline::DefaultConfigs::ardup().vae
+    } else {
+        ardup_gpu::models::vae::VaeConfig::sd_vae_ft_mse()
+    };
     let vae = Vae::random(cfg, 0, opts)?;
     let f = vae.cfg.factor();
-    let s = a.size;
-    let image = HostTensor::random([1, 3, s, s], 1, 1.0);
-    let latent = HostTensor::random([1, vae.cfg.latent_channels, s / f, s / f], 2, 0.2);
+    let (s, n) = (a.size, a.batch.max(1));
+    let image = HostTensor::random([n, 3, s, s], 1, 1.0);
+    let latent = HostTensor::random([n, vae.cfg.latent_channels, s / f, s / f], 2, 0.2);
     println!("{} {}x{s} {}:", gpu.adapter_name(), s, dtype.name());
     let halves = [
         (
             "encode",
-            vae.encoder(&gpu, 1, s, s)?,
+            vae.encoder(&gpu, n, s, s)?,
             ardup_gpu::models::vae::IMAGE,
             &image,
         ),
         (
             "decode",
-            vae.decoder(&gpu, 1, s / f, s / f)?,
+            vae.decoder(&gpu, n, s / f, s / f)?,
             LATENT,
             &latent,
         ),

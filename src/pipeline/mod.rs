@@ -15,6 +15,7 @@
 //! seed fixes the whole plan on a given adapter.
 
 pub mod batch;
+pub mod bench;
 pub mod models;
 pub mod output;
 pub mod sim;
