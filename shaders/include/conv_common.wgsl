@@ -1,5 +1,5 @@
-// Shared by conv.wgsl and conv_sg.wgsl: conv2d's uniform, bindings, override constants, weight
-// and input loads and the fused epilogue.
+// Shared by conv.wgsl, conv_sg.wgsl and conv_sg32.wgsl: conv2d's uniform, bindings, override
+// constants, weight and input loads and the fused epilogue.
 
 struct Params {
     n: u32,       // images in this dispatch

@@ -77,9 +77,9 @@ pub enum ConvTile {
     Register { tp: u32, tc4: u32 },
     /// 64 x 64 output tile per workgroup staged through workgroup memory.
     Workgroup,
-    /// 32 pixels x 64 channels per subgroup of exactly 8 lanes, the pixels' inputs loaded once
-    /// and broadcast to the lanes. Without 8-lane subgroups (or with `ARDUP_NO_SUBGROUPS`) it
-    /// runs `Register { tp: 8, tc4: 2 }`.
+    /// 32 pixels x 64 channels (or 64 x 32 where that idles fewer channels) per subgroup of
+    /// exactly 8 lanes, the pixels' inputs loaded once and broadcast to the lanes. Without 8-lane
+    /// subgroups (or with `ARDUP_NO_SUBGROUPS`) it runs `Register { tp: 8, tc4: 2 }`.
     Subgroup8,
 }
 
