@@ -605,20 +605,7 @@ impl Op for Conv2d {
 impl Conv2d {
     /// The weight in PyTorch layout, flat, whatever layout the op takes.
     fn torch_weight(&self, w: &HostTensor, g: &Geom) -> Vec<f32> {
-        match self.weight {
-            WeightLayout::Torch => w.data.clone(),
-            WeightLayout::Packed { cout } => {
-                let k = g.ktot();
-                let c4 = cout.div_ceil(4) * 4;
-                let mut t = vec![0.0; cout * k];
-                for co in 0..cout {
-                    for r in 0..k {
-                        t[co * k + r] = w.data[r * c4 + co];
-                    }
-                }
-                t
-            }
-        }
+        torch_layout(self.weight, w, g.ktot())
     }
 
     /// The dispatch for images n0..n0 + nb with its params and constants, bindings still to add.
@@ -669,11 +656,11 @@ impl Conv2d {
             ),
         ];
         if tile == ConvTile::Subgroup8 {
-            p.epilogue = epilogue_bits(self.act_code(), self.bias, self.residual);
+            p.epilogue = epilogue_bits(self.act.code(), self.bias, self.residual);
             flags.push(("RUNTIME_EPILOGUE", 1));
         } else {
             flags.extend([
-                ("ACT", self.act_code()),
+                ("ACT", self.act.code()),
                 ("HAS_BIAS", self.bias as u32),
                 ("HAS_RES", self.residual as u32),
             ]);
@@ -720,10 +707,6 @@ impl Conv2d {
         }
         d
     }
-
-    fn act_code(&self) -> u32 {
-        act_code(self.act)
-    }
 }
 
 /// Picks the subgroup entry for `pixels` x `cout` outputs (the block that wastes fewest channels,
@@ -764,16 +747,21 @@ fn sg_per_workgroup(tiles: u64) -> u32 {
     }
 }
 
-fn act_code(act: UnaryKind) -> u32 {
-    match act {
-        UnaryKind::Identity => 0,
-        UnaryKind::Silu => 1,
-        UnaryKind::GeluErf => 2,
-        UnaryKind::GeluTanh => 3,
-        UnaryKind::QuickGelu => 4,
-        UnaryKind::Affine { .. } => 5,
-        UnaryKind::Relu => 6,
-        UnaryKind::Sigmoid => 7,
+/// A conv weight of `k` reduction rows per output channel in PyTorch layout [Cout, k], flat,
+/// whatever layout the op takes (the CPU references' view).
+fn torch_layout(layout: WeightLayout, w: &HostTensor, k: usize) -> Vec<f32> {
+    match layout {
+        WeightLayout::Torch => w.data.clone(),
+        WeightLayout::Packed { cout } => {
+            let c4 = cout.div_ceil(4) * 4;
+            let mut t = vec![0.0; cout * k];
+            for co in 0..cout {
+                for r in 0..k {
+                    t[co * k + r] = w.data[r * c4 + co];
+                }
+            }
+            t
+        }
     }
 }
 
@@ -1042,20 +1030,7 @@ impl TemporalConv1d {
 
     /// The weight in PyTorch layout [Cout, Cin, kt], flat.
     fn torch_weight(&self, w: &HostTensor, g: &TGeom) -> Vec<f32> {
-        match self.weight {
-            WeightLayout::Torch => w.data.clone(),
-            WeightLayout::Packed { cout } => {
-                let k = g.cin * g.kt;
-                let c4 = cout.div_ceil(4) * 4;
-                let mut t = vec![0.0; cout * k];
-                for co in 0..cout {
-                    for r in 0..k {
-                        t[co * k + r] = w.data[r * c4 + co];
-                    }
-                }
-                t
-            }
-        }
+        torch_layout(self.weight, w, g.cin * g.kt)
     }
 }
 
