@@ -3,11 +3,12 @@
 # label, active_region, planner, planner_no_ar, export. Every stage resumes, and is skipped
 # when its output exists: rerun the same command after an interruption.
 #
-#   ARDUP_DATA_ROOT=DATA ARDUP_RUNS=RUNS PYTHON=venv/bin/python ARDUP_BIN=target/release/ardup-gpu \
-#     nohup nice -n 19 python/scripts/train_all.sh >> RUNS/train_all.log 2>&1 &
+#   ARDUP_DATA_ROOT=DATA PYTHON=venv/bin/python ARDUP_BIN=target/release/ardup-gpu \
+#     nohup nice -n 19 python/scripts/train_all.sh >> DATA/train_all.log 2>&1 &
 #
-# ARDUP_DATA_ROOT: holds train/ (sim collect) and train_labels/; ARDUP_RUNS: one folder per model
-# (or --data, --labels, --runs).
+# ARDUP_DATA_ROOT: holds train/ (sim collect, regenerable). ARDUP_RUNS: one folder per model and
+# labels/ (default: the committed python/runs; commit what its .gitignore lets through after a
+# stage finishes, so the next checkout resumes there). Or --data, --labels, --runs.
 # PYTHON: an interpreter with torch (default: python/.venv/bin/python, else python3).
 # ARDUP_BIN: the ardup-gpu binary (default: target/release/ardup-gpu, else ardup-gpu on PATH).
 # Extra arguments go to the driver (--data, --labels, --runs, --config, --only, ...);

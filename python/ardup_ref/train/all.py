@@ -88,13 +88,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ardup_ref.train.all", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bin", default=os.environ.get("ARDUP_BIN", "ardup-gpu"))
-    # Data and runs live outside the repository, so they outlast a checkout: by flag, or from
-    # ARDUP_DATA_ROOT (DATA_ROOT/train, DATA_ROOT/train_labels) and ARDUP_RUNS.
+    # The collected clips (about 1 GB, regenerated bit for bit by the collect stage in under a
+    # minute) live outside the repository: --data or ARDUP_DATA_ROOT/train. Runs default to the
+    # committed python/runs, because a session's machine does not outlast it: finished models,
+    # their logs and the label masks are committed there (python/runs/.gitignore), and a fresh
+    # checkout resumes the chain at the first unfinished stage.
     data_root = os.environ.get("ARDUP_DATA_ROOT")
-    runs = os.environ.get("ARDUP_RUNS")
+    runs = Path(os.environ.get("ARDUP_RUNS") or PY_ROOT / "runs")
     ap.add_argument("--data", type=Path, default=Path(data_root) / "train" if data_root else None)
-    ap.add_argument("--labels", type=Path, default=Path(data_root) / "train_labels" if data_root else None)
-    ap.add_argument("--runs", type=Path, default=Path(runs) if runs else None)
+    ap.add_argument("--runs", type=Path, default=runs)
+    ap.add_argument("--labels", type=Path, default=None, help="label chunks (default: RUNS/labels)")
     ap.add_argument("--config", type=Path, default=PY_ROOT / "scripts" / "train_all.json")
     ap.add_argument("--instances", type=int, default=2500, help="task instances to collect")
     ap.add_argument("--size", type=int, default=64)
@@ -102,9 +105,10 @@ def main(argv=None) -> int:
     ap.add_argument("--only", help="comma-separated stages to run (default: all)")
     ap.add_argument("--status", action="store_true", help="print each stage's progress and ETA, run nothing")
     args = ap.parse_args(argv)
-    missing = [f"--{k}" for k in ("data", "labels", "runs") if getattr(args, k) is None]
-    if missing:
-        ap.error(f"{', '.join(missing)} not given: pass them, or set ARDUP_DATA_ROOT and ARDUP_RUNS")
+    if args.labels is None:
+        args.labels = args.runs / "labels"
+    if args.data is None:
+        ap.error("--data not given: pass it, or set ARDUP_DATA_ROOT")
     if args.status:
         return print_status(args)
     py = sys.executable
