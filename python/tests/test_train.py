@@ -325,3 +325,33 @@ def test_foreground_weight_marks_objects_and_raises_the_cost_of_losing_them():
     model = task.build()
     g = torch.Generator().manual_seed(0)
     assert torch.isfinite(task.loss(model, task.batch(g, 4), g))
+
+
+def test_object_centred_crops_contain_the_object_and_shrink_the_latent():
+    from ardup_ref.train.vae import crop_windows
+
+    x = torch.full((6, 3, 32, 32), -0.6)
+    x[:, 1, 26:29, 2:5] = 0.9  # a green block near the bottom-left corner
+    x[5] = -0.6  # one frame of bare table: falls back to a uniform window
+    g = torch.Generator().manual_seed(0)
+    crops = crop_windows(x, 8, 1.0, g)
+    assert crops.shape == (6, 3, 8, 8)
+    for c in crops[:5]:
+        assert (c[1] > 0).sum() == 9  # the whole block, clamped inside the frame
+    task = VAETask(synthetic_frames(8), tiny_vae_config(), fg_weight=10.0, crop=8, crop_fg=0.5)
+    xb, noise = task.batch(g, 4)
+    f = tiny_vae_config().downsample_factor
+    assert xb.shape[-2:] == (8, 8) and noise.shape[-2:] == (8 // f, 8 // f)
+    assert torch.isfinite(task.loss(task.build(), (xb, noise), g))
+    with pytest.raises(ValueError, match="multiple of the downsample factor"):
+        VAETask(synthetic_frames(8), tiny_vae_config(), crop=f + 1)
+
+
+def test_auto_precision_is_fp32_without_avx512(monkeypatch):
+    from ardup_ref.train.common import resolve_precision
+
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    assert resolve_precision("auto") == "fp32"
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert resolve_precision("auto") == "bf16"
+    assert resolve_precision("fp32") == "fp32"

@@ -29,7 +29,7 @@ def parse(argv):
     ap.add_argument("--steps", type=int)
     ap.add_argument("--batch", type=int)
     ap.add_argument("--lr", type=float)
-    ap.add_argument("--precision", choices=["bf16", "fp32"])
+    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"])
     ap.add_argument("--threads", type=int)
     ap.add_argument("--seed", type=int)
     ap.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")

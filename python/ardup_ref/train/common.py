@@ -36,7 +36,10 @@ class TrainConfig:
     betas: tuple = (0.9, 0.999)
     grad_clip: float = 1.0
     ema_decay: float = 0.999
-    precision: str = "bf16"  # "bf16" (CPU autocast, fp32 master weights) or "fp32"
+    # "bf16" (CPU autocast, fp32 master weights), "fp32", or "auto": bf16 where the CPU has
+    # AVX-512 (SkylakeX: 1.8-2.7x faster than fp32), fp32 elsewhere (AVX2-only EPYC: bf16
+    # autocast ran VAE and planner steps 10-20x slower than fp32; train_bench.py).
+    precision: str = "auto"
     checkpoint_every: int = 500
     log_every: int = 25
     seed: int = 0
@@ -51,6 +54,14 @@ class TrainConfig:
         d = asdict(self)
         d["betas"] = list(self.betas)
         return d
+
+
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bf16" on CPUs whose PyTorch kernels use AVX-512 (or better), else "fp32"."""
+    if precision != "auto":
+        return precision
+    capability = torch.backends.cpu.get_cpu_capability()
+    return "bf16" if capability.startswith(("AVX512", "AMX")) else "fp32"
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -297,11 +308,12 @@ class Trainer:
 
     # -- loop ----------------------------------------------------------------
     def _autocast(self):
-        if self.cfg.precision == "bf16":
+        precision = resolve_precision(self.cfg.precision)
+        if precision == "bf16":
             return torch.autocast("cpu", dtype=torch.bfloat16)
-        if self.cfg.precision == "fp32":
+        if precision == "fp32":
             return torch.autocast("cpu", enabled=False)
-        raise ValueError(f"precision must be bf16 or fp32, got {self.cfg.precision!r}")
+        raise ValueError(f"precision must be auto, bf16 or fp32, got {self.cfg.precision!r}")
 
     def train_step(self) -> float:
         for g in self.opt.param_groups:
@@ -326,6 +338,9 @@ class Trainer:
         window, t_window, t0 = [], time.time(), time.time()
         code = 0
         tuner = ThreadTuner(self.cfg.threads, self.cfg.probe_every, self.quiet)
+        if not self.quiet:
+            print(f"{self.task.name}: precision {resolve_precision(self.cfg.precision)} "
+                  f"(CPU {torch.backends.cpu.get_cpu_capability()})", flush=True)
         with StopFlag() as stop:
             while self.step < end:
                 ts = time.time()

@@ -65,19 +65,50 @@ def vae_loss(model: AutoencoderKL, x: torch.Tensor, noise: torch.Tensor, edge_we
     return total, l1, kl
 
 
+def crop_windows(x: torch.Tensor, crop: int, p_foreground: float, gen: torch.Generator) -> torch.Tensor:
+    """[N, 3, H, W] -> [N, 3, crop, crop]: per image, with probability p_foreground a window
+    centred (then clamped inside the frame) on a uniformly drawn foreground pixel, otherwise a
+    uniform window. Images without foreground get a uniform window."""
+    n, _, h, w = x.shape
+    fg = foreground_mask(x)[:, 0].flatten(1)  # [N, H*W]
+    use_fg = torch.rand(n, generator=gen) < p_foreground
+    top = torch.randint(0, h - crop + 1, (n,), generator=gen)
+    left = torch.randint(0, w - crop + 1, (n,), generator=gen)
+    has_fg = fg.sum(1) > 0
+    pick = use_fg & has_fg
+    if pick.any():
+        centre = torch.multinomial(fg[pick], 1, generator=gen)[:, 0]
+        top[pick] = (centre // w - crop // 2).clamp(0, h - crop)
+        left[pick] = (centre % w - crop // 2).clamp(0, w - crop)
+    return torch.stack([x[i, :, t : t + crop, l : l + crop] for i, (t, l) in enumerate(zip(top.tolist(), left.tolist()))])
+
+
 class VAETask(Task):
     name = "vae"
 
     def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None,
-                 edge_weight: float = 0.0, fg_weight: float = 0.0):
-        """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips)."""
+                 edge_weight: float = 0.0, fg_weight: float = 0.0, crop: int = 0, crop_fg: float = 0.0):
+        """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips).
+
+        crop > 0 trains on crop x crop windows (a multiple of the downsample factor; the VAE is
+        fully convolutional and its attention size-agnostic), each centred on a random
+        foreground pixel with probability crop_fg, else placed uniformly. Pixel cost is what
+        limits CPU training, and the table is learnt in a few hundred steps: object-centred
+        windows spend the pixels on the objects the instructions name."""
         self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
         self.edge_weight = edge_weight
         self.fg_weight = fg_weight
         self.cfg = cfg or default_vae_config()
         self._summary = summary or {}
         f = self.cfg.downsample_factor
-        self.latent_hw = (self.frames.shape[1] // f, self.frames.shape[2] // f)
+        side = self.frames.shape[1]
+        if crop and (crop % f or not f <= crop <= side):
+            raise ValueError(f"vae crop {crop}: expected a multiple of the downsample factor {f} in [{f}, {side}]")
+        if not 0.0 <= crop_fg <= 1.0:
+            raise ValueError(f"vae crop_fg {crop_fg}: expected a probability in [0, 1]")
+        self.crop, self.crop_fg = (0 if crop == side else crop), crop_fg
+        hw = (crop, crop) if self.crop else self.frames.shape[1:3]
+        self.latent_hw = (hw[0] // f, hw[1] // f)
 
     def build(self):
         return AutoencoderKL(self.cfg)
@@ -85,6 +116,8 @@ class VAETask(Task):
     def batch(self, gen, size):
         idx = torch.randint(0, self.frames.shape[0], (size,), generator=gen)
         x = to_unit_range(self.frames[idx])
+        if self.crop:
+            x = crop_windows(x, self.crop, self.crop_fg, gen)
         noise = torch.randn((size, self.cfg.latent_channels, *self.latent_hw), generator=gen)
         return x, noise
 
@@ -94,7 +127,8 @@ class VAETask(Task):
         return total
 
     def summary(self):
-        return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, "fg_weight": self.fg_weight, **self._summary}
+        return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, "fg_weight": self.fg_weight,
+                "crop": self.crop, "crop_fg": self.crop_fg, **self._summary}
 
 
 @torch.no_grad()
