@@ -355,3 +355,16 @@ def test_auto_precision_is_fp32_without_avx512(monkeypatch):
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
     assert resolve_precision("auto") == "bf16"
     assert resolve_precision("fp32") == "fp32"
+
+
+def test_full_frame_steps_keep_the_pixel_count_of_a_crop_step():
+    f = tiny_vae_config().downsample_factor
+    task = VAETask(synthetic_frames(8), tiny_vae_config(), crop=S // 2, full_frac=1.0)
+    g = torch.Generator().manual_seed(0)
+    x, noise = task.batch(g, 8)
+    assert x.shape == (2, 3, S, S) and noise.shape[-2:] == (S // f, S // f)
+    task.full_frac = 0.0
+    x, _ = task.batch(g, 8)
+    assert x.shape == (8, 3, S // 2, S // 2)
+    with pytest.raises(ValueError, match="full_frac"):
+        VAETask(synthetic_frames(8), tiny_vae_config(), crop=S // 2, full_frac=1.5)

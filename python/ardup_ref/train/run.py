@@ -98,7 +98,8 @@ def run_vae(args) -> int:
     task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)},
                    edge_weight=float(cfg.extra.get("edge_weight", 0.0)),
                    fg_weight=float(cfg.extra.get("fg_weight", 0.0)),
-                   crop=int(cfg.extra.get("crop", 0)), crop_fg=float(cfg.extra.get("crop_fg", 0.0)))
+                   crop=int(cfg.extra.get("crop", 0)), crop_fg=float(cfg.extra.get("crop_fg", 0.0)),
+                   full_frac=float(cfg.extra.get("full_frac", 0.0)))
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()

@@ -87,14 +87,19 @@ class VAETask(Task):
     name = "vae"
 
     def __init__(self, frames_u8: np.ndarray, cfg: VAEConfig | None = None, summary: dict | None = None,
-                 edge_weight: float = 0.0, fg_weight: float = 0.0, crop: int = 0, crop_fg: float = 0.0):
+                 edge_weight: float = 0.0, fg_weight: float = 0.0, crop: int = 0, crop_fg: float = 0.0,
+                 full_frac: float = 0.0):
         """frames_u8 [M, S, S, 3]: the training frames (all frames of the training clips).
 
         crop > 0 trains on crop x crop windows (a multiple of the downsample factor; the VAE is
         fully convolutional and its attention size-agnostic), each centred on a random
         foreground pixel with probability crop_fg, else placed uniformly. Pixel cost is what
         limits CPU training, and the table is learnt in a few hundred steps: object-centred
-        windows spend the pixels on the objects the instructions name."""
+        windows spend the pixels on the objects the instructions name. With probability
+        full_frac a step instead takes whole frames, as many as hold the same pixels: the
+        encoder and decoder normalise each image over all its pixels (group norm), so a model
+        that only saw object-rich windows shifted the table colour of whole frames (crops only,
+        step 2000: 14.3 levels off over whole frames, 15.5 on the moved objects)."""
         self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
         self.edge_weight = edge_weight
         self.fg_weight = fg_weight
@@ -106,7 +111,9 @@ class VAETask(Task):
             raise ValueError(f"vae crop {crop}: expected a multiple of the downsample factor {f} in [{f}, {side}]")
         if not 0.0 <= crop_fg <= 1.0:
             raise ValueError(f"vae crop_fg {crop_fg}: expected a probability in [0, 1]")
-        self.crop, self.crop_fg = (0 if crop == side else crop), crop_fg
+        if not 0.0 <= full_frac <= 1.0:
+            raise ValueError(f"vae full_frac {full_frac}: expected a probability in [0, 1]")
+        self.crop, self.crop_fg, self.full_frac = (0 if crop == side else crop), crop_fg, full_frac
         hw = (crop, crop) if self.crop else self.frames.shape[1:3]
         self.latent_hw = (hw[0] // f, hw[1] // f)
 
@@ -114,11 +121,16 @@ class VAETask(Task):
         return AutoencoderKL(self.cfg)
 
     def batch(self, gen, size):
+        crop = self.crop
+        if crop and self.full_frac > 0 and float(torch.rand((), generator=gen)) < self.full_frac:
+            side = self.frames.shape[1]
+            size, crop = max(1, size * crop * crop // (side * side)), 0
         idx = torch.randint(0, self.frames.shape[0], (size,), generator=gen)
         x = to_unit_range(self.frames[idx])
-        if self.crop:
-            x = crop_windows(x, self.crop, self.crop_fg, gen)
-        noise = torch.randn((size, self.cfg.latent_channels, *self.latent_hw), generator=gen)
+        if crop:
+            x = crop_windows(x, crop, self.crop_fg, gen)
+        f = self.cfg.downsample_factor
+        noise = torch.randn((size, self.cfg.latent_channels, x.shape[-2] // f, x.shape[-1] // f), generator=gen)
         return x, noise
 
     def loss(self, model, batch, gen):
@@ -128,7 +140,7 @@ class VAETask(Task):
 
     def summary(self):
         return {"frames": int(self.frames.shape[0]), "edge_weight": self.edge_weight, "fg_weight": self.fg_weight,
-                "crop": self.crop, "crop_fg": self.crop_fg, **self._summary}
+                "crop": self.crop, "crop_fg": self.crop_fg, "full_frac": self.full_frac, **self._summary}
 
 
 @torch.no_grad()
