@@ -79,14 +79,7 @@ fn run_plan(args: &BenchArgs) -> anyhow::Result<()> {
         "plan on {}: {} DDIM steps per sampler, median of {} warm plans (graphs built in {:.0} ms)",
         t.adapter, t.steps, t.runs, t.compile_ms
     );
-    for stage in [
-        "encode",
-        "text",
-        "active_region",
-        "planner",
-        "idm",
-        "decode",
-    ] {
+    for stage in ardup_gpu::pipeline::STAGES {
         if let Some(ms) = t.stage_ms.get(stage) {
             println!("  {stage:<14} {ms:>9.1} ms");
         }

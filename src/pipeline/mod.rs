@@ -34,6 +34,16 @@ use crate::models::unet::UNet;
 use crate::models::vae::{Half, IMAGE, LATENT};
 use crate::ops::random::RandomNormal;
 use crate::tensor::{HostTensor, TensorDesc};
+
+/// A plan's stages in execution order, the keys of every per-stage time table.
+pub const STAGES: [&str; 6] = [
+    "encode",
+    "text",
+    "active_region",
+    "planner",
+    "idm",
+    "decode",
+];
 pub use models::{DefaultConfigs, Models, ACTION_DIM, ACTION_NAMES, ACTION_UNITS, HORIZON};
 
 #[derive(Debug, Clone)]

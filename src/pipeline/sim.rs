@@ -101,16 +101,8 @@ pub fn run_episode(
 }
 
 fn stages_json(plans: &[Plan]) -> Value {
-    let stage_names = [
-        "encode",
-        "text",
-        "active_region",
-        "planner",
-        "idm",
-        "decode",
-    ];
     let mut per = serde_json::Map::new();
-    for name in stage_names {
+    for name in super::STAGES {
         let ms: f64 = plans
             .iter()
             .flat_map(|p| &p.stages)
