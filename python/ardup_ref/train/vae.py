@@ -114,8 +114,6 @@ class VAETask(Task):
         if not 0.0 <= full_frac <= 1.0:
             raise ValueError(f"vae full_frac {full_frac}: expected a probability in [0, 1]")
         self.crop, self.crop_fg, self.full_frac = (0 if crop == side else crop), crop_fg, full_frac
-        hw = (crop, crop) if self.crop else self.frames.shape[1:3]
-        self.latent_hw = (hw[0] // f, hw[1] // f)
 
     def build(self):
         return AutoencoderKL(self.cfg)
