@@ -152,6 +152,15 @@ fn plan_writes_every_file_with_guidance_and_samples() {
     for s in ["encode", "active_region", "planner", "idm", "decode"] {
         assert!(report["stages"][s]["ms"].as_f64().unwrap() > 0.0, "{s}");
     }
+    // The samplers report their host-side cost per step, recorded once for the whole loop.
+    for s in ["active_region", "planner"] {
+        let st = &report["stages"][s];
+        let per_step = st["cpu_ms_per_step"].as_f64().unwrap_or(-1.0);
+        let total = st["cpu_total_ms_per_step"].as_f64().unwrap_or(-1.0);
+        assert!(per_step > 0.0 && total >= per_step, "{s}: {st}");
+        assert!(st["dispatches"].as_u64().unwrap_or(0) > 0, "{s}: {st}");
+    }
+    assert!(report["stages"]["encode"].get("cpu_ms_per_step").is_none());
     assert_eq!(
         logs.iter()
             .filter(|l| l.contains("RANDOM-INITIALISED"))

@@ -94,6 +94,8 @@ pub struct SampleTiming {
     pub submit_ms: f64,
     pub gpu_wait_ms: f64,
     pub dispatches: usize,
+    /// The compiled loop's peak device memory (the memory plan's arena high-water mark).
+    pub peak_bytes: u64,
 }
 
 impl SampleTiming {
@@ -338,6 +340,7 @@ impl Sampler {
             submit_ms: ms(t3, t4),
             gpu_wait_ms: ms(t4, t5),
             dispatches: exe.dispatch_count(),
+            peak_bytes: exe.memory().peak_bytes(),
         };
         Ok((out, timing))
     }

@@ -23,7 +23,7 @@ pub mod sim;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use crate::diffusion::sampler::{Method, Noise, Sampler, SamplerConfig};
+use crate::diffusion::sampler::{Denoiser, Method, SampleTiming, Sampler, SamplerConfig};
 use crate::diffusion::schedule::Schedule;
 use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
@@ -32,8 +32,7 @@ use crate::graph::{Executable, Graph};
 use crate::models::idm::latent_pairs;
 use crate::models::unet::UNet;
 use crate::models::vae::{Half, IMAGE, LATENT};
-use crate::ops::random::RandomNormal;
-use crate::tensor::{HostTensor, TensorDesc};
+use crate::tensor::{HostTensor, Tensor};
 
 /// A plan's stages in execution order, the keys of every per-stage time table.
 pub const STAGES: [&str; 6] = [
@@ -77,6 +76,9 @@ pub struct StageReport {
     pub ms: f64,
     pub steps: usize,
     pub peak_bytes: u64,
+    /// The sampling stages' host-side cost (graph build, compile, recording, submit, wait).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sampling: Option<SampleTiming>,
 }
 
 /// Everything one plan produced. Tensors are host copies; images are in [-1, 1].
@@ -204,7 +206,7 @@ pub fn plan(
     let t = Instant::now();
     let psi_cond = batch::cond_channels(&models.active_region.cfg, "active-region weights")?;
     let psi_x_cond = batch::build_x_cond(&psi_cond, None, &z0k)?;
-    let (o, mem) = sample(
+    let (o, timing) = sample(
         gpu,
         &models.active_region,
         opts,
@@ -212,7 +214,7 @@ pub fn plan(
         &textk,
         mix_seed(opts.seed, 1),
     )?;
-    stages.push(stage("active_region", t, opts.steps, mem));
+    stages.push(sampling_stage("active_region", t, timing));
     progress("active_region", opts.steps);
     let [_, _, l, h, w] = five(&o.shape)?;
     let o = o.reshape([k, l, h, w])?;
@@ -220,7 +222,7 @@ pub fn plan(
     let t = Instant::now();
     let phi_cond = batch::cond_channels(&models.planner.cfg, "planner weights")?;
     let cond = batch::build_x_cond(&phi_cond, Some(&o), &z0k)?;
-    let (latents, mem) = sample(
+    let (latents, timing) = sample(
         gpu,
         &models.planner,
         opts,
@@ -228,7 +230,7 @@ pub fn plan(
         &textk,
         mix_seed(opts.seed, 2),
     )?;
-    stages.push(stage("planner", t, opts.steps, mem));
+    stages.push(sampling_stage("planner", t, timing));
     progress("planner", opts.steps);
 
     let t = Instant::now();
@@ -274,6 +276,14 @@ fn stage(name: &str, t: Instant, steps: usize, peak_bytes: u64) -> StageReport {
         ms: t.elapsed().as_secs_f64() * 1e3,
         steps,
         peak_bytes,
+        sampling: None,
+    }
+}
+
+fn sampling_stage(name: &str, t: Instant, timing: SampleTiming) -> StageReport {
+    StageReport {
+        sampling: Some(timing),
+        ..stage(name, t, timing.steps, timing.peak_bytes)
     }
 }
 
@@ -347,7 +357,7 @@ fn concat_channels(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
 }
 
 /// The whole DDIM loop of `unet` as one graph and one submit; returns x0 [K, F, L, h, w] and
-/// the graph's peak device memory.
+/// the loop's host-side timing and peak device memory.
 fn sample(
     gpu: &Gpu,
     unet: &UNet,
@@ -355,7 +365,7 @@ fn sample(
     x_cond: Option<&HostTensor>,
     text: &HostTensor,
     seed: u64,
-) -> Result<(HostTensor, u64)> {
+) -> Result<(HostTensor, SampleTiming)> {
     let sampler = sampler_for(unet, opts)?;
     let dtype = unet.dtype;
     let k = text.shape[0];
@@ -372,28 +382,21 @@ fn sample(
             ))
         }
     };
-    let mut g = Graph::new();
-    let c = x_cond.map(|c| g.input("x_cond", TensorDesc::new(c.shape.clone(), dtype)));
-    let e = g.input("text", TensorDesc::new(text.shape.clone(), dtype));
-    let cond = UNetCond {
-        x_cond: c,
-        text_emb: Some(e),
-        ..UNetCond::default()
-    };
+    let shape = [k, unet.cfg.frames, unet.cfg.out_channels, h, w];
     let uncond = sampler.guided().then_some(Uncond::Zero);
-    let model = UNetDenoiser::new(gpu, unet, &mut g, k, cond, uncond)?;
-    let shape = vec![k, unet.cfg.frames, unet.cfg.out_channels, h, w];
-    let x_t = g.op("x_T", RandomNormal::new(shape, dtype, seed, 0), &[])?;
-    let (x0, _) = sampler.build(&mut g, &model, x_t, &Noise::Seeded(seed))?;
-    g.output("x0", x0);
-    let exe = g.compile(gpu)?;
-    if let Some(c) = x_cond {
-        exe.set_input(gpu, "x_cond", c)?;
-    }
-    exe.set_input(gpu, "text", text)?;
-    exe.run(gpu)?;
-    let out = exe.output("x0")?.download(gpu)?;
-    Ok((out, exe.memory().peak_bytes()))
+    sampler.sample(gpu, &shape, dtype, seed, |g: &mut Graph| {
+        let c = x_cond
+            .map(|c| Ok::<_, Error>(g.constant("x_cond", Tensor::upload(gpu, c, dtype)?)))
+            .transpose()?;
+        let e = g.constant("text", Tensor::upload(gpu, text, dtype)?);
+        let cond = UNetCond {
+            x_cond: c,
+            text_emb: Some(e),
+            ..UNetCond::default()
+        };
+        let model = UNetDenoiser::new(gpu, unet, g, k, cond, uncond)?;
+        Ok(Box::new(model) as Box<dyn Denoiser + '_>)
+    })
 }
 
 /// Actions of every sample in one batch: pairs of [z0, x1..x6] -> [K, 6, 7].

@@ -15,6 +15,7 @@ use serde_json::{json, Value};
 use super::models::{self, DefaultConfigs, Models};
 use super::output::{self, OutDir};
 use super::{image_to_tensor, plan, validate, Plan, PlanOptions, Progress};
+use crate::diffusion::SampleTiming;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::sim::env::Env;
@@ -116,7 +117,23 @@ fn stages_json(plans: &[Plan]) -> Value {
             .map(|s| s.peak_bytes)
             .max()
             .unwrap_or(0);
-        per.insert(name.into(), json!({ "ms": ms, "peak_gpu_bytes": peak }));
+        let mut entry = json!({ "ms": ms, "peak_gpu_bytes": peak });
+        let sampled: Vec<_> = plans
+            .iter()
+            .flat_map(|p| &p.stages)
+            .filter(|s| s.name == name)
+            .filter_map(|s| s.sampling)
+            .collect();
+        if !sampled.is_empty() {
+            let mean = |f: fn(&SampleTiming) -> f64| {
+                sampled.iter().map(f).sum::<f64>() / sampled.len() as f64
+            };
+            entry["cpu_ms_per_step"] = json!(mean(SampleTiming::cpu_ms_per_step));
+            entry["cpu_total_ms_per_step"] = json!(mean(SampleTiming::cpu_total_ms_per_step));
+            entry["gpu_wait_ms"] = json!(mean(|t| t.gpu_wait_ms));
+            entry["dispatches"] = json!(sampled[0].dispatches);
+        }
+        per.insert(name.into(), entry);
     }
     Value::Object(per)
 }
