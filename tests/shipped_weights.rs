@@ -6,16 +6,23 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use ardup_gpu::models::idm::{IdmConfig, LatentIdm};
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
-use ardup_gpu::pipeline::models::VAE_FILE;
+use ardup_gpu::pipeline::models::{IDM_FILE, VAE_FILE};
 use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb};
+use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::env::Env;
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
+use ardup_gpu::tensor::{DType, HostTensor};
 use common::gpu;
 
 /// Side of the frames the default models were trained on (`sim collect --size 64`).
 const SIZE: usize = 64;
+
+/// Mean |IDM action - oracle action| / dataset std that the shipped IDM must stay under on the
+/// held-out demonstrations (see the test for the measured values).
+const IDM_LIMIT: f32 = 0.3;
 
 fn shipped(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -60,6 +67,68 @@ fn shipped_vae_reconstructs_held_out_scenes() {
         assert!(
             l1 < 8.0,
             "{}: reconstruction L1 {l1:.2} levels",
+            task.name()
+        );
+    }
+}
+
+#[test]
+fn shipped_idm_is_f16_with_its_training_metadata() {
+    let w = WeightFile::open(shipped(IDM_FILE)).unwrap_or_else(|e| panic!("{e}"));
+    let m = w.meta();
+    assert_eq!(m.component.as_deref(), Some("idm"));
+    assert_eq!(m.dtype.as_deref(), Some("f16"));
+    let cfg = IdmConfig::from_weights(&w).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(cfg.latent_size, [SIZE / 4, SIZE / 4]);
+    // Action statistics come from the training set: a real std per dimension, not a placeholder.
+    assert!(
+        cfg.action_std.iter().all(|s| *s > 0.0 && *s != 1.0),
+        "{:?}",
+        cfg.action_std
+    );
+}
+
+/// Mean |IDM action - oracle action| / dataset std over the steps of oracle demonstrations of
+/// the held-out test tasks, with the frames encoded by the shipped VAE.
+#[test]
+fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
+    let vae = Vae::open(shipped(VAE_FILE), VaeOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    let idm =
+        LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let std = idm.config.action_std.clone();
+    for (i, task) in TEST_SUITE.iter().enumerate() {
+        let (episodes, _) = demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE).expect("demo");
+        let ep = &episodes[0];
+        let frames: Vec<HostTensor> = (0..ep.actions.len() + 1)
+            .map(|k| {
+                let f = ep.frame(k);
+                image_to_tensor(f.width, f.height, &f.data).unwrap()
+            })
+            .collect();
+        let latents: Vec<f32> = frames
+            .iter()
+            .flat_map(|x| vae.encode(gpu(), x).unwrap().data)
+            .collect();
+        let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
+        let pred = idm
+            .plan_actions(gpu(), &z)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let err: f32 = ep
+            .actions
+            .iter()
+            .flatten()
+            .zip(&pred.data)
+            .enumerate()
+            .map(|(j, (gt, p))| (gt - p).abs() / std[j % 7])
+            .sum::<f32>()
+            / pred.data.len() as f32;
+        eprintln!("{}: normalised action MAE {err:.3}", task.name());
+        // Measured: 0.140 (put-block-in-bowl), 0.171 (packing unseen objects), 0.084 (packing
+        // pairs, unseen colours). Predicting the dataset mean scores 0.487 over the training
+        // clips (suction alone 1.0), and a random or mis-loaded IDM does worse than that.
+        assert!(
+            err < IDM_LIMIT,
+            "{}: normalised action MAE {err:.3}",
             task.name()
         );
     }
