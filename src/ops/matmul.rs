@@ -497,13 +497,21 @@ fn cpu_gflops(m: usize, n: usize, k: usize, trans_b: bool) -> f64 {
 }
 
 #[cfg(feature = "blas")]
-const BASELINE: &str = "openblas";
+pub(crate) const BASELINE: &str = "openblas";
 #[cfg(not(feature = "blas"))]
-const BASELINE: &str = "matrixmultiply";
+pub(crate) const BASELINE: &str = "matrixmultiply";
 
 /// Row-major `c = a b` (`b` stored [N, K] when `trans_b`).
 #[cfg(feature = "blas")]
-fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], trans_b: bool, c: &mut [f32]) {
+pub(crate) fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    trans_b: bool,
+    c: &mut [f32],
+) {
     use cblas_sys::{cblas_sgemm, CBLAS_LAYOUT, CBLAS_TRANSPOSE};
     let (tb, ldb) = if trans_b {
         (CBLAS_TRANSPOSE::CblasTrans, k)
@@ -532,7 +540,15 @@ fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], trans_b: bool, c: &
 }
 
 #[cfg(not(feature = "blas"))]
-fn sgemm(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], trans_b: bool, c: &mut [f32]) {
+pub(crate) fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    trans_b: bool,
+    c: &mut [f32],
+) {
     let (rsb, csb) = if trans_b {
         (1, k as isize)
     } else {
