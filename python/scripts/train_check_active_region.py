@@ -1,0 +1,105 @@
+"""Does the trained active-region model pick the right object? PyTorch samples psi on held-out
+validation clips and compares the decoded active region with the simulator's ground-truth mask.
+
+    python scripts/train_check_active_region.py --run RUNS/active_region --vae RUNS/vae/vae.safetensors \
+        --data DATA [--n 64 --steps 20 --seed 0] [--png OUT.png]
+
+For each clip: z0 = VAE(x0); o = psi's DDIM sample (eta 0, no guidance, as `plan` runs it);
+decoded o; predicted mask = pixels whose mean |o - white| exceeds --thresh. Prints one JSON
+object: mean IoU against the ground truth, the share of clips with IoU > 0.5, and two points of
+reference: the IoU of the "every non-table pixel" mask (what a region that ignores the
+instruction would score) and, over the labelled training clips, the pseudo labels' own IoU
+against the ground truth (the ceiling psi was trained towards). --png writes a picture of the
+first eight clips: x0 | sampled o | ground-truth o.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ardup_ref import data as D  # noqa: E402
+from ardup_ref.diffusion import ddim_sample, make_schedule  # noqa: E402
+from ardup_ref.export import load_component  # noqa: E402
+from ardup_ref.train.prep import text_embeddings  # noqa: E402
+from ardup_ref.unet import build_input  # noqa: E402
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-image IoU of boolean masks [N, S, S]; 1 where both are empty."""
+    inter = (a & b).reshape(len(a), -1).sum(1)
+    union = (a | b).reshape(len(a), -1).sum(1)
+    return np.where(union == 0, 1.0, inter / np.maximum(union, 1))
+
+
+def foreground(frames_u8: np.ndarray, thresh: float) -> np.ndarray:
+    """Pixels that differ from each frame's median (table) colour: every object and the arm."""
+    f = frames_u8.astype(np.float32) / 255.0
+    med = np.median(f.reshape(len(f), -1, 3), axis=1)[:, None, None, :]
+    return np.abs(f - med).mean(-1) > thresh
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--vae", type=Path, required=True)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--labels", type=Path, default=None, help="pseudo-label folder (default RUN/../labels)")
+    ap.add_argument("--n", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--thresh", type=float, default=0.1)
+    ap.add_argument("--png", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    labels = args.labels or args.run.parent / "labels"
+    try:
+        psi, _ = load_component(args.run / f"{args.run.name}.safetensors")
+        vae, _ = load_component(args.vae)
+        ds = D.load_dataset(args.data, labels_dirs=sorted(p for p in labels.glob("chunk_*") if p.is_dir()))
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    _, val = D.split_indices(ds.instances)
+    idx = val[:: max(1, len(val) // args.n)][: args.n]
+    cfg = psi.cfg
+    g = torch.Generator().manual_seed(args.seed)
+    with torch.no_grad():
+        z0 = vae.encode(D.to_unit_range(ds.frames[idx, 0])).float()
+        text = text_embeddings([ds.instructions[i] for i in idx]).float()
+        sched = make_schedule(cfg.schedule, cfg.timesteps)
+        x_T = torch.randn(len(idx), 1, cfg.out_channels, *z0.shape[-2:], generator=g)
+        o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text), sched, cfg.objective, x_T, args.steps)
+        o = ((vae.decode(o_lat[:, 0]).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
+    pred = np.abs(1.0 - o).mean(-1) > args.thresh
+    gt = ds.gt_masks[idx] != 0
+    scores = iou(pred, gt)
+    fg = iou(foreground(ds.frames[idx, 0], args.thresh), gt)
+    lab = np.flatnonzero(ds.has_label)
+    pseudo = iou(ds.pseudo_masks[lab] != 0, ds.gt_masks[lab] != 0) if len(lab) else np.array([np.nan])
+    print(json.dumps({
+        "run": str(args.run), "clips": int(len(idx)), "steps": args.steps,
+        "iou_mean": float(scores.mean()), "iou_gt_0_5": float((scores > 0.5).mean()),
+        "all_foreground_iou_mean": float(fg.mean()),
+        "pseudo_label_iou_mean": float(pseudo.mean()), "pseudo_labelled_clips": int(len(lab)),
+    }))
+    if args.png is not None:
+        from PIL import Image
+
+        k = min(8, len(idx))
+        gt_o = D.active_images(ds.frames[idx[:k], 0], ds.gt_masks[idx[:k]])
+        rows = [np.concatenate([ds.frames[i, 0], (o[j] * 255).round().astype(np.uint8), gt_o[j]], 1)
+                for j, i in enumerate(idx[:k])]
+        Image.fromarray(np.concatenate(rows, 0)).save(args.png)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
