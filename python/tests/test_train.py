@@ -368,3 +368,16 @@ def test_full_frame_steps_keep_the_pixel_count_of_a_crop_step():
     assert x.shape == (8, 3, S // 2, S // 2)
     with pytest.raises(ValueError, match="full_frac"):
         VAETask(synthetic_frames(8), tiny_vae_config(), crop=S // 2, full_frac=1.5)
+
+
+def test_dataset_label_names_the_collect_command_not_the_folder(tmp_path):
+    from ardup_ref.train.run import dataset_label
+
+    root = tmp_path / "somewhere" / "train"
+    root.mkdir(parents=True)
+    (root / "index.json").write_text(json.dumps(
+        {"suite": "train", "instances": 25, "size": 64, "seed": 3, "episodes": 101}))
+    label = dataset_label(root)
+    assert label == "ardup-gpu sim collect --suite train --episodes 25 --size 64 --seed 3 (101 clips)"
+    assert str(tmp_path) not in label
+    assert str(tmp_path) not in dataset_label(tmp_path / "missing")

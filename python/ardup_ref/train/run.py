@@ -95,7 +95,7 @@ def run_vae(args) -> int:
     train, val = _eval_split(ds)
     frames = ds.frames[train].reshape(-1, *ds.frames.shape[2:])
     vcfg = tiny_vae_config() if args.tiny else default_vae_config()
-    task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": str(args.data)},
+    task = VAETask(frames, vcfg, {"clips": int(len(train)), "val_clips": int(len(val)), "dataset": dataset_label(args.data)},
                    edge_weight=float(cfg.extra.get("edge_weight", 0.0)),
                    fg_weight=float(cfg.extra.get("fg_weight", 0.0)),
                    crop=int(cfg.extra.get("crop", 0)), crop_fg=float(cfg.extra.get("crop_fg", 0.0)),
@@ -150,6 +150,17 @@ def run_encode(args) -> int:
     z = _latents(args, ds)
     print(f"encode: latents {list(z.shape)} std {float(z.std()):.4f} mean {float(z.mean()):.4f} in {time.time() - t:.0f} s", flush=True)
     return 0
+
+
+def dataset_label(data: Path) -> str:
+    """The dataset as the command that made it (from its index.json), for the committed
+    config.json: it identifies the data without naming a folder of this machine."""
+    try:
+        idx = json.loads((Path(data) / "index.json").read_text())
+        return (f"ardup-gpu sim collect --suite {idx['suite']} --episodes {idx['instances']} "
+                f"--size {idx['size']} --seed {idx['seed']} ({idx['episodes']} clips)")
+    except (OSError, ValueError, KeyError):
+        return f"{Path(data).name} (no readable index.json)"
 
 
 def run_idm(args) -> int:
@@ -213,7 +224,7 @@ def run_diffusion(args) -> int:
             conds = [z0]
     ucfg = unet_config(name, tiny=args.tiny, latent_hw=z.shape[-2:])
     task = DiffusionTask(name, ucfg, target, conds, text, p_uncond=float(cfg.extra.get("p_uncond", 0.1)),
-                         summary={"clips": int(len(train)), "clip_set": clips, "dataset": str(args.data)})
+                         summary={"clips": int(len(train)), "clip_set": clips, "dataset": dataset_label(args.data)})
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
