@@ -3,19 +3,25 @@
 //! training report gives (weights/README.md).
 
 mod common;
+mod fixture;
 
 use std::path::{Path, PathBuf};
 
+use ardup_gpu::graph::Graph;
 use ardup_gpu::models::idm::{IdmConfig, LatentIdm};
+use ardup_gpu::models::unet::{UNet, UNetInputs};
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
-use ardup_gpu::pipeline::models::{IDM_FILE, VAE_FILE};
+use ardup_gpu::pipeline::models::{
+    ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE, VAE_FILE,
+};
 use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::env::Env;
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
-use ardup_gpu::tensor::{DType, HostTensor};
+use ardup_gpu::tensor::{DType, HostTensor, TensorDesc};
 use common::gpu;
+use fixture::{errors, Fixture};
 
 /// Side of the frames the default models were trained on (`sim collect --size 64`).
 const SIZE: usize = 64;
@@ -130,6 +136,73 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
             err < IDM_LIMIT,
             "{}: normalised action MAE {err:.3}",
             task.name()
+        );
+    }
+}
+
+/// Each trained UNet's weights/ file and its golden output (`python/scripts/make_shipped_fixtures.py`:
+/// PyTorch on the run's f32 weights).
+const SHIPPED_UNETS: [(&str, &str); 3] = [
+    (ACTIVE_REGION_FILE, "shipped/active_region.safetensors"),
+    (PLANNER_FILE, "shipped/planner.safetensors"),
+    (PLANNER_NO_AR_FILE, "shipped/planner_no_ar.safetensors"),
+];
+
+/// The UNet of `file` (f16 weights, f32 arithmetic as `plan` runs it) on the fixture's inputs.
+fn shipped_unet_output(file: &WeightFile, io: &Fixture) -> HostTensor {
+    let gpu = gpu();
+    let unet = UNet::load(gpu, file, DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let x = io.get("input.x");
+    let mut g = Graph::new();
+    let xv = g.input("x", x.desc(DType::F32));
+    let tv = g.input("t", TensorDesc::f32([x.shape[0]]));
+    let ev = g.input("text_emb", io.get("input.text_emb").desc(DType::F32));
+    let inputs = UNetInputs {
+        x: xv,
+        x_cond: None,
+        t: tv,
+        t_scale: 1.0,
+        text_emb: Some(ev),
+        text: None,
+    };
+    let y = unet.forward(gpu, &mut g, inputs, None).expect("forward");
+    g.output("y", y);
+    let exe = g.compile(gpu).expect("compile");
+    exe.set_input(gpu, "x", &x).unwrap();
+    exe.set_input(gpu, "t", &io.get("input.t")).unwrap();
+    exe.set_input(gpu, "text_emb", &io.get("input.text_emb"))
+        .unwrap();
+    exe.run(gpu).unwrap();
+    exe.output("y").unwrap().download(gpu).unwrap()
+}
+
+#[test]
+fn shipped_unets_match_pytorch_on_their_run_weights() {
+    for (file, fx) in SHIPPED_UNETS {
+        let fx_path = fixture::path(fx);
+        if !shipped(file).exists() {
+            // Not trained yet: `plan` random-initialises it and README says so.
+            assert!(!fx_path.exists(), "{fx} exists but weights/{file} does not");
+            continue;
+        }
+        assert!(
+            fx_path.exists(),
+            "weights/{file} ships without {fx}: run python/scripts/make_shipped_fixtures.py"
+        );
+        let io = Fixture::open(fx);
+        assert_eq!(io.meta["weights"], file, "{fx}");
+        let w = WeightFile::open(shipped(file)).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(w.meta().dtype.as_deref(), Some("f16"), "{file}");
+        let want = io.get("output.y");
+        let got = shipped_unet_output(&w, &io);
+        let (abs, _) = errors(&got, &want);
+        let peak = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        eprintln!("{file}: max abs {abs:.3e} against PyTorch f32 (output peak {peak:.3})");
+        // The f16 weights' rounding alone, as parity_unet's f16-weights case bounds it: 1 % of
+        // the output's peak (measured about 0.1 % there). A mis-loaded or stale file is O(peak).
+        assert!(
+            abs <= 0.01 * peak,
+            "{file}: max abs {abs:.3e}, peak {peak:.3}"
         );
     }
 }

@@ -5,9 +5,11 @@ validation clips and compares the decoded active region with the simulator's gro
         --data DATA [--n 64 --steps 20 --seed 0] [--png OUT.png]
 
 For each clip: z0 = VAE(x0); o = psi's DDIM sample (eta 0, no guidance, as `plan` runs it);
-decoded o; predicted mask = pixels whose mean |o - white| exceeds --thresh. Prints one JSON
-object: mean IoU against the ground truth, the share of clips with IoU > 0.5, and two points of
-reference: the IoU of the "every non-table pixel" mask (what a region that ignores the
+decoded o; predicted mask = pixels whose mean |o - decoded white image| exceeds --thresh (the
+VAE decodes white grey). Prints one JSON object: mean IoU against the ground truth, the share of
+clips with IoU > 0.5, and three points of reference: the ground truth's own o through the VAE
+(the ceiling this mask extraction allows), and, free of the VAE's decoding, the share of samples
+whose latent is nearer to their own clip's ground-truth o latent than to any other clip's, the IoU of the "every non-table pixel" mask (what a region that ignores the
 instruction would score) and, over the labelled training clips, the pseudo labels' own IoU
 against the ground truth (the ceiling psi was trained towards). --png writes a picture of the
 first eight clips: x0 | sampled o | ground-truth o.
@@ -78,23 +80,37 @@ def main() -> int:
         x_T = torch.randn(len(idx), 1, cfg.out_channels, *z0.shape[-2:], generator=g)
         o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text), sched, cfg.objective, x_T, args.steps)
         o = ((vae.decode(o_lat[:, 0]).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
-    pred = np.abs(1.0 - o).mean(-1) > args.thresh
+        # The VAE saw only tabletop frames in training, and it decodes an all-white image grey
+        # (mean 0.33): masks come from the difference to the decoded all-white image.
+        white = np.full((1, *ds.frames.shape[2:]), 255, np.uint8)
+        bg = ((vae.decode(vae.encode(D.to_unit_range(white))).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
+        gt_o = D.active_images(ds.frames[idx, 0], ds.gt_masks[idx])
+        o_ref = ((vae.decode(vae.encode(D.to_unit_range(gt_o))).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
+        # VAE-free: is each sample nearer (L2 in latent space) to its own clip's ground-truth o
+        # latent than to any other clip's? Chance is 1 / clips.
+        z_gt = vae.encode(D.to_unit_range(gt_o)).float().flatten(1)
+        dist = torch.cdist(o_lat[:, 0].flatten(1), z_gt)
+        retrieval = float((dist.argmin(1) == torch.arange(len(idx))).float().mean())
+    pred = np.abs(o - bg).mean(-1) > args.thresh
     gt = ds.gt_masks[idx] != 0
+    vae_ceiling = iou(np.abs(o_ref - bg).mean(-1) > args.thresh, gt)
     scores = iou(pred, gt)
     fg = iou(foreground(ds.frames[idx, 0], args.thresh), gt)
     lab = np.flatnonzero(ds.has_label)
     pseudo = iou(ds.pseudo_masks[lab] != 0, ds.gt_masks[lab] != 0) if len(lab) else np.array([np.nan])
     print(json.dumps({
         "run": str(args.run), "clips": int(len(idx)), "steps": args.steps,
+        "latent_retrieval_top1": retrieval, "chance": 1.0 / len(idx),
         "iou_mean": float(scores.mean()), "iou_gt_0_5": float((scores > 0.5).mean()),
         "all_foreground_iou_mean": float(fg.mean()),
+        "vae_roundtrip_gt_iou_mean": float(vae_ceiling.mean()),
         "pseudo_label_iou_mean": float(pseudo.mean()), "pseudo_labelled_clips": int(len(lab)),
     }))
     if args.png is not None:
         from PIL import Image
 
         k = min(8, len(idx))
-        gt_o = D.active_images(ds.frames[idx[:k], 0], ds.gt_masks[idx[:k]])
+        gt_o = gt_o[:k]
         rows = [np.concatenate([ds.frames[i, 0], (o[j] * 255).round().astype(np.uint8), gt_o[j]], 1)
                 for j, i in enumerate(idx[:k])]
         Image.fromarray(np.concatenate(rows, 0)).save(args.png)
