@@ -4,10 +4,11 @@
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ardup_gpu::eval::episodes::{
-    region_image, run_episodes, EpisodeSpec, OraclePlanner, ScenePlanner, StepPlan,
+    region_image, run_episodes, EpisodeResult, EpisodeSpec, OraclePlanner, ScenePlanner, StepPlan,
 };
 use ardup_gpu::eval::stats::{task_loss, wilson, Z95};
 use ardup_gpu::eval::{self, variant, EvalRequest, Row, Variant};
@@ -53,6 +54,7 @@ fn request(root: &Path, suite: &str, variants: Vec<Variant>) -> EvalRequest {
         force: false,
         examples: 1,
         defaults: DefaultConfigs::tiny(),
+        journal: None,
     }
 }
 
@@ -127,6 +129,7 @@ fn spec(task: TaskId, episodes: usize) -> EpisodeSpec {
         image_size: 32,
         give_region: true,
         examples: 0,
+        finished: BTreeMap::new(),
     }
 }
 
@@ -135,7 +138,8 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
     for task in TEST_SUITE {
         let s = spec(task, 5);
         // Batch 2 over 5 episodes: slots are refilled as episodes finish.
-        let (results, _) = run_episodes(&s, &mut OraclePlanner { batch: 2 }, &mut |_| {}).unwrap();
+        let (results, _) =
+            run_episodes(&s, &mut OraclePlanner { batch: 2 }, &mut |_| Ok(())).unwrap();
         let row = Row::new(Variant::Ardup, &task.name(), &results);
         assert_eq!(row.episodes, 5);
         assert_eq!(row.task_loss, Some(0.0), "{}", task.name());
@@ -145,7 +149,7 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         assert!((row.mean_reward - want.mean_reward).abs() < 1e-6);
         assert!(row.success_rate > 0.5, "the oracle should mostly succeed");
 
-        let (bad, _) = run_episodes(&s, &mut StillPlanner, &mut |_| {}).unwrap();
+        let (bad, _) = run_episodes(&s, &mut StillPlanner, &mut |_| Ok(())).unwrap();
         let row = Row::new(Variant::Ardup, &task.name(), &bad);
         assert!(row.task_loss.unwrap() > 0.01, "{:?}", row.task_loss);
         assert_eq!(row.success_rate, 0.0);
@@ -345,4 +349,142 @@ fn a_scenes_plan_is_independent_of_its_batch_neighbours() {
         assert_eq!(abc[2].latents.data, ca[0].latents.data);
         assert_ne!(abc[0].actions, abc[1].actions, "scenes differ");
     }
+}
+
+/// The oracle, recording the scene seed of every state it is asked to plan.
+struct SeenPlanner {
+    oracle: OraclePlanner,
+    seen: Vec<u64>,
+}
+
+impl ScenePlanner for SeenPlanner {
+    fn batch(&self) -> usize {
+        self.oracle.batch
+    }
+    fn plan_scenes(
+        &mut self,
+        scenes: &[SceneInput],
+        states: &[&Env],
+    ) -> ardup_gpu::Result<Vec<StepPlan>> {
+        self.seen.extend(states.iter().map(|e| e.seed));
+        self.oracle.plan_scenes(scenes, states)
+    }
+}
+
+#[test]
+fn finished_episodes_are_taken_as_they_are_and_not_replayed() {
+    let task = TEST_SUITE[0];
+    let first = eval::TEST_SEED;
+    // Marked results no real episode could give, so taking them is visible.
+    let fake = |seed: u64| EpisodeResult {
+        seed,
+        steps: 99,
+        reward: 0.25,
+        success: false,
+        loss_sum: 7.0,
+        loss_steps: 1,
+    };
+    let mut s = spec(task, 5);
+    s.finished = [first, first + 2, first + 4]
+        .into_iter()
+        .map(|seed| (seed, fake(seed)))
+        .collect();
+    let mut planner = SeenPlanner {
+        oracle: OraclePlanner { batch: 2 },
+        seen: Vec::new(),
+    };
+    let mut played = Vec::new();
+    let (results, _) = run_episodes(&s, &mut planner, &mut |r| {
+        played.push(r.seed);
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(
+        results.iter().map(|r| r.seed).collect::<Vec<_>>(),
+        (first..first + 5).collect::<Vec<_>>(),
+        "results in seed order"
+    );
+    for k in [0, 2, 4] {
+        assert_eq!(results[k], fake(first + k as u64));
+    }
+    played.sort_unstable();
+    assert_eq!(
+        played,
+        vec![first + 1, first + 3],
+        "only the others are played"
+    );
+    assert!(planner
+        .seen
+        .iter()
+        .all(|&seed| seed == first + 1 || seed == first + 3));
+
+    // An example episode is played again even when finished: its plan is wanted.
+    s.examples = 1;
+    let (results, _) = run_episodes(&s, &mut OraclePlanner { batch: 2 }, &mut |_| Ok(())).unwrap();
+    assert_ne!(results[0], fake(first), "example episode replayed");
+    assert_eq!(results[2], fake(first + 2));
+
+    // An error from the callback (a journal that cannot be written) stops the run.
+    let err = run_episodes(&spec(task, 2), &mut OraclePlanner { batch: 1 }, &mut |_| {
+        Err(ardup_gpu::Error::Invalid("disk full".into()))
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("disk full"), "{err}");
+}
+
+#[test]
+fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
+    let root = scratch("journal");
+    let journal = root.join("episodes.jsonl");
+    let mut req = request(&root, "put-block-in-bowl-seen-colors", vec![Variant::Ardup]);
+    req.episodes = 3;
+    let whole = json_lines(&go(&req).unwrap().rows);
+
+    // A first run stopped after 2 of 3 episodes, then the full command again.
+    req.journal = Some(journal.clone());
+    req.episodes = 2;
+    go(&req).unwrap();
+    let text = std::fs::read_to_string(&journal).unwrap();
+    assert_eq!(text.lines().count(), 2, "one line per finished episode");
+    // A kill can cut the last line short; it is dropped, not an error.
+    std::fs::write(&journal, text.clone() + "{\"variant\": \"ard").unwrap();
+    req.episodes = 3;
+    let resumed = go(&req).unwrap();
+    assert_eq!(
+        json_lines(&resumed.rows),
+        whole,
+        "resumed table = uninterrupted table"
+    );
+    assert_eq!(resumed.timing[0].resumed, 2);
+    let text = std::fs::read_to_string(&journal).unwrap();
+    assert_eq!(
+        text.lines().count(),
+        3,
+        "cut line removed, third episode added: {text}"
+    );
+
+    // Everything is in the journal now: nothing is played.
+    let again = go(&req).unwrap();
+    assert_eq!(json_lines(&again.rows), whole);
+    assert_eq!((again.timing[0].resumed, again.timing[0].plans), (3, 0));
+
+    // Other settings must not mix into the same table.
+    let mut other = req.clone();
+    other.opts.steps = 3;
+    let e = go(&other).unwrap_err().to_string();
+    assert!(
+        e.contains("episodes.jsonl") && e.contains("steps 2 in the journal, 3 now"),
+        "{e}"
+    );
+
+    // A damaged line in the middle is an error naming the line.
+    let mut lines: Vec<String> = std::fs::read_to_string(&journal)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    lines[0] = "not json".into();
+    std::fs::write(&journal, lines.join("\n") + "\n").unwrap();
+    let e = go(&req).unwrap_err().to_string();
+    assert!(e.contains("line 1"), "{e}");
 }

@@ -45,6 +45,11 @@ pub struct EvalArgs {
     /// Folder for success.png (bar chart), results.jsonl, report.json and examples/*.gif.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Append each finished episode to FILE (JSON lines) and skip the episodes already in it:
+    /// a stopped evaluation resumes when the same command runs again. Refused when FILE was
+    /// written with other steps, guidance, seed, batch or weights.
+    #[arg(long, value_name = "FILE")]
+    pub journal: Option<PathBuf>,
     /// Replace an existing non-empty --out folder.
     #[arg(long)]
     pub force: bool,
@@ -76,6 +81,7 @@ fn request(args: &EvalArgs, batch: usize) -> anyhow::Result<EvalRequest> {
         force: args.force,
         examples: args.examples,
         defaults: DefaultConfigs::ardup(),
+        journal: args.journal.clone(),
     })
 }
 
@@ -128,12 +134,17 @@ fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
             .map(|c| {
                 format!(
                     ", CPU {c:.1} s ({:.2} episodes per CPU-minute)",
-                    t.episodes as f64 * 60.0 / c.max(1e-9)
+                    (t.episodes - t.resumed) as f64 * 60.0 / c.max(1e-9)
                 )
             })
             .unwrap_or_default();
+        let resumed = if t.resumed > 0 {
+            format!(" ({} from the journal)", t.resumed)
+        } else {
+            String::new()
+        };
         eprintln!(
-            "  {:>6}: {} episodes, {} plans in {:.1} s{cpu} (+ {:.1} s graph build): {:.2} episodes/min",
+            "  {:>6}: {} episodes{resumed}, {} plans in {:.1} s{cpu} (+ {:.1} s graph build): {:.2} episodes/min",
             t.variant,
             t.episodes,
             t.plans,

@@ -8,6 +8,8 @@
 //! are the task loss's ground truth, and the object it would move gives the ground-truth
 //! active mask (for the `gt-ar` variant).
 
+use std::collections::BTreeMap;
+
 use super::stats::task_loss;
 use crate::error::Result;
 use crate::pipeline::batch::{SceneInput, ScenePlan};
@@ -48,9 +50,12 @@ pub struct EpisodeSpec {
     pub give_region: bool,
     /// Episodes (by index) whose first plan is kept as an example.
     pub examples: usize,
+    /// Episodes finished by an earlier run (the journal), by scene seed: taken as they are,
+    /// not played again, except example episodes, which are replayed for their plan.
+    pub finished: BTreeMap<u64, EpisodeResult>,
 }
 
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub seed: u64,
     pub steps: usize,
@@ -131,12 +136,13 @@ fn scene_of(spec: &EpisodeSpec, env: &Env) -> (SceneInput, Option<Vec<Action>>) 
     (scene, demo.map(|p| p.coarse()))
 }
 
-/// Runs every episode of `spec`; `done` is called after each finished episode. Results are
-/// in seed order.
+/// Runs every episode of `spec` not in `spec.finished`; `done` is called after each episode
+/// played here (an error from it stops the run). Results, played or taken from
+/// `spec.finished`, are in seed order.
 pub fn run_episodes(
     spec: &EpisodeSpec,
     planner: &mut dyn ScenePlanner,
-    done: &mut dyn FnMut(&EpisodeResult),
+    done: &mut dyn FnMut(&EpisodeResult) -> Result<()>,
 ) -> Result<(Vec<EpisodeResult>, Vec<Example>)> {
     let batch = planner.batch().max(1);
     let mut results: Vec<Option<EpisodeResult>> = vec![None; spec.episodes];
@@ -145,7 +151,13 @@ pub fn run_episodes(
     let mut active: Vec<Slot> = Vec::with_capacity(batch);
     loop {
         while active.len() < batch && next < spec.episodes {
-            let env = Env::reset(spec.task, spec.split, spec.first_seed + next as u64)?;
+            let seed = spec.first_seed + next as u64;
+            if let Some(r) = spec.finished.get(&seed).filter(|_| next >= spec.examples) {
+                results[next] = Some(r.clone());
+                next += 1;
+                continue;
+            }
+            let env = Env::reset(spec.task, spec.split, seed)?;
             active.push(Slot {
                 index: next,
                 env,
@@ -159,7 +171,7 @@ pub fn run_episodes(
             active.into_iter().partition(|s| s.env.done());
         active = running;
         for s in finished {
-            finish(s, &mut results, done);
+            finish(s, &mut results, done)?;
         }
         if active.is_empty() {
             if next >= spec.episodes {
@@ -199,7 +211,11 @@ pub fn run_episodes(
     Ok((results, examples))
 }
 
-fn finish(s: Slot, results: &mut [Option<EpisodeResult>], done: &mut dyn FnMut(&EpisodeResult)) {
+fn finish(
+    s: Slot,
+    results: &mut [Option<EpisodeResult>],
+    done: &mut dyn FnMut(&EpisodeResult) -> Result<()>,
+) -> Result<()> {
     let r = EpisodeResult {
         seed: s.env.seed,
         steps: s.env.steps,
@@ -208,8 +224,9 @@ fn finish(s: Slot, results: &mut [Option<EpisodeResult>], done: &mut dyn FnMut(&
         loss_sum: s.loss_sum,
         loss_steps: s.loss_steps,
     };
-    done(&r);
+    done(&r)?;
     results[s.index] = Some(r);
+    Ok(())
 }
 
 /// The scripted oracle as a planner (privileged: it reads the true states). The eval loop's

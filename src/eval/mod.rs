@@ -11,6 +11,7 @@
 //! - [`report`]: rows, JSON lines, the human table;
 //! - [`chart`], [`glyphs`]: the PNG bar chart with a built-in bitmap font;
 //! - [`examples`]: example plan GIFs;
+//! - [`journal`]: the episode journal that lets a long evaluation resume after a stop;
 //! - [`run`]: the whole command (checks, models, planners, output folder).
 //!
 //! Determinism: a plan's noise is seeded by (`--seed`, scene seed, step), never by batch
@@ -22,6 +23,7 @@ pub mod cputime;
 pub mod episodes;
 pub mod examples;
 pub mod glyphs;
+pub mod journal;
 pub mod report;
 pub mod run;
 pub mod stats;

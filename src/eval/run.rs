@@ -12,6 +12,7 @@ use super::chart::success_chart;
 use super::cputime::process_cpu_s;
 use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
 use super::examples::{write_gif, ExampleImages};
+use super::journal::{file_fingerprint, Journal, JournalSettings};
 use super::report::{short_task, Row, ALL};
 use super::variant::Variant;
 use crate::error::{Error, Result};
@@ -49,6 +50,8 @@ pub struct EvalRequest {
     /// Episodes per (variant, task) whose first plan becomes a GIF under `--out`.
     pub examples: usize,
     pub defaults: DefaultConfigs,
+    /// Episode journal: finished episodes are appended; those already in it are not replayed.
+    pub journal: Option<PathBuf>,
 }
 
 /// Speed of one variant: graph building once, then the episodes.
@@ -56,12 +59,15 @@ pub struct EvalRequest {
 pub struct VariantTiming {
     pub variant: String,
     pub episodes: usize,
+    /// Of `episodes`, those taken from the journal (not played, so not in the times below).
+    pub resumed: usize,
+    /// Plans made in this run (journal episodes excluded).
     pub plans: usize,
     pub compile_ms: f64,
     pub run_ms: f64,
     /// Process CPU seconds while running (None where the OS does not say).
     pub run_cpu_s: Option<f64>,
-    /// Episodes per minute of running, compilation excluded.
+    /// Episodes played per minute of running, compilation excluded.
     pub episodes_per_min: f64,
     /// Wall time per plan stage, summed over the variant's plans.
     pub stage_ms: std::collections::BTreeMap<&'static str, f64>,
@@ -119,6 +125,36 @@ fn check_weight_files(dir: &Path, variants: &[Variant]) -> Result<()> {
             missing.join(", ")
         ),
     ))
+}
+
+/// The journal settings of each variant: the run's options and the weight files it reads.
+fn journal_settings(
+    req: &EvalRequest,
+    image_size: usize,
+) -> Result<std::collections::BTreeMap<String, JournalSettings>> {
+    let mut out = std::collections::BTreeMap::new();
+    for v in super::variant::ALL_VARIANTS {
+        let mut weights = std::collections::BTreeMap::new();
+        for f in files_for(v) {
+            let path = req.weights.join(f);
+            let print = if path.exists() {
+                file_fingerprint(&path)?
+            } else {
+                "random-init".to_string()
+            };
+            weights.insert(f.trim_end_matches(".safetensors").to_string(), print);
+        }
+        let settings = JournalSettings {
+            steps: req.opts.steps,
+            guidance: req.opts.guidance,
+            seed: req.opts.seed,
+            batch: req.batch,
+            image_size,
+            weights,
+        };
+        out.insert(v.name().to_string(), settings);
+    }
+    Ok(out)
 }
 
 /// The checks that need no models, so bad input fails before anything is built.
@@ -193,6 +229,21 @@ pub fn run(
         None
     };
 
+    let mut journal = req
+        .journal
+        .as_ref()
+        .map(|p| Journal::open(p, journal_settings(req, models.image_size)?))
+        .transpose()?;
+    if let Some(j) = journal.as_ref().filter(|j| !j.is_empty()) {
+        log(&format!(
+            "journal {}: {} finished episodes found, resuming",
+            req.journal
+                .as_ref()
+                .map_or(String::new(), |p| p.display().to_string()),
+            j.len()
+        ));
+    }
+
     let mut rows = Vec::new();
     let mut timing = Vec::new();
     let mut finished = 0usize;
@@ -212,7 +263,21 @@ pub fn run(
         let t = Instant::now();
         let cpu0 = process_cpu_s();
         let mut pooled: Vec<EpisodeResult> = Vec::new();
+        let mut resumed = 0usize;
+        let mut played_plans = 0usize;
         for &task in &tasks {
+            let examples = if out.is_some() { req.examples } else { 0 };
+            let earlier = journal
+                .as_ref()
+                .map(|j| j.finished(variant.name(), &task.name()))
+                .unwrap_or_default();
+            let skipped: std::collections::BTreeSet<u64> = (examples..req.episodes)
+                .map(|k| TEST_SEED + k as u64)
+                .filter(|seed| earlier.contains_key(seed))
+                .collect();
+            resumed += skipped.len();
+            finished += skipped.len();
+            progress(finished);
             let spec = EpisodeSpec {
                 task,
                 split,
@@ -221,12 +286,22 @@ pub fn run(
                 noise_seed: opts.seed,
                 image_size: models.image_size,
                 give_region: variant == Variant::GtAr,
-                examples: if out.is_some() { req.examples } else { 0 },
+                examples,
+                finished: earlier,
             };
-            let (results, ex) = run_episodes(&spec, &mut bp, &mut |_| {
+            let (results, ex) = run_episodes(&spec, &mut bp, &mut |r| {
+                if let Some(j) = journal.as_mut() {
+                    j.append(variant.name(), &task.name(), r)?;
+                }
                 finished += 1;
                 progress(finished);
+                Ok(())
             })?;
+            played_plans += results
+                .iter()
+                .filter(|r| !skipped.contains(&r.seed))
+                .map(|r| r.steps)
+                .sum::<usize>();
             rows.push(Row::new(variant, &task.name(), &results));
             pooled.extend(results);
             if let Some(dir) = out.as_ref() {
@@ -236,14 +311,16 @@ pub fn run(
         let run_ms = t.elapsed().as_secs_f64() * 1e3;
         let run_cpu_s = cpu0.zip(process_cpu_s()).map(|(a, b)| b - a);
         let all = Row::new(variant, ALL, &pooled);
+        let played = all.episodes - resumed;
         timing.push(VariantTiming {
             variant: variant.name().into(),
             episodes: all.episodes,
-            plans: all.plans,
+            resumed,
+            plans: played_plans,
             compile_ms,
             run_ms,
             run_cpu_s,
-            episodes_per_min: all.episodes as f64 / (run_ms / 6e4).max(1e-9),
+            episodes_per_min: played as f64 / (run_ms / 6e4).max(1e-9),
             stage_ms: bp.stage_ms.clone(),
         });
         rows.push(all);

@@ -1,0 +1,210 @@
+//! The eval journal (`--journal FILE`): one JSON line per finished episode, appended and
+//! flushed as soon as the episode ends, so that an evaluation of many hours can be stopped
+//! and rerun with the same command to go on where it stopped.
+//!
+//! Every line carries the settings that decide an episode's outcome (DDIM steps, guidance,
+//! noise seed, batch, image size, and a fingerprint of each weight file). A rerun with other
+//! settings is refused rather than mixing two tables in one; lines of other variants or tasks
+//! are kept and simply not used. A last line cut short by a kill is removed (that episode is
+//! played again).
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::episodes::EpisodeResult;
+use crate::error::{Error, Result};
+
+/// What fixes an episode's outcome besides its variant, task and scene seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalSettings {
+    pub steps: usize,
+    pub guidance: f64,
+    pub seed: u64,
+    /// Kernels may take shape-dependent paths, so only the same batch promises the same bits.
+    pub batch: usize,
+    pub image_size: usize,
+    /// Component -> fingerprint of its weight file ("random-init" for a random component).
+    pub weights: BTreeMap<String, String>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Line {
+    variant: String,
+    task: String,
+    settings: JournalSettings,
+    result: EpisodeResult,
+}
+
+/// The journal of one evaluation: what earlier runs finished, and the file to append to.
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+    /// Per variant: the weights differ (the no-AR planner has its own file).
+    settings: BTreeMap<String, JournalSettings>,
+    done: BTreeMap<(String, String, u64), EpisodeResult>,
+}
+
+impl Journal {
+    /// Reads `path` if it exists (checking each line's settings against its variant's entry
+    /// in `settings`; lines of variants not there are kept unchecked) and opens it for
+    /// appending.
+    pub fn open(path: &Path, settings: BTreeMap<String, JournalSettings>) -> Result<Journal> {
+        let done = if path.exists() {
+            drop_cut_line(path)?;
+            read_lines(path, &settings)?
+        } else {
+            BTreeMap::new()
+        };
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| Error::file(path, format!("cannot open the journal: {e}")))?;
+        Ok(Journal {
+            path: path.to_path_buf(),
+            file,
+            settings,
+            done,
+        })
+    }
+
+    /// Episodes of (variant, task) finished earlier, by scene seed.
+    pub fn finished(&self, variant: &str, task: &str) -> BTreeMap<u64, EpisodeResult> {
+        self.done
+            .iter()
+            .filter(|((v, t, _), _)| v == variant && t == task)
+            .map(|((_, _, seed), r)| (*seed, r.clone()))
+            .collect()
+    }
+
+    /// Episodes in the journal, all variants and tasks.
+    pub fn len(&self) -> usize {
+        self.done.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.done.is_empty()
+    }
+
+    /// Appends one finished episode and flushes it to the file.
+    pub fn append(&mut self, variant: &str, task: &str, result: &EpisodeResult) -> Result<()> {
+        let settings = self
+            .settings
+            .get(variant)
+            .ok_or_else(|| Error::Invalid(format!("journal: no settings for variant {variant}")))?;
+        let line = Line {
+            variant: variant.to_string(),
+            task: task.to_string(),
+            settings: settings.clone(),
+            result: result.clone(),
+        };
+        let text = serde_json::to_string(&line).map_err(|e| Error::Invalid(e.to_string()))?;
+        let io = |e: std::io::Error| Error::file(&self.path, format!("cannot append: {e}"));
+        self.file
+            .write_all(format!("{text}\n").as_bytes())
+            .map_err(io)?;
+        self.file.sync_data().map_err(io)?;
+        self.done.insert(
+            (variant.to_string(), task.to_string(), result.seed),
+            result.clone(),
+        );
+        Ok(())
+    }
+}
+
+/// A kill can leave the last line without its newline: that episode is played again, so the
+/// partial line is cut off the file.
+fn drop_cut_line(path: &Path) -> Result<()> {
+    let bytes = std::fs::read(path).map_err(|e| Error::file(path, e.to_string()))?;
+    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1);
+    if keep < bytes.len() {
+        OpenOptions::new()
+            .write(true)
+            .open(path)
+            .and_then(|f| f.set_len(keep as u64))
+            .map_err(|e| Error::file(path, format!("cannot cut the partial last line: {e}")))?;
+    }
+    Ok(())
+}
+
+fn read_lines(
+    path: &Path,
+    settings: &BTreeMap<String, JournalSettings>,
+) -> Result<BTreeMap<(String, String, u64), EpisodeResult>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::file(path, format!("cannot read the journal: {e}")))?;
+    let mut done = BTreeMap::new();
+    for (k, raw) in text.lines().enumerate() {
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let line: Line = serde_json::from_str(raw).map_err(|e| {
+            Error::file(
+                path,
+                format!("line {}: not an eval journal line: {e}", k + 1),
+            )
+        })?;
+        if let Some(want) = settings.get(&line.variant).filter(|w| **w != line.settings) {
+            return Err(Error::file(
+                path,
+                format!(
+                    "line {} ({}): the journal was written with other settings ({}); rerun \
+                     with those, or give another --journal file",
+                    k + 1,
+                    line.variant,
+                    differences(&line.settings, want)
+                ),
+            ));
+        }
+        done.insert((line.variant, line.task, line.result.seed), line.result);
+    }
+    Ok(done)
+}
+
+/// "steps 10 here 20, ..." for every field that differs.
+fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
+    let mut out = Vec::new();
+    let mut field = |name: &str, a: String, b: String| {
+        if a != b {
+            out.push(format!("{name} {a} in the journal, {b} now"));
+        }
+    };
+    field("steps", old.steps.to_string(), new.steps.to_string());
+    field(
+        "guidance",
+        old.guidance.to_string(),
+        new.guidance.to_string(),
+    );
+    field("seed", old.seed.to_string(), new.seed.to_string());
+    field("batch", old.batch.to_string(), new.batch.to_string());
+    field(
+        "image size",
+        old.image_size.to_string(),
+        new.image_size.to_string(),
+    );
+    let components: std::collections::BTreeSet<&String> =
+        old.weights.keys().chain(new.weights.keys()).collect();
+    for c in components {
+        let get = |m: &BTreeMap<String, String>| m.get(c).cloned().unwrap_or("none".into());
+        field(
+            &format!("{c} weights"),
+            get(&old.weights),
+            get(&new.weights),
+        );
+    }
+    out.join(", ")
+}
+
+/// A content fingerprint of a weight file (its length and 64-bit FNV-1a of its bytes): enough
+/// to notice retrained or replaced weights between two runs of one evaluation.
+pub fn file_fingerprint(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::file(path, e.to_string()))?;
+    let hash = bytes.iter().fold(0xcbf2_9ce4_8422_2325_u64, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    });
+    Ok(format!("{} bytes, fnv1a {hash:016x}", bytes.len()))
+}
