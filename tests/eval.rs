@@ -19,11 +19,8 @@ use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy};
 use ardup_gpu::sim::tasks::{Split, TaskId, TEST_SUITE};
 use serde_json::Value;
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ardup_eval_test_{}_{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::Scratch::dir(&format!("eval-{name}"))
 }
 
 /// A weights folder holding only the shipped text encoder.

@@ -260,7 +260,10 @@ fn text_embeddings_round_trip_through_the_precomputed_format() {
     let batch = tok.encode_batch(&["", "close the drawer"]).unwrap();
     assert_eq!(batch.lengths[0], 2);
     let emb = enc.embed(g, &batch).unwrap();
-    let path = std::env::temp_dir().join(format!("ardup-text-{}.safetensors", std::process::id()));
+    let path = std::env::temp_dir().join(format!(
+        "ardup-test-{}-text.safetensors",
+        std::process::id()
+    ));
     emb.write(&path, &Default::default()).unwrap();
     let back = TextEmbeddings::read(&path).unwrap();
     std::fs::remove_file(&path).ok();

@@ -10,11 +10,8 @@ use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
 use serde_json::Value;
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ardup_plan_test_{}_{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::Scratch::dir(&format!("plan-{name}"))
 }
 
 /// A weights folder with only the shipped text encoder: every other component is random.

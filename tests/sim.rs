@@ -1,20 +1,18 @@
 //! Tabletop suite: scoring, oracle, coarse replay, determinism, episode files, bad input.
 
+mod common;
+
 use ardup_gpu::sim::dataset::{self, CollectSpec, Episode};
 use ardup_gpu::sim::env::Env;
 use ardup_gpu::sim::oracle;
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, RandomPolicy};
 use ardup_gpu::sim::render::ARM_ID;
 use ardup_gpu::sim::tasks::{all_tasks, resolve, Split, TaskId};
-use std::path::PathBuf;
 
 const SEEDS: u64 = 5;
 
-fn tmp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ardup-sim-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp_dir(name: &str) -> common::Scratch {
+    common::Scratch::dir(&format!("sim-{name}"))
 }
 
 #[test]

@@ -14,10 +14,8 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("ardup-weights-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir.join(name)
+fn scratch(name: &str) -> common::Scratch {
+    common::Scratch::file(&format!("weights-{name}"))
 }
 
 /// (name, dtype, shape, little-endian bytes) -> safetensors bytes.

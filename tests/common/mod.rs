@@ -2,6 +2,8 @@
 //! by how much a kernel differs from its CPU reference.
 #![allow(dead_code)]
 
+use std::ops::Deref;
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ardup_gpu::gpu::{Gpu, GpuOptions};
@@ -102,5 +104,53 @@ impl Rng {
     /// Uniform in lo..=hi.
     pub fn range(&mut self, lo: usize, hi: usize) -> usize {
         lo + (self.next_u64() % (hi - lo + 1) as u64) as usize
+    }
+}
+
+/// A path under the system temp folder, named by test binary process and `name`, removed when
+/// the test ends (pass or fail), so test runs leave nothing behind.
+pub struct Scratch(PathBuf);
+
+impl Scratch {
+    fn path_for(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("ardup-test-{}-{name}", std::process::id()))
+    }
+
+    /// An empty folder.
+    pub fn dir(name: &str) -> Scratch {
+        let d = Scratch::path_for(name);
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).expect("scratch folder");
+        Scratch(d)
+    }
+
+    /// A file path (nothing created).
+    pub fn file(name: &str) -> Scratch {
+        let f = Scratch::path_for(name);
+        let _ = std::fs::remove_file(&f);
+        Scratch(f)
+    }
+}
+
+impl Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if self.0.is_dir() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        } else {
+            let _ = std::fs::remove_file(&self.0);
+        }
     }
 }
