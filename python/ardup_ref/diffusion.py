@@ -66,7 +66,9 @@ def ddim_timesteps(T: int, steps: int) -> list[tuple[int, int]]:
 # objective conversions
 # ---------------------------------------------------------------------------
 def _abar(sched, t, like):
-    return torch.as_tensor(float(sched["alphas_cumprod"][t]), dtype=like.dtype) if t >= 0 else torch.ones((), dtype=like.dtype)
+    if t < 0:
+        return torch.ones((), dtype=like.dtype, device=like.device)
+    return torch.as_tensor(float(sched["alphas_cumprod"][t]), dtype=like.dtype, device=like.device)
 
 
 def to_x0_eps(objective: str, model_out, x_t, abar):
@@ -139,7 +141,7 @@ def ddim_sample(model_fn, sched, objective, x_T, steps: int, eta: float = 0.0, n
     T = sched["alphas_cumprod"].shape[0]
     x = x_T
     for i, (t, tp) in enumerate(ddim_timesteps(T, steps)):
-        tt = torch.full((x.shape[0],), t, dtype=torch.long)
+        tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         out = model_fn(x, tt)
         out_u = uncond_fn(x, tt) if (uncond_fn is not None and guidance != 0) else None
         nz = noises[i] if (noises is not None and eta > 0) else (torch.randn_like(x) if eta > 0 else None)

@@ -25,7 +25,7 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
     t is used as given (AVDC passes the integer step 0..T-1, not rescaled).
     """
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t.to(torch.float32)[:, None] * freqs[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     if dim % 2:
@@ -157,7 +157,7 @@ def qkv_attention(
     if encoder_kv is not None and encoder_mask is not None:
         s = encoder_kv.shape[-1]
         keep = torch.cat(
-            [encoder_mask.to(torch.bool), torch.ones(n, k.shape[-1] - s, dtype=torch.bool)], dim=1
+            [encoder_mask.to(torch.bool), torch.ones(n, k.shape[-1] - s, dtype=torch.bool, device=k.device)], dim=1
         )
         keep = keep.repeat_interleave(n_heads, dim=0)[:, None, :]
         w = w.masked_fill(~keep, float("-inf"))

@@ -54,7 +54,7 @@ class BertEmbeddings(nn.Module):
         self.LayerNorm = nn.LayerNorm(c.hidden_size, eps=c.layer_norm_eps)
 
     def forward(self, ids, token_type_ids=None):
-        pos = torch.arange(ids.shape[1])[None]
+        pos = torch.arange(ids.shape[1], device=ids.device)[None]
         tt = torch.zeros_like(ids) if token_type_ids is None else token_type_ids
         x = self.word_embeddings(ids) + self.position_embeddings(pos) + self.token_type_embeddings(tt)
         return self.LayerNorm(x)
@@ -239,7 +239,7 @@ class T5Attention(nn.Module):
             self.relative_attention_bias = nn.Embedding(c.relative_attention_num_buckets, c.num_heads)
 
     def position_bias(self, n):
-        pos = torch.arange(n)
+        pos = torch.arange(n, device=self.relative_attention_bias.weight.device)
         b = t5_relative_bucket(pos[None, :] - pos[:, None], self.c.relative_attention_num_buckets,
                                self.c.relative_attention_max_distance)
         return self.relative_attention_bias(b).permute(2, 0, 1)[None]  # [1, H, Lq, Lk]

@@ -36,8 +36,14 @@ def test_fixtures_match_regeneration(regenerated):
         for k in new:
             assert new[k].dtype == old[k].dtype and new[k].shape == old[k].shape, (rel, k)
             if new[k].is_floating_point():
-                # Same machine: bitwise; another CPU may differ in the last ulps.
-                assert torch.allclose(new[k].double(), old[k].double(), rtol=1e-5, atol=1e-6), (rel, k)
+                # Same machine: bitwise. Another CPU (AVX2 against the AVX-512 machine that
+                # wrote them) differs in the last ulps, and a sampling loop compounds them: the
+                # 4-step DDIM fixture's first x0 (guidance 1.5) came out 2.4e-4 off at a peak of
+                # 3.3 on an EPYC, from model outputs 1.3e-6 apart. A change of logic moves
+                # values by far more than 1e-4 of the peak.
+                peak = float(old[k].double().abs().max()) if old[k].numel() else 0.0
+                atol = 1e-4 * max(1.0, peak)
+                assert torch.allclose(new[k].double(), old[k].double(), rtol=1e-4, atol=atol), (rel, k)
             else:
                 assert torch.equal(new[k], old[k]), (rel, k)
 

@@ -381,3 +381,72 @@ def test_dataset_label_names_the_collect_command_not_the_folder(tmp_path):
     assert label == "ardup-gpu sim collect --suite train --episodes 25 --size 64 --seed 3 (101 clips)"
     assert str(tmp_path) not in label
     assert str(tmp_path) not in dataset_label(tmp_path / "missing")
+
+
+def test_device_auto_falls_back_to_cpu_and_bad_names_are_refused(monkeypatch):
+    from ardup_ref.train.common import resolve_device, resolve_precision
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    if getattr(torch.backends, "mps", None) is not None:
+        monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="no CUDA device"):
+        resolve_device("cuda")
+    with pytest.raises(ValueError, match="'gpu0'"):
+        resolve_device("gpu0")
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
+    assert resolve_precision("auto", torch.device("cuda")) == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)
+    assert resolve_precision("auto", torch.device("cuda")) == "fp32"
+
+
+@pytest.mark.parametrize("name", ["vae", "idm", "active_region", "planner", "planner_no_ar"])
+def test_batches_are_device_free_tensors_that_the_trainer_can_move(name):
+    """Every task's batch holds only tensors (nested in tuples), drawn on the CPU; moved to
+    another device (meta: shapes only) they keep their structure, so the loss can run there."""
+    from ardup_ref.train.common import to_device
+
+    task = tasks()[name]
+    batch = task.batch(torch.Generator().manual_seed(0), 4)
+    assert to_device(batch, torch.device("cpu")) is batch
+
+    def leaves(b):
+        if isinstance(b, (tuple, list)):
+            return [x for e in b for x in leaves(e)]
+        return [b]
+
+    cpu = leaves(batch)
+    assert cpu and all(isinstance(t, torch.Tensor) and t.device.type == "cpu" for t in cpu)
+    moved = leaves(to_device(batch, torch.device("meta")))
+    assert [t.shape for t in moved] == [t.shape for t in cpu]
+    assert all(t.device.type == "meta" for t in moved)
+    model = task.build().to("meta")
+    assert task.loss(model, to_device(batch, torch.device("meta")), None).device.type == "meta"
+
+
+def test_final_model_is_a_cpu_copy_of_the_ema(tmp_path):
+    task = tasks()["idm"]
+    tr = Trainer(task, cfg(steps=3, device="cpu"), tmp_path / "run", quiet=True)
+    assert tr.fit() == 0
+    m = tr.final_model()
+    assert not m.training and m is not tr.ema.model
+    for a, b in zip(m.state_dict().values(), tr.ema.model.state_dict().values()):
+        assert torch.equal(a, b) and a.device.type == "cpu"
+
+
+def test_unet_overrides_scale_the_architecture_and_refuse_the_fixed_fields():
+    from ardup_ref.train.diffusion import scaled_config
+    from ardup_ref.unet import UNet
+
+    base = unet_config("planner")
+    big = scaled_config(base, {"model_channels": 64, "channel_mult": [1, 2, 4], "num_res_blocks": 2})
+    assert (big.model_channels, big.channel_mult, big.num_res_blocks) == (64, [1, 2, 4], 2)
+    assert (big.in_channels, big.frames, big.cond, big.timesteps) == (base.in_channels, 6, base.cond, 100)
+    n = lambda c: sum(p.numel() for p in UNet(c).parameters())  # noqa: E731
+    assert n(big) > 4 * n(base)
+    assert scaled_config(base, None) is base
+    with pytest.raises(ValueError, match="frames cannot be changed"):
+        scaled_config(base, {"frames": 8})
+    with pytest.raises(ValueError, match="multiple of norm_groups"):
+        scaled_config(base, {"model_channels": 48})

@@ -31,6 +31,7 @@ def parse(argv):
     ap.add_argument("--lr", type=float)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"])
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--device", help="auto (default: cuda, else mps, else cpu), cpu, cuda, cuda:N, mps")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
     ap.add_argument("--limit", type=int, help="load only the first N episode files (smoke tests)")

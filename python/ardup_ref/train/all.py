@@ -103,6 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--label-clips", type=int, default=2500)
     ap.add_argument("--only", help="comma-separated stages to run (default: all)")
+    ap.add_argument("--device", help="training device for every model (default: each config's, auto)")
     ap.add_argument("--status", action="store_true", help="print each stage's progress and ETA, run nothing")
     args = ap.parse_args(argv)
     if args.labels is None:
@@ -114,6 +115,8 @@ def main(argv=None) -> int:
     py = sys.executable
     train = [py, "-m", "ardup_ref.train"]
     common = ["--data", args.data, "--runs", args.runs, "--labels", args.labels, "--config", args.config]
+    if args.device:
+        common += ["--device", args.device]
     only = set(args.only.split(",")) if args.only else None
     from .common import RunLock
 

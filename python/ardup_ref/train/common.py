@@ -48,6 +48,10 @@ class TrainConfig:
     # other jobs held the cores (the threads wait on each other), and 1.75x faster when idle.
     threads: int = 0
     probe_every: int = 200
+    # "auto" (cuda if available, else mps, else cpu), or a torch device name ("cuda:1").
+    # Randomness and data stay on the CPU (one generator), so a run draws the same batches on
+    # every device, and checkpoints move between devices.
+    device: str = "auto"
     extra: dict = field(default_factory=dict)  # model-specific settings
 
     def to_dict(self) -> dict:
@@ -56,12 +60,46 @@ class TrainConfig:
         return d
 
 
-def resolve_precision(precision: str) -> str:
-    """"auto" -> "bf16" on CPUs whose PyTorch kernels use AVX-512 (or better), else "fp32"."""
+def resolve_device(device: str) -> torch.device:
+    """"auto" -> the first of cuda, mps, cpu that this PyTorch can use; else the name given."""
+    if device == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        mps = getattr(torch.backends, "mps", None)
+        if mps is not None and mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"device {device!r}: {e}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: this PyTorch sees no CUDA device")
+    return dev
+
+
+def resolve_precision(precision: str, device: torch.device | None = None) -> str:
+    """"auto" -> on a CPU, "bf16" where PyTorch's kernels use AVX-512 (or better), else "fp32";
+    on CUDA, "bf16" where the GPU supports it (Ampere and newer), else "fp32"."""
     if precision != "auto":
         return precision
+    if device is not None and device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device is not None and device.type != "cpu":
+        return "fp32"
     capability = torch.backends.cpu.get_cpu_capability()
     return "bf16" if capability.startswith(("AVX512", "AMX")) else "fp32"
+
+
+def to_device(batch, device: torch.device):
+    """A batch (a tensor, or tuples/lists of them) on `device`; the CPU needs no copy."""
+    if device.type == "cpu":
+        return batch
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, (tuple, list)):
+        return type(batch)(to_device(b, device) for b in batch)
+    return batch
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -92,7 +130,9 @@ class EMA:
 
 
 class Task:
-    """One trainable model. Subclasses set `name` and implement the three methods."""
+    """One trainable model. Subclasses set `name` and implement the three methods. `batch`
+    draws everything random from `gen` and gathers its tensors on the CPU; the trainer moves
+    them to the training device, so `loss` must use only the batch and the model."""
 
     name = "task"
 
@@ -259,7 +299,8 @@ class Trainer:
         # Held for the life of the trainer (released by the OS when the process ends).
         self.lock = RunLock(self.run).acquire()
         torch.manual_seed(cfg.seed)
-        self.model = task.build()
+        self.device = resolve_device(cfg.device)
+        self.model = task.build().to(self.device)
         self.ema = EMA(self.model, cfg.ema_decay)
         self.opt = torch.optim.AdamW(
             self.model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay
@@ -291,8 +332,14 @@ class Trainer:
     def save(self) -> None:
         atomic_torch_save(self.state(), self.run / CHECKPOINT)
 
+    def final_model(self) -> torch.nn.Module:
+        """The EMA weights on the CPU in eval mode: what is evaluated and exported."""
+        return copy.deepcopy(self.ema.model).cpu().eval()
+
     def _load(self) -> None:
         path = self.run / CHECKPOINT
+        # Onto the CPU, then copied into the parameters wherever they live: checkpoints move
+        # between CPU and GPU machines (AdamW moves its state to its parameters' device).
         ck = torch.load(path, map_location="cpu", weights_only=False)
         if ck.get("task") != self.task.name:
             raise ValueError(f"{path}: checkpoint is for model {ck.get('task')!r}, not {self.task.name!r}")
@@ -308,18 +355,19 @@ class Trainer:
 
     # -- loop ----------------------------------------------------------------
     def _autocast(self):
-        precision = resolve_precision(self.cfg.precision)
+        precision = resolve_precision(self.cfg.precision, self.device)
+        kind = self.device.type if self.device.type in ("cpu", "cuda") else "cpu"
         if precision == "bf16":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(kind, dtype=torch.bfloat16)
         if precision == "fp32":
-            return torch.autocast("cpu", enabled=False)
+            return torch.autocast(kind, enabled=False)
         raise ValueError(f"precision must be auto, bf16 or fp32, got {self.cfg.precision!r}")
 
     def train_step(self) -> float:
         for g in self.opt.param_groups:
             g["lr"] = lr_at(self.cfg, self.step)
         self.model.train()
-        batch = self.task.batch(self.gen, self.cfg.batch)
+        batch = to_device(self.task.batch(self.gen, self.cfg.batch), self.device)
         with self._autocast():
             loss = self.task.loss(self.model, batch, self.gen)
         self.opt.zero_grad(set_to_none=True)
@@ -337,10 +385,14 @@ class Trainer:
         log = open(self.run / LOG, "a")
         window, t_window, t0 = [], time.time(), time.time()
         code = 0
-        tuner = ThreadTuner(self.cfg.threads, self.cfg.probe_every, self.quiet)
+        # On a GPU the CPU only gathers batches: no thread probing.
+        on_cpu = self.device.type == "cpu"
+        threads = self.cfg.threads if on_cpu else (self.cfg.threads or torch.get_num_threads())
+        tuner = ThreadTuner(threads, self.cfg.probe_every, self.quiet)
         if not self.quiet:
-            print(f"{self.task.name}: precision {resolve_precision(self.cfg.precision)} "
-                  f"(CPU {torch.backends.cpu.get_cpu_capability()})", flush=True)
+            where = f"CPU {torch.backends.cpu.get_cpu_capability()}" if on_cpu else str(self.device)
+            print(f"{self.task.name}: precision {resolve_precision(self.cfg.precision, self.device)} "
+                  f"({where})", flush=True)
         with StopFlag() as stop:
             while self.step < end:
                 ts = time.time()

@@ -58,6 +58,33 @@ def unet_config(name: str, tiny: bool = False, latent_hw=(16, 16)) -> UNetConfig
     return cfg
 
 
+# Architecture fields a training config may change ({"planner": {"unet": {...}}}): widths,
+# depth, attention and the text path. The inputs, outputs, frames and diffusion settings are
+# fixed by the pipeline and stay as `unet_config` sets them.
+SCALABLE = ("model_channels", "channel_mult", "num_res_blocks", "attention_ds", "num_head_channels",
+            "norm_groups", "scale_shift_norm", "temporal_attention", "attention_order")
+
+
+def scaled_config(cfg: UNetConfig, overrides: dict | None) -> UNetConfig:
+    """`cfg` with the SCALABLE fields of `overrides` replaced (anything else is refused). The
+    engine reads the architecture from the exported file, so a scaled model needs no Rust change."""
+    if not overrides:
+        return cfg
+    if not isinstance(overrides, dict):
+        raise ValueError(f"unet overrides: expected an object of field -> value, got {overrides!r}")
+    bad = sorted(set(overrides) - set(SCALABLE))
+    if bad:
+        raise ValueError(f"unet overrides: {', '.join(bad)} cannot be changed; scalable fields: {', '.join(SCALABLE)}")
+    d = cfg.to_dict()
+    d.update(overrides)
+    out = UNetConfig.from_dict(d)
+    width = out.model_channels * min(out.channel_mult)
+    if out.model_channels <= 0 or width % out.norm_groups or out.model_channels % out.num_head_channels:
+        raise ValueError(f"unet overrides: model_channels {out.model_channels} must be a multiple of "
+                         f"norm_groups {out.norm_groups} and num_head_channels {out.num_head_channels}")
+    return out
+
+
 class DiffusionTask(Task):
     def __init__(self, name, cfg: UNetConfig, target, conds, text, p_uncond: float = 0.1, summary=None):
         """target [N, F, C, h, w] clean latents; conds: [N, C, h, w] each, in cfg.cond order after
@@ -80,22 +107,23 @@ class DiffusionTask(Task):
         return UNet(self.cfg)
 
     def batch(self, gen, size):
+        """(x0, conds, text, t, sqrt(abar_t), sqrt(1 - abar_t), noise), gathered on the CPU."""
         n = self.target.shape[0]
         idx = torch.randint(0, n, (size,), generator=gen)
         t = torch.randint(0, self.cfg.timesteps, (size,), generator=gen)
-        noise = torch.randn(self.target[idx].shape, generator=gen)
-        keep = (torch.rand(size, generator=gen) >= self.p_uncond).float()[:, None]
-        return idx, t, noise, keep
-
-    def loss(self, model, batch, gen):
-        idx, t, noise, keep = batch
         x0 = self.target[idx]
+        noise = torch.randn(x0.shape, generator=gen)
+        keep = (torch.rand(size, generator=gen) >= self.p_uncond).float()[:, None]
+        conds = tuple(c[idx] for c in self.conds)
         a = self.sqrt_ab[t].view(-1, 1, 1, 1, 1)
         s = self.sqrt_1mab[t].view(-1, 1, 1, 1, 1)
+        return x0, conds, self.text[idx] * keep, t, a, s, noise
+
+    def loss(self, model, batch, gen):
+        x0, conds, text, t, a, s, noise = batch
         x_t = a * x0 + s * noise
         v = a * noise - s * x0
-        inp = build_input(x_t, *[c[idx] for c in self.conds])
-        out = model(inp, t, text_emb=self.text[idx] * keep)
+        out = model(build_input(x_t, *conds), t, text_emb=text)
         return Fn.mse_loss(out.float(), v)
 
     def summary(self):

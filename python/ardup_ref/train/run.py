@@ -66,7 +66,7 @@ def save_atomic(path: Path, model, component: str, dtype: str = "f32") -> None:
 def _cfg(args):
     cfg = train_config(
         args.model, args.config, steps=args.steps, batch=args.batch, lr=args.lr, precision=args.precision,
-        threads=args.threads, seed=args.seed, checkpoint_every=args.checkpoint_every,
+        threads=args.threads, seed=args.seed, checkpoint_every=args.checkpoint_every, device=args.device,
     )
     # Threads for data preparation; the training loop tunes its own (common.ThreadTuner).
     torch.set_num_threads(cfg.threads or 2)
@@ -105,7 +105,7 @@ def run_vae(args) -> int:
     code = tr.fit()
     if code != 0:
         return code
-    model = tr.ema.model.eval()
+    model = tr.final_model()
     # Latent scale: unit variance for the diffusion models (1/std of posterior-mean latents).
     val_frames = ds.frames[val].reshape(-1, *ds.frames.shape[2:])
     sample = val_frames[np.random.default_rng(0).permutation(len(val_frames))[:2048]]
@@ -177,7 +177,7 @@ def run_idm(args) -> int:
     code = tr.fit()
     if code != 0:
         return code
-    model = tr.ema.model.eval()
+    model = tr.final_model()
     m = task.evaluate(model, z[val], torch.from_numpy(ds.actions[val]))
     m["steps"] = tr.step
     atomic_write_text(run / "metrics.json", json.dumps(m, indent=2))
@@ -187,7 +187,7 @@ def run_idm(args) -> int:
 
 
 def run_diffusion(args) -> int:
-    from .diffusion import DiffusionTask, unet_config
+    from .diffusion import DiffusionTask, scaled_config, unet_config
     from .prep import active_latents, text_embeddings
 
     cfg = _cfg(args)
@@ -222,7 +222,7 @@ def run_diffusion(args) -> int:
             conds = [active_latents(ds, train, _vae_path(args)), z0]
         else:
             conds = [z0]
-    ucfg = unet_config(name, tiny=args.tiny, latent_hw=z.shape[-2:])
+    ucfg = scaled_config(unet_config(name, tiny=args.tiny, latent_hw=z.shape[-2:]), cfg.extra.get("unet"))
     task = DiffusionTask(name, ucfg, target, conds, text, p_uncond=float(cfg.extra.get("p_uncond", 0.1)),
                          summary={"clips": int(len(train)), "clip_set": clips, "dataset": dataset_label(args.data)})
     run = _run_dir(args)
@@ -230,7 +230,7 @@ def run_diffusion(args) -> int:
     code = tr.fit()
     if code != 0:
         return code
-    model = tr.ema.model.eval()
+    model = tr.final_model()
     m = {"steps": tr.step, "final_loss": tr_final_loss(run)}
     atomic_write_text(run / "metrics.json", json.dumps(m, indent=2))
     save_atomic(run / f"{name}.safetensors", model, "planner" if name.startswith("planner") else name)
