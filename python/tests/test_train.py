@@ -18,7 +18,8 @@ from ardup_ref.train.diffusion import DiffusionTask, unet_config
 from ardup_ref.train.export_all import export_all
 from ardup_ref.train.idm import IDMTask
 from ardup_ref.train.run import save_atomic
-from ardup_ref.train.vae import VAETask, tiny_vae_config
+from ardup_ref.train.vae import DecoderTask, VAETask, tiny_vae_config
+from ardup_ref.vae import AutoencoderKL
 
 S = 16  # frame side of the synthetic data (latents 4x4)
 
@@ -40,6 +41,14 @@ def latents(n, frames=7, hw=4, seed=0):
     return base + drift * torch.randn(n, 1, 4, hw, hw, generator=g)
 
 
+def decoder_task():
+    frames = synthetic_frames(32)
+    masks = np.zeros(frames.shape[:3], np.uint8)
+    masks[:, 4:10, 4:10] = 1
+    torch.manual_seed(5)
+    return DecoderTask(AutoencoderKL(tiny_vae_config()), frames, D.active_images(frames, masks))
+
+
 def tasks():
     n = 12
     z = latents(n)
@@ -52,6 +61,7 @@ def tasks():
     phi_no = unet_config("planner_no_ar", tiny=True)
     return {
         "vae": VAETask(synthetic_frames(32), tiny_vae_config()),
+        "vae_decoder": decoder_task(),
         "idm": IDMTask(z, acts, [0.0] * 7, [1.0] * 7, tiny=True),
         "active_region": DiffusionTask("active_region", psi, z[:, :1], [z[:, 0]], text),
         "planner": DiffusionTask("planner", phi, z[:, 1:], [z[:, 3], z[:, 0]], text),
@@ -71,7 +81,7 @@ def cfg(**kw):
     return TrainConfig(**base)
 
 
-@pytest.mark.parametrize("name", ["vae", "idm", "active_region", "planner", "planner_no_ar"])
+@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"])
 def test_a_few_steps_reduce_the_loss(tmp_path, name):
     task = tasks()[name]
     tr = Trainer(task, cfg(steps=40 if name != "planner" else 30), tmp_path, quiet=True)
@@ -161,9 +171,17 @@ def test_export_round_trips_through_the_strict_loader(tmp_path, dtype):
         (tmp_path / "runs" / name).mkdir(parents=True)
         save_atomic(tmp_path / "runs" / name / f"{name}.safetensors", model, "planner" if name.startswith("planner") else name)
     written = export_all(tmp_path / "runs", tmp_path / "w", dtype)
-    assert set(written) == {"vae", "idm", "active_region", "planner", "planner_no_ar"}
+    assert set(written) == {"vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"}
+    assert written["vae_decoder"] is None
     vae, meta = load_component(tmp_path / "w" / "vae.safetensors")
     assert json.loads(meta["config"])["scaling_factor"] == 2.5 and meta["dtype"] == dtype
+    # A fine-tuned decoder, once trained, is the VAE that ships.
+    tuned = ts["vae"].build()
+    tuned.cfg.scaling_factor = 3.5
+    (tmp_path / "runs" / "vae_decoder").mkdir()
+    save_atomic(tmp_path / "runs" / "vae_decoder" / "vae_decoder.safetensors", tuned, "vae")
+    export_all(tmp_path / "runs", tmp_path / "w", dtype)
+    assert json.loads(load_component(tmp_path / "w" / "vae.safetensors")[1]["config"])["scaling_factor"] == 3.5
     planner, meta = load_component(tmp_path / "w" / "planner_no_ar.safetensors")
     assert planner.cfg.cond == ["x_t", "x0"] and planner.cfg.in_channels == 8 and meta["component"] == "planner"
     ref = built["idm"]
@@ -401,7 +419,7 @@ def test_device_auto_falls_back_to_cpu_and_bad_names_are_refused(monkeypatch):
     assert resolve_precision("auto", torch.device("cuda")) == "fp32"
 
 
-@pytest.mark.parametrize("name", ["vae", "idm", "active_region", "planner", "planner_no_ar"])
+@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"])
 def test_batches_are_device_free_tensors_that_the_trainer_can_move(name):
     """Every task's batch holds only tensors (nested in tuples), drawn on the CPU; moved to
     another device (meta: shapes only) they keep their structure, so the loss can run there."""
@@ -450,3 +468,15 @@ def test_unet_overrides_scale_the_architecture_and_refuse_the_fixed_fields():
         scaled_config(base, {"frames": 8})
     with pytest.raises(ValueError, match="multiple of norm_groups"):
         scaled_config(base, {"model_channels": 48})
+
+
+def test_decoder_fine_tune_leaves_the_encoder_bit_identical(tmp_path):
+    """Every latent model lives in the encoder's latent space: only the decoder may move."""
+    task = decoder_task()
+    tr = Trainer(task, cfg(steps=6), tmp_path / "run", quiet=True)
+    assert tr.fit() == 0
+    before, after = task.base.state_dict(), tr.final_model().state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith(("decoder.", "post_quant_conv.")) for k in moved), sorted(moved)
+    with pytest.raises(ValueError, match="no active-region images"):
+        DecoderTask(task.base, synthetic_frames(2), np.zeros((0, S, S, 3), np.uint8))

@@ -1,6 +1,6 @@
 """python -m ardup_ref.train MODEL --data DIR --run RUN_DIR [--steps N --batch B --lr LR ...]
 
-MODEL: vae | idm | active_region | planner | planner_no_ar (train, resumable), or
+MODEL: vae | idm | vae_decoder | active_region | planner | planner_no_ar (train, resumable), or
        encode (cache the frame latents) | export (all finished models to a weights folder).
 Runs resume from RUN_DIR/checkpoint.pt; a finished model is written to RUN_DIR/MODEL.safetensors
 (EMA weights, f32). The diffusion models and the IDM need the trained VAE: --runs ROOT (default:

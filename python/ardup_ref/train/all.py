@@ -5,6 +5,7 @@
   encode   frame latents (cached)                         -> RUNS/latents/frames.pt
   idm                                                     -> RUNS/idm/idm.safetensors
   label    ardup-gpu label on a hashed subset, in chunks  -> LABELS/chunk_NNN/*.mask.png
+  vae_decoder  the VAE's decoder fine-tuned on o images   -> RUNS/vae_decoder/vae_decoder.safetensors
   active_region, planner, planner_no_ar                   -> RUNS/<model>/<model>.safetensors
   export   all finished models                            -> RUNS/weights/ (after every model)
 
@@ -59,7 +60,7 @@ def print_status(args) -> int:
     from .label import chunk_dirs
 
     print(f"collect: {'done' if (args.data / 'index.json').exists() else 'not started'}")
-    for name in ("vae", "idm", "active_region", "planner", "planner_no_ar"):
+    for name in ("vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"):
         run = args.runs / name
         if (run / f"{name}.safetensors").exists():
             m = run / "metrics.json"
@@ -144,6 +145,8 @@ def main(argv=None) -> int:
         ("label", lambda: False,
          lambda: sh([py, "-m", "ardup_ref.train.label", "--data", args.data, "--labels", args.labels,
                      "--n", args.label_clips, "--bin", args.bin])),
+        model_stage("vae_decoder"),
+        export_stage(),
         model_stage("active_region"),
         model_stage("planner"),
         export_stage(),

@@ -124,7 +124,11 @@ class EMA:
     def update(self, model: torch.nn.Module, step: int) -> None:
         d = min(self.decay, (1 + step) / (10 + step))
         for e, p in zip(self.model.parameters(), model.parameters()):
-            e.mul_(d).add_(p.detach(), alpha=1 - d)
+            if p.requires_grad:
+                e.mul_(d).add_(p.detach(), alpha=1 - d)
+            else:
+                # Frozen: e * d + e * (1 - d) is not e in floating point; keep it exact.
+                e.copy_(p.detach())
         for e, b in zip(self.model.buffers(), model.buffers()):
             e.copy_(b)
 

@@ -10,11 +10,13 @@ from pathlib import Path
 
 from .common import TrainConfig
 
-MODELS = ("vae", "idm", "active_region", "planner", "planner_no_ar")
+MODELS = ("vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar")
 
 DEFAULTS = {
     # config e, bf16 0.62-0.66 s/step at batch 32: 10k steps ~ 1.8 h, 320k frames seen.
     "vae": dict(steps=10000, batch=32, lr=2e-4, warmup=500, ema_decay=0.999),
+    # The VAE's decoder fine-tuned on frames and active-region images (encoder frozen).
+    "vae_decoder": dict(steps=1500, batch=16, lr=1e-4, warmup=100, ema_decay=0.999),
     # config f, 0.13 s/step at batch 256: 30k steps ~ 1.1 h.
     "idm": dict(steps=30000, batch=256, lr=3e-4, warmup=500, ema_decay=0.999, checkpoint_every=1000),
     # config d, 0.19 s/step at batch 32: 25k steps ~ 1.3 h.

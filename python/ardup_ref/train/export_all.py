@@ -16,6 +16,9 @@ from ..export import load_component, save_component
 # run name -> (component in the metadata, file name in the weights folder)
 FILES = {
     "vae": ("vae", "vae.safetensors"),
+    # The same VAE with its decoder fine-tuned on active-region images; it replaces the plain
+    # VAE in the weights folder once trained (the encoder, and so every latent, is the same).
+    "vae_decoder": ("vae", "vae.safetensors"),
     "idm": ("idm", "idm.safetensors"),
     "active_region": ("active_region", "active_region.safetensors"),
     "planner": ("planner", "planner.safetensors"),

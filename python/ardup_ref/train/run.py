@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from .. import data as D
-from ..export import save_component
+from ..export import load_component, save_component
 from .common import Trainer, atomic_write_text
 from .configs import train_config
 from .label import chunk_dirs
@@ -127,6 +127,51 @@ def run_vae(args) -> int:
     atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=2))
     save_atomic(run / "vae.safetensors", model, "vae")
     print(f"vae: val L1 {l1:.4f} ({l1_u8:.2f}/255), latent std {std:.4f} -> scaling_factor {1 / std:.4f}; {run / 'vae.safetensors'}", flush=True)
+    return 0
+
+
+def run_vae_decoder(args) -> int:
+    from .vae import DecoderTask, reconstruct, region_roundtrip_iou, white_decode_mean
+
+    cfg = _cfg(args)
+    ds = _need_data(args)
+    train, val = _eval_split(ds)
+    base, _ = load_component(_vae_path(args))
+    # The o images psi learns: x0 with the pseudo mask, white elsewhere (non-empty masks only).
+    lab = train[ds.has_label[train]]
+    lab = lab[ds.pseudo_masks[lab].reshape(len(lab), -1).sum(1) > 0]
+    o = D.active_images(ds.frames[lab, 0], ds.pseudo_masks[lab])
+    frames = ds.frames[train].reshape(-1, *ds.frames.shape[2:])
+    task = DecoderTask(base, frames, o, o_frac=float(cfg.extra.get("o_frac", 0.5)),
+                       fg_weight=float(cfg.extra.get("fg_weight", 10.0)),
+                       summary={"clips": int(len(train)), "labelled_clips": int(len(lab)), "dataset": dataset_label(args.data),
+                                "base": "vae/vae.safetensors"})
+    run = _run_dir(args)
+    tr = Trainer(task, cfg, run)
+    code = tr.fit()
+    if code != 0:
+        return code
+    model = tr.final_model()
+    side = ds.frames.shape[2]
+    # Validation: ground-truth masks of held-out clips (the decoder trained on pseudo masks).
+    vx0, vm = ds.frames[val[:512], 0], ds.gt_masks[val[:512]]
+    sample = ds.frames[val].reshape(-1, *ds.frames.shape[2:])
+    sample = sample[np.random.default_rng(0).permutation(len(sample))[:512]]
+
+    def frame_l1(m):
+        return float((reconstruct(m, sample) - D.to_unit_range(sample)).abs().mean()) * 127.5
+
+    metrics = {
+        "steps": tr.step, "val_frames": int(len(sample)), "val_clips": int(len(vx0)),
+        "white_decode_mean": white_decode_mean(model, side), "base_white_decode_mean": white_decode_mean(base, side),
+        "region_roundtrip_iou": region_roundtrip_iou(model, vx0, vm), "base_region_roundtrip_iou": region_roundtrip_iou(base, vx0, vm),
+        "val_l1_u8": frame_l1(model), "base_val_l1_u8": frame_l1(base),
+    }
+    atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=2))
+    write_recon_png(run / "recon.png", np.concatenate([sample[:8], D.active_images(vx0[:8], vm[:8])]),
+                    reconstruct(model, np.concatenate([sample[:8], D.active_images(vx0[:8], vm[:8])])))
+    save_atomic(run / "vae_decoder.safetensors", model, "vae")
+    print(f"vae_decoder: {json.dumps(metrics)}", flush=True)
     return 0
 
 
@@ -257,6 +302,7 @@ def run_export(args) -> int:
 COMMANDS = {
     "vae": run_vae,
     "encode": run_encode,
+    "vae_decoder": run_vae_decoder,
     "idm": run_idm,
     "active_region": run_diffusion,
     "planner": run_diffusion,

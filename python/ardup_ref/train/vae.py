@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..data import to_unit_range
+from ..data import active_images, to_unit_range
 from ..vae import AutoencoderKL, VAEConfig
 from .common import Task
 
@@ -167,3 +167,76 @@ def latent_std(latents: torch.Tensor) -> float:
 def tiny_vae_config() -> VAEConfig:
     """A few-thousand-parameter VAE of the same structure, for tests and smoke runs."""
     return VAEConfig(block_out_channels=[8, 16, 16], layers_per_block=1, latent_channels=4, norm_num_groups=8, scaling_factor=1.0)
+
+
+class DecoderTask(Task):
+    """Fine-tunes the decoder of a trained VAE so that it also renders active-region images
+    o = x0 M + white (1 - M). The VAE saw only tabletop frames, and it decodes an all-white
+    image grey (mean 0.33 of 1), so `plan`'s decoded active region was unreadable. The encoder
+    (and quant_conv) is frozen: every latent, and so every model trained on the latents (psi,
+    the planners, the IDM), stays valid. Each sample is an o image with probability `o_frac`,
+    else a tabletop frame, so frames keep their quality; whole images (group norm sees the
+    whole picture), the same foreground-weighted L1 as the VAE."""
+
+    name = "vae_decoder"
+
+    def __init__(self, base: AutoencoderKL, frames_u8: np.ndarray, o_u8: np.ndarray, o_frac: float = 0.5,
+                 fg_weight: float = 10.0, summary: dict | None = None):
+        if len(o_u8) == 0:
+            raise ValueError("vae_decoder: no active-region images (run the label stage first)")
+        if not 0.0 < o_frac < 1.0:
+            raise ValueError(f"vae_decoder o_frac {o_frac}: expected a probability in (0, 1)")
+        self.base = base
+        self.frames = torch.from_numpy(np.ascontiguousarray(frames_u8))
+        self.o = torch.from_numpy(np.ascontiguousarray(o_u8))
+        self.o_frac, self.fg_weight = o_frac, fg_weight
+        self.cfg = base.cfg
+        self._summary = summary or {}
+
+    def build(self):
+        import copy
+
+        model = copy.deepcopy(self.base)
+        for module in (model.encoder, model.quant_conv):
+            for p in module.parameters():
+                p.requires_grad_(False)
+        return model
+
+    def batch(self, gen, size):
+        is_o = torch.rand(size, generator=gen) < self.o_frac
+        f_idx = torch.randint(0, self.frames.shape[0], (size,), generator=gen)
+        o_idx = torch.randint(0, self.o.shape[0], (size,), generator=gen)
+        imgs = torch.where(is_o[:, None, None, None], self.o[o_idx], self.frames[f_idx])
+        x = to_unit_range(imgs)
+        f = self.cfg.downsample_factor
+        noise = torch.randn((size, self.cfg.latent_channels, x.shape[-2] // f, x.shape[-1] // f), generator=gen)
+        return x, noise
+
+    def loss(self, model, batch, gen):
+        x, noise = batch
+        total, _, _ = vae_loss(model, x, noise, fg_weight=self.fg_weight)
+        return total
+
+    def summary(self):
+        return {"frames": int(self.frames.shape[0]), "active_images": int(self.o.shape[0]), "o_frac": self.o_frac,
+                "fg_weight": self.fg_weight, "frozen": ["encoder", "quant_conv"], **self._summary}
+
+
+@torch.no_grad()
+def white_decode_mean(model: AutoencoderKL, side: int) -> float:
+    """Mean of the decoded all-white image in [0, 1] (1.0 is right)."""
+    white = np.full((1, side, side, 3), 255, np.uint8)
+    return float(((reconstruct(model, white) + 1) / 2).mean())
+
+
+@torch.no_grad()
+def region_roundtrip_iou(model: AutoencoderKL, x0_u8: np.ndarray, masks: np.ndarray, thresh: float = 0.1) -> float:
+    """Mean IoU of the region read back from decoded o images (pixels not near white) against
+    the masks the o images were made from."""
+    o = active_images(x0_u8, masks)
+    rec = ((reconstruct(model, o) + 1) / 2).permute(0, 2, 3, 1).numpy()
+    pred = (1.0 - rec).mean(-1) > thresh
+    gt = masks != 0
+    inter = (pred & gt).reshape(len(gt), -1).sum(1)
+    union = (pred | gt).reshape(len(gt), -1).sum(1)
+    return float(np.where(union == 0, 1.0, inter / np.maximum(union, 1)).mean())
