@@ -7,17 +7,21 @@ mod fixture;
 
 use std::path::{Path, PathBuf};
 
+use ardup_gpu::eval::episodes::{run_episodes, EpisodeSpec, ScenePlanner, StepPlan};
+use ardup_gpu::eval::{self, EvalRequest, Row, Variant};
 use ardup_gpu::graph::Graph;
 use ardup_gpu::models::idm::{IdmConfig, LatentIdm};
 use ardup_gpu::models::unet::{UNet, UNetInputs};
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
+use ardup_gpu::pipeline::batch::SceneInput;
+use ardup_gpu::pipeline::models::DefaultConfigs;
 use ardup_gpu::pipeline::models::{
     ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE, VAE_FILE,
 };
-use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb};
+use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb, PlanOptions};
 use ardup_gpu::sim::dataset::demonstrate;
-use ardup_gpu::sim::env::Env;
+use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
 use ardup_gpu::tensor::{DType, HostTensor, TensorDesc};
 use common::gpu;
@@ -29,6 +33,9 @@ const SIZE: usize = 64;
 /// Mean |IDM action - oracle action| / dataset std that the shipped IDM must stay under on the
 /// held-out demonstrations (see the test for the measured values).
 const IDM_LIMIT: f32 = 0.3;
+
+/// Task loss of the shipped planner's plans as a share of the mean action's (see the test).
+const PLANNER_LIMIT: f64 = 0.85;
 
 fn shipped(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -205,4 +212,93 @@ fn shipped_unets_match_pytorch_on_their_run_weights() {
             "{file}: max abs {abs:.3e}, peak {peak:.3}"
         );
     }
+}
+
+/// Always returns the IDM's training-mean action: what a planner that has learnt nothing about
+/// the scene would score.
+struct MeanActionPlanner(Action);
+
+impl ScenePlanner for MeanActionPlanner {
+    fn batch(&self) -> usize {
+        1
+    }
+    fn plan_scenes(
+        &mut self,
+        scenes: &[SceneInput],
+        _: &[&Env],
+    ) -> ardup_gpu::Result<Vec<StepPlan>> {
+        Ok(scenes
+            .iter()
+            .map(|_| StepPlan {
+                actions: vec![self.0; 6],
+                plan: None,
+            })
+            .collect())
+    }
+}
+
+/// The shipped planner, given the ground-truth active region (the `gt-ar` variant of `eval`,
+/// 10 DDIM steps), plans actions nearer the oracle's than the mean action is: the whole
+/// pipeline (VAE, planner, IDM) is trained and wired.
+#[test]
+fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
+    if !shipped(PLANNER_FILE).exists() {
+        eprintln!("weights/{PLANNER_FILE} not shipped yet: nothing to check");
+        return;
+    }
+    let task = TEST_SUITE[0];
+    let episodes = 2;
+    let req = EvalRequest {
+        suite: task.name().to_string(),
+        episodes,
+        variants: vec![Variant::GtAr],
+        opts: PlanOptions {
+            steps: 10,
+            ..PlanOptions::default()
+        },
+        batch: 1,
+        weights: shipped(""),
+        strict_weights: true,
+        out: None,
+        force: false,
+        examples: 0,
+        defaults: DefaultConfigs::ardup(),
+        journal: None,
+    };
+    let outcome =
+        eval::run(gpu(), &req, &mut |_| {}, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
+    let planned = outcome.rows[0].task_loss.expect("task loss");
+
+    let idm =
+        LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let mean: Action = idm.config.action_mean[..]
+        .try_into()
+        .expect("7-d action mean");
+    let spec = EpisodeSpec {
+        task,
+        split: Split::Test,
+        first_seed: eval::TEST_SEED,
+        episodes,
+        noise_seed: 0,
+        image_size: SIZE,
+        give_region: false,
+        examples: 0,
+        finished: Default::default(),
+    };
+    let (results, _) = run_episodes(&spec, &mut MeanActionPlanner(mean), &mut |_| Ok(())).unwrap();
+    let floor = Row::new(Variant::GtAr, &task.name(), &results)
+        .task_loss
+        .expect("task loss");
+    eprintln!(
+        "{}: task loss {planned:.4} (success {}) against {floor:.4} for the mean action",
+        task.name(),
+        outcome.rows[0].success_rate
+    );
+    // Measured (lavapipe, 2 episodes of Place Bowl): 0.0890 against 0.1257 (0.71). The
+    // episodes succeed 0 times: the plans reach for the right object, but the IDM's actions
+    // are not precise enough to grasp it (README, Evaluation).
+    assert!(
+        planned < PLANNER_LIMIT * floor,
+        "task loss {planned:.4}, mean action {floor:.4}"
+    );
 }
