@@ -94,25 +94,11 @@ fn task_loss_is_mean_abs_difference() {
     assert_eq!(task_loss(&a, &b[..5]), None);
 }
 
-/// Returns the same wrong chunk for every scene (a broken planner).
-struct StillPlanner;
-
-impl ScenePlanner for StillPlanner {
-    fn batch(&self) -> usize {
-        3
-    }
-    fn plan_scenes(
-        &mut self,
-        scenes: &[SceneInput],
-        _: &[&Env],
-    ) -> ardup_gpu::Result<Vec<StepPlan>> {
-        Ok(scenes
-            .iter()
-            .map(|_| StepPlan {
-                actions: vec![[0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 6],
-                plan: None,
-            })
-            .collect())
+/// The same wrong chunk for every scene (a broken planner).
+fn still_planner() -> common::ConstantPlanner {
+    common::ConstantPlanner {
+        action: [0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        batch: 3,
     }
 }
 
@@ -146,7 +132,7 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         assert!((row.mean_reward - want.mean_reward).abs() < 1e-6);
         assert!(row.success_rate > 0.5, "the oracle should mostly succeed");
 
-        let (bad, _) = run_episodes(&s, &mut StillPlanner, &mut |_| Ok(())).unwrap();
+        let (bad, _) = run_episodes(&s, &mut still_planner(), &mut |_| Ok(())).unwrap();
         let row = Row::new(Variant::Ardup, &task.name(), &bad);
         assert!(row.task_loss.unwrap() > 0.01, "{:?}", row.task_loss);
         assert_eq!(row.success_rate, 0.0);

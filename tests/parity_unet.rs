@@ -37,67 +37,7 @@ fn run_unet(dir: &str, dtype: DType, f16_weights: bool) -> Vec<(String, HostTens
         let file = WeightFile::open(fixture::path(&format!("{dir}/weights.safetensors"))).unwrap();
         UNet::load(gpu, &file, dtype).expect("load")
     };
-    let x = io.get("input.x");
-    let b = x.shape[0];
-    let mut g = Graph::new();
-    let xv = g.input("x", x.desc(dtype));
-    let tv = g.input("t", TensorDesc::f32([b]));
-    let ev = g.input("text_emb", io.get("input.text_emb").desc(dtype));
-    let text = if cfg.text_ctx_dim > 0 {
-        let tok = g.input("tokens", io.get("input.text_tokens").desc(dtype));
-        let mask = g.input("mask", io.get("input.text_mask").desc(dtype));
-        Some(
-            unet.text_context(gpu, &mut g, tok, Some(mask))
-                .expect("text"),
-        )
-    } else {
-        None
-    };
-    let mut taps = Vec::new();
-    let inputs = UNetInputs {
-        x: xv,
-        x_cond: None,
-        t: tv,
-        t_scale: 1.0,
-        text_emb: Some(ev),
-        text,
-    };
-    let y = unet
-        .forward(gpu, &mut g, inputs, Some(&mut taps))
-        .expect("forward");
-    g.output("y", y);
-    let wanted: Vec<(String, String)> = taps
-        .iter()
-        .filter(|(n, _)| io.tensors.contains_key(&format!("inner.{n}")))
-        .map(|(n, _)| (n.clone(), format!("inner.{n}")))
-        .collect();
-    for (n, v) in &taps {
-        if io.tensors.contains_key(&format!("inner.{n}")) {
-            g.output(n, *v);
-        }
-    }
-    let exe = g.compile(gpu).expect("compile");
-    exe.set_input(gpu, "x", &x).unwrap();
-    exe.set_input(gpu, "t", &io.get("input.t")).unwrap();
-    exe.set_input(gpu, "text_emb", &io.get("input.text_emb"))
-        .unwrap();
-    if cfg.text_ctx_dim > 0 {
-        exe.set_input(gpu, "tokens", &io.get("input.text_tokens"))
-            .unwrap();
-        exe.set_input(gpu, "mask", &io.get("input.text_mask"))
-            .unwrap();
-    }
-    exe.run(gpu).unwrap();
-    let mut out = vec![(
-        "output.y".to_string(),
-        exe.output("y").unwrap().download(gpu).unwrap(),
-        io.get("output.y"),
-    )];
-    for (n, key) in wanted {
-        let got = exe.output(&n).unwrap().download(gpu).unwrap();
-        out.push((key.clone(), got, io.get(&key)));
-    }
-    out
+    fixture::run_unet_on_inputs(gpu, &unet, &io, dtype)
 }
 
 /// f32: the README's conv-net tolerance, 1e-4 abs / 1e-3 rel on the output (summation order

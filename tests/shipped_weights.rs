@@ -7,14 +7,12 @@ mod fixture;
 
 use std::path::{Path, PathBuf};
 
-use ardup_gpu::eval::episodes::{run_episodes, EpisodeSpec, ScenePlanner, StepPlan};
+use ardup_gpu::eval::episodes::{run_episodes, EpisodeSpec};
 use ardup_gpu::eval::{self, EvalRequest, Row, Variant};
-use ardup_gpu::graph::Graph;
 use ardup_gpu::models::idm::{IdmConfig, LatentIdm};
-use ardup_gpu::models::unet::{UNet, UNetInputs};
+use ardup_gpu::models::unet::UNet;
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
-use ardup_gpu::pipeline::batch::SceneInput;
 use ardup_gpu::pipeline::models::DefaultConfigs;
 use ardup_gpu::pipeline::models::{
     ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE, VAE_FILE,
@@ -23,7 +21,7 @@ use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb, PlanOptions};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
-use ardup_gpu::tensor::{DType, HostTensor, TensorDesc};
+use ardup_gpu::tensor::{DType, HostTensor};
 use common::gpu;
 use fixture::{errors, Fixture};
 
@@ -157,30 +155,9 @@ const SHIPPED_UNETS: [(&str, &str); 3] = [
 
 /// The UNet of `file` (f16 weights, f32 arithmetic as `plan` runs it) on the fixture's inputs.
 fn shipped_unet_output(file: &WeightFile, io: &Fixture) -> HostTensor {
-    let gpu = gpu();
-    let unet = UNet::load(gpu, file, DType::F32).unwrap_or_else(|e| panic!("{e}"));
-    let x = io.get("input.x");
-    let mut g = Graph::new();
-    let xv = g.input("x", x.desc(DType::F32));
-    let tv = g.input("t", TensorDesc::f32([x.shape[0]]));
-    let ev = g.input("text_emb", io.get("input.text_emb").desc(DType::F32));
-    let inputs = UNetInputs {
-        x: xv,
-        x_cond: None,
-        t: tv,
-        t_scale: 1.0,
-        text_emb: Some(ev),
-        text: None,
-    };
-    let y = unet.forward(gpu, &mut g, inputs, None).expect("forward");
-    g.output("y", y);
-    let exe = g.compile(gpu).expect("compile");
-    exe.set_input(gpu, "x", &x).unwrap();
-    exe.set_input(gpu, "t", &io.get("input.t")).unwrap();
-    exe.set_input(gpu, "text_emb", &io.get("input.text_emb"))
-        .unwrap();
-    exe.run(gpu).unwrap();
-    exe.output("y").unwrap().download(gpu).unwrap()
+    let unet = UNet::load(gpu(), file, DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let mut outputs = fixture::run_unet_on_inputs(gpu(), &unet, io, DType::F32);
+    outputs.swap_remove(0).1
 }
 
 #[test]
@@ -211,29 +188,6 @@ fn shipped_unets_match_pytorch_on_their_run_weights() {
             abs <= 0.01 * peak,
             "{file}: max abs {abs:.3e}, peak {peak:.3}"
         );
-    }
-}
-
-/// Always returns the IDM's training-mean action: what a planner that has learnt nothing about
-/// the scene would score.
-struct MeanActionPlanner(Action);
-
-impl ScenePlanner for MeanActionPlanner {
-    fn batch(&self) -> usize {
-        1
-    }
-    fn plan_scenes(
-        &mut self,
-        scenes: &[SceneInput],
-        _: &[&Env],
-    ) -> ardup_gpu::Result<Vec<StepPlan>> {
-        Ok(scenes
-            .iter()
-            .map(|_| StepPlan {
-                actions: vec![self.0; 6],
-                plan: None,
-            })
-            .collect())
     }
 }
 
@@ -285,7 +239,15 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
         examples: 0,
         finished: Default::default(),
     };
-    let (results, _) = run_episodes(&spec, &mut MeanActionPlanner(mean), &mut |_| Ok(())).unwrap();
+    let (results, _) = run_episodes(
+        &spec,
+        &mut common::ConstantPlanner {
+            action: mean,
+            batch: 1,
+        },
+        &mut |_| Ok(()),
+    )
+    .unwrap();
     let floor = Row::new(Variant::GtAr, &task.name(), &results)
         .task_loss
         .expect("task loss");

@@ -132,17 +132,25 @@ fn journal_settings(
     req: &EvalRequest,
     image_size: usize,
 ) -> Result<std::collections::BTreeMap<String, JournalSettings>> {
+    // Variants share files (the VAE, the IDM, the planner): each is read once.
+    let mut prints = std::collections::BTreeMap::new();
     let mut out = std::collections::BTreeMap::new();
     for v in super::variant::ALL_VARIANTS {
         let mut weights = std::collections::BTreeMap::new();
-        for f in files_for(v) {
-            let path = req.weights.join(f);
-            let print = if path.exists() {
-                file_fingerprint(&path)?
-            } else {
-                "random-init".to_string()
-            };
-            weights.insert(f.trim_end_matches(".safetensors").to_string(), print);
+        for &f in files_for(v) {
+            if !prints.contains_key(f) {
+                let path = req.weights.join(f);
+                let print = if path.exists() {
+                    file_fingerprint(&path)?
+                } else {
+                    "random-init".to_string()
+                };
+                prints.insert(f, print);
+            }
+            weights.insert(
+                f.trim_end_matches(".safetensors").to_string(),
+                prints[f].clone(),
+            );
         }
         let settings = JournalSettings {
             steps: req.opts.steps,
@@ -234,14 +242,14 @@ pub fn run(
         .as_ref()
         .map(|p| Journal::open(p, journal_settings(req, models.image_size)?))
         .transpose()?;
-    if let Some(j) = journal.as_ref().filter(|j| !j.is_empty()) {
-        log(&format!(
-            "journal {}: {} finished episodes found, resuming",
-            req.journal
-                .as_ref()
-                .map_or(String::new(), |p| p.display().to_string()),
-            j.len()
-        ));
+    if let (Some(path), Some(j)) = (&req.journal, &journal) {
+        if !j.is_empty() {
+            log(&format!(
+                "journal {}: {} finished episodes found, resuming",
+                path.display(),
+                j.len()
+            ));
+        }
     }
 
     let mut rows = Vec::new();
@@ -271,13 +279,6 @@ pub fn run(
                 .as_ref()
                 .map(|j| j.finished(variant.name(), &task.name()))
                 .unwrap_or_default();
-            let skipped: std::collections::BTreeSet<u64> = (examples..req.episodes)
-                .map(|k| TEST_SEED + k as u64)
-                .filter(|seed| earlier.contains_key(seed))
-                .collect();
-            resumed += skipped.len();
-            finished += skipped.len();
-            progress(finished);
             let spec = EpisodeSpec {
                 task,
                 split,
@@ -289,19 +290,21 @@ pub fn run(
                 examples,
                 finished: earlier,
             };
+            // `run_episodes` decides which journal episodes it takes; the callback sees only
+            // the ones it plays.
+            let mut played = 0usize;
             let (results, ex) = run_episodes(&spec, &mut bp, &mut |r| {
                 if let Some(j) = journal.as_mut() {
                     j.append(variant.name(), &task.name(), r)?;
                 }
-                finished += 1;
-                progress(finished);
+                played += 1;
+                played_plans += r.steps;
+                progress(finished + played);
                 Ok(())
             })?;
-            played_plans += results
-                .iter()
-                .filter(|r| !skipped.contains(&r.seed))
-                .map(|r| r.steps)
-                .sum::<usize>();
+            finished += results.len();
+            resumed += results.len() - played;
+            progress(finished);
             rows.push(Row::new(variant, &task.name(), &results));
             pooled.extend(results);
             if let Some(dir) = out.as_ref() {

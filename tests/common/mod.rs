@@ -6,8 +6,11 @@ use std::ops::Deref;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use ardup_gpu::eval::episodes::{ScenePlanner, StepPlan};
 use ardup_gpu::gpu::{Gpu, GpuOptions};
 use ardup_gpu::ops::{self, Op};
+use ardup_gpu::pipeline::batch::SceneInput;
+use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor};
 
 /// The test device: whatever `Gpu::new` picks (lavapipe in CI), one per test binary because
@@ -152,5 +155,31 @@ impl Drop for Scratch {
         } else {
             let _ = std::fs::remove_file(&self.0);
         }
+    }
+}
+
+/// Plans the same six actions for every scene: a planner that ignores what it sees (a broken
+/// planner, or the "no plan at all" floor of a quality check).
+pub struct ConstantPlanner {
+    pub action: Action,
+    pub batch: usize,
+}
+
+impl ScenePlanner for ConstantPlanner {
+    fn batch(&self) -> usize {
+        self.batch
+    }
+    fn plan_scenes(
+        &mut self,
+        scenes: &[SceneInput],
+        _: &[&Env],
+    ) -> ardup_gpu::Result<Vec<StepPlan>> {
+        Ok(scenes
+            .iter()
+            .map(|_| StepPlan {
+                actions: vec![self.action; 6],
+                plan: None,
+            })
+            .collect())
     }
 }

@@ -168,8 +168,8 @@ def run_vae_decoder(args) -> int:
         "val_l1_u8": frame_l1(model), "base_val_l1_u8": frame_l1(base),
     }
     atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=2))
-    write_recon_png(run / "recon.png", np.concatenate([sample[:8], D.active_images(vx0[:8], vm[:8])]),
-                    reconstruct(model, np.concatenate([sample[:8], D.active_images(vx0[:8], vm[:8])])))
+    shown = np.concatenate([sample[:8], D.active_images(vx0[:8], vm[:8])])
+    write_recon_png(run / "recon.png", shown, reconstruct(model, shown))
     save_atomic(run / "vae_decoder.safetensors", model, "vae")
     print(f"vae_decoder: {json.dumps(metrics)}", flush=True)
     return 0
