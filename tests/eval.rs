@@ -298,6 +298,7 @@ fn sim_scene(task: TaskId, seed: u64, size: usize, noise: u64) -> SceneInput {
         instruction: env.instruction().to_string(),
         region: Some(region_image(&frame.image.data, &vec![1; frame.ids.len()])),
         seed: noise,
+        start_pose: env.world.effector.pose(),
     }
 }
 

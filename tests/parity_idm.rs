@@ -1,7 +1,7 @@
 //! Latent IDM against the PyTorch reference (tests/fixtures/idm, python/ardup_ref/idm.py).
 mod common;
 
-use ardup_gpu::models::idm::{latent_pairs, LatentIdm};
+use ardup_gpu::models::idm::{latent_pairs, IdmTarget, LatentIdm, ToolPose};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::{assert_close, gpu};
@@ -89,7 +89,7 @@ fn idm_pairs_adjacent_frames() {
     let mut clip = z.data[..2 * frame].to_vec();
     clip.extend_from_slice(&z.data[..frame]);
     let clip = HostTensor::new([3, 4, 8, 8], clip).unwrap();
-    let actions = idm.plan_actions(g, &clip).unwrap();
+    let actions = idm.plan_actions(g, &clip, &[0.0; 6]).unwrap();
     assert_eq!(actions.shape, vec![2, 7]);
     let want = io().tensor("output.action").unwrap();
     let first = HostTensor::new([7], actions.data[..7].to_vec()).unwrap();
@@ -114,7 +114,10 @@ fn idm_rejects_bad_inputs() {
         "{e}"
     );
     let one_frame = HostTensor::zeros([1, 4, 8, 8]);
-    let e = idm.plan_actions(g, &one_frame).unwrap_err().to_string();
+    let e = idm
+        .plan_actions(g, &one_frame, &[0.0; 6])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("T >= 2"), "{e}");
     // A file of another architecture is refused by name.
     let t5 = concat!(
@@ -123,4 +126,36 @@ fn idm_rejects_bad_inputs() {
     );
     let e = LatentIdm::open(g, t5, DType::F32).unwrap_err().to_string();
     assert!(e.contains("latent_idm") && e.contains("t5_encoder"), "{e}");
+}
+
+/// A pose-target IDM's actions against PyTorch's `plan_actions` from the same start pose.
+#[test]
+fn pose_target_idm_plans_the_same_actions_as_pytorch() {
+    let g = gpu();
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/idm_pose");
+    let idm = LatentIdm::open(g, format!("{dir}/weights.safetensors"), DType::F32).unwrap();
+    assert_eq!(idm.config.target, IdmTarget::Pose);
+    let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
+    let clip = io.tensor("input.clip").unwrap();
+    let start: ToolPose = io
+        .tensor("input.start_pose")
+        .unwrap()
+        .data
+        .try_into()
+        .unwrap();
+    let (_, poses) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
+    assert_close(
+        &poses,
+        &io.tensor("output.pose").unwrap(),
+        1e-4,
+        1e-3,
+        "poses",
+    );
+    let actions = idm.plan_actions(g, &clip, &start).unwrap();
+    let want = io.tensor("output.actions").unwrap();
+    assert_close(&actions, &want, 1e-4, 1e-3, "actions");
+    // The start pose moves only the first action.
+    let other = idm.plan_actions(g, &clip, &[0.0; 6]).unwrap();
+    assert!((other.data[0] - actions.data[0] - start[0]).abs() < 1e-5);
+    assert_eq!(other.data[7..], actions.data[7..]);
 }

@@ -122,7 +122,7 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
             .collect();
         let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
         let pred = idm
-            .plan_actions(gpu(), &z)
+            .plan_actions(gpu(), &z, &ardup_gpu::sim::world::HOME_POSE)
             .unwrap_or_else(|e| panic!("{e}"));
         let err: f32 = ep
             .actions

@@ -27,6 +27,15 @@ ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "suction"]
 # Dimensions the oracle never moves (roll, pitch) have std 0; the floor keeps the normalised
 # target finite (it is then exactly 0) and the denormalised output negligible.
 MIN_ACTION_STD = 1e-4
+# Tool pose [x, y, z, roll, pitch, yaw, suction] at every clip's first frame: the oracle starts
+# each pick-and-place from HOME with yaw 0 and suction off, and ends it there (src/sim/world.rs
+# HOME, src/sim/oracle.rs), so a clip's poses are this plus the running sum of its actions.
+HOME_POSE = (0.25, 0.45, 0.2, 0.0, 0.0, 0.0, 0.0)
+POSE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "suction"]
+# Frames (0 = x0) at which the oracle's suction turns on and off: after phase 2 (descend) and
+# phase 5 (descend to the place pose) of src/sim/oracle.rs.
+GRASP_FRAME = 2
+RELEASE_FRAME = 5
 
 
 class DataError(ValueError):
@@ -187,6 +196,55 @@ def action_stats(actions: np.ndarray) -> tuple[list, list]:
     mean = a.mean(0)
     std = np.maximum(a.std(0), MIN_ACTION_STD)
     return [float(x) for x in mean], [float(x) for x in std]
+
+
+def tool_poses(actions, start=HOME_POSE):
+    """Tool poses at frames 1..6 of clips [N, 6, 7] (numpy or torch) that start at `start`:
+    position and angles are `start` plus the running sum of the deltas, suction the command."""
+    import torch
+
+    a = torch.as_tensor(actions).float()
+    s = torch.as_tensor(start, dtype=torch.float32)
+    return torch.cat([s[:6] + torch.cumsum(a[..., :6], dim=-2), a[..., 6:]], dim=-1)
+
+
+def pose_actions(poses, start=HOME_POSE):
+    """The inverse of `tool_poses`: deltas between consecutive poses [N, 6, 7], the first from
+    `start`; suction is the pose's own."""
+    import torch
+
+    p = torch.as_tensor(poses).float()
+    s = torch.as_tensor(start, dtype=torch.float32).expand(*p.shape[:-2], 1, p.shape[-1])
+    prev = torch.cat([s, p[..., :-1, :]], dim=-2)
+    return torch.cat([p[..., :6] - prev[..., :6], p[..., 6:]], dim=-1)
+
+
+def check_home_start(actions, tol: float = 1e-4) -> None:
+    """`tool_poses` assumes each clip starts at HOME_POSE; the oracle ends every clip there too,
+    so a clip whose deltas do not sum to zero position and yaw breaks the assumption."""
+    a = np.asarray(actions, dtype=np.float64)
+    net = np.abs(a[..., [0, 1, 2, 5]].sum(-2)).max(-1)
+    bad = int((net > tol).sum())
+    if bad:
+        raise DataError(
+            f"{bad} of {len(a)} clips do not return to their start pose (largest net move "
+            f"{net.max():.4f}); pose targets need clips that start at HOME_POSE"
+        )
+
+
+def tip_errors(pred_actions, demo_actions, start=HOME_POSE) -> dict:
+    """How far executing `pred_actions` open-loop puts the tool tip from the demonstration's,
+    at the grasp and at the release (median and 90th percentile, millimetres), over [N, 6, 7]."""
+    pp, pd = tool_poses(pred_actions, start), tool_poses(demo_actions, start)
+    out = {}
+    for name, k in (("grasp", GRASP_FRAME), ("release", RELEASE_FRAME)):
+        e = (pp[:, k - 1, :3] - pd[:, k - 1, :3]).numpy() * 1000.0
+        xy, z = np.hypot(e[:, 0], e[:, 1]), np.abs(e[:, 2])
+        out[name] = {
+            "xy_median_mm": float(np.median(xy)), "xy_p90_mm": float(np.percentile(xy, 90)),
+            "z_median_mm": float(np.median(z)), "z_p90_mm": float(np.percentile(z, 90)),
+        }
+    return out
 
 
 def to_unit_range(frames_u8):

@@ -14,9 +14,17 @@ layer" (models.md section 5); this is our concrete, config-driven version:
                   flatten of [N, C, h, w] (index c*h*w + y*w + x)
 
 Input: z [B, 2, C, H, W] (frames t, t+1 in the clip layout), concatenated on
-channels in frame order. Output: the *normalised* action; `denormalize`
-applies a = y * std + mean with the per-dimension statistics stored in the
+channels in frame order. Output: the *normalised* target; `denormalize`
+applies y * std + mean with the per-dimension statistics stored in the
 config (and so in the weights' metadata).
+
+`target` says what the output is:
+  "delta"  the action a_t between the two frames (the paper's IDM). Executed
+           open-loop, the errors of a plan's six deltas add up.
+  "pose"   the tool pose [x, y, z, roll, pitch, yaw, suction] at frame t+1.
+           A plan's actions are the differences of consecutive poses, the
+           first from the robot's pose at x0 (which a robot knows), so the tip
+           lands where each frame shows it and errors do not accumulate.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ class IDMConfig:
     )
     action_mean: list = field(default_factory=lambda: [0.0] * 7)
     action_std: list = field(default_factory=lambda: [1.0] * 7)
+    target: str = "delta"  # "delta" | "pose", see the module docs
 
     @property
     def out_size(self):
@@ -103,6 +112,8 @@ class LatentIDM(nn.Module):
         h, w = cfg.out_size
         self.head = nn.Linear(ch[-1] * h * w, cfg.action_dim)
         self.register_buffer("action_mean", torch.tensor(cfg.action_mean, dtype=torch.float32), persistent=False)
+        if cfg.target not in ("delta", "pose"):
+            raise ValueError(f"IDM target {cfg.target!r}: expected 'delta' or 'pose'")
         self.register_buffer("action_std", torch.tensor(cfg.action_std, dtype=torch.float32), persistent=False)
 
     def forward(self, z_pair):
@@ -121,8 +132,14 @@ class LatentIDM(nn.Module):
     def normalize(self, a):
         return (a - self.action_mean) / self.action_std
 
-    def plan_actions(self, z_seq):
-        """z_seq [B, T+1, C, H, W] -> T actions [B, T, action_dim] in dataset units."""
+    def plan_actions(self, z_seq, start=None):
+        """z_seq [B, T+1, C, H, W] -> T actions [B, T, action_dim] in dataset units; `start` is
+        the tool pose at z_seq[:, 0] for a pose target (default: data.HOME_POSE)."""
         b, t1 = z_seq.shape[:2]
         pairs = torch.stack([z_seq[:, :-1], z_seq[:, 1:]], dim=2).flatten(0, 1)
-        return self.denormalize(self(pairs)).reshape(b, t1 - 1, -1)
+        out = self.denormalize(self(pairs)).reshape(b, t1 - 1, -1)
+        if self.cfg.target == "delta":
+            return out
+        from .data import HOME_POSE, pose_actions
+
+        return pose_actions(out, HOME_POSE if start is None else start)

@@ -152,6 +152,29 @@ def make_idm(out: Path):
     write_io(out / "idm/io.safetensors", {"input.z_pair": z, "output.action_norm": y, "output.action": a, "output.action_f16w": a16, **inner})
 
 
+def make_idm_pose(out: Path):
+    """A pose-target IDM: the network as above, whose outputs are tool poses; PyTorch's
+    plan_actions turns a clip's poses into actions from a given start pose."""
+    torch.manual_seed(0)
+    cfg = IDMConfig(latent_size=[8, 8], channels=[16, 16], blocks_per_stage=1, norm_groups=8,
+                    action_names=["x", "y", "z", "roll", "pitch", "yaw", "suction"],
+                    action_mean=[0.25, 0.3, 0.1, 0.0, 0.0, 0.2, 0.5],
+                    action_std=[0.1, 0.1, 0.05, 1e-4, 1e-4, 0.5, 0.5], target="pose")
+    m = LatentIDM(cfg)
+    randomize_(m, 310)
+    save_component(out / "idm_pose/weights.safetensors", m, "idm")
+    m, _ = load_component(out / "idm_pose/weights.safetensors")
+    g = torch.Generator().manual_seed(311)
+    start = torch.tensor([0.2, 0.4, 0.15, 0.0, 0.0, -0.3, 0.0])
+    with torch.no_grad():
+        clip = rand(g, 1, 4, 4, 8, 8)  # 4 frames -> 3 actions
+        pairs = torch.stack([clip[:, :-1], clip[:, 1:]], 2).flatten(0, 1)
+        poses = m.denormalize(m(pairs))
+        actions = m.plan_actions(clip, start=start)
+    write_io(out / "idm_pose/io.safetensors", {"input.clip": clip[0], "input.start_pose": start[:6],
+                                               "output.pose": poses, "output.actions": actions[0]})
+
+
 # ---------------------------------------------------------------------------
 # UNets
 # ---------------------------------------------------------------------------
@@ -355,6 +378,7 @@ MODULES = {
     "vae": make_vae,
     "taesd_decoder": make_taesd,
     "idm": make_idm,
+    "idm_pose": make_idm_pose,
     "unet_ar": lambda o: make_unet(o, "unet_ar", UNET_AR_CFG, 400, "active_region"),
     "unet_video": lambda o: make_unet(o, "unet_video", UNET_VIDEO_CFG, 450, "planner"),
     "ddim_step": make_ddim_step,

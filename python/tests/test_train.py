@@ -480,3 +480,52 @@ def test_decoder_fine_tune_leaves_the_encoder_bit_identical(tmp_path):
     assert moved and all(k.startswith(("decoder.", "post_quant_conv.")) for k in moved), sorted(moved)
     with pytest.raises(ValueError, match="no active-region images"):
         DecoderTask(task.base, synthetic_frames(2), np.zeros((0, S, S, 3), np.uint8))
+
+
+def _home_clips(n=5, seed=0):
+    """Clips that leave HOME and come back, like the oracle's: six random deltas summing to 0."""
+    g = np.random.default_rng(seed)
+    a = g.normal(0, 0.05, (n, 6, 7)).astype(np.float32)
+    a[..., 3:5] = 0
+    a[:, -1, :6] = -a[:, :-1, :6].sum(1)
+    a[..., 6] = (g.random((n, 6)) > 0.5).astype(np.float32)
+    return a
+
+
+def test_tool_poses_and_pose_actions_are_inverse():
+    a = _home_clips()
+    p = D.tool_poses(a)
+    assert torch.allclose(p[:, -1, :3], torch.tensor(D.HOME_POSE[:3]), atol=1e-6)
+    assert torch.allclose(p[:, 0, :6], torch.tensor(D.HOME_POSE[:6]) + torch.from_numpy(a[:, 0, :6]), atol=1e-6)
+    assert torch.allclose(D.pose_actions(p), torch.from_numpy(a), atol=1e-6)
+    # A pose error stays one error: it does not carry into the next step's position.
+    q = p.clone()
+    q[:, 2, 0] += 0.01
+    executed = D.tool_poses(D.pose_actions(q))
+    assert torch.allclose(executed[:, 3:], p[:, 3:], atol=1e-6)
+
+
+def test_pose_targets_refuse_clips_that_do_not_start_at_home():
+    a = _home_clips()
+    a[1, 0, 0] += 0.02
+    with pytest.raises(D.DataError, match="1 of 5 clips"):
+        IDMTask(torch.zeros(5, 7, 4, 8, 8), torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="pose")
+
+
+def test_pose_idm_plans_actions_that_reach_its_poses():
+    a = _home_clips(n=3)
+    task = IDMTask(torch.randn(3, 7, 4, 8, 8), torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="pose")
+    assert task.cfg.target == "pose" and task.cfg.action_names[0] == "x"
+    assert torch.allclose(task.target, D.tool_poses(a))  # mean 0, std 1: the poses themselves
+    model = task.build().eval()
+    with torch.no_grad():
+        z = task.z
+        pairs = torch.stack([z[:, :-1], z[:, 1:]], 2).flatten(0, 1)
+        poses = model.denormalize(model(pairs)).reshape(3, 6, 7)
+        start = (0.1, 0.2, 0.15, 0.0, 0.0, 0.3, 0.0)
+        acts = model.plan_actions(z, start=start)
+    assert torch.allclose(D.tool_poses(acts, start), poses, atol=1e-5)
+    m = task.evaluate(model, task.z, torch.from_numpy(a))
+    assert m["target"] == "pose" and set(m["tip_error"]) == {"grasp", "release"}
+    with pytest.raises(ValueError, match="expected 'delta' or 'pose'"):
+        IDMTask(task.z, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="joint")

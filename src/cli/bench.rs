@@ -69,6 +69,7 @@ fn run_plan(args: &BenchArgs) -> anyhow::Result<()> {
         instruction: args.task.clone(),
         region: None,
         seed: 0,
+        start_pose: ardup_gpu::sim::world::HOME_POSE,
     };
     let t = time_plans(&gpu, &models, &scene, args.steps, args.runs)?;
     if args.json {

@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ardup_gpu::models::idm::LatentIdm;
+use ardup_gpu::models::idm::{LatentIdm, ToolPose};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 
@@ -24,6 +24,11 @@ pub struct IdmArgs {
     /// IDM weights (arch `latent_idm`, exported by python/ardup_ref/export.py).
     #[arg(long, default_value = "weights/idm.safetensors")]
     pub weights: PathBuf,
+    /// Tool pose x,y,z,yaw (metres, radians) at the first latent; IDMs that predict poses
+    /// start the first action from it.
+    #[arg(long, value_parser = super::pose::parse_start_pose,
+          default_value = super::pose::HOME_POSE_ARG)]
+    pub start_pose: ToolPose,
     #[command(flatten)]
     pub gpu: GpuArgs,
 }
@@ -36,12 +41,13 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
     let idm = LatentIdm::load(&gpu, &weights, DType::F32)?;
     let latents = read_latents(&args.latents)?;
     let actions = idm
-        .plan_actions(&gpu, &latents)
+        .plan_actions(&gpu, &latents, &args.start_pose)
         .with_context(|| format!("running the IDM on {}", args.latents.display()))?;
     let d = idm.config.action_dim;
     let rows: Vec<Vec<f32>> = actions.data.chunks(d).map(<[f32]>::to_vec).collect();
     let out = serde_json::json!({
-        "action_names": idm.config.action_names,
+        "action_names": ardup_gpu::pipeline::ACTION_NAMES,
+        "idm_target": format!("{:?}", idm.config.target).to_lowercase(),
         "actions": rows,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);

@@ -10,6 +10,7 @@ mod idm;
 mod info;
 mod label;
 mod plan;
+mod pose;
 mod sim;
 mod text;
 mod vae;

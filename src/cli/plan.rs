@@ -8,6 +8,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use ardup_gpu::models::idm::ToolPose;
 use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
 use ardup_gpu::pipeline::{progress_len, DefaultConfigs, PlanOptions};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -38,6 +39,11 @@ pub struct PlanArgs {
     pub samples: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// With --image: the robot's tool pose x,y,z,yaw (metres, radians) in the image; IDMs that
+    /// predict poses start the first action from it. Sim scenes bring their own.
+    #[arg(long, requires = "image", value_parser = super::pose::parse_start_pose,
+          default_value = super::pose::HOME_POSE_ARG)]
+    pub start_pose: ToolPose,
     /// Skip decoding the six frames (no frames/ and plan.gif).
     #[arg(long)]
     pub no_decode: bool,
@@ -69,6 +75,7 @@ pub fn run_cli(args: PlanArgs) -> anyhow::Result<()> {
         samples: args.samples,
         seed: args.seed,
         decode: !args.no_decode,
+        start_pose: args.start_pose,
     };
     let bar =
         ProgressBar::with_draw_target(Some(progress_len(&opts)), ProgressDrawTarget::stderr());

@@ -132,6 +132,7 @@ fn scene_of(spec: &EpisodeSpec, env: &Env) -> (SceneInput, Option<Vec<Action>>) 
         instruction: env.instruction().to_string(),
         region,
         seed: plan_seed(spec.noise_seed, env.seed, env.steps),
+        start_pose: env.world.effector.pose(),
     };
     (scene, demo.map(|p| p.coarse()))
 }

@@ -9,8 +9,10 @@
 //! head        Linear(channels[-1] * h * w -> action_dim) on the C-major flatten
 //! ```
 //!
-//! The network predicts the *normalised* action; the dataset statistics in the weights'
-//! metadata (`action_mean`, `action_std`) give `action = y * std + mean`.
+//! The network predicts a *normalised* target; the dataset statistics in the weights'
+//! metadata (`action_mean`, `action_std`) give `y * std + mean`. The metadata's `target` says
+//! what that is ([`IdmTarget`]): the action itself, or the tool pose at the pair's second frame,
+//! from which [`IdmConfig::actions_from_outputs`] forms the actions.
 //!
 //! GPU layout choices: 3x3 conv weights are packed at load ([`pack_conv_weight`]); the head is a
 //! 1x1 conv over the `[B, C*h*w, 1, 1]` view of the features, which is exactly the C-major
@@ -30,6 +32,36 @@ use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub const ARCH: &str = "latent_idm";
 
+/// `[x, y, z, roll, pitch, yaw]` of the tool tip, metres and radians.
+pub type ToolPose = [f32; 6];
+
+/// What the network predicts for a pair (z_t, z_t+1): config `target`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IdmTarget {
+    /// The action a_t (the paper's IDM, and files without `target`). Executed open-loop, the
+    /// errors of a plan's actions add up.
+    Delta,
+    /// The tool pose `[x, y, z, roll, pitch, yaw, suction]` at frame t+1. A plan's actions are
+    /// the differences of consecutive poses, the first from the robot's pose at z_0, so the tip
+    /// goes where each frame shows it and one frame's error does not carry into the next.
+    Pose,
+}
+
+impl IdmTarget {
+    fn parse(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "delta" => Ok(IdmTarget::Delta),
+            "pose" => Ok(IdmTarget::Pose),
+            other => Err(format!(
+                "config `target` {other:?}: expected \"delta\" or \"pose\""
+            )),
+        }
+    }
+}
+
+/// Outputs of a pose-target IDM: the six pose entries, then suction.
+const POSE_DIM: usize = 7;
+
 /// Architecture and action statistics, from the weights' metadata `config`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct IdmConfig {
@@ -44,6 +76,7 @@ pub struct IdmConfig {
     pub action_names: Vec<String>,
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
+    pub target: IdmTarget,
 }
 
 impl IdmConfig {
@@ -68,6 +101,10 @@ impl IdmConfig {
                 .collect(),
             None => (0..action_dim).map(|i| format!("a{i}")).collect(),
         };
+        let target = match c.get("target") {
+            None => IdmTarget::Delta,
+            Some(v) => IdmTarget::parse(v.as_str().unwrap_or("?")).map_err(bad)?,
+        };
         let cfg = IdmConfig {
             latent_channels: c.usize("latent_channels")?,
             latent_size,
@@ -79,6 +116,7 @@ impl IdmConfig {
             action_names,
             action_mean: c.f32_list("action_mean")?,
             action_std: c.f32_list("action_std")?,
+            target,
         };
         cfg.validate().map_err(bad)?;
         Ok(cfg)
@@ -102,6 +140,12 @@ impl IdmConfig {
             ));
         }
         let d = self.action_dim;
+        if self.target == IdmTarget::Pose && d != POSE_DIM {
+            return Err(format!(
+                "config: a pose target has {POSE_DIM} outputs (x, y, z, roll, pitch, yaw, \
+                 suction), action_dim is {d}"
+            ));
+        }
         for (what, n) in [
             ("action_mean", self.action_mean.len()),
             ("action_std", self.action_std.len()),
@@ -114,6 +158,27 @@ impl IdmConfig {
             }
         }
         Ok(())
+    }
+
+    /// One clip's denormalised outputs, T rows of `action_dim`, as T actions: as they are for a
+    /// delta target; for a pose target, row t minus the pose before it (`start` for row 0),
+    /// with row t's suction.
+    pub fn actions_from_outputs(&self, outputs: &[f32], start: &ToolPose) -> Vec<f32> {
+        match self.target {
+            IdmTarget::Delta => outputs.to_vec(),
+            IdmTarget::Pose => {
+                let mut prev = *start;
+                let mut actions = Vec::with_capacity(outputs.len());
+                for pose in outputs.chunks_exact(POSE_DIM) {
+                    for (p, &q) in prev.iter_mut().zip(pose) {
+                        actions.push(q - *p);
+                        *p = q;
+                    }
+                    actions.push(pose[6]);
+                }
+                actions
+            }
+        }
     }
 
     /// Spatial size after the stride-2 convs (ceil halving, one per stage but the last).
@@ -281,10 +346,18 @@ impl LatentIdm {
     }
 
     /// `latents` [T, C, H, W] (one clip, frames in order) -> T-1 actions [T-1, action_dim] in
-    /// dataset units: action i is the step from frame i to frame i+1.
-    pub fn plan_actions(&self, gpu: &Gpu, latents: &HostTensor) -> Result<HostTensor> {
+    /// dataset units: action i is the step from frame i to frame i+1; `start` is the tool pose
+    /// at frame 0 (read by pose-target IDMs only).
+    pub fn plan_actions(
+        &self,
+        gpu: &Gpu,
+        latents: &HostTensor,
+        start: &ToolPose,
+    ) -> Result<HostTensor> {
         let pairs = latent_pairs(latents)?;
-        Ok(self.predict(gpu, &pairs)?.1)
+        let out = self.predict(gpu, &pairs)?.1;
+        let actions = self.config.actions_from_outputs(&out.data, start);
+        HostTensor::new(out.shape.clone(), actions)
     }
 }
 
@@ -373,5 +446,64 @@ impl Builder<'_> {
             x = self.conv(&format!("stages.{s}.down"), x, 2, None)?;
         }
         Ok(x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(target: IdmTarget) -> IdmConfig {
+        IdmConfig {
+            latent_channels: 4,
+            latent_size: [8, 8],
+            channels: vec![8],
+            blocks_per_stage: 1,
+            norm_groups: 8,
+            norm_eps: 1e-5,
+            action_dim: 7,
+            action_names: (0..7).map(|i| format!("a{i}")).collect(),
+            action_mean: vec![0.0; 7],
+            action_std: vec![1.0; 7],
+            target,
+        }
+    }
+
+    #[test]
+    fn pose_outputs_become_steps_between_poses_from_the_start() {
+        let poses = [
+            [0.3, 0.4, 0.1, 0.0, 0.0, 0.5, 1.0],
+            [0.3, 0.2, 0.1, 0.0, 0.0, 0.5, 1.0],
+            [0.1, 0.2, 0.2, 0.0, 0.0, -0.5, 0.0],
+        ];
+        let flat: Vec<f32> = poses.iter().flatten().copied().collect();
+        let start = [0.25, 0.45, 0.2, 0.0, 0.0, 0.0];
+        let a = config(IdmTarget::Pose).actions_from_outputs(&flat, &start);
+        // Executing the actions from the start lands exactly on each pose.
+        let mut at = start;
+        for (row, pose) in a.chunks(7).zip(&poses) {
+            for k in 0..6 {
+                at[k] += row[k];
+                assert!((at[k] - pose[k]).abs() < 1e-6, "{at:?} vs {pose:?}");
+            }
+            assert_eq!(row[6], pose[6]);
+        }
+        assert_eq!(
+            config(IdmTarget::Delta).actions_from_outputs(&flat, &start),
+            flat
+        );
+    }
+
+    #[test]
+    fn a_pose_target_needs_seven_outputs_and_unknown_targets_are_named() {
+        let mut c = config(IdmTarget::Pose);
+        c.action_dim = 6;
+        c.action_mean.pop();
+        c.action_std.pop();
+        c.action_names.pop();
+        assert!(c.validate().unwrap_err().contains("action_dim is 6"));
+        assert!(IdmTarget::parse("joints")
+            .unwrap_err()
+            .contains("\"joints\""));
     }
 }

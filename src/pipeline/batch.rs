@@ -23,7 +23,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::latent_pairs;
+use crate::models::idm::{latent_pairs, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
@@ -130,6 +130,8 @@ pub struct SceneInput {
     pub region: Option<Vec<u8>>,
     /// Seeds this scene's noise (psi from stream 1 of it, phi from stream 2).
     pub seed: u64,
+    /// The robot's tool pose at x0 (a pose-target IDM's actions start from it).
+    pub start_pose: ToolPose,
 }
 
 /// One scene's plan (host copies).
@@ -381,7 +383,8 @@ impl<'m> BatchPlanner<'m> {
         let x_cond = build_x_cond(&self.planner_cond, region.as_ref(), &z0)?;
         let latents = self.phi.run(self.gpu, x_cond.as_ref(), &text, &seeds(2))?;
         self.lap("planner", &mut t);
-        let actions = self.actions(&z0, &latents)?;
+        let starts: Vec<ToolPose> = padded.iter().map(|s| s.start_pose).collect();
+        let actions = self.actions(&z0, &latents, &starts)?;
         self.lap("idm", &mut t);
         split_plans(n, &z0, region.as_ref(), &latents, &actions)
     }
@@ -426,7 +429,12 @@ impl<'m> BatchPlanner<'m> {
     }
 
     /// [B, 6, 7] from [z0, x1..x6] per clip through the compiled IDM.
-    fn actions(&self, z0: &HostTensor, latents: &HostTensor) -> Result<HostTensor> {
+    fn actions(
+        &self,
+        z0: &HostTensor,
+        latents: &HostTensor,
+        starts: &[ToolPose],
+    ) -> Result<HostTensor> {
         let [b, f, l, h, w] = super::five(&latents.shape)?;
         let (per_z, per_clip) = (l * h * w, f * l * h * w);
         let mut pairs = Vec::with_capacity(b * f * 2 * per_z);
@@ -439,8 +447,15 @@ impl<'m> BatchPlanner<'m> {
         let pairs = HostTensor::new([b * f, 2, l, h, w], pairs)?;
         self.idm.set_input(self.gpu, "z_pair", &pairs)?;
         self.idm.run(self.gpu)?;
-        let a = self.idm.output("action")?.download(self.gpu)?;
-        a.reshape([b, f, self.models.idm.config.action_dim])
+        let outputs = self.idm.output("action")?.download(self.gpu)?;
+        let cfg = &self.models.idm.config;
+        let actions: Vec<f32> = outputs
+            .data
+            .chunks(f * cfg.action_dim)
+            .zip(starts)
+            .flat_map(|(clip, start)| cfg.actions_from_outputs(clip, start))
+            .collect();
+        HostTensor::new([b, f, cfg.action_dim], actions)
     }
 
     /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1] (compiled per call: for

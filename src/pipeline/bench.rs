@@ -45,6 +45,7 @@ pub fn time_plans(
         samples: 1,
         seed: scene.seed,
         decode: true,
+        start_pose: scene.start_pose,
     };
     super::validate(models, &opts)?;
     let t = Instant::now();

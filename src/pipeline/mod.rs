@@ -29,9 +29,10 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::latent_pairs;
+use crate::models::idm::{latent_pairs, ToolPose};
 use crate::models::unet::UNet;
 use crate::models::vae::{Half, IMAGE, LATENT};
+use crate::sim::world::HOME_POSE;
 use crate::tensor::{HostTensor, Tensor};
 
 /// A plan's stages in execution order, the keys of every per-stage time table.
@@ -55,6 +56,8 @@ pub struct PlanOptions {
     pub seed: u64,
     /// Decode the six planned frames (the active region is always decoded).
     pub decode: bool,
+    /// The robot's tool pose at x0; a pose-target IDM's first action starts from it.
+    pub start_pose: ToolPose,
 }
 
 impl Default for PlanOptions {
@@ -65,6 +68,7 @@ impl Default for PlanOptions {
             samples: 1,
             seed: 0,
             decode: true,
+            start_pose: HOME_POSE,
         }
     }
 }
@@ -234,7 +238,7 @@ pub fn plan(
     progress("planner", opts.steps);
 
     let t = Instant::now();
-    let (actions, mem) = run_idm(gpu, models, &z0, &latents)?;
+    let (actions, mem) = run_idm(gpu, models, &z0, &latents, &opts.start_pose)?;
     stages.push(stage("idm", t, 0, mem));
     progress("idm", 0);
 
@@ -405,6 +409,7 @@ fn run_idm(
     models: &Models,
     z0: &HostTensor,
     latents: &HostTensor,
+    start: &ToolPose,
 ) -> Result<(HostTensor, u64)> {
     let [k, f, l, h, w] = five(&latents.shape)?;
     let per = f * l * h * w;
@@ -419,9 +424,17 @@ fn run_idm(
     let pairs = HostTensor::new([k * f, 2, l, h, w], pairs)?;
     let exe = models.idm.build(k * f)?.compile(gpu)?;
     run_exe(gpu, &exe, "z_pair", &pairs)?;
-    let actions = exe.output("action")?.download(gpu)?;
+    let outputs = exe.output("action")?.download(gpu)?;
     let d = models.idm.config.action_dim;
-    Ok((actions.reshape([k, f, d])?, exe.memory().peak_bytes()))
+    let actions: Vec<f32> = outputs
+        .data
+        .chunks(f * d)
+        .flat_map(|clip| models.idm.config.actions_from_outputs(clip, start))
+        .collect();
+    Ok((
+        HostTensor::new([k, f, d], actions)?,
+        exe.memory().peak_bytes(),
+    ))
 }
 
 /// Stage times by name (for reports).

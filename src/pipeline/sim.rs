@@ -78,7 +78,11 @@ pub fn run_episode(
         let img = &frame.image;
         let x0 = image_to_tensor(img.width, img.height, &img.data)?;
         let instruction = env.instruction().to_string();
-        let p = plan(gpu, models, &x0, &instruction, opts, progress)?;
+        let opts = PlanOptions {
+            start_pose: env.world.effector.pose(),
+            ..opts.clone()
+        };
+        let p = plan(gpu, models, &x0, &instruction, &opts, progress)?;
         let sub = match plans.len() {
             0 => dir.to_path_buf(),
             n => dir.join("steps").join(format!("{n:02}")),

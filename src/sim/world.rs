@@ -420,6 +420,16 @@ pub struct Effector {
 
 /// Retracted pose: over the near edge of the table, where the arm enters the image.
 pub const HOME: [f32; 3] = [0.25, 0.45, 0.2];
+/// Tool pose `[x, y, z, roll, pitch, yaw]` at HOME with yaw 0: where every scene starts and
+/// every demonstrated pick-and-place begins and ends.
+pub const HOME_POSE: [f32; 6] = [HOME[0], HOME[1], HOME[2], 0.0, 0.0, 0.0];
+
+impl Effector {
+    /// `[x, y, z, roll, pitch, yaw]`; the suction cup points straight down (roll = pitch = 0).
+    pub fn pose(&self) -> [f32; 6] {
+        [self.pos[0], self.pos[1], self.pos[2], 0.0, 0.0, self.yaw]
+    }
+}
 /// Where the arm's link enters the picture (below the bottom image border).
 pub const ARM_BASE: [f32; 2] = [0.25, 0.56];
 

@@ -1,8 +1,9 @@
-"""Latent inverse dynamics (torch_cpu.md config f): adjacent frame latents -> normalised action.
+"""Latent inverse dynamics (torch_cpu.md config f): adjacent frame latents -> normalised target.
 
 Pairs are (z_t, z_t+1) with t = 0..5 of each clip, as `ardup-gpu plan` forms them from z0 and
-the six planned latents. The target is (a - mean) / std per dimension, with the training
-split's statistics stored in the config, so the exported file denormalises by itself.
+the six planned latents. The target (ardup_ref.idm, `target`) is the action a_t ("delta") or
+the tool pose at t+1 ("pose"), as (y - mean) / std per dimension with the training split's
+statistics stored in the config, so the exported file denormalises by itself.
 """
 
 from __future__ import annotations
@@ -10,12 +11,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as Fn
 
-from ..data import ACTION_NAMES
+from ..data import ACTION_NAMES, POSE_NAMES, check_home_start, tip_errors, tool_poses
 from ..idm import IDMConfig, LatentIDM
 from .common import Task
 
 
-def idm_config(latent_hw, mean, std, tiny: bool = False) -> IDMConfig:
+def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta") -> IDMConfig:
     """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages)."""
     return IDMConfig(
         latent_channels=4,
@@ -25,21 +26,33 @@ def idm_config(latent_hw, mean, std, tiny: bool = False) -> IDMConfig:
         norm_groups=8,
         norm_eps=1e-5,
         action_dim=len(ACTION_NAMES),
-        action_names=list(ACTION_NAMES),
+        action_names=list(POSE_NAMES if target == "pose" else ACTION_NAMES),
         action_mean=list(mean),
         action_std=list(std),
+        target=target,
     )
+
+
+def idm_targets(actions, target: str):
+    """What the IDM learns per pair, in dataset units: the actions, or the poses they reach."""
+    if target == "delta":
+        return torch.as_tensor(actions).float()
+    if target == "pose":
+        check_home_start(actions)
+        return tool_poses(actions)
+    raise ValueError(f"idm target {target!r}: expected 'delta' or 'pose'")
 
 
 class IDMTask(Task):
     name = "idm"
 
-    def __init__(self, z, actions, mean, std, tiny: bool = False):
-        """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units."""
+    def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta"):
+        """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units; mean and std
+        are the statistics of `idm_targets(actions, target)`."""
         self.z = z.float()
-        self.cfg = idm_config(z.shape[-2:], mean, std, tiny)
+        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target)
         m, s = torch.tensor(mean), torch.tensor(std)
-        self.target = ((actions.float() - m) / s).float()
+        self.target = ((idm_targets(actions, target) - m) / s).float()
 
     def build(self):
         return LatentIDM(self.cfg)
@@ -56,19 +69,26 @@ class IDMTask(Task):
         return Fn.mse_loss(model(pair).float(), y)
 
     def summary(self):
-        return {"clips": int(self.z.shape[0]), "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
+        return {"clips": int(self.z.shape[0]), "target": self.cfg.target,
+                "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
     @torch.no_grad()
     def evaluate(self, model, z, actions) -> dict:
-        """Validation: normalised MSE, and mean |error| per action dimension in dataset units."""
+        """Validation: normalised MSE and mean |error| per output dimension (dataset units); the
+        actions executed open-loop from the clip's start (`action_mae`); and where they put the
+        tool tip at the grasp and the release (`tip_error`, see data.tip_errors)."""
         n, f = z.shape[:2]
         pairs = torch.stack([z[:, :-1], z[:, 1:]], dim=2).reshape(n * (f - 1), 2, *z.shape[2:])
         pred = torch.cat([model(pairs[i : i + 1024]) for i in range(0, len(pairs), 1024)])
-        a = actions.reshape(-1, actions.shape[-1]).float()
-        y = model.normalize(a)
-        err = (model.denormalize(pred) - a).abs().mean(0)
+        y_true = idm_targets(actions, self.cfg.target).reshape(len(pairs), -1)
+        err = (model.denormalize(pred) - y_true).abs().mean(0)
+        planned = torch.cat([model.plan_actions(z[i : i + 256]) for i in range(0, n, 256)])
+        a_err = (planned - actions.float()).abs().mean((0, 1))
         return {
-            "val_mse_normalised": float(Fn.mse_loss(pred, y)),
+            "target": self.cfg.target,
+            "val_mse_normalised": float(Fn.mse_loss(pred, model.normalize(y_true))),
             "val_mae": {k: float(v) for k, v in zip(self.cfg.action_names, err)},
+            "action_mae": {k: float(v) for k, v in zip(ACTION_NAMES, a_err)},
+            "tip_error": tip_errors(planned, actions),
             "val_pairs": int(len(pairs)),
         }

@@ -209,14 +209,16 @@ def dataset_label(data: Path) -> str:
 
 
 def run_idm(args) -> int:
-    from .idm import IDMTask
+    from .idm import IDMTask, idm_targets
 
     cfg = _cfg(args)
     ds = _need_data(args)
     z = _latents(args, ds)
     train, val = _eval_split(ds)
-    mean, std = D.action_stats(ds.actions[train])
-    task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny)
+    target = str(cfg.extra.get("target", "delta"))
+    y = idm_targets(ds.actions[train], target)
+    mean, std = D.action_stats(y.numpy())
+    task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny, target=target)
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
