@@ -131,11 +131,17 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         assert_eq!(row.success_rate, want.success_rate, "{}", task.name());
         assert!((row.mean_reward - want.mean_reward).abs() < 1e-6);
         assert!(row.success_rate > 0.5, "the oracle should mostly succeed");
+        // The oracle grasps in every step, always an object its goal moves.
+        assert_eq!(row.right_pick_rate, Some(1.0), "{}", task.name());
+        assert_eq!(row.pick_rate, Some(1.0), "{}", task.name());
 
         let (bad, _) = run_episodes(&s, &mut still_planner(), &mut |_| Ok(())).unwrap();
         let row = Row::new(Variant::Ardup, &task.name(), &bad);
         assert!(row.task_loss.unwrap() > 0.01, "{:?}", row.task_loss);
         assert_eq!(row.success_rate, 0.0);
+        // Suction on 0.2 m above the table grasps nothing.
+        assert_eq!(row.pick_rate, Some(0.0));
+        assert_eq!(row.right_pick_rate, Some(0.0));
         // The budget is spent: every episode took its scene's step limit.
         for r in &bad {
             let env = Env::reset(task, Split::Test, r.seed).unwrap();
@@ -367,6 +373,9 @@ fn finished_episodes_are_taken_as_they_are_and_not_replayed() {
         success: false,
         loss_sum: 7.0,
         loss_steps: 1,
+        pick_steps: 3,
+        picks: 2,
+        right_picks: 1,
     };
     let mut s = spec(task, 5);
     s.finished = [first, first + 2, first + 4]
@@ -471,4 +480,53 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
     std::fs::write(&journal, lines.join("\n") + "\n").unwrap();
     let e = go(&req).unwrap_err().to_string();
     assert!(e.contains("line 1"), "{e}");
+}
+
+/// `oracle-video` plans from the demonstration's own frames: its latents are the VAE's
+/// encoding of the frames `sim collect` would record from the same state, and its actions are
+/// the IDM's on them (tiny random models: only the wiring is checked here; the shipped weights'
+/// ceiling is in shipped_weights.rs).
+#[test]
+fn oracle_video_decodes_the_demonstrations_own_frames() {
+    use ardup_gpu::eval::demo_video::DemoVideoPlanner;
+    use ardup_gpu::pipeline::{image_to_tensor, models};
+    use ardup_gpu::sim::dataset::demonstrate;
+    use ardup_gpu::tensor::HostTensor;
+
+    let g = common::gpu();
+    let root = scratch("oracle-video");
+    let (models, _) = models::load(g, &text_only_weights(&root), &DefaultConfigs::tiny()).unwrap();
+    let s = models.image_size;
+    let task = TEST_SUITE[1];
+    let seed = eval::TEST_SEED + 3;
+    let (demo, _) = demonstrate(task, Split::Test, seed, s).unwrap();
+    let env = Env::reset(task, Split::Test, seed).unwrap();
+    let scene = sim_scene(task, seed, s, 0);
+    // Batch 2 with one scene: the padding row must not leak into the plan.
+    let mut planner = DemoVideoPlanner::new(g, &models, 2).unwrap();
+    let plans = planner.plan_scenes(&[scene], &[&env]).unwrap();
+    assert_eq!(plans.len(), 1);
+    let plan = plans[0].plan.as_ref().expect("latents kept");
+
+    let mut latents = Vec::new();
+    for k in 0..7 {
+        let img = demo[0].frame(k);
+        let x = image_to_tensor(s, s, &img.data).unwrap();
+        latents.extend(models.vae.encode(g, &x).unwrap().data);
+    }
+    let [l, h, w] = [plan.z0.shape[1], plan.z0.shape[2], plan.z0.shape[3]];
+    let clip = HostTensor::new([7, l, h, w], latents).unwrap();
+    let want_z = HostTensor::new([6, l, h, w], clip.data[l * h * w..].to_vec()).unwrap();
+    common::assert_close(&plan.latents, &want_z, 1e-4, 1e-3, "demo latents");
+    let want = models
+        .idm
+        .plan_actions(g, &clip, &env.world.effector.pose())
+        .unwrap();
+    let got: Vec<f32> = plans[0].actions.iter().flatten().copied().collect();
+    let got = HostTensor::new([6, 7], got).unwrap();
+    common::assert_close(&got, &want, 1e-4, 1e-3, "oracle-video actions");
+    assert_eq!(
+        variant::parse_list(&["oracle-video".into()]).unwrap(),
+        vec![Variant::OracleVideo]
+    );
 }

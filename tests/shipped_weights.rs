@@ -32,6 +32,11 @@ const SIZE: usize = 64;
 /// held-out demonstrations (see the test for the measured values).
 const IDM_LIMIT: f32 = 0.3;
 
+/// Std of each action dimension over the training clips (python/runs/idm/config.json), the
+/// unit of the IDM check whatever the IDM predicts. Roll and pitch never move (the oracle's
+/// suction cup points down) and are left out of the check.
+const ACTION_STD: [f32; 7] = [0.0803, 0.1493, 0.1108, 0.0, 0.0, 0.4674, 0.5];
+
 /// Task loss of the shipped planner's plans as a share of the mean action's (see the test).
 const PLANNER_LIMIT: f64 = 0.85;
 
@@ -106,7 +111,6 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
     let vae = Vae::open(shipped(VAE_FILE), VaeOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     let idm =
         LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
-    let std = idm.config.action_std.clone();
     for (i, task) in TEST_SUITE.iter().enumerate() {
         let (episodes, _) = demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE).expect("demo");
         let ep = &episodes[0];
@@ -124,19 +128,25 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
         let pred = idm
             .plan_actions(gpu(), &z, &ardup_gpu::sim::world::HOME_POSE)
             .unwrap_or_else(|e| panic!("{e}"));
-        let err: f32 = ep
+        let moving: Vec<(f32, f32, f32)> = ep
             .actions
             .iter()
             .flatten()
             .zip(&pred.data)
             .enumerate()
-            .map(|(j, (gt, p))| (gt - p).abs() / std[j % 7])
+            .filter(|(j, _)| ACTION_STD[j % 7] > 0.0)
+            .map(|(j, (gt, p))| (*gt, *p, ACTION_STD[j % 7]))
+            .collect();
+        let err = moving
+            .iter()
+            .map(|(g, p, s)| (g - p).abs() / s)
             .sum::<f32>()
-            / pred.data.len() as f32;
+            / moving.len() as f32;
         eprintln!("{}: normalised action MAE {err:.3}", task.name());
-        // Measured: 0.140 (put-block-in-bowl), 0.171 (packing unseen objects), 0.084 (packing
-        // pairs, unseen colours). Predicting the dataset mean scores 0.487 over the training
-        // clips (suction alone 1.0), and a random or mis-loaded IDM does worse than that.
+        // Measured with the pose-target IDM over the moving dimensions: 0.229 (put-block-in-bowl),
+        // 0.206 (packing unseen objects), 0.074 (packing pairs, unseen colours). Predicting the
+        // dataset mean scores about 0.7 on validation clips (train_check_planner.py), and a
+        // random or mis-loaded IDM does worse than that.
         assert!(
             err < IDM_LIMIT,
             "{}: normalised action MAE {err:.3}",
@@ -205,7 +215,7 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     let req = EvalRequest {
         suite: task.name().to_string(),
         episodes,
-        variants: vec![Variant::GtAr],
+        variants: vec![Variant::GtAr, Variant::OracleVideo],
         opts: PlanOptions {
             steps: 10,
             ..PlanOptions::default()
@@ -221,13 +231,19 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     };
     let outcome =
         eval::run(gpu(), &req, &mut |_| {}, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
-    let planned = outcome.rows[0].task_loss.expect("task loss");
+    let row = |v: Variant| {
+        outcome
+            .rows
+            .iter()
+            .find(|r| r.variant == v.name() && r.task == task.name())
+            .expect("row")
+    };
+    let planned = row(Variant::GtAr).task_loss.expect("task loss");
+    let ceiling = row(Variant::OracleVideo).task_loss.expect("task loss");
 
-    let idm =
-        LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
-    let mean: Action = idm.config.action_mean[..]
-        .try_into()
-        .expect("7-d action mean");
+    // The demonstrations' mean action: every clip returns to where it started, so position and
+    // yaw average to 0; suction is on for half of the six steps.
+    let mean: Action = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5];
     let spec = EpisodeSpec {
         task,
         split: Split::Test,
@@ -252,15 +268,24 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
         .task_loss
         .expect("task loss");
     eprintln!(
-        "{}: task loss {planned:.4} (success {}) against {floor:.4} for the mean action",
+        "{}: task loss {planned:.4} (success {}) against {floor:.4} for the mean action; \
+         oracle video + IDM {ceiling:.4} (success {})",
         task.name(),
-        outcome.rows[0].success_rate
+        row(Variant::GtAr).success_rate,
+        row(Variant::OracleVideo).success_rate,
     );
-    // Measured (lavapipe, 2 episodes of Place Bowl): 0.0890 against 0.1257 (0.71). The
-    // episodes succeed 0 times: the plans reach for the right object, but the IDM's actions
-    // are not precise enough to grasp it (README, Evaluation).
+    // Measured (lavapipe, 2 episodes of Place Bowl, pose-target IDM): 0.0647 against 0.1257
+    // (0.51; 0.0890 with the session-5 delta IDM), and 0.0425 for the demonstration's own
+    // frames. No episode succeeds: Place Bowl needs the block within about 1 cm of the bowl's
+    // centre, and the IDM reads the tool tip to about 1 cm from 64x64 frames (README,
+    // Evaluation).
     assert!(
         planned < PLANNER_LIMIT * floor,
         "task loss {planned:.4}, mean action {floor:.4}"
+    );
+    // The planner's videos can only lose information against the true ones.
+    assert!(
+        ceiling < planned,
+        "oracle video + IDM {ceiling:.4} should beat planned videos {planned:.4}"
     );
 }

@@ -66,6 +66,7 @@ def main() -> int:
         return 1
     vae.eval()
     idm.eval()
+    # Differences are in action units; a pose IDM's statistics are poses', of about the same scale.
     std = idm.action_std.numpy()
     diff_norm, diff_units, err_rust, err_py = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -83,7 +84,7 @@ def main() -> int:
             diff_norm.append(float((d / std).max()))
             err_rust.append(np.abs(a_rust - actions).mean(0))
             err_py.append(np.abs(a_py - actions).mean(0))
-    names = idm.cfg.action_names
+    names = D.ACTION_NAMES  # plan_actions gives actions whatever the IDM's target
     print(json.dumps({
         "idm": str(args.idm), "dtype": read_metadata(args.idm).get("dtype"), "clips": len(clips),
         "max_abs_diff_normalised": max(diff_norm), "max_abs_diff": max(diff_units),

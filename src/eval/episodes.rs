@@ -64,6 +64,16 @@ pub struct EpisodeResult {
     /// Sum and count of per-step task losses (steps where the oracle had a plan).
     pub loss_sum: f64,
     pub loss_steps: usize,
+    /// Steps that began with an open goal; of them, those whose first grasp took any object,
+    /// and those whose first grasp took an object an open goal moves (the paper's "picks the
+    /// right object"). Journals written before these existed read 0, so they drop out of the
+    /// rates instead of lowering them.
+    #[serde(default)]
+    pub pick_steps: usize,
+    #[serde(default)]
+    pub picks: usize,
+    #[serde(default)]
+    pub right_picks: usize,
 }
 
 /// An example plan: the observation, the active-region image the planner was given (gt-ar),
@@ -81,6 +91,9 @@ struct Slot {
     env: Env,
     loss_sum: f64,
     loss_steps: usize,
+    pick_steps: usize,
+    picks: usize,
+    right_picks: usize,
 }
 
 /// Pixels of `object` in the frame, arm excluded, as 0/1.
@@ -164,6 +177,9 @@ pub fn run_episodes(
                 env,
                 loss_sum: 0.0,
                 loss_steps: 0,
+                pick_steps: 0,
+                picks: 0,
+                right_picks: 0,
             });
             next += 1;
         }
@@ -194,7 +210,16 @@ pub fn run_episodes(
                 slot.loss_steps += 1;
             }
             let first_step = slot.env.steps == 0;
+            let wanted = slot.env.wanted_objects();
+            let grasps_before = slot.env.grasps.len();
             slot.env.execute(&plan.actions);
+            if !wanted.is_empty() {
+                slot.pick_steps += 1;
+                if let Some(first) = slot.env.grasps.get(grasps_before) {
+                    slot.picks += 1;
+                    slot.right_picks += usize::from(wanted.contains(first));
+                }
+            }
             if first_step && slot.index < spec.examples {
                 if let Some(p) = plan.plan {
                     examples.push(Example {
@@ -224,6 +249,9 @@ fn finish(
         success: s.env.reward > 0.99,
         loss_sum: s.loss_sum,
         loss_steps: s.loss_steps,
+        pick_steps: s.pick_steps,
+        picks: s.picks,
+        right_picks: s.right_picks,
     };
     done(&r)?;
     results[s.index] = Some(r);

@@ -6,6 +6,7 @@
 //! and the task loss (mean L1 between the IDM's actions and the oracle's from the same state).
 //!
 //! - [`variant`]: the variants and how each gets its active region;
+//! - [`demo_video`]: the `oracle-video` ceiling (true future frames through the VAE and IDM);
 //! - [`episodes`]: the batched closed loop over episodes ([`episodes::ScenePlanner`]);
 //! - [`stats`]: Wilson interval, task loss;
 //! - [`report`]: rows, JSON lines, the human table;
@@ -20,6 +21,7 @@
 
 pub mod chart;
 pub mod cputime;
+pub mod demo_video;
 pub mod episodes;
 pub mod examples;
 pub mod glyphs;

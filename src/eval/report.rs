@@ -25,6 +25,11 @@ pub struct Row {
     pub task_loss: Option<f64>,
     /// Plans made (pick-and-place steps taken).
     pub plans: usize,
+    /// Of the steps that began with an open goal: the share whose first grasp took an object
+    /// an open goal moves (right object), and the share that grasped anything. None without
+    /// such steps.
+    pub right_pick_rate: Option<f64>,
+    pub pick_rate: Option<f64>,
 }
 
 impl Row {
@@ -48,8 +53,15 @@ impl Row {
             mean_reward: if n == 0 { 0.0 } else { reward / n as f64 },
             task_loss: (loss_steps > 0).then(|| loss_sum / loss_steps as f64),
             plans: results.iter().map(|r| r.steps).sum(),
+            right_pick_rate: rate(results, |r| r.right_picks),
+            pick_rate: rate(results, |r| r.picks),
         }
     }
+}
+
+fn rate(results: &[EpisodeResult], count: fn(&EpisodeResult) -> usize) -> Option<f64> {
+    let steps: usize = results.iter().map(|r| r.pick_steps).sum();
+    (steps > 0).then(|| results.iter().map(count).sum::<usize>() as f64 / steps as f64)
 }
 
 /// The paper's short names of the held-out tasks.
@@ -80,7 +92,7 @@ pub fn table(rows: &[Row]) -> String {
     }
     let width = 22;
     let header = |title: &str| {
-        let mut s = format!("{title}\n{:<8}", "variant");
+        let mut s = format!("{title}\n{:<12}", "variant");
         for t in &tasks {
             s += &format!(" {:>width$}", short_task(t));
         }
@@ -89,7 +101,7 @@ pub fn table(rows: &[Row]) -> String {
     let block = |title: &str, f: &dyn Fn(&Row) -> String| {
         let mut s = header(title);
         for v in &variants {
-            s += &format!("{v:<8}");
+            s += &format!("{v:<12}");
             for t in &tasks {
                 let c = cell(rows, v, t).map(f).unwrap_or_else(|| "-".into());
                 s += &format!(" {c:>width$}");
@@ -122,5 +134,39 @@ pub fn table(rows: &[Row]) -> String {
         "task loss (mean L1, IDM actions vs oracle, simulator units)",
         &|r| r.task_loss.map_or("-".into(), |l| format!("{l:.4}")),
     );
+    out += "\n";
+    out += &block(
+        "steps picking an object the goal moves % (picking any object %)",
+        &|r| match (r.right_pick_rate, r.pick_rate) {
+            (Some(right), Some(any)) => format!("{:.1} ({:.1})", 100.0 * right, 100.0 * any),
+            _ => "-".into(),
+        },
+    );
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn journal_lines_from_before_pick_counts_drop_out_of_the_pick_rates() {
+        let old: EpisodeResult = serde_json::from_str(
+            r#"{"seed":1,"steps":2,"reward":0.0,"success":false,"loss_sum":0.2,"loss_steps":2}"#,
+        )
+        .unwrap();
+        assert_eq!((old.pick_steps, old.picks, old.right_picks), (0, 0, 0));
+        let new = EpisodeResult {
+            seed: 2,
+            pick_steps: 4,
+            picks: 3,
+            right_picks: 1,
+            ..old.clone()
+        };
+        let row = Row::new(Variant::GtAr, "t", &[old.clone(), new]);
+        assert_eq!(row.right_pick_rate, Some(0.25));
+        assert_eq!(row.pick_rate, Some(0.75));
+        assert_eq!(Row::new(Variant::GtAr, "t", &[old]).pick_rate, None);
+        assert!(table(&[row]).contains("25.0 (75.0)"));
+    }
 }

@@ -10,6 +10,7 @@ use serde_json::json;
 
 use super::chart::success_chart;
 use super::cputime::process_cpu_s;
+use super::demo_video::DemoVideoPlanner;
 use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
 use super::examples::{write_gif, ExampleImages};
 use super::journal::{file_fingerprint, Journal, JournalSettings};
@@ -18,7 +19,7 @@ use super::variant::Variant;
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterClass, Gpu};
 use crate::models::unet::UNet;
-use crate::pipeline::batch::{BatchPlanner, SceneInput};
+use crate::pipeline::batch::{decode_latents, BatchPlanner, SceneInput};
 use crate::pipeline::models::{
     self, DefaultConfigs, Models, ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE,
     VAE_FILE,
@@ -98,6 +99,7 @@ fn files_for(v: Variant) -> &'static [&'static str] {
         Variant::Ardup => &[VAE_FILE, ACTIVE_REGION_FILE, PLANNER_FILE, IDM_FILE],
         Variant::NoAr => &[VAE_FILE, PLANNER_NO_AR_FILE, IDM_FILE],
         Variant::GtAr => &[VAE_FILE, PLANNER_FILE, IDM_FILE],
+        Variant::OracleVideo => &[VAE_FILE, IDM_FILE],
     }
 }
 
@@ -135,7 +137,7 @@ fn journal_settings(
     // Variants share files (the VAE, the IDM, the planner): each is read once.
     let mut prints = std::collections::BTreeMap::new();
     let mut out = std::collections::BTreeMap::new();
-    for v in super::variant::ALL_VARIANTS {
+    for v in super::variant::KNOWN_VARIANTS {
         let mut weights = std::collections::BTreeMap::new();
         for &f in files_for(v) {
             if !prints.contains_key(f) {
@@ -184,6 +186,37 @@ fn check_request(req: &EvalRequest) -> Result<()> {
         check_weight_files(&req.weights, &req.variants)?;
     }
     Ok(())
+}
+
+/// The engine's planner for the paper's variants, or the oracle-video stand-in.
+enum VariantPlanner<'m> {
+    Engine(Box<BatchPlanner<'m>>),
+    DemoVideo(Box<DemoVideoPlanner<'m>>),
+}
+
+impl VariantPlanner<'_> {
+    fn stage_ms(&self) -> std::collections::BTreeMap<&'static str, f64> {
+        match self {
+            VariantPlanner::Engine(p) => p.stage_ms.clone(),
+            VariantPlanner::DemoVideo(p) => p.stage_ms.clone(),
+        }
+    }
+}
+
+impl ScenePlanner for VariantPlanner<'_> {
+    fn batch(&self) -> usize {
+        match self {
+            VariantPlanner::Engine(p) => ScenePlanner::batch(p.as_ref()),
+            VariantPlanner::DemoVideo(p) => p.batch(),
+        }
+    }
+
+    fn plan_scenes(&mut self, scenes: &[SceneInput], states: &[&Env]) -> Result<Vec<StepPlan>> {
+        match self {
+            VariantPlanner::Engine(p) => p.plan_scenes(scenes, states),
+            VariantPlanner::DemoVideo(p) => p.plan_scenes(scenes, states),
+        }
+    }
 }
 
 impl ScenePlanner for BatchPlanner<'_> {
@@ -266,7 +299,14 @@ pub fn run(
             _ => (&models.planner, req.weights.join(PLANNER_FILE)),
         };
         let t = Instant::now();
-        let mut bp = build_planner(gpu, &models, planner, &what, variant, &opts, req.batch)?;
+        let mut bp = match variant {
+            Variant::OracleVideo => {
+                VariantPlanner::DemoVideo(Box::new(DemoVideoPlanner::new(gpu, &models, req.batch)?))
+            }
+            _ => VariantPlanner::Engine(Box::new(build_planner(
+                gpu, &models, planner, &what, variant, &opts, req.batch,
+            )?)),
+        };
         let compile_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
         let cpu0 = process_cpu_s();
@@ -308,7 +348,7 @@ pub fn run(
             rows.push(Row::new(variant, &task.name(), &results));
             pooled.extend(results);
             if let Some(dir) = out.as_ref() {
-                write_examples(&bp, dir.path(), variant, &task.name(), &ex)?;
+                write_examples(gpu, &models, dir.path(), variant, &task.name(), &ex)?;
             }
         }
         let run_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -324,7 +364,7 @@ pub fn run(
             run_ms,
             run_cpu_s,
             episodes_per_min: played as f64 / (run_ms / 6e4).max(1e-9),
-            stage_ms: bp.stage_ms.clone(),
+            stage_ms: bp.stage_ms(),
         });
         rows.push(all);
     }
@@ -364,7 +404,8 @@ fn build_planner<'m>(
 
 /// Decodes each example's active region (when psi made it) and frames, and writes its GIF.
 fn write_examples(
-    bp: &BatchPlanner,
+    gpu: &Gpu,
+    models: &Models,
     dir: &Path,
     variant: Variant,
     task: &str,
@@ -387,7 +428,7 @@ fn write_examples(
             data.extend_from_slice(&lat.data);
             lat = crate::tensor::HostTensor::new([f + 1, l, h, w], data)?;
         }
-        let images = bp.decode(&lat)?;
+        let images = decode_latents(gpu, models, &lat)?;
         let first = usize::from(decode_region);
         let region = match (&ex.given_region, decode_region) {
             (Some(r), _) => Some(r.clone()),

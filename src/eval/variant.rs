@@ -11,9 +11,20 @@ pub enum Variant {
     NoAr,
     /// phi plans from the simulator's ground-truth active region; psi is skipped.
     GtAr,
+    /// No planner: the demonstration's own future frames go through the VAE and the IDM
+    /// (privileged). The ceiling that action decoding puts on every planner.
+    OracleVideo,
 }
 
+/// The paper's three rows, the default.
 pub const ALL_VARIANTS: [Variant; 3] = [Variant::Ardup, Variant::NoAr, Variant::GtAr];
+/// Everything `--variant` accepts.
+pub const KNOWN_VARIANTS: [Variant; 4] = [
+    Variant::Ardup,
+    Variant::NoAr,
+    Variant::GtAr,
+    Variant::OracleVideo,
+];
 
 impl Variant {
     pub fn name(self) -> &'static str {
@@ -21,16 +32,17 @@ impl Variant {
             Variant::Ardup => "ardup",
             Variant::NoAr => "no-ar",
             Variant::GtAr => "gt-ar",
+            Variant::OracleVideo => "oracle-video",
         }
     }
 
     pub fn parse(s: &str) -> Result<Variant> {
-        ALL_VARIANTS
+        KNOWN_VARIANTS
             .into_iter()
             .find(|v| v.name() == s.trim())
             .ok_or_else(|| {
                 Error::Invalid(format!(
-                    "unknown variant {s:?}; valid variants: ardup, no-ar, gt-ar"
+                    "unknown variant {s:?}; valid variants: ardup, no-ar, gt-ar, oracle-video"
                 ))
             })
     }
@@ -39,7 +51,7 @@ impl Variant {
     pub fn region_source(self) -> RegionSource {
         match self {
             Variant::Ardup => RegionSource::Predict,
-            Variant::NoAr => RegionSource::None,
+            Variant::NoAr | Variant::OracleVideo => RegionSource::None,
             Variant::GtAr => RegionSource::Given,
         }
     }
@@ -50,6 +62,7 @@ impl Variant {
             Variant::Ardup => "ARDuP (predicted AR)",
             Variant::NoAr => "w/o active region",
             Variant::GtAr => "GT active region",
+            Variant::OracleVideo => "oracle video + IDM",
         }
     }
 }

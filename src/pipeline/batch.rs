@@ -458,17 +458,22 @@ impl<'m> BatchPlanner<'m> {
         HostTensor::new([b, f, cfg.action_dim], actions)
     }
 
-    /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1] (compiled per call: for
-    /// the few example plans only).
+    /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1].
     pub fn decode(&self, latents: &HostTensor) -> Result<HostTensor> {
-        let [n, _, h, w] = latents.shape[..]
-            .try_into()
-            .map_err(|_| Error::shape("decode", format!("rank 4, found {:?}", latents.shape)))?;
-        let exe = self.models.vae.decoder(self.gpu, n, h, w)?;
-        exe.set_input(self.gpu, LATENT, latents)?;
-        exe.run(self.gpu)?;
-        exe.output(IMAGE)?.download(self.gpu)
+        decode_latents(self.gpu, self.models, latents)
     }
+}
+
+/// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1] (compiled per call: for the
+/// few example plans only).
+pub fn decode_latents(gpu: &Gpu, models: &Models, latents: &HostTensor) -> Result<HostTensor> {
+    let [n, _, h, w] = latents.shape[..]
+        .try_into()
+        .map_err(|_| Error::shape("decode", format!("rank 4, found {:?}", latents.shape)))?;
+    let exe = models.vae.decoder(gpu, n, h, w)?;
+    exe.set_input(gpu, LATENT, latents)?;
+    exe.run(gpu)?;
+    exe.output(IMAGE)?.download(gpu)
 }
 
 /// Row `i` of a batched tensor as its own [1, ...] tensor.

@@ -33,6 +33,8 @@ pub struct Env {
     /// Pick-and-place steps (policy calls) taken.
     pub steps: usize,
     pub reward: f32,
+    /// Ids of the objects picked up so far, in order.
+    pub grasps: Vec<u8>,
 }
 
 impl Env {
@@ -47,6 +49,7 @@ impl Env {
             goal_index: 0,
             steps: 0,
             reward: 0.0,
+            grasps: Vec::new(),
         })
     }
 
@@ -132,6 +135,7 @@ impl Env {
             return;
         }
         let o = &self.world.objects[k];
+        self.grasps.push(o.id);
         self.world.held = Some(Held {
             index: k,
             offset: [o.pos[0] - x, o.pos[1] - y],
@@ -191,6 +195,15 @@ impl Env {
             let met = (0..n).filter(|&k| self.goal_met(k)).count();
             self.reward = met as f32 / n as f32;
         }
+    }
+
+    /// Ids of the objects that an open goal moves: a pick of one of them is a pick of the right
+    /// object (for group tasks, any of the group).
+    pub fn wanted_objects(&self) -> Vec<u8> {
+        self.open_goals()
+            .into_iter()
+            .map(|k| self.scene.goals[k].object)
+            .collect()
     }
 
     /// Unmet goals in the order the oracle should take them.
