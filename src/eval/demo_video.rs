@@ -14,8 +14,9 @@ use crate::models::idm::latent_pairs;
 use crate::models::vae::{IMAGE, LATENT};
 use crate::pipeline::batch::{SceneInput, ScenePlan};
 use crate::pipeline::{image_to_tensor, Models, HORIZON};
+use crate::sim::dataset::play_coarse_frames;
 use crate::sim::env::{Action, Env};
-use crate::sim::oracle::{self, PHASE_STEPS};
+use crate::sim::oracle;
 use crate::tensor::HostTensor;
 
 const FRAMES: usize = HORIZON + 1;
@@ -48,14 +49,12 @@ impl<'m> DemoVideoPlanner<'m> {
     /// None when the oracle has nothing left to do.
     fn demo_frames(&self, x0: &[u8], env: &Env) -> Option<Vec<u8>> {
         let plan = oracle::plan(env)?;
-        let mut sim = env.clone();
         let mut frames = x0.to_vec();
-        for seg in plan.dense.chunks(PHASE_STEPS) {
-            for a in seg {
-                sim.step(a);
-            }
-            frames.extend_from_slice(&sim.observe(self.models.image_size).image.data);
-        }
+        frames.extend(play_coarse_frames(
+            &mut env.clone(),
+            &plan,
+            self.models.image_size,
+        ));
         Some(frames)
     }
 

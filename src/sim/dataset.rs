@@ -75,12 +75,7 @@ pub fn demonstrate(
         let instruction = env.instruction().to_string();
         let before = env.reward;
         let mut frames = x0.image.data.clone();
-        for seg in plan.dense.chunks(PHASE_STEPS) {
-            for a in seg {
-                env.step(a);
-            }
-            frames.extend_from_slice(&env.observe(size).image.data);
-        }
+        frames.extend(play_coarse_frames(&mut env, &plan, size));
         // The dense actions ran above; an empty chunk just closes the step and scores it.
         let after = env.execute(&[]);
         staged.push((plan, x0, frames, instruction, before, after));
@@ -111,6 +106,19 @@ pub fn demonstrate(
         });
     }
     Ok((eps, env.reward))
+}
+
+/// Runs the plan's dense actions and returns the frame (RGB8) after each coarse segment: the
+/// six frames a demonstration records after x0. The step is not scored (see `Env::execute`).
+pub fn play_coarse_frames(env: &mut Env, plan: &oracle::Plan, size: usize) -> Vec<u8> {
+    let mut frames = Vec::new();
+    for seg in plan.dense.chunks(PHASE_STEPS) {
+        for a in seg {
+            env.step(a);
+        }
+        frames.extend_from_slice(&env.observe(size).image.data);
+    }
+    frames
 }
 
 fn mask_of(x0: &Frame, object: u8) -> Vec<u8> {
