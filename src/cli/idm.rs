@@ -47,7 +47,7 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
     let rows: Vec<Vec<f32>> = actions.data.chunks(d).map(<[f32]>::to_vec).collect();
     let out = serde_json::json!({
         "action_names": ardup_gpu::pipeline::ACTION_NAMES,
-        "idm_target": format!("{:?}", idm.config.target).to_lowercase(),
+        "idm_target": idm.config.target.name(),
         "actions": rows,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);

@@ -12,10 +12,10 @@ use crate::gpu::Gpu;
 use crate::graph::Executable;
 use crate::models::idm::latent_pairs;
 use crate::models::vae::{IMAGE, LATENT};
-use crate::pipeline::batch::{SceneInput, ScenePlan};
+use crate::pipeline::batch::{action_rows, SceneInput, ScenePlan};
 use crate::pipeline::{image_to_tensor, Models, HORIZON};
 use crate::sim::dataset::play_coarse_frames;
-use crate::sim::env::{Action, Env};
+use crate::sim::env::Env;
 use crate::sim::oracle;
 use crate::tensor::HostTensor;
 
@@ -129,11 +129,7 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
                     continue;
                 }
                 let clip = &outputs.data[k * HORIZON * d..(k + 1) * HORIZON * d];
-                let flat = cfg.actions_from_outputs(clip, &sc.start_pose);
-                let actions: Vec<Action> = flat
-                    .chunks(d)
-                    .map(|r| std::array::from_fn(|i| r.get(i).copied().unwrap_or(0.0)))
-                    .collect();
+                let actions = action_rows(&cfg.actions_from_outputs(clip, &sc.start_pose), d);
                 let zc = &z.data[k * per_clip..(k + 1) * per_clip];
                 let plan = ScenePlan {
                     actions: actions.clone(),

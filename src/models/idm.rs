@@ -48,6 +48,14 @@ pub enum IdmTarget {
 }
 
 impl IdmTarget {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            IdmTarget::Delta => "delta",
+            IdmTarget::Pose => "pose",
+        }
+    }
+
     fn parse(s: &str) -> std::result::Result<Self, String> {
         match s {
             "delta" => Ok(IdmTarget::Delta),
@@ -179,6 +187,16 @@ impl IdmConfig {
                 actions
             }
         }
+    }
+
+    /// The outputs of whole clips, clip-major, as actions: clip k starts from `starts[k]`.
+    pub fn clip_actions(&self, outputs: &[f32], starts: &[ToolPose]) -> Vec<f32> {
+        let per_clip = outputs.len() / starts.len().max(1);
+        outputs
+            .chunks(per_clip.max(1))
+            .zip(starts)
+            .flat_map(|(clip, start)| self.actions_from_outputs(clip, start))
+            .collect()
     }
 
     /// Spatial size after the stride-2 convs (ceil halving, one per stage but the last).
@@ -492,6 +510,13 @@ mod tests {
             config(IdmTarget::Delta).actions_from_outputs(&flat, &start),
             flat
         );
+        // Two clips, each from its own start.
+        let other = [0.0; 6];
+        let two: Vec<f32> = flat.iter().chain(&flat).copied().collect();
+        let pose = config(IdmTarget::Pose);
+        let mut want = pose.actions_from_outputs(&flat, &start);
+        want.extend(pose.actions_from_outputs(&flat, &other));
+        assert_eq!(pose.clip_actions(&two, &[start, other]), want);
     }
 
     #[test]

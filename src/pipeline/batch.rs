@@ -449,18 +449,8 @@ impl<'m> BatchPlanner<'m> {
         self.idm.run(self.gpu)?;
         let outputs = self.idm.output("action")?.download(self.gpu)?;
         let cfg = &self.models.idm.config;
-        let actions: Vec<f32> = outputs
-            .data
-            .chunks(f * cfg.action_dim)
-            .zip(starts)
-            .flat_map(|(clip, start)| cfg.actions_from_outputs(clip, start))
-            .collect();
+        let actions = cfg.clip_actions(&outputs.data, starts);
         HostTensor::new([b, f, cfg.action_dim], actions)
-    }
-
-    /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1].
-    pub fn decode(&self, latents: &HostTensor) -> Result<HostTensor> {
-        decode_latents(self.gpu, self.models, latents)
     }
 }
 
@@ -484,6 +474,13 @@ fn row(t: &HostTensor, i: usize) -> Result<HostTensor> {
     HostTensor::new(shape, t.data[i * per..(i + 1) * per].to_vec())
 }
 
+/// Flat actions of `d` values each as 7-d rows (missing entries 0).
+pub fn action_rows(flat: &[f32], d: usize) -> Vec<[f32; 7]> {
+    flat.chunks(d)
+        .map(|r| std::array::from_fn(|k| r.get(k).copied().unwrap_or(0.0)))
+        .collect()
+}
+
 fn split_plans(
     n: usize,
     z0: &HostTensor,
@@ -495,13 +492,8 @@ fn split_plans(
     let d = actions.shape[2];
     (0..n)
         .map(|i| {
-            let a = &actions.data[i * f * d..(i + 1) * f * d];
-            let rows = a
-                .chunks(d)
-                .map(|r| std::array::from_fn(|k| r.get(k).copied().unwrap_or(0.0)))
-                .collect();
             Ok(ScenePlan {
-                actions: rows,
+                actions: action_rows(&actions.data[i * f * d..(i + 1) * f * d], d),
                 z0: row(z0, i)?,
                 active_region: region.map(|r| row(r, i)).transpose()?,
                 latents: row(latents, i)?.reshape([f, l, h, w])?,

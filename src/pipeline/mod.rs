@@ -426,11 +426,10 @@ fn run_idm(
     run_exe(gpu, &exe, "z_pair", &pairs)?;
     let outputs = exe.output("action")?.download(gpu)?;
     let d = models.idm.config.action_dim;
-    let actions: Vec<f32> = outputs
-        .data
-        .chunks(f * d)
-        .flat_map(|clip| models.idm.config.actions_from_outputs(clip, start))
-        .collect();
+    let actions = models
+        .idm
+        .config
+        .clip_actions(&outputs.data, &vec![*start; k]);
     Ok((
         HostTensor::new([k, f, d], actions)?,
         exe.memory().peak_bytes(),
