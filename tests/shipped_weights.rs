@@ -203,7 +203,8 @@ fn shipped_unets_match_pytorch_on_their_run_weights() {
 
 /// The shipped planner, given the ground-truth active region (the `gt-ar` variant of `eval`,
 /// 10 DDIM steps), plans actions nearer the oracle's than the mean action is: the whole
-/// pipeline (VAE, planner, IDM) is trained and wired.
+/// pipeline (VAE, planner, IDM) is trained and wired. The same holds for the planner without
+/// active regions (`no-ar`) once it ships.
 #[test]
 fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     if !shipped(PLANNER_FILE).exists() {
@@ -212,10 +213,18 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     }
     let task = TEST_SUITE[0];
     let episodes = 2;
+    let mut planners = vec![Variant::GtAr];
+    if shipped(PLANNER_NO_AR_FILE).exists() {
+        planners.push(Variant::NoAr);
+    }
     let req = EvalRequest {
         suite: task.name().to_string(),
         episodes,
-        variants: vec![Variant::GtAr, Variant::OracleVideo],
+        variants: planners
+            .iter()
+            .copied()
+            .chain([Variant::OracleVideo])
+            .collect(),
         opts: PlanOptions {
             steps: 10,
             ..PlanOptions::default()
@@ -238,7 +247,6 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
             .find(|r| r.variant == v.name() && r.task == task.name())
             .expect("row")
     };
-    let planned = row(Variant::GtAr).task_loss.expect("task loss");
     let ceiling = row(Variant::OracleVideo).task_loss.expect("task loss");
 
     // The demonstrations' mean action: every clip returns to where it started, so position and
@@ -267,25 +275,31 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     let floor = Row::new(Variant::GtAr, &task.name(), &results)
         .task_loss
         .expect("task loss");
-    eprintln!(
-        "{}: task loss {planned:.4} (success {}) against {floor:.4} for the mean action; \
-         oracle video + IDM {ceiling:.4} (success {})",
-        task.name(),
-        row(Variant::GtAr).success_rate,
-        row(Variant::OracleVideo).success_rate,
-    );
-    // Measured (lavapipe, 2 episodes of Place Bowl, pose-target IDM): 0.0647 against 0.1257
-    // (0.51; 0.0890 with the session-5 delta IDM), and 0.0425 for the demonstration's own
-    // frames. No episode succeeds: Place Bowl needs the block within about 1 cm of the bowl's
-    // centre, and the IDM reads the tool tip to about 1 cm from 64x64 frames (README,
-    // Evaluation).
-    assert!(
-        planned < PLANNER_LIMIT * floor,
-        "task loss {planned:.4}, mean action {floor:.4}"
-    );
-    // The planner's videos can only lose information against the true ones.
-    assert!(
-        ceiling < planned,
-        "oracle video + IDM {ceiling:.4} should beat planned videos {planned:.4}"
-    );
+    // Measured (lavapipe, 2 episodes of Place Bowl, pose-target IDM): gt-ar 0.0647 against
+    // 0.1257 for the mean action (0.51; 0.0890 with the session-5 delta IDM), no-ar 0.0811 (0.65),
+    // and 0.0425 for the demonstration's own frames. No episode succeeds: Place Bowl needs the
+    // block within about 1 cm of the bowl's centre, and the IDM reads the tool tip to about
+    // 1 cm from 64x64 frames (README, Evaluation).
+    for variant in planners {
+        let planned = row(variant).task_loss.expect("task loss");
+        eprintln!(
+            "{} {}: task loss {planned:.4} (success {}) against {floor:.4} for the mean action; \
+             oracle video + IDM {ceiling:.4} (success {})",
+            variant.name(),
+            task.name(),
+            row(variant).success_rate,
+            row(Variant::OracleVideo).success_rate,
+        );
+        assert!(
+            planned < PLANNER_LIMIT * floor,
+            "{}: task loss {planned:.4}, mean action {floor:.4}",
+            variant.name()
+        );
+        // The planner's videos can only lose information against the true ones.
+        assert!(
+            ceiling < planned,
+            "{}: oracle video + IDM {ceiling:.4} should beat planned videos {planned:.4}",
+            variant.name()
+        );
+    }
 }
