@@ -75,7 +75,7 @@ def main() -> int:
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    _, val = D.split_indices(ds.instances)
+    train_idx, val = D.split_indices(ds.instances)
     idx = val[:: max(1, len(val) // args.n)][: args.n]
     cfg = phi.cfg
     uses_region = "active_region" in cfg.cond
@@ -96,19 +96,20 @@ def main() -> int:
             return ddim_sample(fn, sched, cfg.objective, x_T, args.steps)
 
         def actions(latents):
-            seq = torch.cat([z0[:, None], latents], dim=1)
-            pairs = torch.stack([seq[:, :-1], seq[:, 1:]], dim=2).flatten(0, 1)
-            return idm.denormalize(idm(pairs)).reshape(len(idx), -1, idm.action_std.shape[0])
+            # Every clip starts at HOME (checked in training), which a pose-target IDM needs.
+            return idm.plan_actions(torch.cat([z0[:, None], latents], dim=1))
 
         demo = torch.from_numpy(ds.actions[idx]).float()
-        std = idm.action_std
+        # Action statistics of the training split: a pose-target IDM's own are of poses.
+        train_actions = torch.from_numpy(ds.actions[train_idx]).float().flatten(0, 1)
+        std, mean_action = train_actions.std(0), train_actions.mean(0)
         moving = std > MOVING_STD
         planned = plan(o, text)
         out = {
             "run": args.run.name, "clips": int(len(idx)), "steps": args.steps,
             "plan_action_nmae": nmae(actions(planned), demo, std, moving),
             "true_latent_action_nmae": nmae(actions(z[:, 1:]), demo, std, moving),
-            "mean_action_nmae": nmae(idm.action_mean.expand_as(demo), demo, std, moving),
+            "mean_action_nmae": nmae(mean_action.expand_as(demo), demo, std, moving),
             "plan_latent_mse": float(((planned - z[:, 1:]) ** 2).mean()),
         }
         if uses_region:
@@ -116,7 +117,7 @@ def main() -> int:
             perm = torch.roll(torch.arange(len(idx)), 1)
             out["shuffled_region_action_nmae"] = nmae(actions(plan(o[perm], text[perm])), demo, std, moving)
         per_dim = (actions(planned) - demo).abs().mean((0, 1))
-        out["plan_action_mae"] = {k: float(v) for k, v in zip(idm.cfg.action_names, per_dim)}
+        out["plan_action_mae"] = {k: float(v) for k, v in zip(D.ACTION_NAMES, per_dim)}
     print(json.dumps(out))
     return 0
 
