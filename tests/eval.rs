@@ -461,6 +461,19 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
     assert_eq!(json_lines(&again.rows), whole);
     assert_eq!((again.timing[0].resumed, again.timing[0].plans), (3, 0));
 
+    // With --out, the example episode is replayed for its GIF but not journalled twice.
+    let mut with_gif = req.clone();
+    with_gif.out = Some(root.join("out"));
+    with_gif.examples = 1;
+    let replayed = go(&with_gif).unwrap();
+    assert_eq!(json_lines(&replayed.rows), whole);
+    assert_eq!(replayed.timing[0].resumed, 2);
+    assert_eq!(
+        std::fs::read_to_string(&journal).unwrap().lines().count(),
+        3,
+        "the replayed example is not appended again"
+    );
+
     // Other settings must not mix into the same table.
     let mut other = req.clone();
     other.opts.steps = 3;

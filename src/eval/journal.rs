@@ -81,6 +81,12 @@ impl Journal {
             .collect()
     }
 
+    /// The episode of (variant, task, scene seed) if an earlier run finished it.
+    pub fn get(&self, variant: &str, task: &str, seed: u64) -> Option<&EpisodeResult> {
+        self.done
+            .get(&(variant.to_string(), task.to_string(), seed))
+    }
+
     /// Episodes in the journal, all variants and tasks.
     pub fn len(&self) -> usize {
         self.done.len()

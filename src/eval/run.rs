@@ -335,7 +335,20 @@ pub fn run(
             let mut played = 0usize;
             let (results, ex) = run_episodes(&spec, &mut bp, &mut |r| {
                 if let Some(j) = journal.as_mut() {
-                    j.append(variant.name(), &task.name(), r)?;
+                    // Example episodes are replayed for their GIFs: already there, not appended
+                    // again, and a replay that differs says the run is not reproducible.
+                    match j.get(variant.name(), &task.name(), r.seed) {
+                        None => j.append(variant.name(), &task.name(), r)?,
+                        Some(earlier) if earlier != r => log(&format!(
+                            "WARNING: {} {} seed {}: the replayed example episode differs \
+                             from the journal's ({earlier:?} there, {r:?} now); other \
+                             settings or another adapter wrote the journal?",
+                            variant.name(),
+                            task.name(),
+                            r.seed
+                        )),
+                        Some(_) => {}
+                    }
                 }
                 played += 1;
                 played_plans += r.steps;
