@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use ardup_gpu::eval::episodes::{
     region_image, run_episodes, EpisodeResult, EpisodeSpec, OraclePlanner, ScenePlanner, StepPlan,
 };
-use ardup_gpu::eval::stats::{task_loss, wilson, Z95};
+use ardup_gpu::eval::stats::{clustered_rate_ci, task_loss, wilson, Z95};
 use ardup_gpu::eval::{self, variant, EvalRequest, Row, Variant};
 use ardup_gpu::pipeline::batch::{cond_channels, SceneInput};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
@@ -80,6 +80,60 @@ fn wilson_matches_known_intervals() {
     // Narrower with more episodes at the same rate.
     let (a, b) = (wilson(5, 10, Z95), wilson(50, 100, Z95));
     assert!(b[1] - b[0] < a[1] - a[0]);
+}
+
+#[test]
+fn clustered_rate_interval_counts_episodes_not_steps() {
+    // Three of ten episodes grasp right on all three steps, seven never: 9 of 30 steps, but
+    // the evidence is about ten scenes. The linearised variance gives 9 effective trials
+    // (clusters - 1), so the interval is Wilson's for a rate of 0.3 over 9: [0.1021, 0.6175].
+    let clustered: Vec<(usize, usize)> = (0..10).map(|k| (if k < 3 { 3 } else { 0 }, 3)).collect();
+    let ci = clustered_rate_ci(&clustered, Z95).unwrap();
+    assert!(close(ci, [0.1021, 0.6175]), "{ci:?}");
+    let plain = wilson(9, 30, Z95);
+    assert!(ci[1] - ci[0] > 1.5 * (plain[1] - plain[0]));
+    // The same 9 of 30 as thirty one-step episodes: the binomial case, so near the plain
+    // Wilson interval over 30 steps (29 effective trials).
+    let spread: Vec<(usize, usize)> = (0..30).map(|k| (usize::from(k % 10 < 3), 1)).collect();
+    let even = clustered_rate_ci(&spread, Z95).unwrap();
+    assert!(
+        (even[0] - plain[0]).abs() < 0.01 && (even[1] - plain[1]).abs() < 0.01,
+        "{even:?}"
+    );
+    // Never narrower than the plain interval, and exactly Wilson at a rate of 0.
+    assert!(even[1] - even[0] >= plain[1] - plain[0] - 1e-12);
+    assert_eq!(
+        clustered_rate_ci(&[(0, 4), (0, 2)], Z95),
+        Some(wilson(0, 6, Z95))
+    );
+    assert_eq!(clustered_rate_ci(&[(0, 0), (0, 0)], Z95), None);
+}
+
+#[test]
+fn chart_axis_fits_the_highest_whisker() {
+    use ardup_gpu::eval::chart::{axis_top, bar_chart, RIGHT_PICKS, SUCCESS};
+    let result = |seed, success, right_picks| EpisodeResult {
+        seed,
+        steps: 2,
+        reward: 0.0,
+        success,
+        loss_sum: 0.0,
+        loss_steps: 0,
+        pick_steps: 2,
+        picks: 2,
+        right_picks,
+    };
+    // 1 of 100 successes: Wilson's top is 5.4 %, so a 10 % axis; grasps 100 of 200: 100 %.
+    let results: Vec<EpisodeResult> = (0..100).map(|k| result(k, k == 0, 1)).collect();
+    let rows = vec![Row::new(Variant::Ardup, "t", &results)];
+    assert_eq!(axis_top(&rows, &SUCCESS), 0.1);
+    assert_eq!(axis_top(&rows, &RIGHT_PICKS), 1.0);
+    // The bar's height follows the axis: 1 % on a 10 % axis is a tenth of the plot, not a stub.
+    let chart = bar_chart(&rows, "T", &SUCCESS);
+    let bar_rows = (0..chart.height())
+        .filter(|&y| (0..chart.width()).any(|x| chart.get_pixel(x, y).0 == [0, 114, 178]))
+        .count();
+    assert!(bar_rows > 20, "{bar_rows} rows of bar colour");
 }
 
 #[test]
@@ -194,11 +248,16 @@ fn three_variants_run_end_to_end_with_files() {
         assert_eq!(all["episodes"], 6);
     }
     let out = root.join("out");
-    for f in ["success.png", "results.jsonl", "report.json"] {
+    for f in ["success.png", "grasps.png", "results.jsonl", "report.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
-    let chart = image::open(out.join("success.png")).unwrap().to_rgb8();
-    assert!(chart.pixels().any(|p| p.0 == [0, 114, 178]), "bars drawn");
+    for f in ["success.png", "grasps.png"] {
+        let chart = image::open(out.join(f)).unwrap().to_rgb8();
+        assert!(
+            chart.pixels().any(|p| p.0 == [0, 114, 178]),
+            "{f}: bars drawn"
+        );
+    }
     let gifs = std::fs::read_dir(out.join("examples")).unwrap().count();
     assert_eq!(gifs, 9, "one example per variant and task");
     let report: Value =
@@ -542,4 +601,31 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
         variant::parse_list(&["oracle-video".into()]).unwrap(),
         vec![Variant::OracleVideo]
     );
+}
+
+/// oracle-video samples nothing, so DDIM steps, guidance and the noise seed are not part of
+/// its journal settings: its episodes join a journal of any sampler settings, while the
+/// planners' episodes keep them.
+#[test]
+fn oracle_video_journal_lines_do_not_depend_on_sampler_settings() {
+    let root = scratch("journal-oracle-video");
+    let journal = root.join("episodes.jsonl");
+    let mut req = request(
+        &root,
+        "put-block-in-bowl-seen-colors",
+        vec![Variant::OracleVideo],
+    );
+    req.episodes = 1;
+    req.journal = Some(journal.clone());
+    go(&req).unwrap();
+    let line: Value =
+        serde_json::from_str(std::fs::read_to_string(&journal).unwrap().trim()).unwrap();
+    assert!(line["settings"].get("steps").is_none(), "{line}");
+    assert_eq!(line["settings"]["batch"], 2, "{line}");
+
+    let mut other = req.clone();
+    other.opts.steps = 7;
+    other.opts.seed = 11;
+    let resumed = go(&other).unwrap();
+    assert_eq!((resumed.timing[0].resumed, resumed.timing[0].plans), (1, 0));
 }

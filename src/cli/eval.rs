@@ -138,6 +138,13 @@ fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
                 )
             })
             .unwrap_or_default();
+        if t.resumed == t.episodes {
+            eprintln!(
+                "  {:>6}: {} episodes, all from the journal, none played",
+                t.variant, t.episodes
+            );
+            continue;
+        }
         let resumed = if t.resumed > 0 {
             format!(" ({} from the journal)", t.resumed)
         } else {

@@ -2,8 +2,9 @@
 //! flushed as soon as the episode ends, so that an evaluation of many hours can be stopped
 //! and rerun with the same command to go on where it stopped.
 //!
-//! Every line carries the settings that decide an episode's outcome (DDIM steps, guidance,
-//! noise seed, batch, image size, and a fingerprint of each weight file). A rerun with other
+//! Every line carries the settings that decide an episode's outcome (DDIM steps, guidance and
+//! noise seed where the variant samples, batch, image size, and a fingerprint of each weight
+//! file). A rerun with other
 //! settings is refused rather than mixing two tables in one; lines of other variants or tasks
 //! are kept and simply not used. A last line cut short by a kill is removed (that episode is
 //! played again).
@@ -21,9 +22,14 @@ use crate::error::{Error, Result};
 /// What fixes an episode's outcome besides its variant, task and scene seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JournalSettings {
-    pub steps: usize,
-    pub guidance: f64,
-    pub seed: u64,
+    /// DDIM steps, guidance and noise seed; None for a variant that samples nothing
+    /// (oracle-video), so its episodes join any table whatever the sampler settings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub steps: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     /// Kernels may take shape-dependent paths, so only the same batch promises the same bits.
     pub batch: usize,
     pub image_size: usize,
@@ -179,13 +185,22 @@ fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
             out.push(format!("{name} {a} in the journal, {b} now"));
         }
     };
-    field("steps", old.steps.to_string(), new.steps.to_string());
+    let shown = |v: Option<String>| v.unwrap_or_else(|| "none".into());
+    field(
+        "steps",
+        shown(old.steps.map(|v| v.to_string())),
+        shown(new.steps.map(|v| v.to_string())),
+    );
     field(
         "guidance",
-        old.guidance.to_string(),
-        new.guidance.to_string(),
+        shown(old.guidance.map(|v| v.to_string())),
+        shown(new.guidance.map(|v| v.to_string())),
     );
-    field("seed", old.seed.to_string(), new.seed.to_string());
+    field(
+        "seed",
+        shown(old.seed.map(|v| v.to_string())),
+        shown(new.seed.map(|v| v.to_string())),
+    );
     field("batch", old.batch.to_string(), new.batch.to_string());
     field(
         "image size",

@@ -4,7 +4,7 @@
 use serde::Serialize;
 
 use super::episodes::EpisodeResult;
-use super::stats::{wilson, Z95};
+use super::stats::{clustered_rate_ci, wilson, Z95};
 use super::variant::Variant;
 
 /// Task name of the pooled row.
@@ -29,6 +29,9 @@ pub struct Row {
     /// an open goal moves (right object), and the share that grasped anything. None without
     /// such steps.
     pub right_pick_rate: Option<f64>,
+    /// 95 % interval of `right_pick_rate` with episodes as the independent units
+    /// ([`clustered_rate_ci`]): an episode's steps share its scene.
+    pub right_pick_ci95: Option<[f64; 2]>,
     pub pick_rate: Option<f64>,
 }
 
@@ -54,6 +57,13 @@ impl Row {
             task_loss: (loss_steps > 0).then(|| loss_sum / loss_steps as f64),
             plans: results.iter().map(|r| r.steps).sum(),
             right_pick_rate: rate(results, |r| r.right_picks),
+            right_pick_ci95: clustered_rate_ci(
+                &results
+                    .iter()
+                    .map(|r| (r.right_picks, r.pick_steps))
+                    .collect::<Vec<_>>(),
+                Z95,
+            ),
             pick_rate: rate(results, |r| r.picks),
         }
     }
@@ -78,7 +88,8 @@ fn cell<'a>(rows: &'a [Row], variant: &str, task: &str) -> Option<&'a Row> {
     rows.iter().find(|r| r.variant == variant && r.task == task)
 }
 
-/// Three blocks (success rate with CI, mean reward, task loss), variants down, tasks across.
+/// Four blocks (success rate with CI, mean reward, task loss, grasp rates), variants down,
+/// tasks across.
 pub fn table(rows: &[Row]) -> String {
     let mut variants: Vec<&str> = Vec::new();
     let mut tasks: Vec<&str> = Vec::new();
@@ -90,20 +101,32 @@ pub fn table(rows: &[Row]) -> String {
             tasks.push(&r.task);
         }
     }
-    let width = 22;
-    let header = |title: &str| {
+    // Columns as wide as the block's widest cell (at least the task names' 12).
+    let block = |title: &str, f: &dyn Fn(&Row) -> String| {
+        let cells: Vec<Vec<String>> = variants
+            .iter()
+            .map(|v| {
+                tasks
+                    .iter()
+                    .map(|t| cell(rows, v, t).map(f).unwrap_or_else(|| "-".into()))
+                    .collect()
+            })
+            .collect();
+        let width = cells
+            .iter()
+            .flatten()
+            .map(String::len)
+            .max()
+            .unwrap_or(0)
+            .max(12);
         let mut s = format!("{title}\n{:<12}", "variant");
         for t in &tasks {
             s += &format!(" {:>width$}", short_task(t));
         }
-        s + "\n"
-    };
-    let block = |title: &str, f: &dyn Fn(&Row) -> String| {
-        let mut s = header(title);
-        for v in &variants {
+        s += "\n";
+        for (v, row) in variants.iter().zip(&cells) {
             s += &format!("{v:<12}");
-            for t in &tasks {
-                let c = cell(rows, v, t).map(f).unwrap_or_else(|| "-".into());
+            for c in row {
                 s += &format!(" {c:>width$}");
             }
             s += "\n";
@@ -136,9 +159,16 @@ pub fn table(rows: &[Row]) -> String {
     );
     out += "\n";
     out += &block(
-        "steps picking an object the goal moves % (picking any object %)",
-        &|r| match (r.right_pick_rate, r.pick_rate) {
-            (Some(right), Some(any)) => format!("{:.1} ({:.1})", 100.0 * right, 100.0 * any),
+        "steps picking an object the goal moves % [95% CI, episodes as units] (picking any \
+         object %)",
+        &|r| match (r.right_pick_rate, r.right_pick_ci95, r.pick_rate) {
+            (Some(right), Some(ci), Some(any)) => format!(
+                "{:.1} [{:.1}, {:.1}] ({:.1})",
+                100.0 * right,
+                100.0 * ci[0],
+                100.0 * ci[1],
+                100.0 * any
+            ),
             _ => "-".into(),
         },
     );
@@ -167,6 +197,9 @@ mod tests {
         assert_eq!(row.right_pick_rate, Some(0.25));
         assert_eq!(row.pick_rate, Some(0.75));
         assert_eq!(Row::new(Variant::GtAr, "t", &[old]).pick_rate, None);
-        assert!(table(&[row]).contains("25.0 (75.0)"));
+        // One episode with steps: no spread between episodes, so Wilson's 1 of 4.
+        let [lo, hi] = wilson(1, 4, Z95);
+        let want = format!("25.0 [{:.1}, {:.1}] (75.0)", 100.0 * lo, 100.0 * hi);
+        assert!(table(&[row]).contains(&want), "{want}");
     }
 }

@@ -8,7 +8,7 @@ use std::time::Instant;
 use serde::Serialize;
 use serde_json::json;
 
-use super::chart::success_chart;
+use super::chart::{bar_chart, RIGHT_PICKS, SUCCESS};
 use super::cputime::process_cpu_s;
 use super::demo_video::DemoVideoPlanner;
 use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
@@ -129,7 +129,8 @@ fn check_weight_files(dir: &Path, variants: &[Variant]) -> Result<()> {
     ))
 }
 
-/// The journal settings of each variant: the run's options and the weight files it reads.
+/// The journal settings of each variant: the run's options that reach its outcome and the
+/// weight files it reads.
 fn journal_settings(
     req: &EvalRequest,
     image_size: usize,
@@ -154,10 +155,11 @@ fn journal_settings(
                 prints[f].clone(),
             );
         }
+        let samples = v.samples_noise();
         let settings = JournalSettings {
-            steps: req.opts.steps,
-            guidance: req.opts.guidance,
-            seed: req.opts.seed,
+            steps: samples.then_some(req.opts.steps),
+            guidance: samples.then_some(req.opts.guidance),
+            seed: samples.then_some(req.opts.seed),
             batch: req.batch,
             image_size,
             weights,
@@ -488,9 +490,19 @@ fn write_outputs(
         req.episodes, req.opts.steps
     );
     let chart = dir.join("success.png");
-    success_chart(&outcome.rows, &title)
+    bar_chart(&outcome.rows, &title, &SUCCESS)
         .save(&chart)
         .map_err(|e| io(&chart, &e))?;
+    if outcome.rows.iter().any(|r| r.right_pick_rate.is_some()) {
+        let title = format!(
+            "RIGHT-OBJECT GRASPS, % OF STEPS, {} EPISODES PER TASK",
+            req.episodes
+        );
+        let chart = dir.join("grasps.png");
+        bar_chart(&outcome.rows, &title, &RIGHT_PICKS)
+            .save(&chart)
+            .map_err(|e| io(&chart, &e))?;
+    }
 
     let report = json!({
         "suite": req.suite,

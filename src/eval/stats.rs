@@ -1,4 +1,5 @@
-//! Success-rate intervals and the task loss.
+//! Success-rate intervals, the episode-clustered interval of the grasp rates, and the task
+//! loss.
 
 use crate::sim::env::Action;
 
@@ -12,19 +13,57 @@ pub fn wilson(successes: usize, n: usize, z: f64) -> [f64; 2] {
     if n == 0 {
         return [0.0, 1.0];
     }
-    let nf = n as f64;
-    let p = successes as f64 / nf;
+    wilson_rate(successes as f64 / n as f64, n as f64, z)
+}
+
+/// 95 %-style interval of a rate pooled over episodes, sum(events) / sum(trials), where the
+/// trials of one episode are not independent (the replanning steps of one scene share its
+/// layout and the planner's habits there). Episodes are the independent units: the ratio's
+/// variance is the linearised (cluster-robust) one, with the small-sample factor n / (n - 1),
+/// and it sets an effective number of trials, p (1 - p) / variance, capped at the real count,
+/// for a Wilson interval (the effective-sample-size Wilson interval of survey statistics).
+/// At a pooled rate of 0 or 1 the variance says nothing, and the plain Wilson interval on all
+/// trials is used. Input: (events, trials) per episode. None without trials.
+pub fn clustered_rate_ci(per_episode: &[(usize, usize)], z: f64) -> Option<[f64; 2]> {
+    let events: usize = per_episode.iter().map(|e| e.0).sum();
+    let trials: usize = per_episode.iter().map(|e| e.1).sum();
+    if trials == 0 {
+        return None;
+    }
+    let p = events as f64 / trials as f64;
+    let clusters = per_episode.iter().filter(|e| e.1 > 0).count();
+    let total = trials as f64;
+    let residuals: f64 = per_episode
+        .iter()
+        .map(|&(y, m)| (y as f64 - p * m as f64).powi(2))
+        .sum();
+    let variance = if clusters > 1 {
+        clusters as f64 / (clusters - 1) as f64 * residuals / (total * total)
+    } else {
+        0.0
+    };
+    let binomial = p * (1.0 - p);
+    let effective = if binomial > 0.0 && variance > 0.0 {
+        (binomial / variance).min(total)
+    } else {
+        total
+    };
+    Some(wilson_rate(p, effective, z))
+}
+
+/// Wilson score interval for an observed rate `p` over a possibly fractional number of trials.
+/// At p = 0 and 1 the bounds are exactly 0 and 1; rounding would leave ~1e-17.
+fn wilson_rate(p: f64, n: f64, z: f64) -> [f64; 2] {
     let z2 = z * z;
-    let denom = 1.0 + z2 / nf;
-    let centre = (p + z2 / (2.0 * nf)) / denom;
-    let half = z * (p * (1.0 - p) / nf + z2 / (4.0 * nf * nf)).sqrt() / denom;
-    // At 0 and n successes the bounds are exactly 0 and 1; rounding would leave ~1e-17.
-    let lo = if successes == 0 {
+    let denom = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
+    let lo = if p <= 0.0 {
         0.0
     } else {
         (centre - half).max(0.0)
     };
-    let hi = if successes >= n {
+    let hi = if p >= 1.0 {
         1.0
     } else {
         (centre + half).min(1.0)

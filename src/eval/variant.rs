@@ -56,6 +56,12 @@ impl Variant {
         }
     }
 
+    /// Whether the variant draws diffusion samples, so that steps, guidance and the noise seed
+    /// decide its outcome (oracle-video plays the demonstration's frames instead).
+    pub fn samples_noise(self) -> bool {
+        !matches!(self, Variant::OracleVideo)
+    }
+
     /// Paper wording, for the table.
     pub fn label(self) -> &'static str {
         match self {
