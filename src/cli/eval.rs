@@ -129,6 +129,13 @@ fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
         outcome.adapter, req.opts.steps, req.opts.guidance, req.batch
     );
     for t in &outcome.timing {
+        if t.resumed == t.episodes {
+            eprintln!(
+                "  {:>6}: {} episodes, all from the journal, none played",
+                t.variant, t.episodes
+            );
+            continue;
+        }
         let cpu = t
             .run_cpu_s
             .map(|c| {
@@ -138,13 +145,6 @@ fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
                 )
             })
             .unwrap_or_default();
-        if t.resumed == t.episodes {
-            eprintln!(
-                "  {:>6}: {} episodes, all from the journal, none played",
-                t.variant, t.episodes
-            );
-            continue;
-        }
         let resumed = if t.resumed > 0 {
             format!(" ({} from the journal)", t.resumed)
         } else {

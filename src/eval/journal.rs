@@ -4,9 +4,8 @@
 //!
 //! Every line carries the settings that decide an episode's outcome (DDIM steps, guidance and
 //! noise seed where the variant samples, batch, image size, and a fingerprint of each weight
-//! file). A rerun with other
-//! settings is refused rather than mixing two tables in one; lines of other variants or tasks
-//! are kept and simply not used. A last line cut short by a kill is removed (that episode is
+//! file). A rerun with other settings is refused rather than mixing two tables in one; lines
+//! of other variants or tasks are kept and simply not used. A last line cut short by a kill is removed (that episode is
 //! played again).
 
 use std::collections::BTreeMap;
