@@ -184,22 +184,9 @@ fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
             out.push(format!("{name} {a} in the journal, {b} now"));
         }
     };
-    let shown = |v: Option<String>| v.unwrap_or_else(|| "none".into());
-    field(
-        "steps",
-        shown(old.steps.map(|v| v.to_string())),
-        shown(new.steps.map(|v| v.to_string())),
-    );
-    field(
-        "guidance",
-        shown(old.guidance.map(|v| v.to_string())),
-        shown(new.guidance.map(|v| v.to_string())),
-    );
-    field(
-        "seed",
-        shown(old.seed.map(|v| v.to_string())),
-        shown(new.seed.map(|v| v.to_string())),
-    );
+    field("steps", shown(old.steps), shown(new.steps));
+    field("guidance", shown(old.guidance), shown(new.guidance));
+    field("seed", shown(old.seed), shown(new.seed));
     field("batch", old.batch.to_string(), new.batch.to_string());
     field(
         "image size",
@@ -217,6 +204,11 @@ fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
         );
     }
     out.join(", ")
+}
+
+/// A setting as the differences name it ("none" where the variant has no such setting).
+fn shown<T: ToString>(value: Option<T>) -> String {
+    value.map_or_else(|| "none".into(), |v| v.to_string())
 }
 
 /// A content fingerprint of a weight file (its length and 64-bit FNV-1a of its bytes): enough
