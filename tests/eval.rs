@@ -16,6 +16,7 @@ use ardup_gpu::pipeline::batch::{cond_channels, SceneInput};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
 use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy};
+use ardup_gpu::sim::rules::Rules;
 use ardup_gpu::sim::tasks::{Split, TaskId, TEST_SUITE};
 use serde_json::Value;
 
@@ -37,6 +38,7 @@ fn text_only_weights(root: &Path) -> PathBuf {
 fn request(root: &Path, suite: &str, variants: Vec<Variant>) -> EvalRequest {
     EvalRequest {
         suite: suite.into(),
+        rules: Rules::Cliport,
         episodes: 2,
         variants,
         opts: PlanOptions {
@@ -122,6 +124,7 @@ fn chart_axis_fits_the_highest_whisker() {
         pick_steps: 2,
         picks: 2,
         right_picks,
+        placement_mm: None,
     };
     // 1 of 100 successes: Wilson's top is 5.4 %, so a 10 % axis; grasps 100 of 200: 100 %.
     let results: Vec<EpisodeResult> = (0..100).map(|k| result(k, k == 0, 1)).collect();
@@ -160,6 +163,7 @@ fn spec(task: TaskId, episodes: usize) -> EpisodeSpec {
     EpisodeSpec {
         task,
         split: Split::Test,
+        rules: Rules::Cliport,
         first_seed: eval::TEST_SEED,
         episodes,
         noise_seed: 0,
@@ -181,7 +185,16 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         assert_eq!(row.episodes, 5);
         assert_eq!(row.task_loss, Some(0.0), "{}", task.name());
         let mut make = |env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>;
-        let want = evaluate(task, Split::Test, eval::TEST_SEED, 5, 32, &mut make).unwrap();
+        let want = evaluate(
+            task,
+            Split::Test,
+            eval::TEST_SEED,
+            5,
+            32,
+            Rules::Cliport,
+            &mut make,
+        )
+        .unwrap();
         assert_eq!(row.success_rate, want.success_rate, "{}", task.name());
         assert!((row.mean_reward - want.mean_reward).abs() < 1e-6);
         assert!(row.success_rate > 0.5, "the oracle should mostly succeed");
@@ -198,7 +211,7 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         assert_eq!(row.right_pick_rate, Some(0.0));
         // The budget is spent: every episode took its scene's step limit.
         for r in &bad {
-            let env = Env::reset(task, Split::Test, r.seed).unwrap();
+            let env = Env::reset(task, Split::Test, r.seed, Rules::Cliport).unwrap();
             assert_eq!(r.steps, env.scene.max_steps, "seed {}", r.seed);
         }
     }
@@ -356,7 +369,7 @@ fn cond_lists_are_checked_against_the_weights() {
 }
 
 fn sim_scene(task: TaskId, seed: u64, size: usize, noise: u64) -> SceneInput {
-    let env = Env::reset(task, Split::Test, seed).unwrap();
+    let env = Env::reset(task, Split::Test, seed, Rules::Cliport).unwrap();
     let frame = env.observe(size);
     SceneInput {
         x0: frame.image.data.clone(),
@@ -435,6 +448,7 @@ fn finished_episodes_are_taken_as_they_are_and_not_replayed() {
         pick_steps: 3,
         picks: 2,
         right_picks: 1,
+        placement_mm: None,
     };
     let mut s = spec(task, 5);
     s.finished = [first, first + 2, first + 4]
@@ -541,6 +555,30 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
         e.contains("episodes.jsonl") && e.contains("steps 2 in the journal, 3 now"),
         "{e}"
     );
+    // Nor other rules: the line names both.
+    let mut strict = req.clone();
+    strict.rules = Rules::Strict;
+    let e = go(&strict).unwrap_err().to_string();
+    assert!(
+        e.contains("rules cliport in the journal, strict now"),
+        "{e}"
+    );
+    // Lines from before rules were recorded were scored by the strict rules.
+    let legacy: Vec<String> = std::fs::read_to_string(&journal)
+        .unwrap()
+        .lines()
+        .map(|l| l.replace("\"rules\":\"cliport\",", ""))
+        .collect();
+    assert!(!legacy[0].contains("rules"), "{}", legacy[0]);
+    let legacy_journal = root.join("legacy.jsonl");
+    std::fs::write(&legacy_journal, legacy.join("\n") + "\n").unwrap();
+    let mut on_legacy = req.clone();
+    on_legacy.journal = Some(legacy_journal);
+    let e = go(&on_legacy).unwrap_err().to_string();
+    assert!(
+        e.contains("rules strict in the journal, cliport now"),
+        "{e}"
+    );
 
     // A damaged line in the middle is an error naming the line.
     let mut lines: Vec<String> = std::fs::read_to_string(&journal)
@@ -571,8 +609,8 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let s = models.image_size;
     let task = TEST_SUITE[1];
     let seed = eval::TEST_SEED + 3;
-    let (demo, _) = demonstrate(task, Split::Test, seed, s).unwrap();
-    let env = Env::reset(task, Split::Test, seed).unwrap();
+    let (demo, _) = demonstrate(task, Split::Test, seed, s, Rules::Cliport).unwrap();
+    let env = Env::reset(task, Split::Test, seed, Rules::Cliport).unwrap();
     let scene = sim_scene(task, seed, s, 0);
     // Batch 2 with one scene: the padding row must not leak into the plan.
     let mut planner = DemoVideoPlanner::new(g, &models, 2).unwrap();

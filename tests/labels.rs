@@ -6,6 +6,7 @@ use ardup_gpu::labels::score::agreement;
 use ardup_gpu::labels::track::GpuLabeller;
 use ardup_gpu::labels::{label_batch, label_clip, LabelConfig};
 use ardup_gpu::sim::dataset::demonstrate;
+use ardup_gpu::sim::rules::Rules;
 use ardup_gpu::sim::tasks::{resolve, Split};
 use std::path::Path;
 
@@ -14,7 +15,7 @@ use std::path::Path;
 #[test]
 fn end_to_end_on_generated_episode() {
     let task = resolve("put-block-in-bowl-seen-colors").unwrap().0[0];
-    let (eps, _) = demonstrate(task, Split::Train, 3, 32).unwrap();
+    let (eps, _) = demonstrate(task, Split::Train, 3, 32, Rules::Strict).unwrap();
     let ep = &eps[0];
     let clip = Clip::from_episode(Path::new("mem"), ep).unwrap();
     let mut lab = GpuLabeller::new(common::gpu());
@@ -65,7 +66,7 @@ fn mean_iou(task: &str, seeds: [u64; 2]) -> (f64, Vec<f64>) {
     let cfg = LabelConfig { grid: 30, tau: 2.0 };
     let mut ious = Vec::new();
     for seed in seeds {
-        let (eps, _) = demonstrate(task, Split::Train, seed, 64).unwrap();
+        let (eps, _) = demonstrate(task, Split::Train, seed, 64, Rules::Strict).unwrap();
         for ep in eps.iter().take(2) {
             let clip = Clip::from_episode(Path::new("mem"), ep).unwrap();
             let l = label_clip(&mut lab, &clip, &cfg, None, None).unwrap();
@@ -102,7 +103,7 @@ fn end_to_end_quality_floor_on_towers_of_hanoi() {
 #[test]
 fn batch_labels_equal_single_labels() {
     let task = resolve("stack-block-pyramid-seq-seen-colors").unwrap().0[0];
-    let (eps, _) = demonstrate(task, Split::Train, 2, 32).unwrap();
+    let (eps, _) = demonstrate(task, Split::Train, 2, 32, Rules::Strict).unwrap();
     let clips: Vec<Clip> = eps
         .iter()
         .take(3)
@@ -118,7 +119,7 @@ fn batch_labels_equal_single_labels() {
         assert_eq!(one.mask, b.mask);
         assert_eq!(one.tracks, b.tracks);
     }
-    let (small, _) = demonstrate(task, Split::Train, 2, 16).unwrap();
+    let (small, _) = demonstrate(task, Split::Train, 2, 16, Rules::Strict).unwrap();
     let other = Clip::from_episode(Path::new("mem"), &small[0]).unwrap();
     let err = label_batch(&mut lab, &[&clips[0], &other], &cfg).unwrap_err();
     assert!(err.to_string().contains("share a shape"), "{err}");

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use ardup_gpu::sim::rules::Rules;
 use serde_json::Value;
 
 fn scratch(name: &str) -> common::Scratch {
@@ -34,6 +35,7 @@ fn write_png(path: &Path, side: u32, seed: u64) {
 fn request(root: &Path, scene: Scene, out: &str, opts: PlanOptions) -> RunRequest {
     RunRequest {
         scene,
+        rules: Rules::Cliport,
         weights: weights_dir_cached(root),
         opts,
         out: root.join(out),

@@ -20,6 +20,7 @@ use ardup_gpu::pipeline::models::{
 use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb, PlanOptions};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::env::{Action, Env};
+use ardup_gpu::sim::rules::Rules;
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::gpu;
@@ -63,7 +64,7 @@ fn shipped_vae_is_f16_with_its_training_metadata() {
 fn shipped_vae_reconstructs_held_out_scenes() {
     let vae = Vae::open(shipped(VAE_FILE), VaeOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     for (i, task) in TEST_SUITE.iter().enumerate() {
-        let env = Env::reset(*task, Split::Test, 10_000 + i as u64).expect("scene");
+        let env = Env::reset(*task, Split::Test, 10_000 + i as u64, Rules::Strict).expect("scene");
         let frame = env.observe(SIZE).image;
         let x = image_to_tensor(frame.width, frame.height, &frame.data).unwrap();
         let z = vae.encode(gpu(), &x).unwrap();
@@ -112,7 +113,8 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
     let idm =
         LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
     for (i, task) in TEST_SUITE.iter().enumerate() {
-        let (episodes, _) = demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE).expect("demo");
+        let (episodes, _) =
+            demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE, Rules::Strict).expect("demo");
         let ep = &episodes[0];
         let frames: Vec<HostTensor> = (0..ep.actions.len() + 1)
             .map(|k| {
@@ -217,8 +219,10 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     if shipped(PLANNER_NO_AR_FILE).exists() {
         planners.push(Variant::NoAr);
     }
+    // Strict rules: the thresholds below were measured under them.
     let req = EvalRequest {
         suite: task.name().to_string(),
+        rules: Rules::Strict,
         episodes,
         variants: planners
             .iter()
@@ -255,6 +259,7 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     let spec = EpisodeSpec {
         task,
         split: Split::Test,
+        rules: Rules::Strict,
         first_seed: eval::TEST_SEED,
         episodes,
         noise_seed: 0,

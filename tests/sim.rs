@@ -7,7 +7,9 @@ use ardup_gpu::sim::env::Env;
 use ardup_gpu::sim::oracle;
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, RandomPolicy};
 use ardup_gpu::sim::render::ARM_ID;
-use ardup_gpu::sim::tasks::{all_tasks, resolve, Split, TaskId};
+use ardup_gpu::sim::rules::{Rules, ALL_RULES};
+use ardup_gpu::sim::tasks::{all_tasks, resolve, Check, Split, TaskId};
+use ardup_gpu::sim::world::{Kind, Shape, FLOOR, WALL};
 
 const SEEDS: u64 = 5;
 
@@ -17,16 +19,18 @@ fn tmp_dir(name: &str) -> common::Scratch {
 
 #[test]
 fn oracle_dense_demos_succeed_on_every_task() {
-    for task in all_tasks() {
-        for split in [Split::Train, Split::Test] {
-            for seed in 0..SEEDS {
-                let (eps, reward) = dataset::demonstrate(task, split, seed, 32).unwrap();
-                assert!(
-                    reward > 0.99,
-                    "{} {split:?} seed {seed}: reward {reward}",
-                    task.name()
-                );
-                assert!(!eps.is_empty());
+    for rules in ALL_RULES {
+        for task in all_tasks() {
+            for split in [Split::Train, Split::Test] {
+                for seed in 0..SEEDS {
+                    let (eps, reward) = dataset::demonstrate(task, split, seed, 32, rules).unwrap();
+                    assert!(
+                        reward > 0.99,
+                        "{} {split:?} seed {seed} {rules}: reward {reward}",
+                        task.name()
+                    );
+                    assert!(!eps.is_empty());
+                }
             }
         }
     }
@@ -34,21 +38,25 @@ fn oracle_dense_demos_succeed_on_every_task() {
 
 #[test]
 fn oracle_policy_coarse_chunks_succeed_in_eval() {
-    for task in all_tasks() {
-        let mut make = |env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>;
-        let s = evaluate(task, Split::Test, 100, SEEDS as usize, 32, &mut make).unwrap();
-        assert_eq!(s.success_rate, 1.0, "{}: {s:?}", task.name());
-        assert!((s.mean_reward - 1.0).abs() < 1e-6);
+    for rules in ALL_RULES {
+        for task in all_tasks() {
+            let mut make = |env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>;
+            let s = evaluate(task, Split::Test, 100, SEEDS as usize, 32, rules, &mut make).unwrap();
+            assert_eq!(s.success_rate, 1.0, "{} {rules}: {s:?}", task.name());
+            assert!((s.mean_reward - 1.0).abs() < 1e-6);
+        }
     }
 }
 
 #[test]
 fn random_policy_rarely_succeeds() {
     let (tasks, split) = resolve("test").unwrap();
-    for task in tasks {
-        let mut make = |env: &Env| Box::new(RandomPolicy::new(env.seed)) as Box<dyn Policy>;
-        let s = evaluate(task, split, 0, 10, 32, &mut make).unwrap();
-        assert!(s.success_rate < 0.5, "{}: {s:?}", task.name());
+    for rules in ALL_RULES {
+        for &task in &tasks {
+            let mut make = |env: &Env| Box::new(RandomPolicy::new(env.seed)) as Box<dyn Policy>;
+            let s = evaluate(task, split, 0, 10, 32, rules, &mut make).unwrap();
+            assert!(s.success_rate < 0.5, "{} {rules}: {s:?}", task.name());
+        }
     }
 }
 
@@ -61,6 +69,7 @@ fn collect_into(dir: &std::path::Path, suite: &str, instances: usize) -> dataset
         instances,
         seed: 3,
         size: 32,
+        rules: Rules::Cliport,
         out: dir,
     };
     dataset::collect(&spec, &mut |_| {}).unwrap()
@@ -98,8 +107,8 @@ fn same_seed_gives_byte_identical_episode_files() {
 #[test]
 fn replaying_coarse_actions_reproduces_each_step() {
     for task in all_tasks() {
-        let (eps, _) = dataset::demonstrate(task, Split::Train, 7, 32).unwrap();
-        let mut env = Env::reset(task, Split::Train, 7).unwrap();
+        let (eps, _) = dataset::demonstrate(task, Split::Train, 7, 32, Rules::Cliport).unwrap();
+        let mut env = Env::reset(task, Split::Train, 7, Rules::Cliport).unwrap();
         for ep in &eps {
             assert_eq!(ep.actions.len(), 6);
             assert_eq!(ep.dense.len(), oracle::DENSE_STEPS);
@@ -156,6 +165,7 @@ fn arm_is_visible_in_every_frame() {
         Split::Train,
         1,
         64,
+        Rules::Cliport,
     )
     .unwrap();
     for ep in &eps {
@@ -279,4 +289,288 @@ fn cli_collect_refuses_non_empty_folder_unless_forced_and_eval_prints_json() {
     }
     let out = cli(&["sim", "eval", "--suite", "nope"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("valid suites"));
+}
+
+// ---- Rules: CLIPort's (the default) against the strict ones ----
+
+fn place_bowl(rules: Rules) -> Env {
+    Env::reset(
+        TaskId::parse("put-block-in-bowl-seen-colors").unwrap(),
+        Split::Test,
+        10_000,
+        rules,
+    )
+    .unwrap()
+}
+
+/// Moves goal 0's object to (x, y, bottom z) with yaw 0.
+fn put(env: &mut Env, x: f32, y: f32, z: f32) -> usize {
+    let i = env.world.index_of(env.scene.goals[0].object).unwrap();
+    let o = &mut env.world.objects[i];
+    o.pos = [x, y, z];
+    o.yaw = 0.0;
+    i
+}
+
+fn anchor_of(env: &Env) -> [f32; 3] {
+    let anchor = match &env.scene.goals[0].check {
+        Check::Match { anchors, .. } | Check::InRegion { regions: anchors } => anchors[0],
+        other => panic!("unexpected check {other:?}"),
+    };
+    env.world.objects[env.world.index_of(anchor).unwrap()].pos
+}
+
+#[test]
+fn place_bowl_under_cliport_rules_is_a_5_cm_xy_pose_match() {
+    for (offset, z, cliport, strict) in [
+        (0.0, FLOOR, true, true),
+        // On the table beside the bowl's inner disc: CLIPort checks x and y only.
+        (0.045, 0.0, true, false),
+        (0.055, 0.0, false, false),
+    ] {
+        for (rules, want) in [(Rules::Cliport, cliport), (Rules::Strict, strict)] {
+            let mut env = place_bowl(rules);
+            let b = anchor_of(&env);
+            put(&mut env, b[0] + offset, b[1], z);
+            assert_eq!(env.goal_met(0), want, "{rules} offset {offset}");
+        }
+    }
+}
+
+#[test]
+fn zone_metric_gives_partial_credit_by_bounding_box_points() {
+    let task = TaskId::parse("packing-unseen-objects-group").unwrap();
+    let mut env = Env::reset(task, Split::Test, 10_000, Rules::Cliport).unwrap();
+    let Check::Zone { zone, .. } = env.scene.goals[0].check else {
+        panic!("Pack Object scores by the zone metric");
+    };
+    let zi = env.world.index_of(zone).unwrap();
+    env.world.objects[zi].yaw = 0.0;
+    let c = env.world.objects[zi].clone();
+    let Shape::Rect { hx, .. } = c.shape else {
+        panic!("box")
+    };
+    // A 5 cm flat piece, 3 cm tall: np.arange over its box gives 3 x 3 x 2 = 18 points,
+    // at -25, -5 and +15 mm in x.
+    put(&mut env, c.pos[0], c.pos[1], FLOOR);
+    assert_eq!(env.goal_credit(0), (18.0, 18.0));
+    assert!(env.goal_met(0));
+    // Centre 10 mm inside the box's edge: the +15 mm column is outside, so 12 of 18.
+    put(&mut env, c.pos[0] + hx - 0.010, c.pos[1], FLOOR);
+    assert_eq!(env.goal_credit(0), (12.0, 18.0));
+    assert!(!env.goal_met(0));
+    let reward = env.execute(&[]);
+    let (other, of) = env.goal_credit(1);
+    assert!(
+        (reward - (12.0 + other) / (18.0 + of)).abs() < 1e-6,
+        "{reward}"
+    );
+    // Strict rules: containment of the footprint, all or nothing.
+    let mut strict = Env::reset(task, Split::Test, 10_000, Rules::Strict).unwrap();
+    strict.world.objects[zi].yaw = 0.0;
+    put(&mut strict, c.pos[0] + hx - 0.010, c.pos[1], FLOOR);
+    assert_eq!(strict.goal_credit(0), (0.0, 1.0));
+}
+
+#[test]
+fn cliport_pick_descends_to_contact_and_strict_needs_the_top() {
+    const ON: [f32; 7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+    for (above, cliport, strict) in [
+        (0.003, true, true),
+        (0.03, true, false),
+        (0.07, false, false),
+    ] {
+        for (rules, want) in [(Rules::Cliport, cliport), (Rules::Strict, strict)] {
+            let mut env = place_bowl(rules);
+            let i = env.world.index_of(env.scene.goals[0].object).unwrap();
+            let o = env.world.objects[i].clone();
+            env.world.effector.pos = [o.pos[0], o.pos[1], o.top() + above];
+            env.step(&ON);
+            assert_eq!(env.world.held.is_some(), want, "{rules}, {above} m above");
+            if want {
+                assert_eq!(env.world.held.unwrap().index, i);
+                // The cup comes back up with it: lifting 5 cm lifts the block to hang below.
+                env.step(&[0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 1.0]);
+                let b = &env.world.objects[i];
+                let want_z = env.world.effector.pos[2] - o.height;
+                assert!(
+                    (b.pos[2] - want_z).abs() < 0.004,
+                    "{rules}: {} vs {want_z}",
+                    b.pos[2]
+                );
+            }
+        }
+    }
+    // Over an empty bowl's floor the cup touches the bowl, which is not graspable.
+    let mut env = place_bowl(Rules::Cliport);
+    let b = anchor_of(&env);
+    let wanted = env.scene.goals[0].object;
+    let free = !env
+        .world
+        .objects
+        .iter()
+        .any(|o| o.id != wanted && o.kind == Kind::Solid && o.covers(b[0], b[1]));
+    assert!(free, "the scene's first bowl starts empty");
+    env.world.effector.pos = [b[0], b[1], FLOOR + 0.02];
+    env.step(&ON);
+    assert!(env.world.held.is_none());
+}
+
+/// Leaves of the tiling in the container's frame, as (min x, min y, max x, max y).
+fn tile_in_box(env: &Env, k: usize) -> [f32; 4] {
+    let g = &env.scene.goals[k];
+    let Check::Zone { zone, .. } = g.check else {
+        panic!("zone goal")
+    };
+    let c = &env.world.objects[env.world.index_of(zone).unwrap()];
+    let o = &env.world.objects[env.world.index_of(g.object).unwrap()];
+    let Shape::Rect { hx, hy } = o.shape else {
+        panic!("box")
+    };
+    let l = c.to_local(g.target[0], g.target[1]);
+    [l[0] - hx, l[1] - hy, l[0] + hx, l[1] + hy]
+}
+
+#[test]
+fn pack_pair_under_cliport_rules_tiles_a_container_with_boxes() {
+    let task = TaskId::parse("packing-boxes-pairs-unseen-colors").unwrap();
+    let mut counts = Vec::new();
+    for seed in 10_000..10_200 {
+        let env = Env::reset(task, Split::Test, seed, Rules::Cliport).unwrap();
+        assert_eq!(env.scene.max_steps, 20);
+        let n = env.scene.goals.len();
+        counts.push(n);
+        let Check::Zone { zone, z_max } = env.scene.goals[0].check else {
+            panic!("zone goal")
+        };
+        assert_eq!(z_max, 0.0525);
+        let c = &env.world.objects[env.world.index_of(zone).unwrap()];
+        let Shape::Rect { hx, hy } = c.shape else {
+            panic!("container")
+        };
+        let tiles: Vec<[f32; 4]> = (0..n).map(|k| tile_in_box(&env, k)).collect();
+        for (a, t) in tiles.iter().enumerate() {
+            assert!(
+                t[0] > -hx + WALL && t[1] > -hy + WALL && t[2] < hx - WALL && t[3] < hy - WALL,
+                "seed {seed}: tile {t:?} outside the {hx} x {hy} box's walls"
+            );
+            for u in &tiles[a + 1..] {
+                let apart = t[2] <= u[0] || u[2] <= t[0] || t[3] <= u[1] || u[3] <= t[1];
+                assert!(apart, "seed {seed}: tiles {t:?} and {u:?} overlap");
+            }
+        }
+        // Every target is in a colour the instruction names; 4 distractor boxes in others.
+        let targets: Vec<u8> = env.scene.goals.iter().map(|g| g.object).collect();
+        let solids: Vec<_> = env
+            .world
+            .objects
+            .iter()
+            .filter(|o| o.kind == Kind::Solid)
+            .collect();
+        assert_eq!(solids.len(), n + 4, "seed {seed}");
+        let named: Vec<[u8; 3]> = ardup_gpu::sim::world::EVAL_COLORS
+            .iter()
+            .filter(|c| env.instruction().contains(&format!(" {} ", c.name())))
+            .map(|c| c.rgb())
+            .collect();
+        for o in solids {
+            let target = targets.contains(&o.id);
+            assert_eq!(
+                named.contains(&o.rgb),
+                target,
+                "seed {seed}: {}",
+                env.instruction()
+            );
+        }
+    }
+    counts.sort();
+    let (median, max) = (counts[counts.len() / 2], counts[counts.len() - 1]);
+    println!(
+        "pack pair targets over 200 scenes: median {median}, max {max}, min {}",
+        counts[0]
+    );
+    assert!(
+        (3..=6).contains(&median) && max <= 18,
+        "median {median}, max {max}"
+    );
+}
+
+#[test]
+fn budgets_follow_the_task_files_under_cliport_rules() {
+    let budget = |name: &str, rules| {
+        let t = TaskId::parse(name).unwrap();
+        Env::reset(t, t.default_split(), 4, rules)
+            .unwrap()
+            .scene
+            .max_steps
+    };
+    assert_eq!(
+        budget("stack-block-pyramid-seq-seen-colors", Rules::Cliport),
+        12
+    );
+    assert_eq!(
+        budget("stack-block-pyramid-seq-seen-colors", Rules::Strict),
+        7
+    );
+    assert_eq!(
+        budget("towers-of-hanoi-seq-seen-colors", Rules::Cliport),
+        14
+    );
+    assert_eq!(budget("assembling-kits-seq-seen-colors", Rules::Cliport), 3);
+    assert_eq!(budget("packing-unseen-objects-group", Rules::Cliport), 3);
+    assert_eq!(
+        budget("packing-boxes-pairs-seen-colors", Rules::Cliport),
+        20
+    );
+    let strict = Env::reset(
+        TaskId::parse("packing-boxes-pairs-seen-colors").unwrap(),
+        Split::Train,
+        4,
+        Rules::Strict,
+    )
+    .unwrap();
+    assert_eq!(strict.scene.max_steps, strict.scene.goals.len() + 1);
+}
+
+#[test]
+fn oracle_placements_are_measured_from_the_goal() {
+    for (name, most_mm) in [
+        ("put-block-in-bowl-seen-colors", 1.0),
+        ("stack-block-pyramid-seq-seen-colors", 1.0),
+        // Packing: distance from the container's centre, up to a tile's offset.
+        ("packing-boxes-pairs-unseen-colors", 80.0),
+    ] {
+        let task = TaskId::parse(name).unwrap();
+        let mut env = Env::reset(task, task.default_split(), 3, Rules::Cliport).unwrap();
+        assert!(env.placement_errors_mm().is_empty(), "nothing moved yet");
+        let mut policy = OraclePolicy::new(&env);
+        while !env.done() {
+            let frame = env.observe(32);
+            let chunk = policy.act(&frame.image, env.instruction());
+            env.execute(&chunk);
+        }
+        let errors = env.placement_errors_mm();
+        assert_eq!(errors.len(), env.scene.goals.len(), "{name}");
+        assert!(errors.iter().all(|&e| e < most_mm), "{name}: {errors:?}");
+    }
+}
+
+#[test]
+fn cli_names_rules_and_their_sources() {
+    let out = cli(&["sim", "tasks"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for s in [
+        "put_block_in_bowl.py:17",
+        "packing_boxes_pairs.py:17",
+        "primitives.py:36-46",
+    ] {
+        assert!(text.contains(s), "sim tasks lacks {s}");
+    }
+    let out = cli(&["sim", "eval", "--rules", "cliprt", "--episodes", "1"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("valid rules: cliport, strict"), "{err}");
+    assert_eq!(Rules::parse("strict").unwrap(), Rules::Strict);
+    assert!(Rules::parse("").is_err());
 }

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use ardup_gpu::eval::{self, variant, EvalOutcome, EvalRequest};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use ardup_gpu::sim::rules::Rules;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::gpu_args::GpuArgs;
@@ -15,10 +16,15 @@ pub struct EvalArgs {
     /// `test` (Place Bowl, Pack Object, Pack Pair), another suite, or one task name.
     #[arg(long, default_value = "test")]
     pub suite: String,
+    #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
+          help = super::rules::HELP)]
+    pub rules: Rules,
     /// Episodes per task and variant (scene seeds 10000.., as `sim eval` uses them).
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
-    /// `ardup`, `no-ar`, `gt-ar`; repeat the flag or give a comma list (default: all three).
+    /// `ardup`, `no-ar`, `gt-ar`, or `oracle-video` (the demonstration's own frames through
+    /// the VAE and IDM: the action-decoding ceiling); repeat the flag or give a comma list
+    /// (default: the first three).
     #[arg(long = "variant", value_name = "NAME")]
     pub variants: Vec<String>,
     /// DDIM steps per sampler.
@@ -63,6 +69,7 @@ pub struct EvalArgs {
 fn request(args: &EvalArgs, batch: usize) -> anyhow::Result<EvalRequest> {
     Ok(EvalRequest {
         suite: args.suite.clone(),
+        rules: args.rules,
         episodes: args.episodes,
         variants: variant::parse_list(&args.variants)?,
         opts: PlanOptions {
@@ -125,8 +132,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 
 fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
     eprintln!(
-        "adapter {}; steps {}, guidance {}, batch {}",
-        outcome.adapter, req.opts.steps, req.opts.guidance, req.batch
+        "adapter {}; rules {}, steps {}, guidance {}, batch {}",
+        outcome.adapter, req.rules, req.opts.steps, req.opts.guidance, req.batch
     );
     for t in &outcome.timing {
         if t.resumed == t.episodes {

@@ -11,6 +11,7 @@ mod info;
 mod label;
 mod plan;
 mod pose;
+mod rules;
 mod sim;
 mod text;
 mod vae;

@@ -11,6 +11,7 @@ use anyhow::Context;
 use ardup_gpu::models::idm::ToolPose;
 use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
 use ardup_gpu::pipeline::{progress_len, DefaultConfigs, PlanOptions};
+use ardup_gpu::sim::rules::Rules;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::gpu_args::GpuArgs;
@@ -39,6 +40,9 @@ pub struct PlanArgs {
     pub samples: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
+          help = super::rules::HELP)]
+    pub rules: Rules,
     /// With --image: the robot's tool pose x,y,z,yaw (metres, radians) in the image; IDMs that
     /// predict poses start the first action from it. Sim scenes bring their own.
     #[arg(long, requires = "image", value_parser = super::pose::parse_start_pose,
@@ -85,6 +89,7 @@ pub fn run_cli(args: PlanArgs) -> anyhow::Result<()> {
     );
     let req = RunRequest {
         scene,
+        rules: args.rules,
         weights: args.weights.clone(),
         opts,
         out: args.out.clone(),

@@ -5,6 +5,7 @@ use ardup_gpu::sim::dataset::{self, CollectSpec, Episode};
 use ardup_gpu::sim::env::Env;
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, PolicyFactory, RandomPolicy};
 use ardup_gpu::sim::render::Image;
+use ardup_gpu::sim::rules::{rule_table, Rules};
 use ardup_gpu::sim::tasks::{resolve, Split, TaskId};
 use ardup_gpu::sim::{MAX_SIZE, MIN_SIZE};
 use std::path::{Path, PathBuf};
@@ -25,8 +26,16 @@ pub enum SimCommand {
     Replay(ReplayArgs),
     /// Success rate and mean reward of a policy per task.
     Eval(EvalArgs),
-    /// List suites and tasks.
-    Tasks,
+    /// List suites and tasks, and each task's rules under `cliport` and `strict` beside
+    /// CLIPort's (with the file and line they come from).
+    Tasks(TasksArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TasksArgs {
+    /// The rules table as JSON lines instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -44,6 +53,9 @@ pub struct CollectArgs {
     /// Colour/object split (default: the suite's; a single held-out task defaults to test).
     #[arg(long)]
     pub split: Option<String>,
+    #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
+          help = super::rules::HELP)]
+    pub rules: Rules,
     #[arg(long)]
     pub out: PathBuf,
     /// Write into an existing non-empty folder (old episode files there are removed first).
@@ -61,6 +73,9 @@ pub struct ShowArgs {
     pub size: usize,
     #[arg(long)]
     pub split: Option<String>,
+    #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
+          help = super::rules::HELP)]
+    pub rules: Rules,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -94,6 +109,9 @@ pub struct EvalArgs {
     pub size: usize,
     #[arg(long)]
     pub split: Option<String>,
+    #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
+          help = super::rules::HELP)]
+    pub rules: Rules,
     /// One JSON object per task instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -105,19 +123,40 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         SimCommand::Show(a) => show(a),
         SimCommand::Replay(a) => replay(a),
         SimCommand::Eval(a) => eval(a),
-        SimCommand::Tasks => {
-            for (suite, _) in [("train", ()), ("test", ())] {
-                let (tasks, split) = resolve(suite)?;
-                println!("{suite} (split {}):", split.name());
-                tasks.iter().for_each(|t| println!("  {}", t.name()));
-            }
-            println!("extra:");
-            ardup_gpu::sim::tasks::EXTRA_TASKS
-                .iter()
-                .for_each(|t| println!("  {}", t.name()));
-            Ok(())
+        SimCommand::Tasks(a) => tasks(a),
+    }
+}
+
+fn tasks(a: TasksArgs) -> anyhow::Result<()> {
+    if a.json {
+        for line in rule_table() {
+            println!("{}", serde_json::to_string(&line)?);
+        }
+        return Ok(());
+    }
+    for suite in ["train", "test"] {
+        let (tasks, split) = resolve(suite)?;
+        println!("{suite} (split {}):", split.name());
+        tasks.iter().for_each(|t| println!("  {}", t.name()));
+    }
+    println!("extra:");
+    ardup_gpu::sim::tasks::EXTRA_TASKS
+        .iter()
+        .for_each(|t| println!("  {}", t.name()));
+    println!(
+        "\nrules (--rules cliport, the default, or strict; CLIPort sources are files of \
+         cliport/cliport at 2be5c47, under cliport/ and cliport/tasks/):"
+    );
+    for l in rule_table() {
+        println!("\n{} / {}", l.task, l.rule);
+        println!("  CLIPort: {} ({})", l.cliport, l.source);
+        println!("  cliport: {}", l.here_cliport);
+        println!("  strict:  {}", l.here_strict);
+        if !l.differs.is_empty() {
+            println!("  differs from CLIPort because {}", l.differs);
         }
     }
+    Ok(())
 }
 
 fn check_size(size: usize) -> anyhow::Result<()> {
@@ -178,6 +217,7 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
         instances: a.episodes,
         seed: a.seed,
         size: a.size,
+        rules: a.rules,
         out: &a.out,
     };
     let start = std::time::Instant::now();
@@ -212,7 +252,7 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
         Some(s) => Split::parse(s)?,
         None => task.default_split(),
     };
-    let env = Env::reset(task, split, a.seed)
+    let env = Env::reset(task, split, a.seed, a.rules)
         .with_context(|| format!("sampling {} seed {}", a.task, a.seed))?;
     save_png(&env.observe(a.size).image, &a.out)?;
     println!(
@@ -294,14 +334,14 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         p => bail!("unknown policy {p:?}; valid policies: oracle, random"),
     };
     for task in tasks {
-        let s = evaluate(task, split, a.seed, a.episodes, a.size, &mut make)
+        let s = evaluate(task, split, a.seed, a.episodes, a.size, a.rules, &mut make)
             .with_context(|| format!("evaluating {}", task.name()))?;
         if a.json {
             println!("{}", serde_json::to_string(&s)?);
         } else {
             println!(
-                "{:40} episodes {:4}  success {:6.3}  mean reward {:6.3}",
-                s.task, s.episodes, s.success_rate, s.mean_reward
+                "{:40} rules {:7}  episodes {:4}  success {:6.3}  mean reward {:6.3}",
+                s.task, s.rules, s.episodes, s.success_rate, s.mean_reward
             );
         }
     }

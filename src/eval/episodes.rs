@@ -16,6 +16,7 @@ use crate::pipeline::batch::{SceneInput, ScenePlan};
 use crate::sim::env::{Action, Env};
 use crate::sim::oracle;
 use crate::sim::render::{Frame, ARM_ID};
+use crate::sim::rules::Rules;
 use crate::sim::tasks::{Split, TaskId};
 
 /// Something that plans a batch of scenes: the GPU pipeline, or a scripted stand-in in tests.
@@ -40,6 +41,8 @@ pub struct StepPlan {
 pub struct EpisodeSpec {
     pub task: TaskId,
     pub split: Split,
+    /// Scoring, budgets and pick primitive of the simulator.
+    pub rules: Rules,
     /// Scene seeds are `first_seed..first_seed + episodes`.
     pub first_seed: u64,
     pub episodes: usize,
@@ -74,6 +77,24 @@ pub struct EpisodeResult {
     pub picks: usize,
     #[serde(default)]
     pub right_picks: usize,
+    /// Placement error (mm) of every goal object the episode moved and let go, at its end
+    /// ([`Env::placement_errors_mm`]). None in journals written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_mm: Option<Vec<f32>>,
+}
+
+impl EpisodeResult {
+    /// Whether `self`, played again, came out as `earlier` did: fields an older journal line
+    /// lacks are not compared.
+    pub fn replays(&self, earlier: &EpisodeResult) -> bool {
+        let placement_same =
+            earlier.placement_mm.is_none() || earlier.placement_mm == self.placement_mm;
+        let strip = |r: &EpisodeResult| EpisodeResult {
+            placement_mm: None,
+            ..r.clone()
+        };
+        placement_same && strip(self) == strip(earlier)
+    }
 }
 
 /// An example plan: the observation, the active-region image the planner was given (gt-ar),
@@ -171,7 +192,7 @@ pub fn run_episodes(
                 next += 1;
                 continue;
             }
-            let env = Env::reset(spec.task, spec.split, seed)?;
+            let env = Env::reset(spec.task, spec.split, seed, spec.rules)?;
             active.push(Slot {
                 index: next,
                 env,
@@ -252,6 +273,7 @@ fn finish(
         pick_steps: s.pick_steps,
         picks: s.picks,
         right_picks: s.right_picks,
+        placement_mm: Some(s.env.placement_errors_mm()),
     };
     done(&r)?;
     results[s.index] = Some(r);

@@ -2,7 +2,7 @@
 //! flushed as soon as the episode ends, so that an evaluation of many hours can be stopped
 //! and rerun with the same command to go on where it stopped.
 //!
-//! Every line carries the settings that decide an episode's outcome (DDIM steps, guidance and
+//! Every line carries the settings that decide an episode's outcome (the simulator's rules, DDIM steps, guidance and
 //! noise seed where the variant samples, batch, image size, and a fingerprint of each weight
 //! file). A rerun with other settings is refused rather than mixing two tables in one; lines
 //! of other variants or tasks are kept and simply not used. A last line cut short by a kill is removed (that episode is
@@ -17,10 +17,14 @@ use serde::{Deserialize, Serialize};
 
 use super::episodes::EpisodeResult;
 use crate::error::{Error, Result};
+use crate::sim::rules::Rules;
 
 /// What fixes an episode's outcome besides its variant, task and scene seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JournalSettings {
+    /// The simulator's rules; lines written before rules were recorded were strict.
+    #[serde(default = "Rules::legacy")]
+    pub rules: Rules,
     /// DDIM steps, guidance and noise seed; None for a variant that samples nothing
     /// (oracle-video), so its episodes join any table whatever the sampler settings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -184,6 +188,7 @@ fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
             out.push(format!("{name} {a} in the journal, {b} now"));
         }
     };
+    field("rules", old.rules.to_string(), new.rules.to_string());
     field("steps", shown(old.steps), shown(new.steps));
     field("guidance", shown(old.guidance), shown(new.guidance));
     field("seed", shown(old.seed), shown(new.seed));

@@ -33,6 +33,12 @@ pub struct Row {
     /// ([`clustered_rate_ci`]): an episode's steps share its scene.
     pub right_pick_ci95: Option<[f64; 2]>,
     pub pick_rate: Option<f64>,
+    /// Goal objects the episodes moved and let go, and the median and 90th percentile of
+    /// their placement errors (mm from the goal's reference point: bowl centre, container
+    /// centre or target pose). None without placements (or in journals from before).
+    pub placed: usize,
+    pub placement_mm_median: Option<f64>,
+    pub placement_mm_p90: Option<f64>,
 }
 
 impl Row {
@@ -42,6 +48,11 @@ impl Row {
         let reward: f64 = results.iter().map(|r| f64::from(r.reward)).sum();
         let loss_steps: usize = results.iter().map(|r| r.loss_steps).sum();
         let loss_sum: f64 = results.iter().map(|r| r.loss_sum).sum();
+        let placements: Vec<f64> = results
+            .iter()
+            .flat_map(|r| r.placement_mm.iter().flatten())
+            .map(|&mm| f64::from(mm))
+            .collect();
         Row {
             variant: variant.name().to_string(),
             task: task.to_string(),
@@ -65,8 +76,21 @@ impl Row {
                 Z95,
             ),
             pick_rate: rate(results, |r| r.picks),
+            placed: placements.len(),
+            placement_mm_median: quantile(&placements, 0.5),
+            placement_mm_p90: quantile(&placements, 0.9),
         }
     }
+}
+
+/// Linear-interpolation quantile (numpy's default) of `values`; None when empty.
+pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let last = v.len().checked_sub(1)?;
+    let pos = q.clamp(0.0, 1.0) * last as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    Some(v[lo] + (v[hi] - v[lo]) * (pos - lo as f64))
 }
 
 fn rate(results: &[EpisodeResult], count: fn(&EpisodeResult) -> usize) -> Option<f64> {
@@ -169,6 +193,14 @@ pub fn table(rows: &[Row]) -> String {
                 100.0 * ci[1],
                 100.0 * any
             ),
+            _ => "-".into(),
+        },
+    );
+    out += "\n";
+    out += &block(
+        "placement error of moved goal objects, mm: median / p90 (objects)",
+        &|r| match (r.placement_mm_median, r.placement_mm_p90) {
+            (Some(m), Some(p)) => format!("{m:.0} / {p:.0} ({})", r.placed),
             _ => "-".into(),
         },
     );

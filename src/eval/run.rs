@@ -27,6 +27,7 @@ use crate::pipeline::models::{
 use crate::pipeline::output::OutDir;
 use crate::pipeline::{tensor_to_rgb, validate, PlanOptions};
 use crate::sim::env::Env;
+use crate::sim::rules::Rules;
 use crate::sim::tasks::resolve;
 
 /// First scene seed of the held-out evaluation, as `sim eval` uses it (away from the
@@ -37,6 +38,8 @@ pub const TEST_SEED: u64 = 10000;
 pub struct EvalRequest {
     /// `test` (the paper's three held-out tasks), another suite, or one task name.
     pub suite: String,
+    /// The simulator's scoring, budgets and pick primitive.
+    pub rules: Rules,
     pub episodes: usize,
     pub variants: Vec<Variant>,
     /// Steps, guidance and the noise seed (samples and decode are not used).
@@ -157,6 +160,7 @@ fn journal_settings(
         }
         let samples = v.samples_noise();
         let settings = JournalSettings {
+            rules: req.rules,
             steps: samples.then_some(req.opts.steps),
             guidance: samples.then_some(req.opts.guidance),
             seed: samples.then_some(req.opts.seed),
@@ -324,6 +328,7 @@ pub fn run(
             let spec = EpisodeSpec {
                 task,
                 split,
+                rules: req.rules,
                 first_seed: TEST_SEED,
                 episodes: req.episodes,
                 noise_seed: opts.seed,
@@ -341,7 +346,7 @@ pub fn run(
                     // again, and a replay that differs says the run is not reproducible.
                     match j.get(variant.name(), &task.name(), r.seed) {
                         None => j.append(variant.name(), &task.name(), r)?,
-                        Some(earlier) if earlier != r => log(&format!(
+                        Some(earlier) if !r.replays(earlier) => log(&format!(
                             "WARNING: {} {} seed {}: the replayed example episode differs \
                              from the journal's ({earlier:?} there, {r:?} now); other \
                              settings or another adapter wrote the journal?",
@@ -506,6 +511,7 @@ fn write_outputs(
 
     let report = json!({
         "suite": req.suite,
+        "rules": req.rules,
         "episodes": req.episodes,
         "first_seed": TEST_SEED,
         "variants": req.variants.iter().map(|v| v.name()).collect::<Vec<_>>(),

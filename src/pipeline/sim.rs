@@ -19,6 +19,7 @@ use crate::diffusion::SampleTiming;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::sim::env::Env;
+use crate::sim::rules::Rules;
 use crate::sim::tasks::{TaskId, TEST_SUITE};
 
 /// What to plan for.
@@ -33,6 +34,8 @@ pub enum Scene {
 #[derive(Debug, Clone)]
 pub struct RunRequest {
     pub scene: Scene,
+    /// The simulator's rules for a suite scene.
+    pub rules: Rules,
     pub weights: PathBuf,
     pub opts: PlanOptions,
     pub out: PathBuf,
@@ -45,6 +48,7 @@ pub struct RunRequest {
 pub struct SimOutcome {
     pub task: String,
     pub split: String,
+    pub rules: Rules,
     pub seed: u64,
     pub instructions: Vec<String>,
     pub steps: usize,
@@ -65,12 +69,13 @@ pub fn run_episode(
     gpu: &Gpu,
     models: &Models,
     task: TaskId,
+    rules: Rules,
     opts: &PlanOptions,
     dir: &Path,
     progress: &mut Progress,
 ) -> Result<(SimOutcome, Vec<Plan>)> {
     let split = task.default_split();
-    let mut env = Env::reset(task, split, opts.seed)?;
+    let mut env = Env::reset(task, split, opts.seed, rules)?;
     let mut instructions = Vec::new();
     let mut plans = Vec::new();
     while !env.done() {
@@ -95,6 +100,7 @@ pub fn run_episode(
     let outcome = SimOutcome {
         task: task.name(),
         split: split.name().to_string(),
+        rules,
         seed: opts.seed,
         instructions,
         steps: env.steps,
@@ -182,7 +188,8 @@ pub fn run(
         }
         Scene::Sim { task } => {
             let id = pick_task(task.as_deref(), req.opts.seed)?;
-            let (outcome, plans) = run_episode(gpu, &models, id, &req.opts, out.path(), progress)?;
+            let (outcome, plans) =
+                run_episode(gpu, &models, id, req.rules, &req.opts, out.path(), progress)?;
             let first = outcome.instructions.first().cloned().unwrap_or_default();
             (plans, Some(outcome), first)
         }

@@ -16,6 +16,7 @@
 use super::env::{Action, Env};
 use super::oracle::{self, PHASE_STEPS};
 use super::render::{Frame, ARM_ID};
+use super::rules::Rules;
 use super::tasks::{Split, TaskId};
 use crate::error::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -35,6 +36,10 @@ pub struct EpisodeMeta {
     pub family_variant: String,
     pub split: String,
     pub seed: u64,
+    /// The rules the scene was sampled and scored under (files written before rules existed
+    /// read `strict`).
+    #[serde(default = "Rules::legacy")]
+    pub rules: Rules,
     /// Index of this pick-and-place within the task instance, and how many the instance has.
     pub step: usize,
     pub steps_total: usize,
@@ -63,8 +68,9 @@ pub fn demonstrate(
     split: Split,
     seed: u64,
     size: usize,
+    rules: Rules,
 ) -> Result<(Vec<Episode>, f32)> {
-    let mut env = Env::reset(task, split, seed)?;
+    let mut env = Env::reset(task, split, seed, rules)?;
     let mut eps = Vec::new();
     let mut staged = Vec::new();
     while !env.done() {
@@ -90,6 +96,7 @@ pub fn demonstrate(
                 family_variant: format!("{:?}/{}", task.family, task.variant.name()),
                 split: split.name().into(),
                 seed,
+                rules,
                 step,
                 steps_total: total,
                 instruction,
@@ -352,6 +359,8 @@ pub struct Index {
     pub suite: String,
     pub split: String,
     pub seed: u64,
+    #[serde(default = "Rules::legacy")]
+    pub rules: Rules,
     pub size: usize,
     pub instances: usize,
     pub episodes: usize,
@@ -368,6 +377,7 @@ pub struct CollectSpec<'a> {
     pub instances: usize,
     pub seed: u64,
     pub size: usize,
+    pub rules: Rules,
     pub out: &'a Path,
 }
 
@@ -390,7 +400,7 @@ pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<In
     for i in 0..spec.instances {
         let ti = i % spec.tasks.len();
         let seed = spec.seed + i as u64;
-        let (eps, reward) = demonstrate(spec.tasks[ti], spec.split, seed, spec.size)?;
+        let (eps, reward) = demonstrate(spec.tasks[ti], spec.split, seed, spec.size, spec.rules)?;
         counts[ti].instances += 1;
         if reward <= 0.99 {
             counts[ti].rejected += 1;
@@ -411,6 +421,7 @@ pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<In
         suite: spec.suite.into(),
         split: spec.split.name().into(),
         seed: spec.seed,
+        rules: spec.rules,
         size: spec.size,
         instances: spec.instances,
         episodes: files.len(),

@@ -7,18 +7,20 @@
 //! ended. The suction cup points straight down, so roll and pitch are accepted but ignored.
 
 use super::render::{render, Frame};
-use super::tasks::{sample, Check, Scene, Split, TaskId};
-use super::world::{wrap_sym, Held, Kind, World};
+use super::rules::{self, Rules};
+use super::tasks::{sample, Check, Goal, Scene, Split, TaskId};
+use super::world::{wrap_sym, Held, Kind, Object, World};
 use crate::error::Result;
 
 pub type Action = [f32; 7];
 
-/// How far above or into an object's top surface the tool tip may be for a grasp to take.
+/// Strict rules: how far above or into an object's top surface the tool tip may be for a
+/// grasp to take.
 pub const GRASP_ABOVE: f32 = 0.006;
 pub const GRASP_BELOW: f32 = 0.012;
-/// Yaw tolerance of pose goals (CLIPort: 15 degrees).
+/// Strict rules: yaw tolerance of pose goals (15 degrees, as CLIPort's).
 pub const YAW_TOL: f32 = 15.0 * std::f32::consts::PI / 180.0;
-/// Fraction of an object's footprint that must lie inside a region.
+/// Strict rules: fraction of an object's footprint that must lie inside a region.
 pub const ZONE_FRACTION: f32 = 0.9;
 
 #[derive(Debug, Clone)]
@@ -26,6 +28,8 @@ pub struct Env {
     pub task: TaskId,
     pub split: Split,
     pub seed: u64,
+    /// Scoring, budgets and the pick primitive.
+    pub rules: Rules,
     pub world: World,
     pub scene: Scene,
     /// Sequential tasks: index of the goal being worked on.
@@ -38,12 +42,13 @@ pub struct Env {
 }
 
 impl Env {
-    pub fn reset(task: TaskId, split: Split, seed: u64) -> Result<Env> {
-        let scene = sample(task, split, seed)?;
+    pub fn reset(task: TaskId, split: Split, seed: u64, rules: Rules) -> Result<Env> {
+        let scene = sample(task, split, seed, rules)?;
         Ok(Env {
             task,
             split,
             seed,
+            rules,
             world: World::new(scene.objects.clone()),
             scene,
             goal_index: 0,
@@ -116,10 +121,46 @@ impl Env {
         o.yaw = h.obj_yaw + rot;
     }
 
-    /// Suction on: attach the topmost solid object under the tip whose top is in contact.
+    /// Suction on: attach what the cup touches. Strict rules: the topmost solid object under
+    /// the tip whose top is within the grasp window. CLIPort's rules: the cup descends up to
+    /// [`rules::CONTACT_REACH`] to the first surface under it and grasps it if it belongs to a
+    /// solid object (its pick primitive descends until contact); the cup then returns to the
+    /// commanded height with the object.
     fn grasp(&mut self) {
         let e = self.world.effector;
         let (x, y, z) = (e.pos[0], e.pos[1], e.pos[2]);
+        let (k, contact) = match self.rules {
+            Rules::Strict => {
+                let Some((k, top)) = self.topmost_solid(x, y) else {
+                    return;
+                };
+                if z > top + GRASP_ABOVE || z < top - GRASP_BELOW {
+                    return;
+                }
+                (k, z)
+            }
+            Rules::Cliport => {
+                let Some((k, surface)) = self.first_surface(x, y) else {
+                    return;
+                };
+                if z > surface + rules::CONTACT_REACH || self.world.objects[k].kind != Kind::Solid {
+                    return;
+                }
+                (k, z.min(surface))
+            }
+        };
+        let o = &self.world.objects[k];
+        self.grasps.push(o.id);
+        self.world.held = Some(Held {
+            index: k,
+            offset: [o.pos[0] - x, o.pos[1] - y],
+            dz: contact - o.pos[2],
+            eff_yaw: e.yaw,
+            obj_yaw: o.yaw,
+        });
+    }
+
+    fn topmost_solid(&self, x: f32, y: f32) -> Option<(usize, f32)> {
         let mut best: Option<(usize, f32)> = None;
         for (k, o) in self.world.objects.iter().enumerate() {
             if o.kind != Kind::Solid || !o.covers(x, y) {
@@ -130,19 +171,21 @@ impl Env {
                 best = Some((k, top));
             }
         }
-        let Some((k, top)) = best else { return };
-        if z > top + GRASP_ABOVE || z < top - GRASP_BELOW {
-            return;
+        best
+    }
+
+    /// The highest supporting surface under (x, y) and the object it belongs to (None over
+    /// the bare table).
+    fn first_surface(&self, x: f32, y: f32) -> Option<(usize, f32)> {
+        let mut best: Option<(usize, f32)> = None;
+        for (k, o) in self.world.objects.iter().enumerate() {
+            if let Some(s) = o.support_at(x, y) {
+                if best.is_none_or(|(_, t)| s > t) {
+                    best = Some((k, s));
+                }
+            }
         }
-        let o = &self.world.objects[k];
-        self.grasps.push(o.id);
-        self.world.held = Some(Held {
-            index: k,
-            offset: [o.pos[0] - x, o.pos[1] - y],
-            dz: z - o.pos[2],
-            eff_yaw: e.yaw,
-            obj_yaw: o.yaw,
-        });
+        best
     }
 
     /// Suction off: the object drops onto whatever supports it (table, stack, container floor).
@@ -154,15 +197,37 @@ impl Env {
         self.world.objects[h.index].pos[2] = z;
     }
 
+    /// Whether goal `k` is met: its credit complete (CLIPort: within 0.01 of its maximum).
     pub fn goal_met(&self, k: usize) -> bool {
+        let (got, of) = self.goal_credit(k);
+        of > 0.0 && got >= rules::GOAL_DONE * of
+    }
+
+    /// Goal `k`'s credit as (earned, possible): 0 or 1 of 1 for pose goals and strict
+    /// containment, points inside the zone of all points for CLIPort's zone metric. A held
+    /// object earns nothing (CLIPort's primitive always releases before it scores).
+    pub fn goal_credit(&self, k: usize) -> (f32, f32) {
         let g = &self.scene.goals[k];
         let Some(i) = self.world.index_of(g.object) else {
-            return false;
+            return (0.0, 1.0);
         };
-        if self.world.held.is_some_and(|h| h.index == i) {
-            return false;
-        }
         let o = &self.world.objects[i];
+        let held = self.world.held.is_some_and(|h| h.index == i);
+        if let Check::Zone { zone, z_max } = &g.check {
+            let points = o.zone_points();
+            let total = points.len().max(1) as f32;
+            let Some(z) = self.world.index_of(*zone).filter(|_| !held) else {
+                return (0.0, total);
+            };
+            let zone = &self.world.objects[z];
+            let inside = points.iter().filter(|p| in_zone(zone, **p, *z_max)).count();
+            return (inside as f32, total);
+        }
+        let met = !held && self.pose_met(g, o);
+        (f32::from(u8::from(met)), 1.0)
+    }
+
+    fn pose_met(&self, g: &Goal, o: &Object) -> bool {
         match &g.check {
             Check::InRegion { regions } => regions.iter().any(|&r| {
                 let Some(ri) = self.world.index_of(r) else {
@@ -179,21 +244,82 @@ impl Env {
                 let dyaw = wrap_sym(o.yaw - g.target[2], o.shape.symmetry()).abs();
                 d <= *tol && (o.pos[2] - z).abs() <= 0.006 && dyaw <= YAW_TOL
             }
+            Check::Match { eps, yaw, .. } => {
+                let yaw_ok = !*yaw
+                    || wrap_sym(o.yaw - g.target[2], o.shape.symmetry()).abs() < rules::ROT_EPS;
+                let near = |t: [f32; 2]| (o.pos[0] - t[0]).hypot(o.pos[1] - t[1]) < *eps;
+                yaw_ok && self.reference_points(g).into_iter().any(near)
+            }
+            Check::Zone { .. } => false,
         }
     }
 
-    /// CLIPort scoring: sequential tasks credit the current goal once met and move on; group
-    /// tasks credit every goal met in the current state.
+    /// Where goal `g` wants its object, as the points its placement error is measured to:
+    /// the current centres of its bowls or container, or its target pose.
+    fn reference_points(&self, g: &Goal) -> Vec<[f32; 2]> {
+        let anchors: &[u8] = match &g.check {
+            Check::InRegion { regions } => regions,
+            Check::Match { anchors, .. } => anchors,
+            Check::Zone { zone, .. } => std::slice::from_ref(zone),
+            Check::Pose { .. } => &[],
+        };
+        if anchors.is_empty() {
+            return vec![[g.target[0], g.target[1]]];
+        }
+        anchors
+            .iter()
+            .filter_map(|&a| self.world.index_of(a))
+            .map(|i| {
+                let p = self.world.objects[i].pos;
+                [p[0], p[1]]
+            })
+            .collect()
+    }
+
+    /// Placement error in millimetres of every goal object the episode has moved (grasped at
+    /// least once) and let go: the distance of its centre, in x and y, from the nearest of its
+    /// goal's reference points (bowl centres for Place Bowl, the container's centre for the
+    /// packing tasks, the target pose otherwise), whatever the tolerance.
+    pub fn placement_errors_mm(&self) -> Vec<f32> {
+        self.scene
+            .goals
+            .iter()
+            .filter_map(|g| {
+                let i = self.world.index_of(g.object)?;
+                let moved = self.grasps.contains(&g.object);
+                let held = self.world.held.is_some_and(|h| h.index == i);
+                if !moved || held {
+                    return None;
+                }
+                let p = self.world.objects[i].pos;
+                self.reference_points(g)
+                    .into_iter()
+                    .map(|t| (p[0] - t[0]).hypot(p[1] - t[1]) * 1000.0)
+                    .min_by(f32::total_cmp)
+            })
+            .collect()
+    }
+
+    /// CLIPort scoring (`Task.reward`): sequential tasks score the current goal, credit it
+    /// once met and move on; group tasks score every goal in the current state, points pooled
+    /// over the goals for the zone metric.
     fn score(&mut self) {
         let n = self.scene.goals.len();
         if self.scene.sequential {
-            if self.goal_index < n && self.goal_met(self.goal_index) {
-                self.goal_index += 1;
+            if self.goal_index < n {
+                let (got, of) = self.goal_credit(self.goal_index);
+                if of > 0.0 && got >= rules::GOAL_DONE * of {
+                    self.goal_index += 1;
+                    self.reward = self.goal_index as f32 / n as f32;
+                } else {
+                    self.reward = (self.goal_index as f32 + got / of.max(1e-9)) / n as f32;
+                }
             }
-            self.reward = self.goal_index as f32 / n as f32;
         } else {
-            let met = (0..n).filter(|&k| self.goal_met(k)).count();
-            self.reward = met as f32 / n as f32;
+            let (got, of) = (0..n)
+                .map(|k| self.goal_credit(k))
+                .fold((0.0, 0.0), |(a, b), (g, o)| (a + g, b + o));
+            self.reward = if of > 0.0 { got / of } else { 0.0 };
         }
     }
 
@@ -216,4 +342,16 @@ impl Env {
                 .collect()
         }
     }
+}
+
+/// CLIPort's zone test of one point (`Task.reward`, zone metric): strictly inside the zone's
+/// footprint in the zone's x and y, and below `z_max` above the zone's centre height.
+fn in_zone(zone: &Object, p: [f32; 3], z_max: f32) -> bool {
+    let l = zone.to_local(p[0], p[1]);
+    let (hx, hy) = match zone.shape {
+        super::world::Shape::Rect { hx, hy } => (hx, hy),
+        s => (s.bound(), s.bound()),
+    };
+    let z = p[2] - (zone.pos[2] + zone.height / 2.0);
+    l[0] > -hx && l[0] < hx && l[1] > -hy && l[1] < hy && z < z_max
 }

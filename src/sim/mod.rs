@@ -3,6 +3,7 @@
 //! - [`world`]: table, colours, shapes, objects, effector, support geometry;
 //! - [`render`]: CPU rasteriser for the top-down camera (RGB + object-id map);
 //! - [`env`]: kinematic stepping with 7-d delta actions, scoring;
+//! - [`rules`]: CLIPort's task rules or the suite's stricter ones, as a named choice;
 //! - [`tasks`]: task registry, suites, scene and goal sampling;
 //! - [`oracle`]: scripted pick-and-place demonstrations;
 //! - [`policy`]: the policy trait, oracle and random policies, evaluation loop;
@@ -18,6 +19,7 @@ pub mod oracle;
 pub mod policy;
 pub mod render;
 pub mod rng;
+pub mod rules;
 pub mod tasks;
 pub mod world;
 

@@ -4,6 +4,7 @@ use super::env::{Action, Env};
 use super::oracle;
 use super::render::Image;
 use super::rng::Rng;
+use super::rules::Rules;
 use super::tasks::{Split, TaskId};
 use crate::error::Result;
 
@@ -78,6 +79,7 @@ pub type PolicyFactory<'a> = dyn FnMut(&Env) -> Box<dyn Policy> + 'a;
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TaskScore {
     pub task: String,
+    pub rules: Rules,
     pub episodes: usize,
     pub success_rate: f64,
     pub mean_reward: f64,
@@ -91,11 +93,12 @@ pub fn evaluate(
     seed: u64,
     episodes: usize,
     size: usize,
+    rules: Rules,
     make: &mut PolicyFactory,
 ) -> Result<TaskScore> {
     let (mut successes, mut total) = (0usize, 0.0f64);
     for k in 0..episodes as u64 {
-        let mut env = Env::reset(task, split, seed + k)?;
+        let mut env = Env::reset(task, split, seed + k, rules)?;
         let mut policy = make(&env);
         while !env.done() {
             let frame = env.observe(size);
@@ -108,6 +111,7 @@ pub fn evaluate(
     let n = episodes.max(1) as f64;
     Ok(TaskScore {
         task: task.name(),
+        rules,
         episodes,
         success_rate: successes as f64 / n,
         mean_reward: total / n,

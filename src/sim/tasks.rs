@@ -2,6 +2,7 @@
 //! Names and the train/test split mirror CLIPort's multi-task setting as used by UniPi/ARDuP.
 
 use super::rng::Rng;
+use super::rules::{self, Rules};
 use super::world::{
     rotate, Color, Kind, Object, Piece, Shape, EVAL_COLORS, SEEN_PIECES, TRAIN_COLORS,
     UNSEEN_PIECES,
@@ -184,11 +185,24 @@ pub fn resolve(name: &str) -> Result<(Vec<TaskId>, Split)> {
 /// When a goal counts as achieved.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Check {
-    /// Object resting inside any of the given bowls/boxes/zones (CLIPort's zone metric).
+    /// Strict: at least 90 % of the footprint inside any of the given bowls or boxes, resting
+    /// on its floor.
     InRegion { regions: Vec<u8> },
-    /// Object at a pose: position (x, y, bottom z) within `tol`, yaw within 15 degrees modulo the
-    /// shape's symmetry (CLIPort's pose match).
+    /// Strict: position (x, y, bottom z) within `tol`, yaw within 15 degrees modulo the
+    /// shape's symmetry.
     Pose { z: f32, tol: f32 },
+    /// CLIPort's pose match (`Task.is_match`): the object's centre within `eps` of the target
+    /// in x and y only, or of any `anchors` object's centre (the bowls of Place Bowl); with
+    /// `yaw`, its yaw within 15 degrees modulo the shape's symmetry.
+    Match {
+        eps: f32,
+        anchors: Vec<u8>,
+        yaw: bool,
+    },
+    /// CLIPort's zone metric: a 2 cm grid of points over the object's bounding box, counted
+    /// inside the `zone` object's footprint in x and y and below `z_max` in the zone's frame;
+    /// the fraction inside is partial credit, and 99 % meets the goal.
+    Zone { zone: u8, z_max: f32 },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -316,66 +330,115 @@ fn brown(k: f32) -> [u8; 3] {
     ]
 }
 
-pub fn sample(task: TaskId, split: Split, seed: u64) -> Result<Scene> {
+/// The scene of (task, split, seed) under `rules`. The rules change the goals' checks and the
+/// step budgets; Pack Pair's content also differs (CLIPort's tiled container under
+/// `cliport`). Every other scene is the same under both.
+pub fn sample(task: TaskId, split: Split, seed: u64, rules: Rules) -> Result<Scene> {
     let mut rng = Rng::for_name(&format!("{}/{}", task.name(), split.name()), seed);
+    if task.family == F::PackingBoxesPairs && rules == Rules::Cliport {
+        return packing_pairs_tiled(&mut rng, colours(task, split));
+    }
     let p = Placer::new(&mut rng);
-    match task.family {
-        F::PutBlockInBowl => put_block_in_bowl(p, colours(task, split)),
+    let mut scene = match task.family {
+        F::PutBlockInBowl => put_block_in_bowl(p, colours(task, split), rules),
         F::PackingBoxesPairs => packing_pairs(p, colours(task, split)),
-        F::PackingObjectsGroup => packing_objects(p, pieces(task, split), false),
-        F::PackingObjectsSeq => packing_objects(p, pieces(task, split), true),
-        F::StackBlockPyramid => pyramid(p, colours(task, split)),
-        F::TowersOfHanoi => hanoi(p, colours(task, split)),
-        F::AssemblingKits => kits(p, colours(task, split)),
-        F::AlignBoxCorner => align_box_corner(p),
-        F::BlockInsertion => block_insertion(p),
+        F::PackingObjectsGroup => packing_objects(p, pieces(task, split), false, rules),
+        F::PackingObjectsSeq => packing_objects(p, pieces(task, split), true, rules),
+        F::StackBlockPyramid => pyramid(p, colours(task, split), rules),
+        F::TowersOfHanoi => hanoi(p, colours(task, split), rules),
+        F::AssemblingKits => kits(p, colours(task, split), rules),
+        F::AlignBoxCorner => align_box_corner(p, rules),
+        F::BlockInsertion => block_insertion(p, rules),
+    }?;
+    scene.max_steps = budget(task.family, scene.goals.len(), rules);
+    Ok(scene)
+}
+
+/// Pick-and-place steps an episode may take: CLIPort's `max_steps` of each task file under
+/// `cliport` (see [`rules::rule_table`]), goals + 1 under `strict`.
+pub fn budget(family: Family, goals: usize, rules: Rules) -> usize {
+    match (rules, family) {
+        (Rules::Strict, _) => goals + 1,
+        (Rules::Cliport, F::PackingBoxesPairs) => 20,
+        (Rules::Cliport, F::StackBlockPyramid) => 12,
+        (Rules::Cliport, F::TowersOfHanoi) => 14,
+        (Rules::Cliport, F::AssemblingKits) => goals,
+        (Rules::Cliport, F::AlignBoxCorner | F::BlockInsertion) => 3,
+        (Rules::Cliport, _) => goals + 1,
     }
 }
 
-fn region_goal(object: u8, regions: Vec<u8>, target: [f32; 3], instruction: &str) -> Goal {
+/// "Object inside the container": footprint containment (strict) or the zone metric.
+fn zone_goal(object: u8, zone: u8, target: [f32; 3], instruction: &str, rules: Rules) -> Goal {
+    let check = match rules {
+        Rules::Strict => Check::InRegion {
+            regions: vec![zone],
+        },
+        Rules::Cliport => Check::Zone {
+            zone,
+            z_max: rules::ZONE_Z_MAX,
+        },
+    };
     Goal {
         object,
-        check: Check::InRegion { regions },
+        check,
         target,
         instruction: instruction.into(),
     }
 }
 
-fn pose_goal(object: u8, target: [f32; 3], z: f32, tol: f32, instruction: String) -> Goal {
+/// "Object at a pose": position, resting height and yaw (strict) or CLIPort's pose match
+/// (1 cm in x and y, yaw modulo the shape's symmetry).
+fn pose_goal(
+    object: u8,
+    target: [f32; 3],
+    z: f32,
+    tol: f32,
+    instruction: String,
+    rules: Rules,
+) -> Goal {
+    let check = match rules {
+        Rules::Strict => Check::Pose { z, tol },
+        Rules::Cliport => Check::Match {
+            eps: rules::POS_EPS,
+            anchors: Vec::new(),
+            yaw: true,
+        },
+    };
     Goal {
         object,
-        check: Check::Pose { z, tol },
+        check,
         target,
         instruction,
     }
 }
 
+/// A scene of goals met in any order; [`sample`] sets the budget.
 fn group(objects: Vec<Object>, goals: Vec<Goal>, instruction: String) -> Result<Scene> {
-    let max_steps = goals.len() + 1;
     Ok(Scene {
         objects,
         goals,
         sequential: false,
         instruction,
-        max_steps,
+        max_steps: 0,
     })
 }
 
+/// A scene of goals met in order, each with its own instruction; [`sample`] sets the budget.
 fn sequence(objects: Vec<Object>, goals: Vec<Goal>) -> Result<Scene> {
-    let max_steps = goals.len() + 1;
     let instruction = goals[0].instruction.clone();
     Ok(Scene {
         objects,
         goals,
         sequential: true,
         instruction,
-        max_steps,
+        max_steps: 0,
     })
 }
 
 /// "put the {pick} blocks in a {place} bowl": 1-3 bowls of one colour, 1..bowls blocks of
 /// another, plus distractor blocks and bowls in other colours.
-fn put_block_in_bowl(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+fn put_block_in_bowl(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scene> {
     let pick = p.rng.choose(cols, 2);
     let (block_c, bowl_c) = (pick[0], pick[1]);
     let n_bowls = p.rng.int(1, 3);
@@ -409,7 +472,23 @@ fn put_block_in_bowl(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         .zip(&bowls)
         .map(|(&b, &w)| {
             let o = &p.objects[w as usize - 1];
-            region_goal(b, bowls.clone(), [o.pos[0], o.pos[1], o.yaw], &instr)
+            let check = match rules {
+                Rules::Strict => Check::InRegion {
+                    regions: bowls.clone(),
+                },
+                // Blocks have symmetry 0 in CLIPort's goal ("(block_id, (0, None))").
+                Rules::Cliport => Check::Match {
+                    eps: rules::BOWL_POS_EPS,
+                    anchors: bowls.clone(),
+                    yaw: false,
+                },
+            };
+            Goal {
+                object: b,
+                check,
+                target: [o.pos[0], o.pos[1], o.yaw],
+                instruction: instr.clone(),
+            }
         })
         .collect();
     group(p.objects, goals, instr)
@@ -466,16 +545,119 @@ fn packing_pairs(mut p: Placer, cols: &[Color]) -> Result<Scene> {
     let goals = targets
         .iter()
         .zip(cells)
-        .map(|(&id, cell)| region_goal(id, vec![bx], cell, &instr))
+        .map(|(&id, cell)| zone_goal(id, bx, cell, &instr, Rules::Strict))
         .collect();
     group(p.objects, goals, instr)
+}
+
+/// CLIPort's Pack Pair geometry (`packing_boxes_pairs.py`), scaled to this suite's table:
+/// container side range, the tiling's inset from the container's edge, the gap between tiles
+/// and the smallest tile the k-d split makes (CLIPort: 0.05-0.30 m, 0.01, 0.01, 0.05).
+const PAIR_SIDE: [f32; 2] = [0.06, 0.16];
+const PAIR_INSET: f32 = 0.01;
+const PAIR_GAP: f32 = 0.006;
+const PAIR_MIN_TILE: f32 = 0.03;
+/// Container and box height (CLIPort: both 5 cm).
+const PAIR_HEIGHT: f32 = 0.05;
+const PAIR_DISTRACTORS: usize = 4;
+/// Scenes whose boxes do not all find a free spot are drawn again from the same stream.
+const PAIR_ATTEMPTS: usize = 40;
+
+/// Splits `b` (min x, min y, max x, max y) like CLIPort's `KDTree`: an axis longer than twice
+/// the smallest tile is cut at a uniform point at least one smallest tile from each end, with
+/// a gap; the leaves are the tiles.
+fn kd_tiles(rng: &mut Rng, b: [f32; 4], out: &mut Vec<[f32; 4]>) {
+    let size = [b[2] - b[0], b[3] - b[1]];
+    let can: Vec<usize> = (0..2).filter(|&a| size[a] > 2.0 * PAIR_MIN_TILE).collect();
+    if can.is_empty() {
+        out.push(b);
+        return;
+    }
+    let axis = can[rng.int(0, can.len() - 1)];
+    let cut = rng.unit() * (size[axis] - 2.0 * PAIR_MIN_TILE) + b[axis] + PAIR_MIN_TILE;
+    let mut low = b;
+    low[2 + axis] = cut - PAIR_GAP / 2.0;
+    let mut high = b;
+    high[axis] = cut + PAIR_GAP / 2.0;
+    kd_tiles(rng, low, out);
+    kd_tiles(rng, high, out);
+}
+
+/// Pack Pair under CLIPort's rules: a container of random size tiled by boxes, every box in
+/// one of the two instructed colours and scattered on the table, four distractor boxes (sizes
+/// of random tiles) in other colours; goal: all boxes inside the container by the zone metric.
+fn packing_pairs_tiled(rng: &mut Rng, cols: &[Color]) -> Result<Scene> {
+    let mut last = None;
+    for _ in 0..PAIR_ATTEMPTS {
+        match try_packing_pairs_tiled(Placer::new(rng), cols) {
+            Ok(scene) => return Ok(scene),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or_else(|| Error::Invalid("pack pair: no attempt made".into())))
+}
+
+fn try_packing_pairs_tiled(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+    let cols = without(cols, &[Color::Brown]);
+    let (sx, sy) = (
+        p.rng.range(PAIR_SIDE[0], PAIR_SIDE[1]),
+        p.rng.range(PAIR_SIDE[0], PAIR_SIDE[1]),
+    );
+    let shape = Shape::Rect {
+        hx: sx / 2.0,
+        hy: sy / 2.0,
+    };
+    let bx = p.scatter(Kind::Container, shape, Color::Brown.rgb(), PAIR_HEIGHT)?;
+    let container = p.objects[bx as usize - 1].clone();
+    let mut tiles = Vec::new();
+    let root = [PAIR_INSET, PAIR_INSET, sx - PAIR_INSET, sy - PAIR_INSET];
+    kd_tiles(p.rng, root, &mut tiles);
+    let relevant = p.rng.choose(&cols, tiles.len().min(2));
+    let distractor_cols = without(&cols, &relevant);
+    let tile_shape = |t: &[f32; 4]| Shape::Rect {
+        hx: (t[2] - t[0]) / 2.0,
+        hy: (t[3] - t[1]) / 2.0,
+    };
+    let mut goals = Vec::new();
+    for t in &tiles {
+        let c = relevant[p.rng.int(0, relevant.len() - 1)];
+        let id = p.scatter(Kind::Solid, tile_shape(t), c.rgb(), PAIR_HEIGHT)?;
+        // The tile's centre in the container's frame (its corner at the origin in CLIPort).
+        let local = [(t[0] + t[2] - sx) / 2.0, (t[1] + t[3] - sy) / 2.0];
+        let w = container.to_world(local);
+        goals.push(Goal {
+            object: id,
+            check: Check::Zone {
+                zone: bx,
+                z_max: rules::PACK_PAIR_Z_MAX,
+            },
+            target: [w[0], w[1], container.yaw],
+            instruction: String::new(),
+        });
+    }
+    for _ in 0..PAIR_DISTRACTORS {
+        let t = tiles[p.rng.int(0, tiles.len() - 1)];
+        let c = distractor_cols[p.rng.int(0, distractor_cols.len() - 1)];
+        p.scatter(Kind::Solid, tile_shape(&t), c.rgb(), PAIR_HEIGHT)?;
+    }
+    let names: Vec<&str> = relevant.iter().map(|c| c.name()).collect();
+    let instr = format!(
+        "pack all the {} blocks into the brown box",
+        names.join(" and ")
+    );
+    for g in &mut goals {
+        g.instruction = instr.clone();
+    }
+    let mut scene = group(p.objects, goals, instr)?;
+    scene.max_steps = budget(F::PackingBoxesPairs, scene.goals.len(), Rules::Cliport);
+    Ok(scene)
 }
 
 const PIECE_SCALE: f32 = 0.025;
 
 /// Group: "pack all the {obj} objects in the brown box" (one shape twice, a distractor shape
 /// twice). Seq: "pack the {obj} in the brown box", three shapes in turn plus a distractor.
-fn packing_objects(mut p: Placer, set: &[Piece], seq: bool) -> Result<Scene> {
+fn packing_objects(mut p: Placer, set: &[Piece], seq: bool, rules: Rules) -> Result<Scene> {
     let (bx, cells) = packing_box(&mut p, 0.06)?;
     let kinds = p.rng.choose(set, if seq { 4 } else { 2 });
     let order: Vec<Piece> = if seq {
@@ -500,7 +682,7 @@ fn packing_objects(mut p: Placer, set: &[Piece], seq: bool) -> Result<Scene> {
             } else {
                 group_instr.clone()
             };
-            region_goal(ids[k], vec![bx], cells[k], &instr)
+            zone_goal(ids[k], bx, cells[k], &instr, rules)
         })
         .collect();
     if seq {
@@ -511,7 +693,7 @@ fn packing_objects(mut p: Placer, set: &[Piece], seq: bool) -> Result<Scene> {
 }
 
 /// Six blocks into a 3-2-1 pyramid on a three-shade brown base.
-fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+fn pyramid(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scene> {
     let c = p.rng.choose(cols, 6);
     let base = p.spot(0.09)?;
     let yaw = p.rng.range(-PI, PI);
@@ -564,13 +746,13 @@ fn pyramid(mut p: Placer, cols: &[Color]) -> Result<Scene> {
             ),
         };
         let z = 0.002 + row as f32 * BLOCK_H;
-        goals.push(pose_goal(ids[k], [w[0], w[1], yaw], z, 0.015, instr));
+        goals.push(pose_goal(ids[k], [w[0], w[1], yaw], z, 0.015, instr, rules));
     }
     sequence(p.objects, goals)
 }
 
 /// Three disks on a stand with three pegs, moved from the lighter side to the darker side.
-fn hanoi(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+fn hanoi(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scene> {
     let c = p.rng.choose(cols, 3);
     let centre = p.spot(0.12)?;
     let yaw = p.rng.range(-PI, PI);
@@ -643,13 +825,20 @@ fn hanoi(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         stacks[to].push(d);
         let w = peg(to);
         let instr = format!("move the {} ring to {}", c[d].name(), places[to]);
-        goals.push(pose_goal(disks[d], [w[0], w[1], 0.0], z, 0.012, instr));
+        goals.push(pose_goal(
+            disks[d],
+            [w[0], w[1], 0.0],
+            z,
+            0.012,
+            instr,
+            rules,
+        ));
     }
     sequence(p.objects, goals)
 }
 
 /// A kit board with three shaped holes; "put the {colour} {shape} in the {shape} hole".
-fn kits(mut p: Placer, cols: &[Color]) -> Result<Scene> {
+fn kits(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scene> {
     let shapes = p.rng.choose(&[SEEN_PIECES, UNSEEN_PIECES].concat(), 3);
     let c = p.rng.choose(cols, 3);
     let centre = p.spot(0.11)?;
@@ -689,13 +878,13 @@ fn kits(mut p: Placer, cols: &[Color]) -> Result<Scene> {
         let id = p.scatter(Kind::Solid, shape, c[k].rgb(), 0.02)?;
         let name = shapes[k].name();
         let instr = format!("put the {} {name} in the {name} hole", c[k].name());
-        goals.push(pose_goal(id, holes[k], 0.004, 0.012, instr));
+        goals.push(pose_goal(id, holes[k], 0.004, 0.012, instr, rules));
     }
     sequence(p.objects, goals)
 }
 
 /// A randomly sized box to align with an L-shaped corner marker.
-fn align_box_corner(mut p: Placer) -> Result<Scene> {
+fn align_box_corner(mut p: Placer, rules: Rules) -> Result<Scene> {
     let (hx, hy) = (p.rng.range(0.025, 0.045), p.rng.range(0.02, 0.035));
     // Reserve the whole target footprint, then put the corner marker at its corner.
     let centre = p.spot(0.06)?;
@@ -736,12 +925,13 @@ fn align_box_corner(mut p: Placer) -> Result<Scene> {
         0.0,
         0.01,
         instr.clone(),
+        rules,
     )];
     group(p.objects, goals, instr)
 }
 
 /// Ravens' block insertion: an L-shaped block into its fixture.
-fn block_insertion(mut p: Placer) -> Result<Scene> {
+fn block_insertion(mut p: Placer, rules: Rules) -> Result<Scene> {
     let centre = p.spot(0.06)?;
     let yaw = p.rng.range(-PI, PI);
     let plate = Shape::Rect {
@@ -780,6 +970,7 @@ fn block_insertion(mut p: Placer) -> Result<Scene> {
         0.006,
         0.01,
         instr.clone(),
+        rules,
     )];
     group(p.objects, goals, instr)
 }

@@ -400,6 +400,31 @@ impl Object {
         }
     }
 
+    /// CLIPort's zone-metric points (`get_box_object_points`, `get_mesh_object_points`): a
+    /// grid at 2 cm pitch over the object's bounding box, each axis `np.arange(-d/2, d/2,
+    /// 0.02)`, in world coordinates (z from the object's bottom).
+    pub fn zone_points(&self) -> Vec<[f32; 3]> {
+        let (hx, hy) = match self.shape {
+            Shape::Rect { hx, hy } => (hx, hy),
+            s => (s.bound(), s.bound()),
+        };
+        let (xs, ys, zs) = (
+            arange_half(hx),
+            arange_half(hy),
+            arange_half(self.height / 2.0),
+        );
+        let mut out = Vec::with_capacity(xs.len() * ys.len() * zs.len());
+        for &lz in &zs {
+            for &ly in &ys {
+                for &lx in &xs {
+                    let w = self.to_world([lx, ly]);
+                    out.push([w[0], w[1], self.pos[2] + self.height / 2.0 + lz]);
+                }
+            }
+        }
+        out
+    }
+
     /// World positions of the footprint samples.
     pub fn world_samples(&self) -> Vec<[f32; 2]> {
         self.shape
@@ -495,6 +520,18 @@ impl World {
         o.yaw = yaw;
         probe.rest_z(index)
     }
+}
+
+/// `np.arange(-half, half, ZONE_PITCH)`, computed in f64 as numpy does; a zero extent
+/// (a flat mark) gives the one point 0.
+fn arange_half(half: f32) -> Vec<f32> {
+    let (start, stop, step) = (
+        -f64::from(half),
+        f64::from(half),
+        f64::from(super::rules::ZONE_PITCH),
+    );
+    let n = ((stop - start) / step).ceil().max(1.0) as usize;
+    (0..n).map(|k| (start + k as f64 * step) as f32).collect()
 }
 
 /// Smallest signed angle equivalent to `a` under `sym`-fold symmetry (0 = any yaw matches).
