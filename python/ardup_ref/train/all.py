@@ -98,6 +98,11 @@ def main(argv=None) -> int:
     runs = Path(os.environ.get("ARDUP_RUNS") or PY_ROOT / "runs")
     ap.add_argument("--data", type=Path, default=Path(data_root) / "train" if data_root else None)
     ap.add_argument("--runs", type=Path, default=runs)
+    # The committed runs were trained on data collected before `--rules` existed, which
+    # `strict` regenerates (the same frames and actions; the metadata now names the rules);
+    # `cliport` gives CLIPort's tiled Pack Pair scenes.
+    ap.add_argument("--rules", choices=["strict", "cliport"], default="strict",
+                    help="simulator rules of the collect stage")
     ap.add_argument("--labels", type=Path, default=None, help="label chunks (default: RUNS/labels)")
     ap.add_argument("--config", type=Path, default=PY_ROOT / "scripts" / "train_all.json")
     ap.add_argument("--instances", type=int, default=2500, help="task instances to collect")
@@ -137,7 +142,8 @@ def main(argv=None) -> int:
     stages = [
         ("collect", (args.data / "index.json").exists,
          lambda: sh([args.bin, "sim", "collect", "--suite", "train", "--episodes", args.instances,
-                     "--size", args.size, "--seed", 0, "--out", args.data])),
+                     "--size", args.size, "--seed", 0, "--rules", args.rules,
+                     "--out", args.data])),
         model_stage("vae"),
         ("encode", (args.runs / "latents" / "frames.pt").exists, lambda: sh(train + ["encode", *common])),
         model_stage("idm"),
