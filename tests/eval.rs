@@ -667,3 +667,23 @@ fn oracle_video_journal_lines_do_not_depend_on_sampler_settings() {
     let resumed = go(&other).unwrap();
     assert_eq!((resumed.timing[0].resumed, resumed.timing[0].plans), (1, 0));
 }
+
+/// Two evals on one journal would both play every episode and append duplicates: the second
+/// is refused while the first holds the file, and may open it once the first is done.
+#[test]
+fn a_journal_has_one_writer_at_a_time() {
+    use ardup_gpu::eval::journal::Journal;
+    let root = scratch("journal-lock");
+    let path = root.join("episodes.jsonl");
+    let first = Journal::open(&path, BTreeMap::new()).unwrap();
+    let e = Journal::open(&path, BTreeMap::new())
+        .err()
+        .expect("second writer refused");
+    let e = e.to_string();
+    assert!(
+        e.contains("episodes.jsonl") && e.contains("another eval is writing this journal"),
+        "{e}"
+    );
+    drop(first);
+    Journal::open(&path, BTreeMap::new()).unwrap();
+}

@@ -62,17 +62,25 @@ impl Journal {
     /// in `settings`; lines of variants not there are kept unchecked) and opens it for
     /// appending.
     pub fn open(path: &Path, settings: BTreeMap<String, JournalSettings>) -> Result<Journal> {
-        let done = if path.exists() {
-            drop_cut_line(path)?;
-            read_lines(path, &settings)?
-        } else {
-            BTreeMap::new()
-        };
         let file = OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
             .map_err(|e| Error::file(path, format!("cannot open the journal: {e}")))?;
+        // One writer per journal: a second eval on the same file would play every episode
+        // again and append duplicates. The lock goes with the process, also on a kill.
+        file.try_lock().map_err(|e| match e {
+            std::fs::TryLockError::WouldBlock => Error::file(
+                path,
+                "another eval is writing this journal (it holds the file's lock); let it \
+                 finish, or give another --journal file",
+            ),
+            std::fs::TryLockError::Error(e) => {
+                Error::file(path, format!("cannot lock the journal: {e}"))
+            }
+        })?;
+        drop_cut_line(path)?;
+        let done = read_lines(path, &settings)?;
         Ok(Journal {
             path: path.to_path_buf(),
             file,
