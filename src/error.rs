@@ -54,6 +54,15 @@ pub enum Error {
         what: String,
     },
 
+    #[error("{what}: {count} of {total} values are not finite (first at flat index {first}: {value}); refusing to give an answer computed from it")]
+    NotFinite {
+        what: String,
+        count: usize,
+        total: usize,
+        first: usize,
+        value: f32,
+    },
+
     #[error("GPU readback failed: {0}")]
     Readback(String),
 

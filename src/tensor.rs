@@ -114,6 +114,22 @@ impl HostTensor {
         Ok(HostTensor { shape, data })
     }
 
+    /// Refuses NaN and infinite values: the check at every boundary that reads a tensor in or
+    /// gives one out as an answer. `what` names the tensor (file and key, or stage and output)
+    /// and is only built when the check fails.
+    pub fn ensure_finite(&self, what: impl FnOnce() -> String) -> Result<()> {
+        let Some(first) = self.data.iter().position(|v| !v.is_finite()) else {
+            return Ok(());
+        };
+        Err(Error::NotFinite {
+            what: what(),
+            count: self.data.iter().filter(|v| !v.is_finite()).count(),
+            total: self.data.len(),
+            first,
+            value: self.data[first],
+        })
+    }
+
     pub fn zeros(shape: impl Into<Vec<usize>>) -> Self {
         let shape = shape.into();
         let n = shape.iter().product();

@@ -698,3 +698,51 @@ fn upload_in_each_storage_dtype_keeps_values() {
     let e = err_text(w.upload(g, "not.a.key", DType::F32));
     assert!(e.contains("not.a.key"), "{e}");
 }
+
+/// NaN or infinite weights (or latents, read through the same loader) are refused where they
+/// are read, naming the file, the tensor and how many values are bad, in every stored dtype.
+#[test]
+fn non_finite_tensors_are_refused_naming_file_and_key() {
+    let half = |v: f32| half::f16::from_f32(v).to_le_bytes().to_vec();
+    let bytes = serialize(
+        &[
+            ("ok", Dtype::F32, vec![2], f32_bytes(&[1.0, -2.0])),
+            (
+                "w32",
+                Dtype::F32,
+                vec![3],
+                f32_bytes(&[0.5, f32::NAN, f32::INFINITY]),
+            ),
+            (
+                "w16",
+                Dtype::F16,
+                vec![2],
+                [half(1.0), half(f32::NEG_INFINITY)].concat(),
+            ),
+        ],
+        &[],
+    );
+    let file = WeightFile::from_bytes("bad.safetensors", bytes).unwrap();
+    assert_eq!(file.tensor("ok").unwrap().data, vec![1.0, -2.0]);
+    let e = err_text(file.tensor("w32"));
+    assert!(
+        e.contains("bad.safetensors") && e.contains("w32") && e.contains("2 of 3 values"),
+        "{e}"
+    );
+    assert!(e.contains("first at flat index 1: NaN"), "{e}");
+    let e = err_text(file.tensor("w16"));
+    assert!(
+        e.contains("w16") && e.contains("1 of 2") && e.contains("-inf"),
+        "{e}"
+    );
+    // The same check guards answers: a stage output with a NaN names the stage.
+    let t = HostTensor::new([2], vec![0.0, f32::NAN]).unwrap();
+    let e = t
+        .ensure_finite(|| "plan, idm stage: actions".into())
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("plan, idm stage: actions: 1 of 2"),
+        "{e}"
+    );
+}

@@ -43,6 +43,7 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
     let actions = idm
         .plan_actions(&gpu, &latents, &args.start_pose)
         .with_context(|| format!("running the IDM on {}", args.latents.display()))?;
+    actions.ensure_finite(|| format!("idm on {}: actions", args.latents.display()))?;
     let d = idm.config.action_dim;
     let rows: Vec<Vec<f32>> = actions.data.chunks(d).map(<[f32]>::to_vec).collect();
     let out = serde_json::json!({

@@ -138,6 +138,7 @@ fn encode(a: EncodeArgs) -> anyhow::Result<()> {
     exec.run(&gpu)?;
     let get = |name: &str| exec.output(name).and_then(|t| t.download(&gpu));
     let (latent, mean, logvar) = (get(LATENT)?, get(MEAN)?, get(LOGVAR)?);
+    latent.ensure_finite(|| format!("vae encode of {}: latent", a.image.display()))?;
     let meta = BTreeMap::from([
         (
             "scaling_factor".to_string(),
@@ -184,6 +185,7 @@ fn decode(a: DecodeArgs) -> anyhow::Result<()> {
         }
         None => (open_vae(&a.common, &gpu)?.decode(&gpu, &latent)?, false),
     };
+    image.ensure_finite(|| format!("vae decode of {}: image", a.latent.display()))?;
     write_images(&a.out, &image, range01)?;
     eprintln!(
         "{} -> {} {:?}",

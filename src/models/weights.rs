@@ -305,7 +305,15 @@ impl WeightFile {
         let raw = &self.bytes[entry.start..entry.end];
         let data = to_f32(raw, entry.dtype)
             .map_err(|why| self.err(format!("tensor {}: {why}", self.describe(key, entry))))?;
-        HostTensor::new(entry.shape.clone(), data)
+        let t = HostTensor::new(entry.shape.clone(), data)?;
+        t.ensure_finite(|| {
+            format!(
+                "{}: tensor {}",
+                self.path.display(),
+                self.describe(key, entry)
+            )
+        })?;
+        Ok(t)
     }
 
     /// Uploads `key` in storage dtype `dtype`.

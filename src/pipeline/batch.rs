@@ -449,8 +449,12 @@ impl<'m> BatchPlanner<'m> {
         self.idm.run(self.gpu)?;
         let outputs = self.idm.output("action")?.download(self.gpu)?;
         let cfg = &self.models.idm.config;
-        let actions = cfg.clip_actions(&outputs.data, starts);
-        HostTensor::new([b, f, cfg.action_dim], actions)
+        let actions = HostTensor::new(
+            [b, f, cfg.action_dim],
+            cfg.clip_actions(&outputs.data, starts),
+        )?;
+        actions.ensure_finite(|| "batch plan, idm stage: actions".into())?;
+        Ok(actions)
     }
 }
 

@@ -196,6 +196,7 @@ pub fn plan(
 
     let t = Instant::now();
     let (z0, mem) = run_vae(gpu, models, Half::Encoder, x0)?;
+    z0.ensure_finite(|| "plan, encode stage: latent z0 of x0".into())?;
     stages.push(stage("encode", t, 0, mem));
     progress("encode", 0);
 
@@ -218,6 +219,7 @@ pub fn plan(
         &textk,
         mix_seed(opts.seed, 1),
     )?;
+    o.ensure_finite(|| "plan, active-region stage: psi's sampled region latent".into())?;
     stages.push(sampling_stage("active_region", t, timing));
     progress("active_region", opts.steps);
     let [_, _, l, h, w] = five(&o.shape)?;
@@ -234,11 +236,13 @@ pub fn plan(
         &textk,
         mix_seed(opts.seed, 2),
     )?;
+    latents.ensure_finite(|| "plan, planner stage: phi's planned latents".into())?;
     stages.push(sampling_stage("planner", t, timing));
     progress("planner", opts.steps);
 
     let t = Instant::now();
     let (actions, mem) = run_idm(gpu, models, &z0, &latents, &opts.start_pose)?;
+    actions.ensure_finite(|| "plan, idm stage: actions".into())?;
     stages.push(stage("idm", t, 0, mem));
     progress("idm", 0);
 
@@ -249,6 +253,7 @@ pub fn plan(
         to_decode = concat_batch(&to_decode, &frames)?;
     }
     let (images, mem) = run_vae(gpu, models, Half::Decoder, &to_decode)?;
+    images.ensure_finite(|| "plan, decode stage: images".into())?;
     let per = 3 * s * s;
     let active_region_image = HostTensor::new([k, 3, s, s], images.data[..k * per].to_vec())?;
     let frames = if opts.decode {
