@@ -574,3 +574,48 @@ fn cli_names_rules_and_their_sources() {
     assert_eq!(Rules::parse("strict").unwrap(), Rules::Strict);
     assert!(Rules::parse("").is_err());
 }
+
+/// Negative numbers get their reason (not clap's "unexpected argument"), sizes that scale
+/// memory or time have upper bounds, and a replay refuses an extension it cannot write.
+#[test]
+fn cli_numbers_are_bounded_and_negative_ones_refused_with_the_reason() {
+    for (args, want) in [
+        (&["eval", "--steps", "-1"][..], "must be at least 1, got -1"),
+        (
+            &["plan", "--guidance", "-1", "--out", "x"][..],
+            "must be in 0..=100, got -1",
+        ),
+        (
+            &["sim", "eval", "--episodes", "0"][..],
+            "must be at least 1, got 0",
+        ),
+        (
+            &["sim", "eval", "--episodes", "-1"][..],
+            "must be at least 1, got -1",
+        ),
+        (
+            &["label", "ds", "--grid", "100000"][..],
+            "must be at most 512",
+        ),
+        (&["label", "ds", "--tau", "-1"][..], "must be in 0..=1000"),
+        (&["eval", "--batch", "100000"][..], "must be at most 256"),
+        (
+            &["eval", "--seed", "-3"][..],
+            "a seed is a whole number from 0",
+        ),
+        (
+            &["sim", "replay", "ep", "--scale", "0", "--out", "e.gif"][..],
+            "at least 1",
+        ),
+        (
+            &["sim", "replay", "ep", "--out", "e.jpg"][..],
+            "writes a .gif",
+        ),
+    ] {
+        let out = cli(args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!err.contains("unexpected argument"), "{args:?}: {err}");
+    }
+}

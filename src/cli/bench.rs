@@ -14,10 +14,10 @@ pub struct BenchArgs {
     #[arg(long)]
     pub json: bool,
     /// Timed repetitions per case (after one warm-up).
-    #[arg(long, default_value_t = 9)]
+    #[arg(long, default_value_t = 9, allow_negative_numbers = true, value_parser = super::bounds::count(1, super::bounds::MAX_RUNS))]
     pub runs: usize,
     /// Stop repeating a case after this many seconds (at least min(runs, 3) runs are always made).
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = super::bounds::real(0.0, 86_400.0))]
     pub budget_s: f64,
     /// After timing, one more run under timestamp queries: a per-op table (count, total, mean,
     /// GFLOP/s, GB/s) for each case, on stderr with --json so stdout stays one object per line.
@@ -41,7 +41,8 @@ pub struct BenchArgs {
     )]
     pub task: String,
     /// With --plan: DDIM steps per sampler.
-    #[arg(long, default_value_t = 20, requires = "plan")]
+    #[arg(long, default_value_t = 20, requires = "plan", allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_STEPS))]
     pub steps: usize,
 }
 

@@ -20,7 +20,8 @@ pub struct EvalArgs {
           help = super::rules::HELP)]
     pub rules: Rules,
     /// Episodes per task and variant (scene seeds 10000.., as `sim eval` uses them).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_EPISODES))]
     pub episodes: usize,
     /// `ardup`, `no-ar`, `gt-ar`, or `oracle-video` (the demonstration's own frames through
     /// the VAE and IDM: the action-decoding ceiling); repeat the flag or give a comma list
@@ -28,17 +29,19 @@ pub struct EvalArgs {
     #[arg(long = "variant", value_name = "NAME")]
     pub variants: Vec<String>,
     /// DDIM steps per sampler.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_STEPS))]
     pub steps: usize,
     /// Classifier-free guidance weight w (0 = off; > 0 doubles the UNet batch).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true,
+          value_parser = super::bounds::real(0.0, super::bounds::MAX_GUIDANCE))]
     pub guidance: f64,
     /// Scenes planned together in one call (one submit per DDIM loop for all of them).
     /// Default: 1 on lavapipe (fastest there), 8 on a hardware GPU.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = super::bounds::count(1, super::bounds::MAX_BATCH))]
     pub batch: Option<usize>,
     /// Noise seed of the planners (scene seeds are fixed, see --episodes).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
     /// Folder with vae/active_region/planner/planner_no_ar/idm .safetensors and
     /// all-minilm-l6-v2/; then every component the variants use must be there. Without it,
@@ -60,7 +63,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub force: bool,
     /// Episodes per (variant, task) whose first plan is written as a GIF under --out.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = super::bounds::count(0, 1000))]
     pub examples: usize,
     #[command(flatten)]
     pub gpu: GpuArgs,

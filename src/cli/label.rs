@@ -15,10 +15,10 @@ pub struct LabelArgs {
     /// Folder of episode files (`*.safetensors`, as written by `sim collect`).
     pub dataset: PathBuf,
     /// Query grid side M (M x M points).
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = 60, allow_negative_numbers = true, value_parser = super::bounds::count(2, 512))]
     pub grid: usize,
     /// Mean per-frame displacement threshold, in pixels at 256x256 (scaled by max(H, W) / 256).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true, value_parser = super::bounds::real32(0.0, 1000.0))]
     pub tau: f32,
     /// Imported tracks instead of the GPU tracker: .safetensors with `<stem>/tracks` [T, N, 2]
     /// (+ `<stem>/visibility` [T, N]) per episode, or .npy [T, N, 2] for a one-episode dataset.

@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bounds;
 mod eval;
 mod gpu_args;
 mod idm;

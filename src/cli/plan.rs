@@ -30,15 +30,18 @@ pub struct PlanArgs {
     #[arg(long, default_value = "weights")]
     pub weights: PathBuf,
     /// DDIM steps per sampler.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_STEPS))]
     pub steps: usize,
     /// Classifier-free guidance weight w (0 = off, AVDC convention).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true,
+          value_parser = super::bounds::real(0.0, super::bounds::MAX_GUIDANCE))]
     pub guidance: f64,
     /// Plans drawn in one batch.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_SAMPLES))]
     pub samples: usize,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]

@@ -44,11 +44,11 @@ pub struct CollectArgs {
     #[arg(long)]
     pub suite: String,
     /// Task instances (demonstrations), round-robin over the suite's tasks.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, allow_negative_numbers = true, value_parser = super::bounds::count(1, 10_000_000))]
     pub episodes: usize,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = super::bounds::count(ardup_gpu::sim::MIN_SIZE, ardup_gpu::sim::MAX_SIZE))]
     pub size: usize,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
     /// Colour/object split (default: the suite's; a single held-out task defaults to test).
     #[arg(long)]
@@ -67,9 +67,9 @@ pub struct CollectArgs {
 pub struct ShowArgs {
     #[arg(long)]
     pub task: String,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, allow_negative_numbers = true, value_parser = super::bounds::count(ardup_gpu::sim::MIN_SIZE, ardup_gpu::sim::MAX_SIZE))]
     pub size: usize,
     #[arg(long)]
     pub split: Option<String>,
@@ -86,9 +86,9 @@ pub struct ReplayArgs {
     pub episode: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
-    /// Integer upscaling of the frames. An `--out` ending in .png writes the 7 frames side by
-    /// side instead of a GIF.
-    #[arg(long, default_value_t = 4)]
+    /// Integer upscaling of the frames (1 to 16). An `--out` ending in .png writes the 7
+    /// frames side by side instead of a GIF (ending in .gif).
+    #[arg(long, default_value_t = 4, allow_negative_numbers = true, value_parser = super::bounds::count(1, 16))]
     pub scale: usize,
 }
 
@@ -100,12 +100,13 @@ pub struct EvalArgs {
     #[arg(long, default_value = "test")]
     pub suite: String,
     /// Episodes per task.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, allow_negative_numbers = true,
+          value_parser = super::bounds::count(1, super::bounds::MAX_EPISODES))]
     pub episodes: usize,
     /// First seed; held-out evaluation seeds start at 10000, away from collection seeds.
-    #[arg(long, default_value_t = 10000)]
+    #[arg(long, default_value_t = 10000, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = super::bounds::count(ardup_gpu::sim::MIN_SIZE, ardup_gpu::sim::MAX_SIZE))]
     pub size: usize,
     #[arg(long)]
     pub split: Option<String>,
@@ -292,9 +293,16 @@ fn contact_sheet(ep: &Episode, k: usize, out: &Path) -> anyhow::Result<()> {
 }
 
 fn replay(a: ReplayArgs) -> anyhow::Result<()> {
+    let ext = a.out.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if ext != "gif" && ext != "png" {
+        bail!(
+            "--out {}: replay writes a .gif (the animation) or a .png (the frames side by side)",
+            a.out.display()
+        );
+    }
     let ep = Episode::load(&a.episode)?;
-    let k = a.scale.clamp(1, 16);
-    if a.out.extension().is_some_and(|e| e == "png") {
+    let k = a.scale;
+    if ext == "png" {
         contact_sheet(&ep, k, &a.out)?;
         println!(
             "{} (\"{}\") -> {}",

@@ -38,10 +38,10 @@ pub enum VaeCommand {
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = 512, allow_negative_numbers = true, value_parser = super::bounds::count(8, 4096))]
     pub size: usize,
     /// Timed runs of each half after one warm-up run.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = super::bounds::count(1, super::bounds::MAX_RUNS))]
     pub runs: usize,
     #[arg(long)]
     pub f16: bool,
@@ -49,7 +49,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub ardup: bool,
     /// Images per run (the plan decodes 7: the active region and six frames).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = super::bounds::count(1, 64))]
     pub batch: usize,
     /// Print per-op timings (one extra profiled run of each half).
     #[arg(long)]
