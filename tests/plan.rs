@@ -352,3 +352,32 @@ fn weights_whose_configs_disagree_are_refused_naming_both_files() {
         assert!(!req.out.exists(), "nothing written on a config error");
     }
 }
+
+/// A run killed before it could commit (kill -9, SIGTERM) leaves its hidden temp folder; the
+/// next run into the same target removes it when its process is gone, and leaves a live
+/// process's alone.
+#[test]
+fn stale_temp_folders_of_killed_runs_are_removed() {
+    use ardup_gpu::pipeline::output::OutDir;
+    let root = scratch("stale-tmp");
+    let dead = root.join(".out.tmp-999999999");
+    let live = root.join(".out.tmp-1");
+    let other = root.join(".other.tmp-999999999");
+    for d in [&dead, &live, &other] {
+        std::fs::create_dir_all(d.join("frames")).unwrap();
+    }
+    let out = OutDir::create(&root.join("out"), false).unwrap();
+    assert!(!dead.exists(), "the dead run's temporary is removed");
+    assert!(live.exists() && other.exists());
+    drop(out);
+    let left: Vec<String> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    assert!(
+        !left
+            .iter()
+            .any(|n| n.contains(&std::process::id().to_string())),
+        "{left:?}"
+    );
+}

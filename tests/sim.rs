@@ -619,3 +619,39 @@ fn cli_numbers_are_bounded_and_negative_ones_refused_with_the_reason() {
         assert!(!err.contains("unexpected argument"), "{args:?}: {err}");
     }
 }
+
+/// A collection that fails part way (here: the second episode's name is taken by a folder, as
+/// a full disk would fail a write) leaves neither its first episode, nor a temporary, nor an
+/// index behind.
+#[test]
+fn a_failed_collection_leaves_nothing_half_written() {
+    let dir = tmp_dir("collect-fail");
+    let blocker = dir.join("block-insertion-s000001-p00.safetensors");
+    std::fs::create_dir_all(blocker.join("occupied")).unwrap();
+    let spec = CollectSpec {
+        suite: "block-insertion",
+        tasks: vec![TaskId::parse("block-insertion").unwrap()],
+        split: Split::Train,
+        instances: 2,
+        seed: 0,
+        size: 16,
+        rules: Rules::Cliport,
+        out: &dir,
+    };
+    let err = dataset::collect(&spec, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("block-insertion-s000001-p00.safetensors"),
+        "{err}"
+    );
+    let left: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(
+        left,
+        vec!["block-insertion-s000001-p00.safetensors"],
+        "{left:?}"
+    );
+}

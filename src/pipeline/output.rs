@@ -57,6 +57,7 @@ impl OutDir {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
         };
+        remove_stale_temporaries(&parent, &name);
         let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
         if tmp.exists() {
             fs::remove_dir_all(&tmp).map_err(|e| Error::file(&tmp, e.to_string()))?;
@@ -93,6 +94,36 @@ impl OutDir {
         })?;
         self.committed = true;
         Ok(self.target.clone())
+    }
+}
+
+/// Temp folders of earlier runs into the same target that were killed before they could
+/// commit or clean up (kill -9, SIGTERM): `.NAME.tmp-PID` whose process is gone. Where the
+/// platform cannot say whether a process lives, they are left alone.
+fn remove_stale_temporaries(parent: &Path, name: &str) {
+    let prefix = format!(".{name}.tmp-");
+    let Ok(entries) = fs::read_dir(parent) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file_name = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = file_name
+            .strip_prefix(&prefix)
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id() && process_alive(pid) == Some(false) {
+            let _ = fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+fn process_alive(pid: u32) -> Option<bool> {
+    if cfg!(target_os = "linux") {
+        Some(Path::new("/proc").join(pid.to_string()).exists())
+    } else {
+        None
     }
 }
 

@@ -282,13 +282,23 @@ fn actions(bytes: &[u8]) -> Vec<Action> {
         .collect()
 }
 
+/// Writes `bytes` to a temporary name beside `path`, then renames it into place; on any
+/// failure (a full disk) the temporary is removed, so nothing half-written stays behind.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::file(&tmp, format!("cannot write: {e}")))?;
-    std::fs::rename(&tmp, path)
-        .map_err(|e| Error::file(path, format!("cannot rename from {}: {e}", tmp.display())))
+    let written = std::fs::write(&tmp, bytes)
+        .map_err(|e| Error::file(&tmp, format!("cannot write: {e}")))
+        .and_then(|()| {
+            std::fs::rename(&tmp, path).map_err(|e| {
+                Error::file(path, format!("cannot rename from {}: {e}", tmp.display()))
+            })
+        });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// Per-dimension statistics of the coarse actions, for normalisation. Roll and pitch are always
@@ -383,8 +393,24 @@ pub struct CollectSpec<'a> {
 
 /// Collects `instances` task instances round-robin over the tasks (instance i: task i mod n,
 /// seed = seed + i) and writes their episodes and `index.json`. `progress` is called after
-/// each instance.
+/// each instance. On an error (a full disk) the episode files this call wrote are removed
+/// again: a folder holds a whole dataset with its index, or none of it.
 pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<Index> {
+    let mut files = Vec::new();
+    let result = collect_into(spec, progress, &mut files);
+    if result.is_err() {
+        for f in &files {
+            let _ = std::fs::remove_file(spec.out.join(f));
+        }
+    }
+    result
+}
+
+fn collect_into(
+    spec: &CollectSpec,
+    progress: &mut dyn FnMut(usize),
+    files: &mut Vec<String>,
+) -> Result<Index> {
     let mut counts: Vec<TaskCount> = spec
         .tasks
         .iter()
@@ -396,7 +422,6 @@ pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<In
         })
         .collect();
     let mut stats = StatsAcc::default();
-    let mut files = Vec::new();
     for i in 0..spec.instances {
         let ti = i % spec.tasks.len();
         let seed = spec.seed + i as u64;
@@ -428,7 +453,7 @@ pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<In
         rejected: counts.iter().map(|c| c.rejected).sum(),
         tasks: counts,
         action_stats: stats.finish(),
-        files,
+        files: files.clone(),
     };
     let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
     write_atomic(&spec.out.join("index.json"), json.as_bytes())?;
