@@ -381,3 +381,84 @@ fn stale_temp_folders_of_killed_runs_are_removed() {
         "{left:?}"
     );
 }
+
+fn cli(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap()
+}
+
+fn write_latent_file(path: &Path, tensors: &[(&str, Vec<usize>)]) {
+    let data: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, s)| {
+            let n: usize = s.iter().product();
+            let bytes = (0..n)
+                .flat_map(|i| ((i % 7) as f32 * 0.1).to_le_bytes())
+                .collect();
+            (k.to_string(), bytes, s.clone())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = data
+        .iter()
+        .map(|(k, b, s)| {
+            let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b);
+            (k.clone(), v.unwrap())
+        })
+        .collect();
+    std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
+}
+
+fn actions_of(out: &std::process::Output) -> usize {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["actions"].as_array().unwrap().len()
+}
+
+/// The commands read each other's files: `vae encode` of several images writes a clip the IDM
+/// reads, and so is a plan's latents.safetensors; wrong channel counts are named as such.
+#[test]
+fn idm_reads_what_vae_encode_and_plan_write() {
+    let root = scratch("file-flow");
+    let (a, b) = (root.join("a.png"), root.join("b.png"));
+    write_png(&a, 64, 1);
+    write_png(&b, 64, 2);
+    let enc = root.join("clip.safetensors");
+    let (a, b, e) = (
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        enc.to_str().unwrap(),
+    );
+    let out = cli(&["vae", "encode", a, b, "--out", e]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(actions_of(&cli(&["idm", e])), 1, "two frames, one action");
+
+    let plan = root.join("plan_latents.safetensors");
+    write_latent_file(
+        &plan,
+        &[("x0", vec![1, 4, 16, 16]), ("plan", vec![2, 6, 4, 16, 16])],
+    );
+    let p = plan.to_str().unwrap();
+    assert_eq!(actions_of(&cli(&["idm", p, "--sample", "1"])), 6);
+    let err = cli(&["idm", p, "--sample", "2"]);
+    assert!(String::from_utf8_lossy(&err.stderr).contains("holds 2 sample(s)"));
+
+    let three = root.join("three.safetensors");
+    write_latent_file(&three, &[("latents", vec![3, 3, 16, 16])]);
+    let err = cli(&["idm", three.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success() && text.contains("3 channels where the IDM"),
+        "{text}"
+    );
+}

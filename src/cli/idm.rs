@@ -1,7 +1,10 @@
 //! `ardup-gpu idm LATENTS.safetensors`: actions between adjacent frame latents, as JSON.
 //!
-//! The latent file holds one clip under `latents` as [T, C, H, W] (frames in order, VAE latents
-//! *after* the scaling factor, as the planner produces them; [1, T, C, H, W] is accepted too).
+//! The latent file holds one clip (frames in order, VAE latents *after* the scaling factor, as
+//! the planner produces them), as any command writes one: `latents` [T, C, H, W] (or
+//! [1, T, C, H, W]); `latent` [N >= 2, C, H, W] from `vae encode` of N images; or a plan's
+//! `latents.safetensors` (`x0` and `plan` [K, 6, C, H, W]: x0 then sample `--sample`'s six
+//! frames).
 //! The output is T-1 actions in dataset units (denormalised with the weights' statistics):
 //! `{"action_names": [...], "actions": [[...], ...]}`, action i taking frame i to frame i+1.
 
@@ -14,8 +17,11 @@ use ardup_gpu::tensor::{DType, HostTensor};
 
 use super::gpu_args::GpuArgs;
 
-/// Tensor name the command reads.
+/// Tensor names the command reads: a clip, `vae encode`'s latent, a plan's x0 and frames.
 pub const LATENTS: &str = "latents";
+const LATENT: &str = ardup_gpu::models::vae::LATENT;
+const X0: &str = "x0";
+const PLAN: &str = "plan";
 
 #[derive(Debug, clap::Args)]
 pub struct IdmArgs {
@@ -29,6 +35,10 @@ pub struct IdmArgs {
     #[arg(long, value_parser = super::pose::parse_start_pose,
           default_value = super::pose::HOME_POSE_ARG)]
     pub start_pose: ToolPose,
+    /// For a plan's latents.safetensors: which sample's frames (0-based).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true,
+          value_parser = super::bounds::count(0, super::bounds::MAX_SAMPLES - 1))]
+    pub sample: usize,
     #[command(flatten)]
     pub gpu: GpuArgs,
 }
@@ -39,7 +49,16 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
         .with_context(|| format!("loading IDM weights {}", args.weights.display()))?;
     // The IDM is small; f16 storage buys nothing and costs accuracy.
     let idm = LatentIdm::load(&gpu, &weights, DType::F32)?;
-    let latents = read_latents(&args.latents)?;
+    let latents = read_latents(&args.latents, args.sample)?;
+    let c = idm.config.latent_channels;
+    if latents.shape[1] != c {
+        anyhow::bail!(
+            "{}: the latents have {} channels where the IDM ({}) takes {c}",
+            args.latents.display(),
+            latents.shape[1],
+            args.weights.display()
+        );
+    }
     let actions = idm
         .plan_actions(&gpu, &latents, &args.start_pose)
         .with_context(|| format!("running the IDM on {}", args.latents.display()))?;
@@ -55,16 +74,66 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn read_latents(path: &PathBuf) -> anyhow::Result<HostTensor> {
+/// The clip [T, C, H, W] in a latent file of any of the three kinds (see the module doc).
+fn read_latents(path: &PathBuf, sample: usize) -> anyhow::Result<HostTensor> {
     let file = WeightFile::open(path)?;
-    let t = file
-        .tensor(LATENTS)
-        .with_context(|| format!("{} must hold `{LATENTS}` [T, C, H, W]", path.display()))?;
-    match t.shape.as_slice() {
-        [1, rest @ ..] if rest.len() == 4 => {
-            let shape = rest.to_vec();
-            Ok(t.reshape(shape)?)
+    let shape = |k: &str| file.shape(k).map(<[usize]>::to_vec);
+    let clip = if file.contains(LATENTS) {
+        let t = file.tensor(LATENTS)?;
+        match t.shape.as_slice() {
+            [1, rest @ ..] if rest.len() == 4 => {
+                let shape = rest.to_vec();
+                t.reshape(shape)?
+            }
+            _ => t,
         }
-        _ => Ok(t),
+    } else if file.contains(PLAN) && file.contains(X0) {
+        let (plan, x0) = (file.tensor(PLAN)?, file.tensor(X0)?);
+        let [k, f, c, h, w] = plan.shape[..] else {
+            anyhow::bail!(
+                "{}: `{PLAN}` must be [K, frames, C, H, W], found {:?}",
+                path.display(),
+                plan.shape
+            );
+        };
+        if x0.shape != [1, c, h, w] {
+            anyhow::bail!(
+                "{}: `{X0}` must be [1, {c}, {h}, {w}] like the plan's frames, found {:?}",
+                path.display(),
+                x0.shape
+            );
+        }
+        if sample >= k {
+            anyhow::bail!(
+                "--sample {sample}: {} holds {k} sample(s) (0..{})",
+                path.display(),
+                k - 1
+            );
+        }
+        let per = f * c * h * w;
+        let mut data = x0.data;
+        data.extend_from_slice(&plan.data[sample * per..(sample + 1) * per]);
+        HostTensor::new([f + 1, c, h, w], data)?
+    } else if file.contains(LATENT) {
+        file.tensor(LATENT)?
+    } else {
+        let keys: Vec<&str> = file.keys().collect();
+        anyhow::bail!(
+            "{} holds none of `{LATENTS}` [T, C, H, W], `{LATENT}` [N >= 2, C, H, W] (vae encode) \
+             or `{X0}` + `{PLAN}` (a plan's latents.safetensors); it holds {keys:?}",
+            path.display()
+        );
+    };
+    match clip.shape.as_slice() {
+        [t, _, _, _] if *t >= 2 => Ok(clip),
+        s => anyhow::bail!(
+            "{}: a clip of at least 2 frames [T, C, H, W] is needed, found {s:?}{}",
+            path.display(),
+            if shape(LATENT).is_some() {
+                " (vae encode two or more images into one file)"
+            } else {
+                ""
+            }
+        ),
     }
 }

@@ -72,7 +72,11 @@ pub struct Common {
 
 #[derive(Debug, clap::Args)]
 pub struct EncodeArgs {
-    pub image: PathBuf,
+    /// One or more RGB images of one size (their side a multiple of the VAE's factor); several
+    /// give `latent` [N, C, h, w] in the order given, which `idm` reads as a clip.
+    #[arg(required = true, num_args = 1..)]
+    pub images: Vec<PathBuf>,
+    /// The latent file to write (safetensors).
     #[arg(long)]
     pub out: PathBuf,
     #[command(flatten)]
@@ -124,21 +128,47 @@ fn open_vae(common: &Common, gpu: &ardup_gpu::gpu::Gpu) -> anyhow::Result<Vae> {
 fn encode(a: EncodeArgs) -> anyhow::Result<()> {
     let gpu = a.common.gpu.open()?;
     let vae = open_vae(&a.common, &gpu)?;
-    let image = read_image(&a.image)?;
+    let first = &a.images[0];
     let f = vae.cfg.factor();
-    let (h, w) = (image.shape[2], image.shape[3]);
+    let probe = read_image(first)?;
+    let (h, w) = (probe.shape[2], probe.shape[3]);
     if h % f != 0 || w % f != 0 {
         bail!(
             "{}: {w}x{h} is not a multiple of the VAE's factor {f}; crop or resize it",
-            a.image.display()
+            first.display()
         );
     }
     let exec = vae.encoder(&gpu, 1, h, w)?;
-    exec.set_input(&gpu, ardup_gpu::models::vae::IMAGE, &image)?;
-    exec.run(&gpu)?;
     let get = |name: &str| exec.output(name).and_then(|t| t.download(&gpu));
-    let (latent, mean, logvar) = (get(LATENT)?, get(MEAN)?, get(LOGVAR)?);
-    latent.ensure_finite(|| format!("vae encode of {}: latent", a.image.display()))?;
+    let (mut latents, mut means, mut logvars) = (Vec::new(), Vec::new(), Vec::new());
+    for path in &a.images {
+        let image = read_image(path)?;
+        if image.shape[2..] != [h, w] {
+            bail!(
+                "{}: {}x{} differs from {}'s {w}x{h}; the images of one latent file share a size",
+                path.display(),
+                image.shape[3],
+                image.shape[2],
+                first.display()
+            );
+        }
+        exec.set_input(&gpu, ardup_gpu::models::vae::IMAGE, &image)?;
+        exec.run(&gpu)?;
+        let latent = get(LATENT)?;
+        latent.ensure_finite(|| format!("vae encode of {}: latent", path.display()))?;
+        latents.push(latent);
+        means.push(get(MEAN)?);
+        logvars.push(get(LOGVAR)?);
+    }
+    let stack = |ts: &[HostTensor]| -> anyhow::Result<HostTensor> {
+        let mut shape = ts[0].shape.clone();
+        shape[0] = ts.len();
+        Ok(HostTensor::new(
+            shape,
+            ts.iter().flat_map(|t| t.data.iter().copied()).collect(),
+        )?)
+    };
+    let (latent, mean, logvar) = (stack(&latents)?, stack(&means)?, stack(&logvars)?);
     let meta = BTreeMap::from([
         (
             "scaling_factor".to_string(),
@@ -155,8 +185,8 @@ fn encode(a: EncodeArgs) -> anyhow::Result<()> {
     let tensors = [(LATENT, &latent), (MEAN, &mean), (LOGVAR, &logvar)];
     write_safetensors(&a.out, &tensors, &meta)?;
     eprintln!(
-        "{} -> {} latent {:?} (scaling_factor {})",
-        a.image.display(),
+        "{} image(s) -> {} latent {:?} (scaling_factor {})",
+        a.images.len(),
         a.out.display(),
         latent.shape,
         vae.cfg.scaling_factor
