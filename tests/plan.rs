@@ -206,6 +206,21 @@ fn same_seed_is_bit_identical_and_no_decode_skips_frames() {
         assert!(!root.join(d).join("plan.gif").exists());
         assert!(root.join(d).join("active_region.png").exists());
     }
+    // An instruction over the encoder's 256 tokens is cut, and the plan says so.
+    let Scene::Image { path, .. } = image_scene(&root, 16) else {
+        unreachable!()
+    };
+    let long = Scene::Image {
+        path,
+        instruction: "put the red block in the green bowl ".repeat(40),
+    };
+    let (r, logs) = go(&request(&root, long, "d", quick(2)));
+    r.expect("plan d");
+    let cut = |l: &str| l.contains("truncated to the encoder's limit of 256");
+    assert!(logs.iter().any(|l| cut(l)), "{logs:?}");
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(root.join("d/report.json")).unwrap()).unwrap();
+    assert!(cut(report["warnings"][0].as_str().unwrap()), "{report}");
 }
 
 #[test]

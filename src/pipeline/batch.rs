@@ -345,7 +345,8 @@ impl<'m> BatchPlanner<'m> {
         let mut data = Vec::new();
         for sc in scenes {
             if !self.text_cache.contains_key(&sc.instruction) {
-                let v = text_vector(self.gpu, self.models, &sc.instruction)?;
+                // The suite's instructions are a few words, far below any encoder's limit.
+                let (v, _) = text_vector(self.gpu, self.models, &sc.instruction)?;
                 self.text_cache.insert(sc.instruction.clone(), v.data);
             }
             data.extend_from_slice(&self.text_cache[&sc.instruction]);

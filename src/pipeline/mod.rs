@@ -103,6 +103,8 @@ pub struct Plan {
     /// [K, 6, 3, S, S] when decoded.
     pub frames: Option<HostTensor>,
     pub stages: Vec<StageReport>,
+    /// What the caller should tell the user (an instruction cut to the encoder's limit).
+    pub warnings: Vec<String>,
 }
 
 impl Plan {
@@ -201,7 +203,7 @@ pub fn plan(
     progress("encode", 0);
 
     let t = Instant::now();
-    let text = text_vector(gpu, models, instruction)?;
+    let (text, warnings) = text_vector(gpu, models, instruction)?;
     stages.push(stage("text", t, 0, 0));
     progress("text", 0);
 
@@ -276,6 +278,7 @@ pub fn plan(
         active_region_image,
         frames,
         stages,
+        warnings,
     })
 }
 
@@ -329,11 +332,19 @@ fn run_vae(gpu: &Gpu, models: &Models, half: Half, x: &HostTensor) -> Result<(Ho
     Ok((out, exe.memory().peak_bytes()))
 }
 
-fn text_vector(gpu: &Gpu, models: &Models, instruction: &str) -> Result<HostTensor> {
+/// The instruction's sentence vector, and the tokenizer's warnings (a cut instruction).
+fn text_vector(gpu: &Gpu, models: &Models, instruction: &str) -> Result<(HostTensor, Vec<String>)> {
     let batch = models.tokenizer.encode_batch(&[instruction])?;
     let emb = models.text.embed(gpu, &batch)?;
-    emb.pooled
-        .ok_or_else(|| Error::Invalid("the text encoder gives no sentence vector".into()))
+    let pooled = emb
+        .pooled
+        .ok_or_else(|| Error::Invalid("the text encoder gives no sentence vector".into()))?;
+    let warnings = batch
+        .warnings
+        .iter()
+        .map(|w| format!("WARNING: instruction {w}"))
+        .collect();
+    Ok((pooled, warnings))
 }
 
 /// [1, ...] -> [k, ...].

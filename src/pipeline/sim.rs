@@ -195,6 +195,9 @@ pub fn run(
         }
     };
 
+    let mut warnings: Vec<&String> = plans.iter().flat_map(|p| &p.warnings).collect();
+    warnings.dedup();
+    warnings.iter().for_each(|w| log(w));
     let peak = plans.iter().map(Plan::peak_bytes).max().unwrap_or(0);
     let report = json!({
         "adapter": gpu.adapter_name(),
@@ -215,6 +218,7 @@ pub fn run(
         "weights": models.sources(),
         "weight_files": models.provenance,
         "sim": sim,
+        "warnings": warnings,
     });
     output::write_report(out.path(), &report)?;
     out.commit()?;
