@@ -687,3 +687,16 @@ fn a_journal_has_one_writer_at_a_time() {
     drop(first);
     Journal::open(&path, BTreeMap::new()).unwrap();
 }
+
+/// A run that does not use psi is not refused in psi's name.
+#[test]
+fn sampler_errors_name_the_sampler_the_variant_uses() {
+    let root = scratch("no-ar-steps");
+    let mut req = request(&root, "put-block-in-bowl-seen-colors", vec![Variant::NoAr]);
+    req.opts.steps = 50;
+    let e = go(&req).unwrap_err().to_string();
+    assert!(
+        e.contains("no-AR planner sampler") && !e.contains("active-region"),
+        "{e}"
+    );
+}

@@ -477,3 +477,41 @@ fn idm_reads_what_vae_encode_and_plan_write() {
         "{text}"
     );
 }
+
+/// Wrong components and outputs are named before any work: an IDM file given as the text
+/// encoder, a folder or an unknown extension as vae decode's image.
+#[test]
+fn wrong_component_and_output_are_named_first() {
+    let out = cli(&[
+        "text",
+        "embed",
+        "hi",
+        "--weights",
+        "weights/idm.safetensors",
+        "--out",
+        "x",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("holds `latent_idm` weights, not a text encoder"),
+        "{err}"
+    );
+    assert!(!err.contains("tokenizer"), "{err}");
+    let root = scratch("decode-out");
+    let r = root.to_str().unwrap();
+    let out = cli(&["vae", "decode", "missing.safetensors", "--out", r]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("is a folder"),
+        "{err}"
+    );
+    let odd = root.join("a.xyz");
+    let out = cli(&[
+        "vae",
+        "decode",
+        "missing.safetensors",
+        "--out",
+        odd.to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("names no image format"));
+}

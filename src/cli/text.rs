@@ -68,15 +68,16 @@ fn embed(args: EmbedArgs) -> anyhow::Result<()> {
     let gpu = args.gpu.open()?;
     let (file, tokenizer) = locate(&args.weights)?;
     let weights = WeightFile::open(&file)?;
-    let tok = TextTokenizer::from_dir(&tokenizer)
-        .with_context(|| format!("loading the tokenizer in {}", tokenizer.display()))?;
     let dtype = if args.f16 && gpu.supports_f16() {
         DType::F16
     } else {
         DType::F32
     };
+    // The encoder first: a wrong component is named as such before a tokenizer is looked for.
     let encoder = TextEncoder::load(&gpu, &weights, dtype)
         .with_context(|| format!("loading text encoder {}", file.display()))?;
+    let tok = TextTokenizer::from_dir(&tokenizer)
+        .with_context(|| format!("loading the tokenizer in {}", tokenizer.display()))?;
     let texts: Vec<&str> = args.texts.iter().map(String::as_str).collect();
     let batch = tok.encode_batch(&texts)?;
     for w in &batch.warnings {

@@ -194,7 +194,25 @@ fn encode(a: EncodeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Checked before any work, so a bad `--out` does not fail after the whole decode.
+fn check_image_out(out: &Path) -> anyhow::Result<()> {
+    if out.is_dir() {
+        bail!(
+            "--out {}: is a folder; give an image file such as decoded.png",
+            out.display()
+        );
+    }
+    image::ImageFormat::from_path(out).with_context(|| {
+        format!(
+            "--out {}: the extension names no image format (use .png)",
+            out.display()
+        )
+    })?;
+    Ok(())
+}
+
 fn decode(a: DecodeArgs) -> anyhow::Result<()> {
+    check_image_out(&a.out)?;
     let gpu = a.common.gpu.open()?;
     let file = WeightFile::open(&a.latent)?;
     let latent = file

@@ -25,7 +25,7 @@ use crate::pipeline::models::{
     VAE_FILE,
 };
 use crate::pipeline::output::OutDir;
-use crate::pipeline::{tensor_to_rgb, validate, PlanOptions};
+use crate::pipeline::{tensor_to_rgb, validate_samplers, PlanOptions};
 use crate::sim::env::Env;
 use crate::sim::rules::Rules;
 use crate::sim::tasks::resolve;
@@ -265,7 +265,6 @@ pub fn run(
         decode: false,
         ..req.opts.clone()
     };
-    validate(&models, &opts)?;
     let no_ar = if req.variants.contains(&Variant::NoAr) {
         let (unet, warning) = models.load_planner_no_ar(gpu, &req.weights, &req.defaults)?;
         if let Some(w) = warning {
@@ -275,6 +274,21 @@ pub fn run(
     } else {
         None
     };
+    let mut samplers: Vec<(&str, &UNet)> = Vec::new();
+    if req.variants.contains(&Variant::Ardup) {
+        samplers.push(("active-region", &models.active_region));
+    }
+    if req
+        .variants
+        .iter()
+        .any(|v| matches!(v, Variant::Ardup | Variant::GtAr))
+    {
+        samplers.push(("planner", &models.planner));
+    }
+    if let Some(u) = &no_ar {
+        samplers.push(("no-AR planner", u));
+    }
+    validate_samplers(&opts, &samplers)?;
 
     let mut journal = req
         .journal

@@ -141,10 +141,19 @@ pub fn validate(models: &Models, opts: &PlanOptions) -> Result<()> {
     if opts.samples == 0 {
         return Err(Error::Invalid("--samples must be at least 1".into()));
     }
-    for (name, unet) in [
-        ("active-region", &models.active_region),
-        ("planner", &models.planner),
-    ] {
+    validate_samplers(
+        opts,
+        &[
+            ("active-region", &models.active_region),
+            ("planner", &models.planner),
+        ],
+    )
+}
+
+/// Checks steps and guidance against the samplers a run uses (a run without active regions
+/// does not use psi, so psi's schedule must not be what refuses it).
+pub fn validate_samplers(opts: &PlanOptions, unets: &[(&str, &UNet)]) -> Result<()> {
+    for (name, unet) in unets {
         sampler_for(unet, opts).map_err(|e| Error::Invalid(format!("{name} sampler: {e}")))?;
     }
     if !(opts.guidance.is_finite() && opts.guidance >= 0.0) {

@@ -61,7 +61,17 @@ impl TextEncoder {
     pub fn load(gpu: &Gpu, w: &WeightFile, dtype: DType) -> Result<Self> {
         match w.meta().arch.as_deref() {
             Some(t5::ARCH) => Ok(TextEncoder::T5(T5Encoder::load(gpu, w)?)),
-            _ => Ok(TextEncoder::MiniLm(MiniLm::load(gpu, w, dtype)?)),
+            // Checkpoints converted from sentence-transformers may carry no arch.
+            None | Some(minilm::ARCH) => Ok(TextEncoder::MiniLm(MiniLm::load(gpu, w, dtype)?)),
+            Some(other) => Err(Error::file(
+                w.path(),
+                format!(
+                    "holds `{other}` weights, not a text encoder (`{}` or `{}`; the shipped one \
+                     is weights/all-minilm-l6-v2/)",
+                    minilm::ARCH,
+                    t5::ARCH
+                ),
+            )),
         }
     }
 
