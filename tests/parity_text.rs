@@ -70,8 +70,8 @@ fn cosines(a: &HostTensor, b: &HostTensor) -> Vec<f32> {
 fn parity_text_minilm() {
     let io = fixture("text_minilm");
     let (ids, mask) = (
-        io.tensor("input.ids").unwrap(),
-        io.tensor("input.mask").unwrap(),
+        io.tensor_any("input.ids").unwrap(),
+        io.tensor_any("input.mask").unwrap(),
     );
     let out = minilm().encode(gpu(), &ids, &mask).unwrap();
     let want = io.tensor("output.hidden").unwrap();
@@ -103,8 +103,8 @@ fn parity_text_minilm_f16_storage() {
     let m = MiniLm::open(gpu(), path, DType::F16).unwrap();
     let io = fixture("text_minilm");
     let (ids, mask) = (
-        io.tensor("input.ids").unwrap(),
-        io.tensor("input.mask").unwrap(),
+        io.tensor_any("input.ids").unwrap(),
+        io.tensor_any("input.mask").unwrap(),
     );
     let out = m.encode(gpu(), &ids, &mask).unwrap();
     let want = io.tensor("output.embedding").unwrap();
@@ -200,8 +200,8 @@ fn t5() -> T5Encoder {
 fn parity_text_t5() {
     let io = fixture("text_t5");
     let (ids, mask) = (
-        io.tensor("input.ids").unwrap(),
-        io.tensor("input.mask").unwrap(),
+        io.tensor_any("input.ids").unwrap(),
+        io.tensor_any("input.mask").unwrap(),
     );
     let (hidden, bias) = t5().encode(gpu(), &ids, &mask).unwrap();
     let want_bias = io.tensor("inner.position_bias").unwrap();

@@ -27,8 +27,8 @@ fn ids_and_mask_equal_the_minilm_fixture_exactly() {
     let refs: Vec<&str> = sentences.iter().map(String::as_str).collect();
     let batch = minilm().encode_batch(&refs).expect("encode");
     // Integer ids: any difference at all is a tokeniser mismatch, so compare exactly.
-    assert_eq!(batch.ids, io.tensor("input.ids").expect("ids"));
-    assert_eq!(batch.mask, io.tensor("input.mask").expect("mask"));
+    assert_eq!(batch.ids, io.tensor_any("input.ids").expect("ids"));
+    assert_eq!(batch.mask, io.tensor_any("input.mask").expect("mask"));
     assert!(batch.warnings.is_empty());
 }
 

@@ -191,11 +191,14 @@ fn bf16_f16_and_integer_tensors_convert_to_f32() {
         [1.0, -2.5, 0.15625]
     );
     assert_eq!(
-        w.tensor("t").expect("i64").data,
+        w.tensor_any("t").expect("i64").data,
         [7.0, 63.0, -1.0, 16_777_216.0]
     );
-    assert_eq!(w.tensor("mask").expect("bool").data, [1.0, 0.0, 1.0]);
-    let e = err_text(w.tensor("t.huge"));
+    assert_eq!(w.tensor_any("mask").expect("bool").data, [1.0, 0.0, 1.0]);
+    // Where floats are expected (weights, latents), an integer tensor is refused, not converted.
+    let e = err_text(w.tensor("t"));
+    assert!(e.contains("`t` is stored as I64 where floats"), "{e}");
+    let e = err_text(w.tensor_any("t.huge"));
     assert!(
         e.contains("mixed.safetensors") && e.contains("t.huge") && e.contains("2^24"),
         "{e}"

@@ -299,8 +299,22 @@ impl WeightFile {
         Err(self.err(msg))
     }
 
-    /// `key` as an f32 host tensor.
+    /// `key` as an f32 host tensor. Weights and latents are floats: a tensor stored as an
+    /// integer type is refused rather than converted (see [`WeightFile::tensor_any`]).
     pub fn tensor(&self, key: &str) -> Result<HostTensor> {
+        let entry = self.entry(key)?;
+        if !matches!(entry.dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
+            return Err(self.err(format!(
+                "tensor {} is stored as {:?} where floats (F32, F16, BF16) are expected",
+                self.describe(key, entry),
+                entry.dtype
+            )));
+        }
+        self.tensor_any(key)
+    }
+
+    /// `key` as f32 whatever its stored type (integers converted exactly): for masks and ids.
+    pub fn tensor_any(&self, key: &str) -> Result<HostTensor> {
         let entry = self.entry(key)?;
         let raw = &self.bytes[entry.start..entry.end];
         let data = to_f32(raw, entry.dtype)
@@ -347,7 +361,10 @@ impl WeightFile {
         let get = |k: &str| self.contains(k).then(|| self.tensor(k)).transpose();
         let emb = TextEmbeddings {
             hidden: get(TEXT_HIDDEN)?,
-            mask: get(TEXT_MASK)?,
+            mask: self
+                .contains(TEXT_MASK)
+                .then(|| self.tensor_any(TEXT_MASK))
+                .transpose()?,
             pooled: get(TEXT_POOLED)?,
         };
         emb.validate().map_err(|m| self.err(m))?;
