@@ -28,7 +28,7 @@ pub enum Error {
     #[error("{op}: {message}")]
     Shape { op: String, message: String },
 
-    #[error("tensor `{tensor}` needs {bytes} bytes in one binding but the adapter limit {limit_name} is {limit}")]
+    #[error("cannot run: tensor `{tensor}` needs {bytes} bytes ({:.1} MiB) in one binding, over this adapter's {limit_name} of {limit} bytes ({:.1} MiB); use a smaller batch, sample count or image size, or an adapter with larger limits", *bytes as f64 / 1048576.0, *limit as f64 / 1048576.0)]
     BindingLimit {
         tensor: String,
         bytes: u64,

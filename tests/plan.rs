@@ -114,9 +114,18 @@ fn plan_writes_every_file_with_guidance_and_samples() {
         "report.json",
         "sample_1/active_region.png",
         "sample_1/plan.gif",
+        "plan_large.gif",
+        "active_region_overlay_large.png",
     ] {
         assert!(out.join(f).is_file(), "missing {f}");
     }
+    // The enlarged views: 16 px models' pictures at 16x, sharp 256 px squares.
+    let big = image::open(out.join("active_region_overlay_large.png")).unwrap();
+    assert_eq!((big.width(), big.height()), (256, 256));
+    let small = image::open(out.join("active_region_overlay.png"))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(big.to_rgb8().get_pixel(255, 37), small.get_pixel(15, 2));
     for i in 1..=6 {
         let f = out.join(format!("frames/{i:02}.png"));
         let img = image::open(&f).unwrap();

@@ -69,8 +69,13 @@ pub struct ShowArgs {
     pub task: String,
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = super::bounds::seed)]
     pub seed: u64,
-    #[arg(long, default_value_t = 256, allow_negative_numbers = true, value_parser = super::bounds::count(ardup_gpu::sim::MIN_SIZE, ardup_gpu::sim::MAX_SIZE))]
+    /// Rendered side in pixels: the models take 64, the default.
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = super::bounds::count(ardup_gpu::sim::MIN_SIZE, ardup_gpu::sim::MAX_SIZE))]
     pub size: usize,
+    /// Integer (nearest-neighbour) upscaling of the written picture, 1 to 16: the default 4
+    /// shows the models' 64x64 view at 256x256.
+    #[arg(long, default_value_t = 4, allow_negative_numbers = true, value_parser = super::bounds::count(1, 16))]
+    pub scale: usize,
     #[arg(long)]
     pub split: Option<String>,
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
@@ -239,13 +244,6 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn save_png(img: &Image, path: &Path) -> anyhow::Result<()> {
-    let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
-        .context("image buffer size")?;
-    buf.save(path)
-        .with_context(|| format!("writing {}", path.display()))
-}
-
 fn show(a: ShowArgs) -> anyhow::Result<()> {
     check_size(a.size)?;
     let task = TaskId::parse(&a.task)?;
@@ -255,11 +253,18 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
     };
     let env = Env::reset(task, split, a.seed, a.rules)
         .with_context(|| format!("sampling {} seed {}", a.task, a.seed))?;
-    save_png(&env.observe(a.size).image, &a.out)?;
+    let img = env.observe(a.size).image;
+    let side = (a.size * a.scale) as u32;
+    image::RgbaImage::from_raw(side, side, upscale(&img, a.scale))
+        .context("scene picture size")?
+        .save(&a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
     println!(
-        "{}: \"{}\" -> {}",
+        "{}: \"{}\" ({}x{} px, shown at {side}x{side}) -> {}",
         task.name(),
         env.instruction(),
+        a.size,
+        a.size,
         a.out.display()
     );
     Ok(())

@@ -3,7 +3,9 @@
 //!
 //! Layout (sample 0 at the top; sample k > 0 in `sample_k/` with the same image files):
 //! `active_region.png`, `active_region_overlay.png` (o blended on x0), `frames/01.png` ..
-//! `frames/06.png`, `plan.gif` (x0 then the six frames), `actions.json`, `latents.safetensors`
+//! `frames/06.png`, `plan.gif` (x0 then the six frames), `plan_large.gif` and
+//! `active_region_overlay_large.png` (the same enlarged to about 256 px, nearest neighbour),
+//! `actions.json`, `latents.safetensors`
 //! (`x0` [1, L, h, w], `active_region` [K, L, h, w], `plan` [K, 6, L, h, w]), `report.json`.
 
 use std::fs;
@@ -186,15 +188,32 @@ pub fn actions_json(plan: &Plan) -> Value {
     })
 }
 
+/// Side of the enlarged views (`*_large.*`): the models' 64 px pictures are thumbnails.
+const LARGE_SIDE: usize = 256;
+
+/// Nearest-neighbour enlargement by the integer factor that brings `side` closest to
+/// [`LARGE_SIDE`] (at least 1), so every model pixel stays a sharp square.
+fn enlarge(side: usize, rgb: &[u8]) -> (usize, Vec<u8>) {
+    let f = (LARGE_SIDE / side.max(1)).max(1);
+    let big = side * f;
+    let mut out = Vec::with_capacity(big * big * 3);
+    for y in 0..big {
+        for x in 0..big {
+            let i = ((y / f) * side + x / f) * 3;
+            out.extend_from_slice(&rgb[i..i + 3]);
+        }
+    }
+    (big, out)
+}
+
 fn write_images(dir: &Path, plan: &Plan, k: usize) -> Result<()> {
     let side = plan.x0.shape[3];
     let x0 = tensor_to_rgb(&plan.x0, 0);
     let region = tensor_to_rgb(&plan.active_region_image, k);
-    save_png(
-        &dir.join("active_region_overlay.png"),
-        side,
-        overlay(&x0, &region),
-    )?;
+    let blended = overlay(&x0, &region);
+    let (big, large) = enlarge(side, &blended);
+    save_png(&dir.join("active_region_overlay_large.png"), big, large)?;
+    save_png(&dir.join("active_region_overlay.png"), side, blended)?;
     save_png(&dir.join("active_region.png"), side, region)?;
     if let Some(frames) = &plan.frames {
         let fdir = dir.join("frames");
@@ -205,6 +224,12 @@ fn write_images(dir: &Path, plan: &Plan, k: usize) -> Result<()> {
             save_png(&fdir.join(format!("{:02}.png", i + 1)), side, rgb.clone())?;
             gif.push(rgb);
         }
+        let large: Vec<Vec<u8>> = gif.iter().map(|f| enlarge(side, f).1).collect();
+        save_gif(
+            &dir.join("plan_large.gif"),
+            enlarge(side, &gif[0]).0,
+            &large,
+        )?;
         save_gif(&dir.join("plan.gif"), side, &gif)?;
     }
     Ok(())
