@@ -524,3 +524,31 @@ fn wrong_component_and_output_are_named_first() {
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("names no image format"));
 }
+
+/// The diffusers folder: a config with everything `AutoencoderKL` needs and the weights under
+/// its key names (opened by diffusers in python/tests/test_diffusers_folder.py).
+#[test]
+fn vae_exports_a_diffusers_folder() {
+    let root = scratch("diffusers");
+    let out = root.join("vae");
+    let o = cli(&["vae", "export-diffusers", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg: Value =
+        serde_json::from_slice(&std::fs::read(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["_class_name"], "AutoencoderKL");
+    assert_eq!(cfg["act_fn"], "silu");
+    let levels = cfg["block_out_channels"].as_array().unwrap().len();
+    assert_eq!(cfg["down_block_types"].as_array().unwrap().len(), levels);
+    assert_eq!(cfg["up_block_types"][0], "UpDecoderBlock2D");
+    let w = WeightFile::open(out.join("diffusion_pytorch_model.safetensors")).unwrap();
+    let shipped = WeightFile::open("weights/vae.safetensors").unwrap();
+    assert_eq!(w.len(), shipped.len());
+    for k in [
+        "encoder.conv_in.weight",
+        "decoder.mid_block.attentions.0.to_q.weight",
+    ] {
+        assert_eq!(w.tensor(k).unwrap(), shipped.tensor(k).unwrap(), "{k}");
+    }
+    let again = cli(&["vae", "export-diffusers", "--out", out.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+}

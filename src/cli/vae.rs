@@ -34,6 +34,26 @@ pub enum VaeCommand {
     /// Time a random-weight VAE (sd-vae-ft-mse shape by default) encoding and decoding one
     /// image, with peak device memory.
     Bench(BenchArgs),
+    /// Write the VAE as a diffusers folder (`config.json` + `diffusion_pytorch_model.safetensors`,
+    /// f32) that `diffusers.AutoencoderKL.from_pretrained(DIR)` opens.
+    ExportDiffusers(ExportArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// The folder to write (refused if it exists and is not empty, unless --force).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// KL-VAE weights (exporter format, or a diffusers/CompVis sd-vae-ft-mse file).
+    #[arg(long, default_value = "weights/vae.safetensors")]
+    pub weights: PathBuf,
+    /// `sample_size` in the config: the image side the VAE was trained at (64 for the shipped
+    /// one).
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true,
+          value_parser = super::bounds::count(8, 8192))]
+    pub sample_size: usize,
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -85,7 +105,9 @@ pub struct EncodeArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct DecodeArgs {
+    /// A latent file with `latent` [N, C, h, w] (scaled), as `vae encode` writes it.
     pub latent: PathBuf,
+    /// The image to write (.png); N > 1 latents give NAME.0.png, NAME.1.png, ...
     #[arg(long)]
     pub out: PathBuf,
     /// Decode with these TAESD preview-decoder weights instead of the KL-VAE.
@@ -100,7 +122,34 @@ pub fn run(args: VaeArgs) -> anyhow::Result<()> {
         VaeCommand::Encode(a) => encode(a),
         VaeCommand::Decode(a) => decode(a),
         VaeCommand::Bench(a) => bench(a),
+        VaeCommand::ExportDiffusers(a) => export_diffusers(a),
     }
+}
+
+fn export_diffusers(a: ExportArgs) -> anyhow::Result<()> {
+    let vae = Vae::open(&a.weights, VaeOptions::default())
+        .with_context(|| format!("loading VAE weights {}", a.weights.display()))?;
+    let out = ardup_gpu::pipeline::output::OutDir::create(&a.out, a.force)?;
+    let config = vae.cfg.diffusers_config(a.sample_size);
+    let path = out.path().join("config.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&config)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    let tensors: Vec<(&str, &HostTensor)> =
+        vae.weights().iter().map(|(k, t)| (k.as_str(), t)).collect();
+    let meta = BTreeMap::from([("format".to_string(), "pt".to_string())]);
+    write_safetensors(
+        &out.path().join("diffusion_pytorch_model.safetensors"),
+        &tensors,
+        &meta,
+    )?;
+    let dir = out.commit()?;
+    eprintln!(
+        "{} -> {} ({} tensors; diffusers.AutoencoderKL.from_pretrained opens it)",
+        a.weights.display(),
+        dir.display(),
+        tensors.len()
+    );
+    Ok(())
 }
 
 fn dtype(common: &Common, gpu: &ardup_gpu::gpu::Gpu) -> anyhow::Result<DType> {

@@ -138,6 +138,31 @@ impl VaeConfig {
         Ok(())
     }
 
+    /// diffusers' `AutoencoderKL` config (`config.json`) for these weights, whose keys already
+    /// use diffusers' names: every level a `DownEncoderBlock2D` / `UpDecoderBlock2D`, SiLU,
+    /// quant and post-quant convs. `sample_size` is the image side the VAE was trained at.
+    pub fn diffusers_config(&self, sample_size: usize) -> Value {
+        let levels = self.block_out_channels.len();
+        serde_json::json!({
+            "_class_name": "AutoencoderKL",
+            "in_channels": self.in_channels,
+            "out_channels": self.out_channels,
+            "down_block_types": vec!["DownEncoderBlock2D"; levels],
+            "up_block_types": vec!["UpDecoderBlock2D"; levels],
+            "block_out_channels": self.block_out_channels,
+            "layers_per_block": self.layers_per_block,
+            "act_fn": "silu",
+            "latent_channels": self.latent_channels,
+            "norm_num_groups": self.norm_num_groups,
+            "sample_size": sample_size,
+            "scaling_factor": self.scaling_factor,
+            "force_upcast": false,
+            "use_quant_conv": true,
+            "use_post_quant_conv": true,
+            "mid_block_add_attention": self.mid_block_add_attention,
+        })
+    }
+
     /// Spatial downsampling factor f.
     pub fn factor(&self) -> usize {
         1 << (self.block_out_channels.len() - 1)
@@ -353,6 +378,12 @@ impl Vae {
         let wf = wf.remap(&super::weights::vae_key_map(levels))?;
         let weights = read_spec(&wf, &cfg.spec())?;
         Vae::new(cfg, weights, opts)
+    }
+
+    /// The weights under diffusers' key names (what `diffusion_pytorch_model.safetensors`
+    /// holds in a diffusers folder), as f32.
+    pub fn weights(&self) -> &Tensors {
+        &self.weights
     }
 
     /// Random weights of the reference's init (weights N(0, 1/fan_in), biases N(0, 0.1), norm
