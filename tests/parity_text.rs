@@ -288,3 +288,37 @@ fn text_embeddings_round_trip_through_the_precomputed_format() {
     assert!(e.pooled.is_none());
     assert_eq!(e.hidden.unwrap().shape, vec![1, 5, 32]);
 }
+
+/// `embed` runs texts of very different lengths in length buckets, not padded to the longest:
+/// the sentence vectors and the real tokens' states equal those of one padded run, and the
+/// states past each text's end are zero.
+#[test]
+fn embed_in_length_buckets_equals_one_padded_batch() {
+    use ardup_gpu::models::text::TextEncoder;
+    let file = WeightFile::open(format!("{}/text_encoder.safetensors", minilm_dir())).unwrap();
+    let enc = TextEncoder::load(gpu(), &file, DType::F32).unwrap();
+    let tok = TextTokenizer::from_dir(minilm_dir()).unwrap();
+    let long = "put the red block in the green bowl and then ".repeat(6);
+    let texts = ["hi", long.as_str(), "open the drawer", "stack the blocks"];
+    let batch = tok.encode_batch(&texts).unwrap();
+    let bucketed = enc.embed(gpu(), &batch).unwrap();
+    let padded = minilm().encode(gpu(), &batch.ids, &batch.mask).unwrap();
+    let (pooled, want) = (bucketed.pooled.unwrap(), padded.embedding.unwrap());
+    assert_close(&pooled, &want, 1e-5, 1e-4, "pooled");
+    let hidden = bucketed.hidden.unwrap();
+    let real = |t: &HostTensor| real_rows(t, &batch.mask);
+    assert_close(
+        &real(&hidden),
+        &real(&padded.hidden),
+        1e-4,
+        1e-4,
+        "real tokens",
+    );
+    let (l, d) = (hidden.shape[1], hidden.shape[2]);
+    assert!(batch.lengths[0] < l);
+    let past_first = &hidden.data[batch.lengths[0] * d..l * d];
+    assert!(
+        past_first.iter().all(|&v| v == 0.0),
+        "states past a text's end are zero"
+    );
+}

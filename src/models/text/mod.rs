@@ -11,6 +11,11 @@
 //!
 //! Padded *query* rows compute like any other row; their states are not meaningful (as in
 //! PyTorch) and pooling ignores them.
+//!
+//! [`TextEncoder::embed`] does not run a batch of very different lengths padded to its
+//! longest: texts go in buckets whose longest is at most twice their shortest, each run at its
+//! own length, so one long text no longer makes every short one pay for its length. States
+//! past a text's end are then zero.
 
 pub mod minilm;
 pub mod t5;
@@ -80,19 +85,82 @@ impl TextEncoder {
     /// diffusion models consume, whether computed here or read with [`TextEmbeddings::read`].
     /// MiniLM's `text.pooled` is the L2-normalised mean (the sentence-transformers output).
     pub fn embed(&self, gpu: &Gpu, batch: &TokenBatch) -> Result<TextEmbeddings> {
-        let (hidden, pooled) = match self {
-            TextEncoder::MiniLm(m) => {
-                let out = m.encode(gpu, &batch.ids, &batch.mask)?;
-                (out.hidden, out.embedding)
+        let buckets = length_buckets(&batch.lengths);
+        if buckets.len() <= 1 {
+            return self.embed_padded(gpu, &batch.ids, &batch.mask);
+        }
+        let (b, l) = (batch.ids.shape[0], batch.ids.shape[1]);
+        let mut hidden: Option<HostTensor> = None;
+        let mut pooled: Option<HostTensor> = None;
+        for rows in buckets {
+            let lb = rows
+                .iter()
+                .map(|&r| batch.lengths[r])
+                .max()
+                .unwrap_or(1)
+                .max(1);
+            let crop = |t: &HostTensor| {
+                HostTensor::from_fn([rows.len(), lb], |k| t.data[rows[k / lb] * l + k % lb])
+            };
+            let part = self.embed_padded(gpu, &crop(&batch.ids), &crop(&batch.mask))?;
+            if let Some(h) = part.hidden {
+                let d = h.shape[2];
+                let all = hidden.get_or_insert_with(|| HostTensor::zeros([b, l, d]));
+                for (j, &r) in rows.iter().enumerate() {
+                    // Real tokens only: the padded states stay zero.
+                    let (src, dst, n) = (j * lb * d, r * l * d, batch.lengths[r] * d);
+                    all.data[dst..dst + n].copy_from_slice(&h.data[src..src + n]);
+                }
             }
-            TextEncoder::T5(t) => (t.encode(gpu, &batch.ids, &batch.mask)?.0, None),
-        };
+            if let Some(p) = part.pooled {
+                let d = p.shape[1];
+                let all = pooled.get_or_insert_with(|| HostTensor::zeros([b, d]));
+                for (j, &r) in rows.iter().enumerate() {
+                    all.data[r * d..(r + 1) * d].copy_from_slice(&p.data[j * d..(j + 1) * d]);
+                }
+            }
+        }
         Ok(TextEmbeddings {
-            hidden: Some(hidden),
+            hidden,
             mask: Some(batch.mask.clone()),
             pooled,
         })
     }
+
+    /// One encoder run over the whole padded batch.
+    fn embed_padded(
+        &self,
+        gpu: &Gpu,
+        ids: &HostTensor,
+        mask: &HostTensor,
+    ) -> Result<TextEmbeddings> {
+        let (hidden, pooled) = match self {
+            TextEncoder::MiniLm(m) => {
+                let out = m.encode(gpu, ids, mask)?;
+                (out.hidden, out.embedding)
+            }
+            TextEncoder::T5(t) => (t.encode(gpu, ids, mask)?.0, None),
+        };
+        Ok(TextEmbeddings {
+            hidden: Some(hidden),
+            mask: Some(mask.clone()),
+            pooled,
+        })
+    }
+}
+
+/// Rows grouped by length, shortest first, each group's longest at most twice its shortest.
+fn length_buckets(lengths: &[usize]) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..lengths.len()).collect();
+    order.sort_by_key(|&r| lengths[r]);
+    let mut out: Vec<Vec<usize>> = Vec::new();
+    for r in order {
+        match out.last_mut() {
+            Some(g) if lengths[r] <= 2 * lengths[g[0]].max(1) => g.push(r),
+            _ => out.push(vec![r]),
+        }
+    }
+    out
 }
 
 /// Errors unless `ids` and `mask` are [B >= 1, L >= 1] alike and the mask is 0/1 with a real
