@@ -7,7 +7,7 @@ use ardup_gpu::labels::track::GpuLabeller;
 use ardup_gpu::labels::{label_batch, label_clip, LabelConfig};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::rules::Rules;
-use ardup_gpu::sim::tasks::{resolve, Split};
+use ardup_gpu::sim::tasks::{resolve, Split, TaskId};
 use std::path::Path;
 
 // End to end on one generated pick-and-place (put-block-in-bowl, 32 px to stay fast in debug):
@@ -123,4 +123,38 @@ fn batch_labels_equal_single_labels() {
     let other = Clip::from_episode(Path::new("mem"), &small[0]).unwrap();
     let err = label_batch(&mut lab, &[&clips[0], &other], &cfg).unwrap_err();
     assert!(err.to_string().contains("share a shape"), "{err}");
+}
+
+/// `label --out DIR` writes the masks and region images there, not beside the episodes (a
+/// read-only dataset can be labelled).
+#[test]
+fn label_writes_into_out_instead_of_the_dataset() {
+    use ardup_gpu::sim::dataset::{collect, CollectSpec};
+    let data = common::Scratch::dir("labels-out-data");
+    let out = common::Scratch::dir("labels-out-masks");
+    let spec = CollectSpec {
+        suite: "block-insertion",
+        tasks: vec![TaskId::parse("block-insertion").unwrap()],
+        split: Split::Train,
+        instances: 1,
+        seed: 0,
+        size: 32,
+        rules: Rules::Strict,
+        out: &data,
+    };
+    let index = collect(&spec, &mut |_| {}).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+        .args([
+            "label",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stem = index.files[0].trim_end_matches(".safetensors");
+    assert!(out.join(format!("{stem}.mask.png")).is_file());
+    assert!(out.join(format!("{stem}.active.png")).is_file());
+    assert!(!data.join(format!("{stem}.mask.png")).exists());
 }

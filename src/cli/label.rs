@@ -30,6 +30,10 @@ pub struct LabelArgs {
     /// Write Fig. 5-style pictures (`<stem>.viz.png`) here.
     #[arg(long)]
     pub viz: Option<PathBuf>,
+    /// Write `<stem>.active.png` and `<stem>.mask.png` here instead of beside each episode
+    /// (for a read-only dataset); created if missing.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Compare with each episode's `active_mask`.
     #[arg(long)]
     pub score: bool,
@@ -51,7 +55,7 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
             args.dataset.display()
         );
     }
-    if let Some(v) = &args.viz {
+    for v in args.viz.iter().chain(&args.out) {
         std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
     }
     let gpu = args.gpu.open()?;
@@ -173,13 +177,13 @@ fn label_imported(
 fn write_outputs(input: &LabelInput, l: &Labelled, args: &LabelArgs) -> anyhow::Result<()> {
     let (clip, p) = (&input.clip, input.path.as_path());
     io::write_png_rgb(
-        &io::output_path(p, None, "active.png"),
+        &io::output_path(p, args.out.as_deref(), "active.png"),
         clip.w,
         clip.h,
         io::active_image(clip, &l.mask),
     )?;
     io::write_png_mask(
-        &io::output_path(p, None, "mask.png"),
+        &io::output_path(p, args.out.as_deref(), "mask.png"),
         clip.w,
         clip.h,
         &l.mask,
