@@ -552,3 +552,25 @@ fn vae_exports_a_diffusers_folder() {
     let again = cli(&["vae", "export-diffusers", "--out", out.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
 }
+
+/// vae decode of a latent with the wrong channel count says so in the file's terms.
+#[test]
+fn vae_decode_names_a_channel_mismatch() {
+    let root = scratch("decode-channels");
+    let l3 = root.join("l3.safetensors");
+    write_latent_file(&l3, &[("latent", vec![1, 3, 16, 16])]);
+    let png = root.join("x.png");
+    let o = cli(&[
+        "vae",
+        "decode",
+        l3.to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("the latent has 3 channels where the VAE"),
+        "{err}"
+    );
+    assert!(!png.exists());
+}

@@ -94,6 +94,12 @@ fn config_helpers_read_typed_values_and_name_missing_keys() {
         vae.require_arch(&["autoencoder_kl"]).expect("arch"),
         "autoencoder_kl"
     );
+    // The wrong component is named as such.
+    let e = err_text(vae.require_arch(&["latent_idm"]));
+    assert!(
+        e.contains("holds `autoencoder_kl` weights, where `latent_idm` weights are expected"),
+        "{e}"
+    );
     let cfg = vae.config().expect("config");
     assert_eq!(
         cfg.usize_list("block_out_channels").expect("list"),

@@ -275,12 +275,23 @@ fn decode(a: DecodeArgs) -> anyhow::Result<()> {
         );
     }
     let (image, range01) = match &a.preview {
+        None => {
+            let vae = open_vae(&a.common, &gpu)?;
+            let (c, want) = (latent.shape[1], vae.cfg.latent_channels);
+            if c != want {
+                bail!(
+                    "{}: the latent has {c} channels where the VAE ({}) takes {want}",
+                    a.latent.display(),
+                    a.common.weights.display()
+                );
+            }
+            (vae.decode(&gpu, &latent)?, false)
+        }
         Some(p) => {
             let taesd = Taesd::open(p, dtype(&a.common, &gpu)?)
                 .with_context(|| format!("loading TAESD weights {}", p.display()))?;
             (taesd.decode(&gpu, &latent)?, true)
         }
-        None => (open_vae(&a.common, &gpu)?.decode(&gpu, &latent)?, false),
     };
     image.ensure_finite(|| format!("vae decode of {}: image", a.latent.display()))?;
     write_images(&a.out, &image, range01)?;

@@ -183,9 +183,17 @@ impl WeightFile {
     pub fn require_arch(&self, archs: &[&str]) -> Result<&str> {
         match self.meta.arch.as_deref() {
             Some(a) if archs.contains(&a) => Ok(a),
-            found => Err(self.err(format!(
-                "metadata `arch` is {found:?}, expected one of {archs:?}"
-            ))),
+            found => {
+                let want: Vec<String> = archs.iter().map(|a| format!("`{a}`")).collect();
+                let held = match found {
+                    Some(a) => format!("holds `{a}` weights"),
+                    None => "names no `arch` in its metadata".to_string(),
+                };
+                Err(self.err(format!(
+                    "{held}, where {} weights are expected (is this the right component?)",
+                    want.join(" or ")
+                )))
+            }
         }
     }
 
