@@ -37,13 +37,6 @@ class VAEConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["downsample_factor"] = self.downsample_factor
-        # What diffusers' AutoencoderKL needs besides the fields above, so a diffusers user
-        # does not have to guess (from_dict ignores them; `ardup-gpu vae export-diffusers`
-        # writes the whole config.json).
-        levels = len(self.block_out_channels)
-        d["down_block_types"] = ["DownEncoderBlock2D"] * levels
-        d["up_block_types"] = ["UpDecoderBlock2D"] * levels
-        d["act_fn"] = "silu"
         return d
 
     @classmethod
