@@ -15,6 +15,7 @@ pub mod labels;
 pub mod models;
 pub mod ops;
 pub mod pipeline;
+pub mod shard;
 pub mod sim;
 pub mod tensor;
 

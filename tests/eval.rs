@@ -53,7 +53,8 @@ fn request(root: &Path, suite: &str, variants: Vec<Variant>) -> EvalRequest {
         force: false,
         examples: 1,
         defaults: DefaultConfigs::tiny(),
-        journal: None,
+        journals: Vec::new(),
+        shard: ardup_gpu::shard::Shard::WHOLE,
     }
 }
 
@@ -166,6 +167,7 @@ fn spec(task: TaskId, episodes: usize) -> EpisodeSpec {
         rules: Rules::Cliport,
         first_seed: eval::TEST_SEED,
         episodes,
+        shard: ardup_gpu::shard::Shard::WHOLE,
         noise_seed: 0,
         image_size: 32,
         give_region: true,
@@ -507,7 +509,7 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
     let whole = json_lines(&go(&req).unwrap().rows);
 
     // A first run stopped after 2 of 3 episodes, then the full command again.
-    req.journal = Some(journal.clone());
+    req.journals = vec![journal.clone()];
     req.episodes = 2;
     go(&req).unwrap();
     let text = std::fs::read_to_string(&journal).unwrap();
@@ -573,7 +575,7 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
     let legacy_journal = root.join("legacy.jsonl");
     std::fs::write(&legacy_journal, legacy.join("\n") + "\n").unwrap();
     let mut on_legacy = req.clone();
-    on_legacy.journal = Some(legacy_journal);
+    on_legacy.journals = vec![legacy_journal];
     let e = go(&on_legacy).unwrap_err().to_string();
     assert!(
         e.contains("rules strict in the journal, cliport now"),
@@ -654,7 +656,7 @@ fn oracle_video_journal_lines_do_not_depend_on_sampler_settings() {
         vec![Variant::OracleVideo],
     );
     req.episodes = 1;
-    req.journal = Some(journal.clone());
+    req.journals = vec![journal.clone()];
     go(&req).unwrap();
     let line: Value =
         serde_json::from_str(std::fs::read_to_string(&journal).unwrap().trim()).unwrap();
@@ -697,6 +699,54 @@ fn sampler_errors_name_the_sampler_the_variant_uses() {
     let e = go(&req).unwrap_err().to_string();
     assert!(
         e.contains("no-AR planner sampler") && !e.contains("active-region"),
+        "{e}"
+    );
+}
+
+/// Two shards, each with its own journal, then one run over both journals: it plays nothing
+/// and prints the table of one unsharded run. Journals whose common episodes disagree are
+/// refused naming both.
+#[test]
+fn sharded_journals_together_give_the_unsharded_table() {
+    use ardup_gpu::shard::Shard;
+    let root = scratch("shards");
+    let mut req = request(&root, "put-block-in-bowl-seen-colors", vec![Variant::Ardup]);
+    req.episodes = 3;
+    let whole = json_lines(&go(&req).unwrap().rows);
+    let (a, b) = (root.join("a.jsonl"), root.join("b.jsonl"));
+    for (index, journal, owned) in [(1, &a, 2), (2, &b, 1)] {
+        let mut part = req.clone();
+        part.shard = Shard { index, count: 2 };
+        part.journals = vec![journal.clone()];
+        let out = go(&part).unwrap();
+        assert_eq!(out.rows[0].episodes, owned, "shard {index}/2");
+        let lines = std::fs::read_to_string(journal).unwrap().lines().count();
+        assert_eq!(lines, owned);
+    }
+    let mut merged = req.clone();
+    merged.journals = vec![a.clone(), b.clone()];
+    let all = go(&merged).unwrap();
+    assert_eq!(
+        json_lines(&all.rows),
+        whole,
+        "merged shards = one unsharded run"
+    );
+    assert_eq!((all.timing[0].resumed, all.timing[0].plans), (3, 0));
+
+    // Shard 2's journal also holds an episode of shard 1, with another result.
+    let first = std::fs::read_to_string(&a)
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .to_string();
+    let changed = first.replacen("\"loss_sum\":", "\"loss_sum\":9", 1);
+    assert_ne!(changed, first);
+    let text = std::fs::read_to_string(&b).unwrap() + &changed + "\n";
+    std::fs::write(&b, text).unwrap();
+    let e = go(&merged).unwrap_err().to_string();
+    assert!(
+        e.contains("b.jsonl") && e.contains("a.jsonl") && e.contains("overlapped"),
         "{e}"
     );
 }

@@ -240,7 +240,8 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
         force: false,
         examples: 0,
         defaults: DefaultConfigs::ardup(),
-        journal: None,
+        journals: Vec::new(),
+        shard: ardup_gpu::shard::Shard::WHOLE,
     };
     let outcome =
         eval::run(gpu(), &req, &mut |_| {}, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
@@ -262,6 +263,7 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
         rules: Rules::Strict,
         first_seed: eval::TEST_SEED,
         episodes,
+        shard: ardup_gpu::shard::Shard::WHOLE,
         noise_seed: 0,
         image_size: SIZE,
         give_region: false,

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use ardup_gpu::eval::{self, variant, EvalOutcome, EvalRequest};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
+use ardup_gpu::shard::Shard;
 use ardup_gpu::sim::rules::Rules;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -56,9 +57,16 @@ pub struct EvalArgs {
     pub out: Option<PathBuf>,
     /// Append each finished episode to FILE (JSON lines) and skip the episodes already in it:
     /// a stopped evaluation resumes when the same command runs again. Refused when FILE was
-    /// written with other steps, guidance, seed, batch or weights.
-    #[arg(long, value_name = "FILE")]
-    pub journal: Option<PathBuf>,
+    /// written with other rules, steps, guidance, seed, batch or weights. Repeat the flag to
+    /// read several (the shards of one table): new episodes go to the first.
+    #[arg(long = "journal", value_name = "FILE")]
+    pub journals: Vec<PathBuf>,
+    /// Play only shard I of N (1-based) of every task's episodes, for array jobs: N runs with
+    /// --shard 1/N .. N/N, each with its own --journal, then one run reading all the journals
+    /// plays nothing and prints the whole table.
+    #[arg(long, value_name = "I/N", value_parser = super::shard::parse,
+          default_value = "1/1")]
+    pub shard: Shard,
     /// Replace an existing non-empty --out folder.
     #[arg(long)]
     pub force: bool,
@@ -91,7 +99,8 @@ fn request(args: &EvalArgs, batch: usize) -> anyhow::Result<EvalRequest> {
         force: args.force,
         examples: args.examples,
         defaults: DefaultConfigs::ardup(),
-        journal: args.journal.clone(),
+        journals: args.journals.clone(),
+        shard: args.shard,
     })
 }
 
@@ -102,7 +111,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         args.batch.unwrap_or_else(|| eval::default_batch(&gpu)),
     )?;
     let tasks = ardup_gpu::sim::tasks::resolve(&req.suite)?.0.len();
-    let total = (req.variants.len() * tasks * req.episodes) as u64;
+    let owned = (0..req.episodes).filter(|&k| req.shard.owns(k)).count();
+    let total = (req.variants.len() * tasks * owned) as u64;
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
     bar.set_style(
         ProgressStyle::with_template(
@@ -135,8 +145,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 
 fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
     eprintln!(
-        "adapter {}; rules {}, steps {}, guidance {}, batch {}",
-        outcome.adapter, req.rules, req.opts.steps, req.opts.guidance, req.batch
+        "adapter {}; rules {}, steps {}, guidance {}, batch {}, shard {}",
+        outcome.adapter, req.rules, req.opts.steps, req.opts.guidance, req.batch, req.shard
     );
     for t in &outcome.timing {
         if t.resumed == t.episodes {

@@ -13,6 +13,7 @@ mod label;
 mod plan;
 mod pose;
 mod rules;
+mod shard;
 mod sim;
 mod text;
 mod vae;

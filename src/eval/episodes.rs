@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use super::stats::task_loss;
 use crate::error::Result;
 use crate::pipeline::batch::{SceneInput, ScenePlan};
+use crate::shard::Shard;
 use crate::sim::env::{Action, Env};
 use crate::sim::oracle;
 use crate::sim::render::{Frame, ARM_ID};
@@ -46,6 +47,8 @@ pub struct EpisodeSpec {
     /// Scene seeds are `first_seed..first_seed + episodes`.
     pub first_seed: u64,
     pub episodes: usize,
+    /// The share of the episodes (by index) this process plays; the others are left out.
+    pub shard: Shard,
     /// Seeds the planners' noise; combined with the scene seed and step.
     pub noise_seed: u64,
     pub image_size: usize,
@@ -186,6 +189,10 @@ pub fn run_episodes(
     let mut active: Vec<Slot> = Vec::with_capacity(batch);
     loop {
         while active.len() < batch && next < spec.episodes {
+            if !spec.shard.owns(next) {
+                next += 1;
+                continue;
+            }
             let seed = spec.first_seed + next as u64;
             if let Some(r) = spec.finished.get(&seed).filter(|_| next >= spec.examples) {
                 results[next] = Some(r.clone());

@@ -139,6 +139,86 @@ impl Journal {
     }
 }
 
+/// Several journals read as one record (the shards of one table): episodes are taken from any
+/// of them, new ones appended to the first. Every file is checked against the same settings,
+/// and an episode that two files hold with different results is an error naming both (the
+/// shards overlapped and disagree).
+pub struct JournalSet {
+    journals: Vec<Journal>,
+}
+
+impl JournalSet {
+    pub fn open(paths: &[PathBuf], settings: &BTreeMap<String, JournalSettings>) -> Result<Self> {
+        let journals: Vec<Journal> = paths
+            .iter()
+            .map(|p| Journal::open(p, settings.clone()))
+            .collect::<Result<_>>()?;
+        for (a, ja) in journals.iter().enumerate() {
+            for jb in &journals[a + 1..] {
+                if ja.path == jb.path {
+                    return Err(Error::file(&ja.path, "given twice as --journal"));
+                }
+                for (key, r) in &ja.done {
+                    if jb.done.get(key).is_some_and(|other| !other.replays(r)) {
+                        return Err(Error::file(
+                            &jb.path,
+                            format!(
+                                "{} {} seed {} is also in {} with another result: the shards \
+                                 overlapped and disagree (other settings or adapters?)",
+                                key.0,
+                                key.1,
+                                key.2,
+                                ja.path.display()
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(JournalSet { journals })
+    }
+
+    pub fn paths(&self) -> Vec<&Path> {
+        self.journals.iter().map(|j| j.path.as_path()).collect()
+    }
+
+    /// Episodes of (variant, task) finished in any of the journals, by scene seed.
+    pub fn finished(&self, variant: &str, task: &str) -> BTreeMap<u64, EpisodeResult> {
+        let mut out = BTreeMap::new();
+        for j in self.journals.iter().rev() {
+            out.extend(j.finished(variant, task));
+        }
+        out
+    }
+
+    pub fn get(&self, variant: &str, task: &str, seed: u64) -> Option<&EpisodeResult> {
+        self.journals
+            .iter()
+            .find_map(|j| j.get(variant, task, seed))
+    }
+
+    /// Distinct episodes over all the journals.
+    pub fn len(&self) -> usize {
+        let mut keys = std::collections::BTreeSet::new();
+        for j in &self.journals {
+            keys.extend(j.done.keys());
+        }
+        keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends to the first journal.
+    pub fn append(&mut self, variant: &str, task: &str, result: &EpisodeResult) -> Result<()> {
+        match self.journals.first_mut() {
+            Some(j) => j.append(variant, task, result),
+            None => Err(Error::Invalid("no journal to append to".into())),
+        }
+    }
+}
+
 /// A kill can leave the last line without its newline: that episode is played again, so the
 /// partial line is cut off the file.
 fn drop_cut_line(path: &Path) -> Result<()> {

@@ -13,7 +13,7 @@ use super::cputime::process_cpu_s;
 use super::demo_video::DemoVideoPlanner;
 use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePlanner, StepPlan};
 use super::examples::{write_gif, ExampleImages};
-use super::journal::{file_fingerprint, Journal, JournalSettings};
+use super::journal::{file_fingerprint, JournalSet, JournalSettings};
 use super::report::{short_task, Row, ALL};
 use super::variant::Variant;
 use crate::error::{Error, Result};
@@ -54,8 +54,11 @@ pub struct EvalRequest {
     /// Episodes per (variant, task) whose first plan becomes a GIF under `--out`.
     pub examples: usize,
     pub defaults: DefaultConfigs,
-    /// Episode journal: finished episodes are appended; those already in it are not replayed.
-    pub journal: Option<PathBuf>,
+    /// Episode journals: finished episodes are appended to the first; those already in any of
+    /// them are not replayed (the shards of one table read together).
+    pub journals: Vec<PathBuf>,
+    /// The share of every (variant, task)'s episodes this run plays.
+    pub shard: crate::shard::Shard,
 }
 
 /// Speed of one variant: graph building once, then the episodes.
@@ -290,19 +293,21 @@ pub fn run(
     }
     validate_samplers(&opts, &samplers)?;
 
-    let mut journal = req
-        .journal
-        .as_ref()
-        .map(|p| Journal::open(p, journal_settings(req, models.image_size)?))
-        .transpose()?;
-    if let (Some(path), Some(j)) = (&req.journal, &journal) {
-        if !j.is_empty() {
-            log(&format!(
-                "journal {}: {} finished episodes found, resuming",
-                path.display(),
-                j.len()
-            ));
-        }
+    let mut journal = if req.journals.is_empty() {
+        None
+    } else {
+        Some(JournalSet::open(
+            &req.journals,
+            &journal_settings(req, models.image_size)?,
+        )?)
+    };
+    if let Some(j) = journal.as_ref().filter(|j| !j.is_empty()) {
+        let names: Vec<String> = j.paths().iter().map(|p| p.display().to_string()).collect();
+        log(&format!(
+            "journal {}: {} finished episodes found, resuming",
+            names.join(", "),
+            j.len()
+        ));
     }
 
     let mut rows = Vec::new();
@@ -345,6 +350,7 @@ pub fn run(
                 rules: req.rules,
                 first_seed: TEST_SEED,
                 episodes: req.episodes,
+                shard: req.shard,
                 noise_seed: opts.seed,
                 image_size: models.image_size,
                 give_region: variant == Variant::GtAr,
@@ -527,6 +533,7 @@ fn write_outputs(
         "suite": req.suite,
         "rules": req.rules,
         "episodes": req.episodes,
+        "shard": req.shard.to_string(),
         "first_seed": TEST_SEED,
         "variants": req.variants.iter().map(|v| v.name()).collect::<Vec<_>>(),
         "steps": req.opts.steps,
