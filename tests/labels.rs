@@ -126,7 +126,7 @@ fn batch_labels_equal_single_labels() {
 }
 
 /// `label --out DIR` writes the masks and region images there, not beside the episodes (a
-/// read-only dataset can be labelled).
+/// read-only dataset can be labelled); `--shard I/N` labels a disjoint share of the clips.
 #[test]
 fn label_writes_into_out_instead_of_the_dataset() {
     use ardup_gpu::sim::dataset::{collect, CollectSpec};
@@ -136,25 +136,36 @@ fn label_writes_into_out_instead_of_the_dataset() {
         suite: "block-insertion",
         tasks: vec![TaskId::parse("block-insertion").unwrap()],
         split: Split::Train,
-        instances: 1,
+        instances: 2,
         seed: 0,
         size: 32,
         rules: Rules::Strict,
+        shard: ardup_gpu::shard::Shard::WHOLE,
         out: &data,
     };
     let index = collect(&spec, &mut |_| {}).unwrap();
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
-        .args([
-            "label",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let stem = index.files[0].trim_end_matches(".safetensors");
-    assert!(out.join(format!("{stem}.mask.png")).is_file());
-    assert!(out.join(format!("{stem}.active.png")).is_file());
-    assert!(!data.join(format!("{stem}.mask.png")).exists());
+    let mask = |stem: &str| out.join(format!("{stem}.mask.png"));
+    let stems: Vec<&str> = index
+        .files
+        .iter()
+        .map(|f| f.trim_end_matches(".safetensors"))
+        .collect();
+    for (shard, done) in [("1/2", [true, false]), ("2/2", [true, true])] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+            .args([
+                "label",
+                data.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .args(["--shard", shard])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for (stem, want) in stems.iter().zip(done) {
+            assert_eq!(mask(stem).is_file(), want, "after shard {shard}: {stem}");
+        }
+    }
+    assert!(out.join(format!("{}.active.png", stems[0])).is_file());
+    assert!(!data.join(format!("{}.mask.png", stems[0])).exists());
 }

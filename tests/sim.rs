@@ -70,6 +70,7 @@ fn collect_into(dir: &std::path::Path, suite: &str, instances: usize) -> dataset
         seed: 3,
         size: 32,
         rules: Rules::Cliport,
+        shard: ardup_gpu::shard::Shard::WHOLE,
         out: dir,
     };
     dataset::collect(&spec, &mut |_| {}).unwrap()
@@ -636,6 +637,7 @@ fn a_failed_collection_leaves_nothing_half_written() {
         seed: 0,
         size: 16,
         rules: Rules::Cliport,
+        shard: ardup_gpu::shard::Shard::WHOLE,
         out: &dir,
     };
     let err = dataset::collect(&spec, &mut |_| {})
@@ -654,4 +656,54 @@ fn a_failed_collection_leaves_nothing_half_written() {
         vec!["block-insertion-s000001-p00.safetensors"],
         "{left:?}"
     );
+}
+
+/// `sim collect --shard I/N` on N machines, then `sim merge`: the same files, byte for byte,
+/// as one unsharded collection (index.json included); an incomplete set of shards is refused.
+#[test]
+fn sharded_collection_merges_into_the_unsharded_dataset() {
+    use ardup_gpu::shard::Shard;
+    let whole = tmp_dir("shard-whole");
+    collect_into(&whole, "train", 7);
+    let parts: Vec<common::Scratch> = (1..=3).map(|i| tmp_dir(&format!("shard-{i}"))).collect();
+    for (i, dir) in parts.iter().enumerate() {
+        let (tasks, split) = resolve("train").unwrap();
+        let spec = CollectSpec {
+            suite: "train",
+            tasks,
+            split,
+            instances: 7,
+            seed: 3,
+            size: 32,
+            rules: Rules::Cliport,
+            shard: Shard {
+                index: i + 1,
+                count: 3,
+            },
+            out: dir,
+        };
+        let ix = dataset::collect(&spec, &mut |_| {}).unwrap();
+        assert_eq!(ix.instances, [3, 2, 2][i]);
+    }
+    let merged = tmp_dir("shard-merged");
+    let dirs: Vec<std::path::PathBuf> = parts.iter().rev().map(|d| d.to_path_buf()).collect();
+    dataset::merge(&dirs, &merged).unwrap();
+    let names = |d: &std::path::Path| {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names(&merged), names(&whole));
+    for n in names(&whole) {
+        let same =
+            std::fs::read(whole.join(&n)).unwrap() == std::fs::read(merged.join(&n)).unwrap();
+        assert!(same, "{n} differs from the unsharded collection");
+    }
+    let e = dataset::merge(&dirs[..2], &tmp_dir("shard-partial"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is missing"), "{e}");
 }

@@ -30,6 +30,10 @@ pub struct LabelArgs {
     /// Write Fig. 5-style pictures (`<stem>.viz.png`) here.
     #[arg(long)]
     pub viz: Option<PathBuf>,
+    /// Label only shard I of N (1-based) of the clips (in file-name order), for array jobs;
+    /// the shards write beside their clips (or into --out) as an unsharded run does.
+    #[arg(long, value_name = "I/N", value_parser = super::shard::parse, default_value = "1/1")]
+    pub shard: ardup_gpu::shard::Shard,
     /// Write `<stem>.active.png` and `<stem>.mask.png` here instead of beside each episode
     /// (for a read-only dataset); created if missing.
     #[arg(long)]
@@ -48,7 +52,12 @@ pub fn run(args: LabelArgs) -> anyhow::Result<()> {
     if args.grid == 0 || args.tau.is_nan() || args.tau < 0.0 {
         bail!("--grid must be > 0 and --tau >= 0");
     }
-    let files = io::episode_files(&args.dataset)?;
+    let files: Vec<PathBuf> = io::episode_files(&args.dataset)?
+        .into_iter()
+        .enumerate()
+        .filter(|(k, _)| args.shard.owns(*k))
+        .map(|(_, f)| f)
+        .collect();
     if files.is_empty() {
         bail!(
             "no episode files (*.safetensors) in {}",

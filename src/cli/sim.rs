@@ -20,6 +20,9 @@ pub struct SimArgs {
 pub enum SimCommand {
     /// Oracle demonstrations to episode files (one per pick-and-place) plus index.json.
     Collect(CollectArgs),
+    /// Merge the folders of every `sim collect --shard I/N` into one dataset, identical to an
+    /// unsharded collection.
+    Merge(MergeArgs),
     /// Render one scene (the initial observation) to a PNG.
     Show(ShowArgs),
     /// Animate an episode file as a GIF.
@@ -56,6 +59,22 @@ pub struct CollectArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
+    /// Collect only shard I of N (1-based) of the instances, for array jobs; `sim merge`
+    /// then joins the shard folders.
+    #[arg(long, value_name = "I/N", value_parser = super::shard::parse, default_value = "1/1")]
+    pub shard: ardup_gpu::shard::Shard,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Write into an existing non-empty folder (old episode files there are removed first).
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct MergeArgs {
+    /// The shard folders (each with its index.json), in any order.
+    #[arg(required = true, num_args = 1..)]
+    pub shards: Vec<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
     /// Write into an existing non-empty folder (old episode files there are removed first).
@@ -126,6 +145,7 @@ pub struct EvalArgs {
 pub fn run(args: SimArgs) -> anyhow::Result<()> {
     match args.command {
         SimCommand::Collect(a) => collect(a),
+        SimCommand::Merge(a) => merge(a),
         SimCommand::Show(a) => show(a),
         SimCommand::Replay(a) => replay(a),
         SimCommand::Eval(a) => eval(a),
@@ -224,6 +244,7 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
         seed: a.seed,
         size: a.size,
         rules: a.rules,
+        shard: a.shard,
         out: &a.out,
     };
     let start = std::time::Instant::now();
@@ -266,6 +287,20 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
         a.size,
         a.size,
         a.out.display()
+    );
+    Ok(())
+}
+
+fn merge(a: MergeArgs) -> anyhow::Result<()> {
+    prepare_out(&a.out, a.force)?;
+    let index = dataset::merge(&a.shards, &a.out)
+        .with_context(|| format!("merging {} shards into {}", a.shards.len(), a.out.display()))?;
+    println!(
+        "{} shards -> {} instances, {} episode files; index at {}",
+        a.shards.len(),
+        index.instances,
+        index.episodes,
+        a.out.join("index.json").display()
     );
     Ok(())
 }

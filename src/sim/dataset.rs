@@ -19,6 +19,7 @@ use super::render::{Frame, ARM_ID};
 use super::rules::Rules;
 use super::tasks::{Split, TaskId};
 use crate::error::{Error, Result};
+use crate::shard::Shard;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -378,6 +379,10 @@ pub struct Index {
     pub tasks: Vec<TaskCount>,
     pub action_stats: ActionStats,
     pub files: Vec<String>,
+    /// Set in a shard's index (`sim collect --shard`); `sim merge` of all shards gives the
+    /// unsharded index, without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
 pub struct CollectSpec<'a> {
@@ -388,6 +393,8 @@ pub struct CollectSpec<'a> {
     pub seed: u64,
     pub size: usize,
     pub rules: Rules,
+    /// The instances (by index) this run collects.
+    pub shard: Shard,
     pub out: &'a Path,
 }
 
@@ -422,7 +429,7 @@ fn collect_into(
         })
         .collect();
     let mut stats = StatsAcc::default();
-    for i in 0..spec.instances {
+    for i in (0..spec.instances).filter(|&i| spec.shard.owns(i)) {
         let ti = i % spec.tasks.len();
         let seed = spec.seed + i as u64;
         let (eps, reward) = demonstrate(spec.tasks[ti], spec.split, seed, spec.size, spec.rules)?;
@@ -448,14 +455,145 @@ fn collect_into(
         seed: spec.seed,
         rules: spec.rules,
         size: spec.size,
-        instances: spec.instances,
+        instances: counts.iter().map(|c| c.instances).sum(),
         episodes: files.len(),
         rejected: counts.iter().map(|c| c.rejected).sum(),
         tasks: counts,
         action_stats: stats.finish(),
         files: files.clone(),
+        shard: (!spec.shard.is_whole()).then_some(spec.shard),
     };
     let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
     write_atomic(&spec.out.join("index.json"), json.as_bytes())?;
+    Ok(index)
+}
+
+/// Reads a dataset folder's `index.json`.
+pub fn read_index(dir: &Path) -> Result<Index> {
+    let path = dir.join("index.json");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| Error::file(&path, format!("cannot read: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| Error::file(&path, format!("not a dataset index: {e}")))
+}
+
+/// Merges the folders of every shard of one `sim collect` (`--shard 1/N` .. `N/N`, same
+/// suite, split, seed, size and rules) into `out`: the episode files copied, and one index,
+/// byte for byte the one an unsharded run writes (files and action statistics in instance
+/// order). `out` must exist and be empty of episode files.
+pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Index> {
+    let indexes: Vec<Index> = shards
+        .iter()
+        .map(|d| read_index(d))
+        .collect::<Result<_>>()?;
+    let first = indexes
+        .first()
+        .ok_or_else(|| Error::Invalid("sim merge: no shard folders given".into()))?;
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut seen = vec![false; count];
+    for (dir, ix) in shards.iter().zip(&indexes) {
+        let same = ix.suite == first.suite
+            && ix.split == first.split
+            && ix.seed == first.seed
+            && ix.size == first.size
+            && ix.rules == first.rules
+            && ix
+                .tasks
+                .iter()
+                .map(|t| &t.task)
+                .eq(first.tasks.iter().map(|t| &t.task));
+        if !same {
+            return Err(Error::file(
+                dir,
+                format!(
+                    "a shard of another collection (suite {} split {} seed {} size {} rules {}, \
+                     against {} {} {} {} {} in {})",
+                    ix.suite,
+                    ix.split,
+                    ix.seed,
+                    ix.size,
+                    ix.rules,
+                    first.suite,
+                    first.split,
+                    first.seed,
+                    first.size,
+                    first.rules,
+                    shards[0].display()
+                ),
+            ));
+        }
+        let s = ix.shard.ok_or_else(|| {
+            Error::file(
+                dir,
+                "not a shard (its index names no --shard); nothing to merge",
+            )
+        })?;
+        if s.count != count || seen[s.index - 1] {
+            return Err(Error::file(
+                dir,
+                format!("shard {s} given twice or of another split than {count} shards"),
+            ));
+        }
+        seen[s.index - 1] = true;
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(Error::Invalid(format!(
+            "sim merge: shard {}/{count} is missing",
+            missing + 1
+        )));
+    }
+    // Instance order: seeds are `seed + instance`, steps in order within an instance.
+    let mut files: Vec<(u64, usize, String, &Path)> = Vec::new();
+    for (dir, ix) in shards.iter().zip(&indexes) {
+        for f in &ix.files {
+            let ep = Episode::load(&dir.join(f))?;
+            files.push((ep.meta.seed, ep.meta.step, f.clone(), dir.as_path()));
+        }
+    }
+    files.sort();
+    let mut stats = StatsAcc::default();
+    for (_, _, name, dir) in &files {
+        let ep = Episode::load(&dir.join(name))?;
+        ep.actions.iter().for_each(|a| stats.add(a));
+        let to = out.join(name);
+        std::fs::copy(dir.join(name), &to)
+            .map_err(|e| Error::file(&to, format!("cannot copy: {e}")))?;
+    }
+    let tasks = first
+        .tasks
+        .iter()
+        .map(|t| {
+            let of = |f: fn(&TaskCount) -> usize| -> usize {
+                indexes
+                    .iter()
+                    .flat_map(|ix| ix.tasks.iter().filter(|u| u.task == t.task))
+                    .map(f)
+                    .sum()
+            };
+            TaskCount {
+                task: t.task.clone(),
+                instances: of(|u| u.instances),
+                episodes: of(|u| u.episodes),
+                rejected: of(|u| u.rejected),
+            }
+        })
+        .collect::<Vec<_>>();
+    let index = Index {
+        format: first.format.clone(),
+        version: first.version,
+        suite: first.suite.clone(),
+        split: first.split.clone(),
+        seed: first.seed,
+        rules: first.rules,
+        size: first.size,
+        instances: indexes.iter().map(|ix| ix.instances).sum(),
+        episodes: files.len(),
+        rejected: indexes.iter().map(|ix| ix.rejected).sum(),
+        tasks,
+        action_stats: stats.finish(),
+        files: files.into_iter().map(|f| f.2).collect(),
+        shard: None,
+    };
+    let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
+    write_atomic(&out.join("index.json"), json.as_bytes())?;
     Ok(index)
 }
