@@ -750,3 +750,23 @@ fn sharded_journals_together_give_the_unsharded_table() {
         "{e}"
     );
 }
+
+/// A batch wider than the episodes is capped at them (it would plan padding), and the journal
+/// records the batch used.
+#[test]
+fn the_batch_is_capped_at_the_episodes() {
+    let root = scratch("batch-cap");
+    let journal = root.join("j.jsonl");
+    let mut req = request(
+        &root,
+        "put-block-in-bowl-seen-colors",
+        vec![Variant::OracleVideo],
+    );
+    req.episodes = 1;
+    req.batch = 200;
+    req.journals = vec![journal.clone()];
+    go(&req).unwrap();
+    let line: Value =
+        serde_json::from_str(std::fs::read_to_string(&journal).unwrap().trim()).unwrap();
+    assert_eq!(line["settings"]["batch"], 1);
+}

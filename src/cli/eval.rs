@@ -37,8 +37,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true,
           value_parser = super::bounds::real(0.0, super::bounds::MAX_GUIDANCE))]
     pub guidance: f64,
-    /// Scenes planned together in one call (one submit per DDIM loop for all of them).
-    /// Default: 1 on lavapipe (fastest there), 8 on a hardware GPU.
+    /// Scenes planned together in one call (one submit per DDIM loop for all of them), at
+    /// most the episodes per task (the journal records the batch used). Default: 1 on
+    /// lavapipe (fastest there), 8 on a hardware GPU.
     #[arg(long, allow_negative_numbers = true, value_parser = super::bounds::count(1, super::bounds::MAX_BATCH))]
     pub batch: Option<usize>,
     /// Noise seed of the planners (scene seeds are fixed, see --episodes).

@@ -254,6 +254,12 @@ pub fn run(
     progress: &mut dyn FnMut(usize),
 ) -> Result<EvalOutcome> {
     check_request(req)?;
+    // A batch wider than a task's episodes would only plan padding. Capped at the episodes,
+    // not at a shard's share, so every shard of one table records the same batch.
+    let req = &EvalRequest {
+        batch: req.batch.min(req.episodes),
+        ..req.clone()
+    };
     let (tasks, split) = resolve(&req.suite)?;
     let out = req
         .out
