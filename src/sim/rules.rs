@@ -139,7 +139,7 @@ pub fn rule_table() -> Vec<RuleLine> {
         line("Pack Pair", "budget", "20", "packing_boxes_pairs.py:17", "20", "targets + 1", SAME),
         line("stack-block-pyramid-seq", "goal met", "pose within 1 cm xy, 15 degrees (symmetry 90)", "task.py:30-31,254-270; stack_block_pyramid_seq.py:44", "pose within 1 cm xy, 15 degrees modulo the shape's symmetry", "1.5 cm, resting height within 6 mm, 15 degrees", SAME),
         line("stack-block-pyramid-seq", "budget", "12", "stack_block_pyramid_seq.py:15", "12", "7", SAME),
-        line("towers-of-hanoi-seq", "goal met", "pose within 1 cm xy, no yaw (symmetry 0)", "towers_of_hanoi_seq.py:33", "pose within 1 cm xy", "1.2 cm, resting height within 6 mm", SAME),
+        line("towers-of-hanoi-seq", "goal met", "pose within 1 cm xy, no yaw (symmetry 0)", "towers_of_hanoi_seq.py:72", "pose within 1 cm xy", "1.2 cm, resting height within 6 mm", SAME),
         line("towers-of-hanoi-seq", "budget", "14", "towers_of_hanoi_seq.py:15", "14", "8", SAME),
         line("assembling-kits-seq", "goal met", "pose within 1 cm, 15 degrees (per-shape symmetry)", "assembling_kits_seq.py:135,143", "pose within 1 cm xy, 15 degrees modulo the shape's symmetry", "1.2 cm, resting height within 6 mm, 15 degrees", SAME),
         line("assembling-kits-seq", "scene", "5 objects", "assembling_kits_seq.py:59", "3 objects", "same", SMALL_TABLE),
