@@ -661,7 +661,8 @@ fn oracle_video_journal_lines_do_not_depend_on_sampler_settings() {
     let line: Value =
         serde_json::from_str(std::fs::read_to_string(&journal).unwrap().trim()).unwrap();
     assert!(line["settings"].get("steps").is_none(), "{line}");
-    assert_eq!(line["settings"]["batch"], 2, "{line}");
+    // Batch 2 over one episode is capped at 1 (the_batch_is_capped_at_the_episodes).
+    assert_eq!(line["settings"]["batch"], 1, "{line}");
 
     let mut other = req.clone();
     other.opts.steps = 7;
