@@ -6,10 +6,7 @@
 /// Counts: an integer in `min..=max`.
 pub fn count(min: usize, max: usize) -> impl Fn(&str) -> Result<usize, String> + Clone {
     move |s: &str| {
-        let v: i128 = s
-            .trim()
-            .parse()
-            .map_err(|_| format!("{s:?} is not a whole number"))?;
+        let v = whole(s)?;
         if v < min as i128 {
             return Err(format!("must be at least {min}, got {v}"));
         }
@@ -24,12 +21,16 @@ pub fn count(min: usize, max: usize) -> impl Fn(&str) -> Result<usize, String> +
 
 /// Seeds: any integer from 0 to u64::MAX.
 pub fn seed(s: &str) -> Result<u64, String> {
-    let v: i128 = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("{s:?} is not a whole number"))?;
+    let v = whole(s)?;
     u64::try_from(v)
         .map_err(|_| format!("a seed is a whole number from 0 to {}, got {v}", u64::MAX))
+}
+
+/// Any integer, wide enough that negative and huge values reach the bound checks.
+fn whole(s: &str) -> Result<i128, String> {
+    s.trim()
+        .parse()
+        .map_err(|_| format!("{s:?} is not a whole number"))
 }
 
 /// Real values: finite and in `min..=max`.
