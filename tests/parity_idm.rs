@@ -159,3 +159,39 @@ fn pose_target_idm_plans_the_same_actions_as_pytorch() {
     assert!((other.data[0] - actions.data[0] - start[0]).abs() < 1e-5);
     assert_eq!(other.data[7..], actions.data[7..]);
 }
+
+/// Keypoints (spatial soft-argmax on stage 0) and a suction logit, on an odd 7x9 latent: the
+/// network's outputs, its keypoints and the planned actions (suction exactly 0 or 1) against
+/// PyTorch.
+#[test]
+fn keypoint_idm_with_suction_logit_matches_pytorch() {
+    use ardup_gpu::models::idm::SuctionOutput;
+    let g = gpu();
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/idm_keypoints");
+    let idm = LatentIdm::open(g, format!("{dir}/weights.safetensors"), DType::F32).unwrap();
+    assert_eq!(idm.config.keypoints, 5);
+    assert_eq!(idm.config.suction, SuctionOutput::Logit);
+    let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
+    let clip = io.tensor("input.clip").unwrap();
+    let start: ToolPose = io
+        .tensor("input.start_pose")
+        .unwrap()
+        .data
+        .try_into()
+        .unwrap();
+    let (norm, _) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
+    let want_norm = io.tensor("output.action_norm").unwrap();
+    let (abs, rel) = errors(&norm, &want_norm);
+    eprintln!("keypoint idm f32: action_norm max abs {abs:.3e} rel {rel:.3e}");
+    assert_close(&norm, &want_norm, 1e-4, 1e-3, "action_norm");
+    let actions = idm.plan_actions(g, &clip, &start).unwrap();
+    let want = io.tensor("output.actions").unwrap();
+    assert_close(&actions, &want, 1e-4, 1e-3, "actions");
+    let suction: Vec<f32> = actions.data.chunks(7).map(|a| a[6]).collect();
+    assert!(suction.iter().all(|&s| s == 0.0 || s == 1.0), "{suction:?}");
+    // The logits straddle 0 in this fixture, so both commands occur.
+    assert!(
+        suction.contains(&0.0) && suction.contains(&1.0),
+        "{suction:?}"
+    );
+}

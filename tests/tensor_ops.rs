@@ -670,3 +670,56 @@ fn bad_shapes_through_the_graph_are_errors_not_panics() {
     .unwrap_err();
     has(&err.to_string(), &["slice", "1..4"]);
 }
+
+#[test]
+fn spatial_soft_argmax_matches_its_reference_and_finds_peaks() {
+    use ardup_gpu::ops::keypoints::SpatialSoftArgmax;
+    let mut rng = Rng::new(31);
+    // Odd sizes, one pixel, maps longer than a workgroup (65, 300 positions), many rows.
+    let mut shapes = vec![
+        vec![1, 1, 1, 1],
+        vec![2, 3, 5, 7],
+        vec![1, 1, 13, 5],
+        vec![3, 2, 16, 16],
+        vec![1, 4, 20, 15],
+        vec![70, 1, 1, 3],
+    ];
+    shapes.push(random_shape(&mut rng, 4, 9));
+    for dtype in dtypes() {
+        for s in &shapes {
+            // Logits up to +-40: the max subtraction must keep exp finite.
+            let x = HostTensor::random(s.clone(), rng.next_u64(), 40.0);
+            let tol = if dtype == DType::F16 { 2e-3 } else { 2e-5 };
+            check_op(
+                SpatialSoftArgmax,
+                &[x],
+                dtype,
+                tol,
+                0.0,
+                &format!("soft argmax {s:?}"),
+            );
+        }
+    }
+    // A sharp peak at (row 2, column 4) of a 5x7 map reads as that pixel's centre; a flat map
+    // as the middle.
+    let (h, w) = (5usize, 7usize);
+    let mut data = vec![0.0; 2 * h * w];
+    data[2 * w + 4] = 60.0;
+    let x = HostTensor::new([1, 2, h, w], data).unwrap();
+    let g = gpu();
+    let t = Tensor::upload(g, &x, DType::F32).unwrap();
+    let got = ops::run(g, SpatialSoftArgmax, &[&t]).unwrap()[0]
+        .download(g)
+        .unwrap();
+    let want = [9.0 / 7.0 - 1.0, 5.0 / 5.0 - 1.0, 0.0, 0.0];
+    for (a, b) in got.data.iter().zip(want) {
+        assert!((a - b).abs() < 1e-5, "{:?} vs {want:?}", got.data);
+    }
+    for bad in [vec![2, 3, 4], vec![1, 0, 3, 3]] {
+        let err = SpatialSoftArgmax
+            .infer(&[TensorDesc::new(bad.clone(), DType::F32)])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("[B, K, H, W]"), "{bad:?}: {err}");
+    }
+}

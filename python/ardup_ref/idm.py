@@ -10,8 +10,14 @@ layer" (models.md section 5); this is our concrete, config-driven version:
                           channels[s-1] != channels[s])
   stages.{s}.down         Conv2d 3x3 stride 2, pad 1 (not after the last stage)
   norm_out        GN, then SiLU
-  head            Linear(channels[-1] * h * w, action_dim), on the C-major
-                  flatten of [N, C, h, w] (index c*h*w + y*w + x)
+  keypoints       (config `keypoints` K > 0) on stage 0's full-resolution features, before
+                  its `down`: `kp_norm` GN -> SiLU -> `kp_conv` 1x1 conv to K maps ->
+                  spatial soft-argmax: per map, softmax over the H*W positions and the
+                  expected (x, y), each in [-1, 1] (pixel centres, x along W), as
+                  [x_0, y_0, x_1, y_1, ...]. Positions come out sub-pixel, where the
+                  flatten of the 4x4 map below quantises them to a quarter of the frame.
+  head            Linear(channels[-1] * h * w [+ 2K], action_dim), on the C-major
+                  flatten of [N, C, h, w] (index c*h*w + y*w + x), then the keypoints
 
 Input: z [B, 2, C, H, W] (frames t, t+1 in the clip layout), concatenated on
 channels in frame order. Output: the *normalised* target; `denormalize`
@@ -25,6 +31,10 @@ config (and so in the weights' metadata).
            A plan's actions are the differences of consecutive poses, the
            first from the robot's pose at x0 (which a robot knows), so the tip
            lands where each frame shows it and errors do not accumulate.
+
+`suction` says what the last output is: "regress" (the normalised suction command, MSE) or
+"logit" (a pose target's suction as a classification: the logit of "on", trained with binary
+cross-entropy and read as on when > 0, so a plan's suction is exactly 0 or 1).
 """
 
 from __future__ import annotations
@@ -52,6 +62,8 @@ class IDMConfig:
     action_mean: list = field(default_factory=lambda: [0.0] * 7)
     action_std: list = field(default_factory=lambda: [1.0] * 7)
     target: str = "delta"  # "delta" | "pose", see the module docs
+    keypoints: int = 0  # spatial soft-argmax keypoints on stage 0's features (0: none)
+    suction: str = "regress"  # "regress" | "logit", see the module docs
 
     @property
     def out_size(self):
@@ -68,6 +80,18 @@ class IDMConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "IDMConfig":
         return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+def spatial_soft_argmax(maps):
+    """[B, K, H, W] -> [B, 2K]: per map, the softmax-weighted mean pixel centre (x, y), each
+    in [-1, 1] (x along W), interleaved [x_0, y_0, x_1, y_1, ...]."""
+    b, k, h, w = maps.shape
+    p = torch.softmax(maps.float().reshape(b, k, h * w), dim=-1).reshape(b, k, h, w)
+    xs = (torch.arange(w, dtype=p.dtype, device=p.device) * 2 + 1) / w - 1
+    ys = (torch.arange(h, dtype=p.dtype, device=p.device) * 2 + 1) / h - 1
+    ex = (p.sum(2) * xs).sum(-1)
+    ey = (p.sum(3) * ys).sum(-1)
+    return torch.stack([ex, ey], dim=-1).reshape(b, 2 * k).to(maps.dtype)
 
 
 class IDMResBlock(nn.Module):
@@ -110,7 +134,15 @@ class LatentIDM(nn.Module):
             prev = c
         self.norm_out = nn.GroupNorm(cfg.norm_groups, ch[-1], eps=cfg.norm_eps)
         h, w = cfg.out_size
-        self.head = nn.Linear(ch[-1] * h * w, cfg.action_dim)
+        k = cfg.keypoints
+        if k:
+            self.kp_norm = nn.GroupNorm(cfg.norm_groups, ch[0], eps=cfg.norm_eps)
+            self.kp_conv = nn.Conv2d(ch[0], k, 1)
+        self.head = nn.Linear(ch[-1] * h * w + 2 * k, cfg.action_dim)
+        if cfg.suction not in ("regress", "logit"):
+            raise ValueError(f"IDM suction {cfg.suction!r}: expected 'regress' or 'logit'")
+        if cfg.suction == "logit" and cfg.target != "pose":
+            raise ValueError("IDM suction 'logit' needs the pose target")
         self.register_buffer("action_mean", torch.tensor(cfg.action_mean, dtype=torch.float32), persistent=False)
         if cfg.target not in ("delta", "pose"):
             raise ValueError(f"IDM target {cfg.target!r}: expected 'delta' or 'pose'")
@@ -121,13 +153,23 @@ class LatentIDM(nn.Module):
         b, f, c, h, w = z_pair.shape
         assert f == 2, "the IDM takes two adjacent frame latents"
         x = self.stem(z_pair.reshape(b, f * c, h, w))
-        for s in self.stages:
-            x = s(x)
-        x = Fn.silu(self.norm_out(x))
-        return self.head(x.flatten(1))
+        kp = None
+        for i, s in enumerate(self.stages):
+            for blk in s.blocks:
+                x = blk(x)
+            if i == 0 and self.cfg.keypoints:
+                kp = spatial_soft_argmax(self.kp_conv(Fn.silu(self.kp_norm(x))))
+            if s.down is not None:
+                x = s.down(x)
+        x = Fn.silu(self.norm_out(x)).flatten(1)
+        return self.head(x if kp is None else torch.cat([x, kp], dim=1))
 
     def denormalize(self, y):
-        return y * self.action_std + self.action_mean
+        """Network outputs -> dataset units; a suction logit becomes the command 0 or 1."""
+        out = y * self.action_std + self.action_mean
+        if self.cfg.suction == "logit":
+            out = torch.cat([out[..., :-1], (y[..., -1:] > 0).to(out.dtype)], dim=-1)
+        return out
 
     def normalize(self, a):
         return (a - self.action_mean) / self.action_std

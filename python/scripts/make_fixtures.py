@@ -175,6 +175,36 @@ def make_idm_pose(out: Path):
                                                "output.pose": poses, "output.actions": actions[0]})
 
 
+def make_idm_keypoints(out: Path):
+    """A pose-target IDM with spatial soft-argmax keypoints and a suction logit, on an odd
+    latent size (7 x 9): the head reads the 4 x 5 features' flatten, then 5 keypoints."""
+    torch.manual_seed(0)
+    cfg = IDMConfig(latent_size=[7, 9], channels=[16, 16], blocks_per_stage=1, norm_groups=8,
+                    action_names=["x", "y", "z", "roll", "pitch", "yaw", "suction"],
+                    action_mean=[0.25, 0.3, 0.1, 0.0, 0.0, 0.2, 0.0],
+                    action_std=[0.1, 0.1, 0.05, 1e-4, 1e-4, 0.5, 1.0], target="pose",
+                    keypoints=5, suction="logit")
+    m = LatentIDM(cfg)
+    randomize_(m, 320)
+    with torch.no_grad():  # peaked maps, so the keypoints move away from the centre
+        m.kp_conv.weight.mul_(30.0)
+    save_component(out / "idm_keypoints/weights.safetensors", m, "idm")
+    m, _ = load_component(out / "idm_keypoints/weights.safetensors")
+    g = torch.Generator().manual_seed(321)
+    start = torch.tensor([0.2, 0.4, 0.15, 0.0, 0.0, -0.3, 0.0])
+    with torch.no_grad():
+        clip = rand(g, 1, 5, 4, 7, 9)  # 5 frames -> 4 actions
+        pairs = torch.stack([clip[:, :-1], clip[:, 1:]], 2).flatten(0, 1)
+        inner = capture(m, ["kp_conv"])
+        y = m(pairs)
+        from ardup_ref.idm import spatial_soft_argmax
+        kp = spatial_soft_argmax(inner["inner.kp_conv"])
+        actions = m.plan_actions(clip, start=start)
+    write_io(out / "idm_keypoints/io.safetensors", {
+        "input.clip": clip[0], "input.start_pose": start[:6], "output.action_norm": y,
+        "inner.keypoints": kp, "output.actions": actions[0], **inner})
+
+
 # ---------------------------------------------------------------------------
 # UNets
 # ---------------------------------------------------------------------------
@@ -379,6 +409,7 @@ MODULES = {
     "taesd_decoder": make_taesd,
     "idm": make_idm,
     "idm_pose": make_idm_pose,
+    "idm_keypoints": make_idm_keypoints,
     "unet_ar": lambda o: make_unet(o, "unet_ar", UNET_AR_CFG, 400, "active_region"),
     "unet_video": lambda o: make_unet(o, "unet_video", UNET_VIDEO_CFG, 450, "planner"),
     "ddim_step": make_ddim_step,

@@ -6,7 +6,10 @@
 //! stages.s    blocks_per_stage residual blocks (GN+SiLU, conv, GN+SiLU, conv, + skip), then
 //!             `down` (3x3 stride 2, pad 1) except after the last stage
 //! norm_out    GN + SiLU
-//! head        Linear(channels[-1] * h * w -> action_dim) on the C-major flatten
+//! keypoints   (config `keypoints` K > 0) on stage 0's features before its `down`: `kp_norm`
+//!             GN + SiLU, `kp_conv` 1x1 to K maps, spatial soft-argmax -> [x_0, y_0, ...]
+//! head        Linear(channels[-1] * h * w [+ 2K] -> action_dim) on the C-major flatten,
+//!             then the keypoints
 //! ```
 //!
 //! The network predicts a *normalised* target; the dataset statistics in the weights'
@@ -27,7 +30,9 @@ use crate::graph::{Graph, ValueId};
 use crate::models::weights::{WeightFile, WeightSpec};
 use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
 use crate::ops::elementwise::{Binary, BinaryKind};
+use crate::ops::keypoints::SpatialSoftArgmax;
 use crate::ops::norm::GroupNorm;
+use crate::ops::tensor::Concat;
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub const ARCH: &str = "latent_idm";
@@ -70,6 +75,28 @@ impl IdmTarget {
 /// Outputs of a pose-target IDM: the six pose entries, then suction.
 const POSE_DIM: usize = 7;
 
+/// What the last output of a pose target is: config `suction`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SuctionOutput {
+    /// The suction command, regressed (files without `suction`).
+    Regress,
+    /// The logit of suction on, trained as a classification: the command is 1 when it is
+    /// positive, else 0, so a plan never holds a half-released object.
+    Logit,
+}
+
+impl SuctionOutput {
+    fn parse(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "regress" => Ok(SuctionOutput::Regress),
+            "logit" => Ok(SuctionOutput::Logit),
+            other => Err(format!(
+                "config `suction` {other:?}: expected \"regress\" or \"logit\""
+            )),
+        }
+    }
+}
+
 /// Architecture and action statistics, from the weights' metadata `config`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct IdmConfig {
@@ -85,6 +112,9 @@ pub struct IdmConfig {
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
     pub target: IdmTarget,
+    /// Spatial soft-argmax keypoints on stage 0's features (0: none).
+    pub keypoints: usize,
+    pub suction: SuctionOutput,
 }
 
 impl IdmConfig {
@@ -113,6 +143,10 @@ impl IdmConfig {
             None => IdmTarget::Delta,
             Some(v) => IdmTarget::parse(v.as_str().unwrap_or("?")).map_err(bad)?,
         };
+        let suction = match c.get("suction") {
+            None => SuctionOutput::Regress,
+            Some(v) => SuctionOutput::parse(v.as_str().unwrap_or("?")).map_err(bad)?,
+        };
         let cfg = IdmConfig {
             latent_channels: c.usize("latent_channels")?,
             latent_size,
@@ -125,6 +159,8 @@ impl IdmConfig {
             action_mean: c.f32_list("action_mean")?,
             action_std: c.f32_list("action_std")?,
             target,
+            keypoints: c.usize_or("keypoints", 0)?,
+            suction,
         };
         cfg.validate().map_err(bad)?;
         Ok(cfg)
@@ -154,6 +190,9 @@ impl IdmConfig {
                  suction), action_dim is {d}"
             ));
         }
+        if self.suction == SuctionOutput::Logit && self.target != IdmTarget::Pose {
+            return Err("config: a suction logit needs the pose target".into());
+        }
         for (what, n) in [
             ("action_mean", self.action_mean.len()),
             ("action_std", self.action_std.len()),
@@ -170,7 +209,7 @@ impl IdmConfig {
 
     /// One clip's denormalised outputs, T rows of `action_dim`, as T actions: as they are for a
     /// delta target; for a pose target, row t minus the pose before it (`start` for row 0),
-    /// with row t's suction.
+    /// with row t's suction (a logit read as on when positive).
     pub fn actions_from_outputs(&self, outputs: &[f32], start: &ToolPose) -> Vec<f32> {
         match self.target {
             IdmTarget::Delta => outputs.to_vec(),
@@ -182,7 +221,10 @@ impl IdmConfig {
                         actions.push(q - *p);
                         *p = q;
                     }
-                    actions.push(pose[6]);
+                    actions.push(match self.suction {
+                        SuctionOutput::Regress => pose[6],
+                        SuctionOutput::Logit => f32::from(pose[6] > 0.0),
+                    });
                 }
                 actions
             }
@@ -238,11 +280,15 @@ impl IdmConfig {
                 spec.conv2d(&format!("stages.{s}.down"), c, c, 3, true);
             }
         }
+        if self.keypoints > 0 {
+            spec.norm("kp_norm", ch[0])
+                .conv2d("kp_conv", self.keypoints, ch[0], 1, true);
+        }
         let [h, w] = self.out_size();
         spec.norm("norm_out", ch[ch.len() - 1]).linear(
             "head",
             self.action_dim,
-            ch[ch.len() - 1] * h * w,
+            ch[ch.len() - 1] * h * w + 2 * self.keypoints,
             true,
         );
         spec
@@ -317,12 +363,21 @@ impl LatentIdm {
         );
         let x = b.g.reshape(z, [batch, 2 * c.latent_channels, h, w])?;
         let mut x = b.conv("stem", x, 1, None)?;
+        let mut keypoints = None;
         for s in 0..c.channels.len() {
-            x = b.stage(s, x)?;
+            x = b.stage_blocks(s, x)?;
+            if s == 0 && c.keypoints > 0 {
+                keypoints = Some(b.keypoints(x)?);
+            }
+            x = b.stage_down(s, x)?;
         }
         let x = b.group_norm("norm_out", x)?;
         let feat = b.g.desc(x).numel() / batch;
-        let flat = b.g.reshape(x, [batch, feat, 1, 1])?;
+        let mut flat = b.g.reshape(x, [batch, feat, 1, 1])?;
+        if let Some(kp) = keypoints {
+            let kp = b.g.reshape(kp, [batch, 2 * c.keypoints, 1, 1])?;
+            flat = b.g.op("head.concat", Concat { axis: 1 }, &[flat, kp])?;
+        }
         let y = b.conv("head", flat, 1, None)?;
         let y = b.g.reshape(y, [batch, c.action_dim])?;
         let std = b.param("action_std");
@@ -456,14 +511,25 @@ impl Builder<'_> {
         self.conv(&format!("{prefix}.conv2"), h, 1, Some(skip))
     }
 
-    fn stage(&mut self, s: usize, mut x: ValueId) -> Result<ValueId> {
+    fn stage_blocks(&mut self, s: usize, mut x: ValueId) -> Result<ValueId> {
         for j in 0..self.model.config.blocks_per_stage {
             x = self.res_block(&format!("stages.{s}.blocks.{j}"), x)?;
         }
+        Ok(x)
+    }
+
+    fn stage_down(&mut self, s: usize, x: ValueId) -> Result<ValueId> {
         if s + 1 < self.model.config.channels.len() {
-            x = self.conv(&format!("stages.{s}.down"), x, 2, None)?;
+            return self.conv(&format!("stages.{s}.down"), x, 2, None);
         }
         Ok(x)
+    }
+
+    /// `kp_norm` + SiLU, `kp_conv`, spatial soft-argmax: [B, 2K].
+    fn keypoints(&mut self, x: ValueId) -> Result<ValueId> {
+        let h = self.group_norm("kp_norm", x)?;
+        let maps = self.conv("kp_conv", h, 1, None)?;
+        self.g.op("kp_soft_argmax", SpatialSoftArgmax, &[maps])
     }
 }
 
@@ -484,6 +550,8 @@ mod tests {
             action_mean: vec![0.0; 7],
             action_std: vec![1.0; 7],
             target,
+            keypoints: 0,
+            suction: SuctionOutput::Regress,
         }
     }
 

@@ -27,6 +27,7 @@ pub mod ccl;
 pub mod conv;
 pub mod elementwise;
 pub mod flow;
+pub mod keypoints;
 pub mod matmul;
 pub mod norm;
 pub mod random;

@@ -9,7 +9,7 @@ use serde_json::json;
 use super::batch::{cond_channels, CondInput};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::models::idm::{IdmConfig, IdmTarget, LatentIdm, ARCH as IDM_ARCH};
+use crate::models::idm::{IdmConfig, IdmTarget, LatentIdm, SuctionOutput, ARCH as IDM_ARCH};
 use crate::models::text::TextEncoder;
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{Vae, VaeConfig, VaeOptions};
@@ -149,6 +149,8 @@ impl DefaultConfigs {
             // Roughly the oracle's per-phase motion, so random outputs stay in a sane range.
             action_std: vec![0.05, 0.05, 0.05, 0.0, 0.0, 0.2, 0.5],
             target: IdmTarget::Delta,
+            keypoints: 0,
+            suction: SuctionOutput::Regress,
         }
     }
 }

@@ -16,8 +16,13 @@ from ..idm import IDMConfig, LatentIDM
 from .common import Task
 
 
-def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta") -> IDMConfig:
-    """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages)."""
+def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
+               suction: str = "regress") -> IDMConfig:
+    """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages).
+    A suction logit keeps its output unnormalised (mean 0, std 1): the target is the 0/1 command."""
+    mean, std = list(mean), list(std)
+    if suction == "logit":
+        mean[-1], std[-1] = 0.0, 1.0
     return IDMConfig(
         latent_channels=4,
         latent_size=[int(latent_hw[0]), int(latent_hw[1])],
@@ -30,6 +35,8 @@ def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta") 
         action_mean=list(mean),
         action_std=list(std),
         target=target,
+        keypoints=0 if tiny and not keypoints else int(keypoints),
+        suction=suction,
     )
 
 
@@ -43,15 +50,27 @@ def idm_targets(actions, target: str):
     raise ValueError(f"idm target {target!r}: expected 'delta' or 'pose'")
 
 
+def idm_loss(cfg: IDMConfig, pred, y):
+    """MSE on the normalised outputs; a suction logit's output by binary cross-entropy instead."""
+    if cfg.suction != "logit":
+        return Fn.mse_loss(pred, y)
+    mse = Fn.mse_loss(pred[:, :-1], y[:, :-1], reduction="sum") / (pred.shape[0] * pred.shape[1])
+    return mse + Fn.binary_cross_entropy_with_logits(pred[:, -1], y[:, -1]) / pred.shape[1]
+
+
 class IDMTask(Task):
     name = "idm"
 
-    def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta"):
+    def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
+                 suction: str = "regress", noise: float = 0.0):
         """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units; mean and std
-        are the statistics of `idm_targets(actions, target)`."""
+        are the statistics of `idm_targets(actions, target)`. `noise`: std of Gaussian noise
+        added to training latents (in units of the latents' own std, about 1), so the model
+        holds on latents a planner makes rather than only on encoded frames."""
         self.z = z.float()
-        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target)
-        m, s = torch.tensor(mean), torch.tensor(std)
+        self.noise = float(noise)
+        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target, keypoints, suction)
+        m, s = torch.tensor(self.cfg.action_mean), torch.tensor(self.cfg.action_std)
         self.target = ((idm_targets(actions, target) - m) / s).float()
 
     def build(self):
@@ -62,14 +81,17 @@ class IDMTask(Task):
         clip = torch.randint(0, n, (size,), generator=gen)
         t = torch.randint(0, f - 1, (size,), generator=gen)
         pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
+        if self.noise > 0:
+            pair = pair + self.noise * torch.randn(pair.shape, generator=gen)
         return pair, self.target[clip, t]
 
     def loss(self, model, batch, gen):
         pair, y = batch
-        return Fn.mse_loss(model(pair).float(), y)
+        return idm_loss(self.cfg, model(pair).float(), y)
 
     def summary(self):
-        return {"clips": int(self.z.shape[0]), "target": self.cfg.target,
+        return {"clips": int(self.z.shape[0]), "target": self.cfg.target, "keypoints": self.cfg.keypoints,
+                "suction": self.cfg.suction, "latent_noise": self.noise,
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
     @torch.no_grad()
@@ -84,9 +106,16 @@ class IDMTask(Task):
         err = (model.denormalize(pred) - y_true).abs().mean(0)
         planned = torch.cat([model.plan_actions(z[i : i + 256]) for i in range(0, n, 256)])
         a_err = (planned - actions.float()).abs().mean((0, 1))
+        suction_right = (planned[..., 6] > 0.5) == (actions[..., 6].float() > 0.5)
+        # Yaw where it moves: the frames the oracle carries the object rotated (transfer, place).
+        moving = y_true[:, 5].abs() > 1e-3 if self.cfg.target == "pose" else None
+        yaw_err = (model.denormalize(pred)[:, 5] - y_true[:, 5]).abs()
         return {
             "target": self.cfg.target,
-            "val_mse_normalised": float(Fn.mse_loss(pred, model.normalize(y_true))),
+            "val_loss": float(idm_loss(self.cfg, pred, model.normalize(y_true))),
+            "val_mse_normalised_pose": float(Fn.mse_loss(pred[:, :6], model.normalize(y_true)[:, :6])),
+            "suction_accuracy": float(suction_right.float().mean()),
+            "yaw_median_deg": float(yaw_err[moving].median() * 57.29578) if moving is not None and moving.any() else None,
             "val_mae": {k: float(v) for k, v in zip(self.cfg.action_names, err)},
             "action_mae": {k: float(v) for k, v in zip(ACTION_NAMES, a_err)},
             "tip_error": tip_errors(planned, actions),

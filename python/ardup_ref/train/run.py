@@ -218,7 +218,9 @@ def run_idm(args) -> int:
     target = str(cfg.extra.get("target", "delta"))
     y = idm_targets(ds.actions[train], target)
     mean, std = D.action_stats(y.numpy())
-    task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny, target=target)
+    task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny, target=target,
+                   keypoints=int(cfg.extra.get("keypoints", 0)), suction=str(cfg.extra.get("suction", "regress")),
+                   noise=float(cfg.extra.get("latent_noise", 0.0)))
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
