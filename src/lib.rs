@@ -11,6 +11,7 @@ pub mod error;
 pub mod eval;
 pub mod gpu;
 pub mod graph;
+pub mod interrupt;
 pub mod labels;
 pub mod models;
 pub mod ops;

@@ -4,6 +4,7 @@ mod cli;
 
 fn main() -> std::process::ExitCode {
     quiet_wayland_probe();
+    remove_temporaries_on_signal();
     let args = cli::Cli::parse();
     match cli::run(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -11,6 +12,20 @@ fn main() -> std::process::ExitCode {
             eprintln!("error: {err:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// SIGINT, SIGTERM and SIGHUP remove the temporaries of the running command (output folders
+/// not yet moved into place, atomic writes in progress) and exit with 130, the shell's code for
+/// an interrupted command; journals need nothing, their lines are whole or absent.
+fn remove_temporaries_on_signal() {
+    let installed = ctrlc::set_handler(|| {
+        let n = ardup_gpu::interrupt::remove_registered();
+        eprintln!("interrupted: removed {n} unfinished output(s)");
+        std::process::exit(130);
+    });
+    if let Err(e) = installed {
+        eprintln!("note: no signal handler ({e}); an interrupted run may leave temporaries");
     }
 }
 

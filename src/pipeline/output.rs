@@ -24,6 +24,8 @@ pub struct OutDir {
     tmp: PathBuf,
     force: bool,
     committed: bool,
+    /// Lets the CLI's signal handler remove `tmp` when the run is interrupted.
+    _interrupt: crate::interrupt::Guard,
 }
 
 fn is_empty_dir(p: &Path) -> Result<bool> {
@@ -68,6 +70,7 @@ impl OutDir {
             .map_err(|e| Error::file(target, format!("cannot create the output folder: {e}")))?;
         Ok(OutDir {
             target: target.to_path_buf(),
+            _interrupt: crate::interrupt::Guard::register(&tmp),
             tmp,
             force,
             committed: false,

@@ -289,6 +289,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
+    let _interrupt = crate::interrupt::Guard::register(&tmp);
     let written = std::fs::write(&tmp, bytes)
         .map_err(|e| Error::file(&tmp, format!("cannot write: {e}")))
         .and_then(|()| {

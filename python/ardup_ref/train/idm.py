@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as Fn
 
-from ..data import ACTION_NAMES, POSE_NAMES, check_home_start, tip_errors, tool_poses
+from ..data import ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, tip_errors, tool_poses
 from ..idm import IDMConfig, LatentIDM
 from .common import Task
 
@@ -94,30 +94,48 @@ class IDMTask(Task):
                 "suction": self.cfg.suction, "latent_noise": self.noise,
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
-    @torch.no_grad()
     def evaluate(self, model, z, actions) -> dict:
-        """Validation: normalised MSE and mean |error| per output dimension (dataset units); the
-        actions executed open-loop from the clip's start (`action_mae`); and where they put the
-        tool tip at the grasp and the release (`tip_error`, see data.tip_errors)."""
-        n, f = z.shape[:2]
-        pairs = torch.stack([z[:, :-1], z[:, 1:]], dim=2).reshape(n * (f - 1), 2, *z.shape[2:])
-        pred = torch.cat([model(pairs[i : i + 1024]) for i in range(0, len(pairs), 1024)])
-        y_true = idm_targets(actions, self.cfg.target).reshape(len(pairs), -1)
-        err = (model.denormalize(pred) - y_true).abs().mean(0)
-        planned = torch.cat([model.plan_actions(z[i : i + 256]) for i in range(0, n, 256)])
-        a_err = (planned - actions.float()).abs().mean((0, 1))
-        suction_right = (planned[..., 6] > 0.5) == (actions[..., 6].float() > 0.5)
-        # Yaw where it moves: the frames the oracle carries the object rotated (transfer, place).
-        moving = y_true[:, 5].abs() > 1e-3 if self.cfg.target == "pose" else None
-        yaw_err = (model.denormalize(pred)[:, 5] - y_true[:, 5]).abs()
-        return {
-            "target": self.cfg.target,
-            "val_loss": float(idm_loss(self.cfg, pred, model.normalize(y_true))),
-            "val_mse_normalised_pose": float(Fn.mse_loss(pred[:, :6], model.normalize(y_true)[:, :6])),
-            "suction_accuracy": float(suction_right.float().mean()),
-            "yaw_median_deg": float(yaw_err[moving].median() * 57.29578) if moving is not None and moving.any() else None,
-            "val_mae": {k: float(v) for k, v in zip(self.cfg.action_names, err)},
-            "action_mae": {k: float(v) for k, v in zip(ACTION_NAMES, a_err)},
-            "tip_error": tip_errors(planned, actions),
-            "val_pairs": int(len(pairs)),
-        }
+        return evaluate_idm(model, z, actions)
+
+
+@torch.no_grad()
+def evaluate_idm(model, z, actions) -> dict:
+    """Validation of an IDM on clips z [N, 7, C, h, w] with recorded actions [N, 6, 7]:
+    normalised loss and mean |error| per output dimension (dataset units); the actions executed
+    open-loop from the clip's start (`action_mae`); where they put the tool tip at the grasp and
+    the release (`tip_error`, see data.tip_errors); suction right per frame and at the two
+    events (on at the grasp, off at the release); yaw error where the tool turns."""
+    cfg = model.cfg
+    model.eval()
+    n, f = z.shape[:2]
+    pairs = torch.stack([z[:, :-1], z[:, 1:]], dim=2).reshape(n * (f - 1), 2, *z.shape[2:])
+    pred = torch.cat([model(pairs[i : i + 1024]) for i in range(0, len(pairs), 1024)])
+    y_true = idm_targets(actions, cfg.target).reshape(len(pairs), -1)
+    err = (model.denormalize(pred) - y_true).abs().mean(0)
+    planned = torch.cat([model.plan_actions(z[i : i + 256]) for i in range(0, n, 256)])
+    actions = torch.as_tensor(actions).float()
+    a_err = (planned - actions).abs().mean((0, 1))
+    on_pred, on_true = planned[..., 6] > 0.5, actions[..., 6] > 0.5
+    right = on_pred == on_true
+    out = {
+        "target": cfg.target,
+        "keypoints": int(getattr(cfg, "keypoints", 0)),
+        "suction": getattr(cfg, "suction", "regress"),
+        "val_loss": float(idm_loss(cfg, pred, model.normalize(y_true))),
+        "suction_accuracy": float(right.float().mean()),
+        # Action GRASP_FRAME - 1 turns suction on, RELEASE_FRAME - 1 turns it off.
+        "suction_on_at_grasp": float(on_pred[:, GRASP_FRAME - 1].float().mean()),
+        "suction_off_at_release": float((~on_pred[:, RELEASE_FRAME - 1]).float().mean()),
+        "val_mae": {k: float(v) for k, v in zip(cfg.action_names, err)},
+        "action_mae": {k: float(v) for k, v in zip(ACTION_NAMES, a_err)},
+        "tip_error": tip_errors(planned, actions),
+        "val_pairs": int(len(pairs)),
+    }
+    if cfg.target == "pose":
+        out["val_mse_normalised_pose"] = float(Fn.mse_loss(pred[:, :6], model.normalize(y_true)[:, :6]))
+        # Yaw where it matters: the frames the tool carries the object turned (transfer, place).
+        turned = y_true[:, 5].abs() > 1e-3
+        yaw_err = (model.denormalize(pred)[:, 5] - y_true[:, 5]).abs()[turned]
+        out["yaw_median_deg"] = float(yaw_err.median() * 57.29578) if len(yaw_err) else None
+        out["yaw_p90_deg"] = float(torch.quantile(yaw_err, 0.9) * 57.29578) if len(yaw_err) else None
+    return out

@@ -1,0 +1,72 @@
+"""Scores IDM files on the same held-out clips, one row each, for weights/README's ablation table.
+
+    python scripts/idm_ablation.py --data DATA --vae RUNS/vae/vae.safetensors \\
+        --cache RUNS/latents/frames.pt --idm today=runs/idm/idm.safetensors --idm kp=RUNS/idm_kp/idm.safetensors
+
+Validation clips are the training split's held-out instances (hashed names, as every stage uses),
+encoded once by the VAE (the latents are cached like the training chain's). Each IDM is scored by
+`ardup_ref.train.idm.evaluate_idm`: tool-tip error at the grasp and the release (median and p90 of
+the open-loop execution of its actions from the clip's start), suction right per frame and at the
+two events, median yaw error where the tool turns. Prints a Markdown table and, with --json, writes
+every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ardup_ref import data as D  # noqa: E402
+from ardup_ref.export import load_component  # noqa: E402
+from ardup_ref.train.idm import evaluate_idm  # noqa: E402
+from ardup_ref.train.prep import frame_latents  # noqa: E402
+
+
+def row(name: str, m: dict) -> str:
+    g, r = m["tip_error"]["grasp"], m["tip_error"]["release"]
+    yaw = m.get("yaw_median_deg")
+    return (f"| {name} | {g['xy_median_mm']:.1f} ({g['xy_p90_mm']:.1f}) | {g['z_median_mm']:.1f} | "
+            f"{r['xy_median_mm']:.1f} ({r['xy_p90_mm']:.1f}) | {r['z_median_mm']:.1f} | "
+            f"{100 * m['suction_accuracy']:.2f} | {100 * m['suction_on_at_grasp']:.1f} | "
+            f"{100 * m['suction_off_at_release']:.1f} | {'-' if yaw is None else f'{yaw:.1f}'} |")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--vae", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, help="latent cache (the training chain's RUNS/latents/frames.pt)")
+    ap.add_argument("--idm", action="append", required=True, metavar="NAME=FILE")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    ds = D.load_dataset(args.data)
+    z = frame_latents(ds, args.vae, args.cache)
+    _, val = D.split_indices(ds.instances)
+    zv, av = z[val], torch.from_numpy(ds.actions[val])
+    results = {}
+    print("| IDM | grasp xy mm median (p90) | grasp z | release xy (p90) | release z | suction right % of frames "
+          "| on at grasp % | off at release % | yaw median deg |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for spec in args.idm:
+        name, _, path = spec.partition("=")
+        if not path:
+            ap.error(f"--idm {spec!r}: expected NAME=FILE")
+        model, _ = load_component(Path(path))
+        m = evaluate_idm(model, zv, av)
+        m["val_clips"] = int(len(val))
+        results[name] = m
+        print(row(name, m), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
