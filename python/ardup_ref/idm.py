@@ -75,7 +75,14 @@ class IDMConfig:
         return h, w
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields; the keypoint and suction-logit options only when used, so a file of
+        the plain architecture keeps the metadata it had before they existed."""
+        d = dataclasses.asdict(self)
+        if not d["keypoints"]:
+            del d["keypoints"]
+        if d["suction"] == "regress":
+            del d["suction"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "IDMConfig":
@@ -115,10 +122,12 @@ class IDMStage(nn.Module):
         self.blocks = nn.ModuleList([IDMResBlock(cin if j == 0 else cout, cout, groups, eps) for j in range(n)])
         self.down = nn.Conv2d(cout, cout, 3, stride=2, padding=1) if down else None
 
-    def forward(self, x):
+    def forward(self, x, with_features: bool = False):
+        """-> the stage's output; with_features: (output, the blocks' output before `down`)."""
         for b in self.blocks:
             x = b(x)
-        return x if self.down is None else self.down(x)
+        out = x if self.down is None else self.down(x)
+        return (out, x) if with_features else out
 
 
 class LatentIDM(nn.Module):
@@ -155,12 +164,11 @@ class LatentIDM(nn.Module):
         x = self.stem(z_pair.reshape(b, f * c, h, w))
         kp = None
         for i, s in enumerate(self.stages):
-            for blk in s.blocks:
-                x = blk(x)
             if i == 0 and self.cfg.keypoints:
-                kp = spatial_soft_argmax(self.kp_conv(Fn.silu(self.kp_norm(x))))
-            if s.down is not None:
-                x = s.down(x)
+                x, feat = s(x, with_features=True)
+                kp = spatial_soft_argmax(self.kp_conv(Fn.silu(self.kp_norm(feat))))
+            else:
+                x = s(x)
         x = Fn.silu(self.norm_out(x)).flatten(1)
         return self.head(x if kp is None else torch.cat([x, kp], dim=1))
 

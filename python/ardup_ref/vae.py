@@ -35,8 +35,14 @@ class VAEConfig:
         return 2 ** (len(self.block_out_channels) - 1)
 
     def to_dict(self) -> dict:
+        """The fields, plus what diffusers' AutoencoderKL config needs and cannot infer (block
+        types, activation), so the metadata is a complete `config.json` for that class."""
         d = dataclasses.asdict(self)
         d["downsample_factor"] = self.downsample_factor
+        n = len(self.block_out_channels)
+        d["down_block_types"] = ["DownEncoderBlock2D"] * n
+        d["up_block_types"] = ["UpDecoderBlock2D"] * n
+        d["act_fn"] = "silu"
         return d
 
     @classmethod
