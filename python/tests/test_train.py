@@ -529,3 +529,75 @@ def test_pose_idm_plans_actions_that_reach_its_poses():
     assert m["target"] == "pose" and set(m["tip_error"]) == {"grasp", "release"}
     with pytest.raises(ValueError, match="expected 'delta' or 'pose'"):
         IDMTask(task.z, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="joint")
+
+
+def _rank_worker(rank, world, port, name, run, steps):
+    """One torchrun-like rank (env:// rendezvous on localhost, gloo): trains `name` into `run`."""
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    tr = Trainer(tasks()[name], cfg(steps=steps, log_every=1), run, quiet=True)
+    assert tr.fit() == 0
+    grads = _global_gradient(tr)
+    if rank == 0:
+        torch.save(grads, os.path.join(run, "gradient.pt"))
+    dist.destroy_process_group()
+
+
+def _global_gradient(tr) -> dict:
+    """The averaged gradient of one fixed batch at the trainer's weights (its share per rank)."""
+    g = torch.Generator().manual_seed(123)
+    batch, weight = tr.dp.shard(tr.task.batch(g, tr.cfg.batch))
+    tr.model.zero_grad(set_to_none=True)
+    (tr.task.loss(tr.model, batch, g) * weight).backward()
+    tr.dp.average_gradients(tr.model.parameters())
+    return {k: p.grad.clone() for k, p in tr.model.named_parameters() if p.grad is not None}
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("name", ["idm", "planner"])
+def test_two_gloo_ranks_train_like_one_process(tmp_path, name):
+    """Data parallel (torchrun, 2 gloo ranks): each rank takes half of every global batch and
+    the gradients are averaged, so the per-step losses and the gradients equal one process
+    training on the whole batch, within float summation order. (Weights are not compared: AdamW
+    turns the float noise of gradients that are zero in exact arithmetic, such as a bias just
+    before a group norm, into steps of size lr.)"""
+    import torch.multiprocessing as mp
+
+    steps = 6
+    one = Trainer(tasks()[name], cfg(steps=steps, log_every=1), tmp_path / "one", quiet=True)
+    assert one.fit() == 0
+    mp.spawn(_rank_worker, args=(2, _free_port(), name, str(tmp_path / "two"), steps), nprocs=2, join=True)
+    a, b = read_log(tmp_path / "one"), read_log(tmp_path / "two")
+    assert [r["step"] for r in b] == list(range(1, steps + 1)), "rank 0 logs each step once"
+    for ra, rb in zip(a, b):
+        assert rb["loss"] == pytest.approx(ra["loss"], rel=1e-5, abs=1e-7), (ra, rb)
+    # The averaged gradient of a fixed batch, at the weights each run reached.
+    one.model.load_state_dict(torch.load(tmp_path / "two" / "checkpoint.pt", weights_only=False)["model"])
+    want, got = _global_gradient(one), torch.load(tmp_path / "two" / "gradient.pt")
+    assert want.keys() == got.keys()
+    scale = max(float(v.abs().max()) for v in want.values())
+    for k, v in want.items():
+        torch.testing.assert_close(got[k], v, rtol=1e-4, atol=1e-6 * scale, msg=k)
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["ranks"] == 2
+    # The job's checkpoint resumes in one process, at the step it reached.
+    assert Trainer(tasks()[name], cfg(steps=steps), tmp_path / "two", quiet=True).step == steps
+
+
+def test_a_batch_too_small_for_the_ranks_is_refused():
+    from ardup_ref.train.distributed import DataParallel
+
+    dp = DataParallel(rank=0, world=4)
+    with pytest.raises(ValueError, match="--batch >= 4"):
+        dp.shard((torch.zeros(2, 3), torch.zeros(2)))
+    part, w = DataParallel(rank=1, world=2).shard((torch.arange(5.0), (torch.arange(5.0) * 2,)))
+    assert part[0].tolist() == [2.0, 3.0, 4.0] and part[1][0].tolist() == [4.0, 6.0, 8.0] and w == pytest.approx(1.2)

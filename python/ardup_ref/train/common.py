@@ -297,13 +297,23 @@ class ThreadTuner:
 
 
 class Trainer:
-    def __init__(self, task: Task, cfg: TrainConfig, run: Path, quiet: bool = False):
-        self.task, self.cfg, self.run, self.quiet = task, cfg, Path(run), quiet
-        self.run.mkdir(parents=True, exist_ok=True)
-        # Held for the life of the trainer (released by the OS when the process ends).
-        self.lock = RunLock(self.run).acquire()
-        torch.manual_seed(cfg.seed)
+    """Trains `task` into the folder `run`, as one process or as one rank of a torchrun job
+    (`distributed.DataParallel`: rank 0 writes, every rank computes its share of each batch)."""
+
+    def __init__(self, task: Task, cfg: TrainConfig, run: Path, quiet: bool = False, parallel=None):
+        from .distributed import DataParallel
+
+        self.task, self.cfg, self.run = task, cfg, Path(run)
         self.device = resolve_device(cfg.device)
+        if self.device.type == "cuda" and "LOCAL_RANK" in os.environ:
+            self.device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        self.dp = parallel if parallel is not None else DataParallel.from_env(self.device)
+        self.quiet = quiet or not self.dp.is_main
+        self.run.mkdir(parents=True, exist_ok=True)
+        # Held for the life of the trainer (released by the OS when the process ends); by rank
+        # 0 only, so two jobs never train into one run but the ranks of one job share it.
+        self.lock = RunLock(self.run).acquire() if self.dp.is_main else None
+        torch.manual_seed(cfg.seed)
         self.model = task.build().to(self.device)
         self.ema = EMA(self.model, cfg.ema_decay)
         self.opt = torch.optim.AdamW(
@@ -313,12 +323,20 @@ class Trainer:
         self.step = 0
         if (self.run / CHECKPOINT).exists():
             self._load()
-        else:
+        elif self.dp.is_main:
             _truncate_log(self.run, -1)
-        atomic_write_text(
-            self.run / "config.json",
-            json.dumps({"model": task.name, "train": cfg.to_dict(), "data": task.summary()}, indent=2, sort_keys=True),
-        )
+        if self.dp.is_main:
+            summary = {"model": task.name, "train": cfg.to_dict(), "data": task.summary()}
+            if self.dp.enabled:
+                summary["ranks"] = self.dp.world
+            atomic_write_text(self.run / "config.json", json.dumps(summary, indent=2, sort_keys=True))
+        # No rank reads the checkpoint while rank 0 may still be replacing it.
+        self.dp.barrier()
+
+    @property
+    def is_main(self) -> bool:
+        """Whether this process writes the run's files and evaluates at the end (rank 0)."""
+        return self.dp.is_main
 
     # -- checkpoints ---------------------------------------------------------
     def state(self) -> dict:
@@ -334,7 +352,8 @@ class Trainer:
         }
 
     def save(self) -> None:
-        atomic_torch_save(self.state(), self.run / CHECKPOINT)
+        if self.dp.is_main:
+            atomic_torch_save(self.state(), self.run / CHECKPOINT)
 
     def final_model(self) -> torch.nn.Module:
         """The EMA weights on the CPU in eval mode: what is evaluated and exported."""
@@ -353,7 +372,8 @@ class Trainer:
         self.gen.set_state(ck["gen"])
         torch.set_rng_state(ck["torch_rng"])
         self.step = int(ck["step"])
-        _truncate_log(self.run, self.step)
+        if self.dp.is_main:
+            _truncate_log(self.run, self.step)
         if not self.quiet:
             print(f"{self.task.name}: resumed at step {self.step} from {path}", flush=True)
 
@@ -371,27 +391,33 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = lr_at(self.cfg, self.step)
         self.model.train()
-        batch = to_device(self.task.batch(self.gen, self.cfg.batch), self.device)
+        # Every rank draws the whole batch (same generator, same draws) and keeps its share.
+        batch, weight = self.dp.shard(self.task.batch(self.gen, self.cfg.batch))
+        batch = to_device(batch, self.device)
         with self._autocast():
-            loss = self.task.loss(self.model, batch, self.gen)
+            loss = self.task.loss(self.model, batch, self.gen) * weight
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        self.dp.average_gradients(self.model.parameters())
         if self.cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         self.opt.step()
         self.ema.update(self.model, self.step)
         self.step += 1
-        return float(loss.detach())
+        return self.dp.mean(float(loss.detach()))
 
     def fit(self, steps: int | None = None) -> int:
         """Train to `steps` (default cfg.steps). Returns 0, or STOPPED_EXIT after a signal."""
         end = self.cfg.steps if steps is None else steps
-        log = open(self.run / LOG, "a")
+        log = open(self.run / LOG, "a") if self.dp.is_main else None
         window, t_window, t0 = [], time.time(), time.time()
         code = 0
         # On a GPU the CPU only gathers batches: no thread probing.
         on_cpu = self.device.type == "cpu"
         threads = self.cfg.threads if on_cpu else (self.cfg.threads or torch.get_num_threads())
+        if self.dp.enabled and threads == 0:
+            # Ranks probing thread counts on their own would slow each other's probes.
+            threads = max(1, (os.cpu_count() or 1) // self.dp.world)
         tuner = ThreadTuner(threads, self.cfg.probe_every, self.quiet)
         if not self.quiet:
             where = f"CPU {torch.backends.cpu.get_cpu_capability()}" if on_cpu else str(self.device)
@@ -405,23 +431,28 @@ class Trainer:
                 if self.step % self.cfg.log_every == 0 or self.step == end:
                     dt = (time.time() - t_window) / len(window)
                     row = {"step": self.step, "loss": sum(window) / len(window), "lr": lr_at(self.cfg, self.step - 1), "s_per_step": dt, "threads": tuner.current}
-                    log.write(json.dumps(row) + "\n")
-                    log.flush()
+                    if log is not None:
+                        log.write(json.dumps(row) + "\n")
+                        log.flush()
                     if not self.quiet:
                         eta = (end - self.step) * dt / 3600
                         print(f"{self.task.name} step {self.step}/{end} loss {row['loss']:.5f} {dt:.3f} s/step ({tuner.current} threads) eta {eta:.2f} h", flush=True)
                     window, t_window = [], time.time()
                 if self.step % self.cfg.checkpoint_every == 0 or self.step == end:
                     self.save()
-                    plot_losses(self.run)
-                if stop.signal is not None:
+                    if self.dp.is_main:
+                        plot_losses(self.run)
+                if self.dp.any(stop.signal is not None):
                     self.save()
-                    plot_losses(self.run)
+                    if self.dp.is_main:
+                        plot_losses(self.run)
                     if not self.quiet:
                         print(f"{self.task.name}: signal {stop.signal}: checkpoint at step {self.step}", flush=True)
                     code = STOPPED_EXIT
                     break
-        log.close()
+        if log is not None:
+            log.close()
+        self.dp.barrier()
         if not self.quiet and code == 0:
             print(f"{self.task.name}: done, {self.step} steps in this process {time.time() - t0:.0f} s", flush=True)
         return code

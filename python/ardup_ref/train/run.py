@@ -103,7 +103,7 @@ def run_vae(args) -> int:
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
-    if code != 0:
+    if code != 0 or not tr.is_main:  # other torchrun ranks: rank 0 evaluates and saves
         return code
     model = tr.final_model()
     # Latent scale: unit variance for the diffusion models (1/std of posterior-mean latents).
@@ -149,7 +149,7 @@ def run_vae_decoder(args) -> int:
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
-    if code != 0:
+    if code != 0 or not tr.is_main:  # other torchrun ranks: rank 0 evaluates and saves
         return code
     model = tr.final_model()
     side = ds.frames.shape[2]
@@ -224,7 +224,7 @@ def run_idm(args) -> int:
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
-    if code != 0:
+    if code != 0 or not tr.is_main:  # other torchrun ranks: rank 0 evaluates and saves
         return code
     model = tr.final_model()
     m = task.evaluate(model, z[val], torch.from_numpy(ds.actions[val]))
@@ -277,7 +277,7 @@ def run_diffusion(args) -> int:
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
-    if code != 0:
+    if code != 0 or not tr.is_main:  # other torchrun ranks: rank 0 evaluates and saves
         return code
     model = tr.final_model()
     m = {"steps": tr.step, "final_loss": tr_final_loss(run)}
