@@ -156,7 +156,21 @@ fn episode_files_round_trip_with_consistent_masks() {
         }
         assert!(ep.object_ids.contains(&ARM_ID), "{name}: the arm is in x0");
         assert!(!ep.meta.instruction.is_empty());
+        // One symmetry order per moved object, as the world's shape gives it.
+        assert_eq!(ep.meta.moved_symmetry.len(), ep.meta.moved.len(), "{name}");
+        assert!(ep.meta.moved_symmetry.iter().all(|&k| k <= 6), "{name}");
     }
+    // Blocks (square) turn into themselves every quarter turn, bowls under any turn.
+    let metas: Vec<_> = index
+        .files
+        .iter()
+        .map(|n| Episode::load(&dir.join(n)).unwrap().meta)
+        .collect();
+    let bowl_task = metas
+        .iter()
+        .find(|m| m.task.starts_with("put-block-in-bowl"))
+        .expect("a Place Bowl episode");
+    assert_eq!(bowl_task.moved_symmetry, vec![4], "a square block moves");
 }
 
 #[test]

@@ -173,6 +173,14 @@ def _hash01(name: str) -> float:
     return zlib.crc32(name.encode()) / 2**32
 
 
+def moved_symmetry(ds: "Dataset"):
+    """-> (k [N] int64, all_known): the rotational symmetry order of each clip's moved object
+    (metadata `moved_symmetry`, 0 = round); 1 and False where a file predates the field."""
+    ks = [m.get("moved_symmetry") or None for m in ds.meta]
+    k = np.array([int(v[0]) if v else 1 for v in ks], np.int64)
+    return k, all(v is not None for v in ks)
+
+
 def split_indices(instances, val_fraction: float = 0.05):
     """-> (train idx, val idx) as int arrays, by hashed instance name (stable as data grows)."""
     val = np.array([_hash01(x) < val_fraction for x in instances], bool)

@@ -48,6 +48,11 @@ pub struct EpisodeMeta {
     pub size: usize,
     /// Object ids moved in this step (the active region).
     pub moved: Vec<u8>,
+    /// Rotational symmetry order of each moved object (a turn by 2 pi / k looks the same; 0 =
+    /// round, any turn): what an IDM needs to score a yaw modulo the object's symmetry. Empty
+    /// in files written before it existed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub moved_symmetry: Vec<u32>,
     /// Task reward before and after this step.
     pub reward_before: f32,
     pub reward_after: f32,
@@ -81,14 +86,20 @@ pub fn demonstrate(
         let x0 = env.observe(size);
         let instruction = env.instruction().to_string();
         let before = env.reward;
+        let symmetry = env
+            .world
+            .index_of(plan.object)
+            .map_or(1, |i| env.world.objects[i].shape.symmetry());
         let mut frames = x0.image.data.clone();
         frames.extend(play_coarse_frames(&mut env, &plan, size));
         // The dense actions ran above; an empty chunk just closes the step and scores it.
         let after = env.execute(&[]);
-        staged.push((plan, x0, frames, instruction, before, after));
+        staged.push((plan, x0, frames, instruction, before, after, symmetry));
     }
     let total = staged.len();
-    for (step, (plan, x0, frames, instruction, before, after)) in staged.into_iter().enumerate() {
+    for (step, (plan, x0, frames, instruction, before, after, symmetry)) in
+        staged.into_iter().enumerate()
+    {
         eps.push(Episode {
             meta: EpisodeMeta {
                 format: FORMAT.into(),
@@ -103,6 +114,7 @@ pub fn demonstrate(
                 instruction,
                 size,
                 moved: vec![plan.object],
+                moved_symmetry: vec![symmetry],
                 reward_before: before,
                 reward_after: after,
             },

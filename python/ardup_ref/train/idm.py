@@ -8,6 +8,8 @@ statistics stored in the config, so the exported file denormalises by itself.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as Fn
 
@@ -50,24 +52,63 @@ def idm_targets(actions, target: str):
     raise ValueError(f"idm target {target!r}: expected 'delta' or 'pose'")
 
 
-def idm_loss(cfg: IDMConfig, pred, y):
-    """MSE on the normalised outputs; a suction logit's output by binary cross-entropy instead."""
-    if cfg.suction != "logit":
-        return Fn.mse_loss(pred, y)
-    mse = Fn.mse_loss(pred[:, :-1], y[:, :-1], reduction="sum") / (pred.shape[0] * pred.shape[1])
-    return mse + Fn.binary_cross_entropy_with_logits(pred[:, -1], y[:, -1]) / pred.shape[1]
+# Pose rows (the pose at frame row + 1) while the tool carries the object turned: the transfer
+# and the place (src/sim/oracle.rs); elsewhere the tool's yaw is that of x0 or home.
+CARRIED_ROWS = (3, 4)
+YAW = 5
+
+
+def yaw_periods(symmetry, rows: int = 6) -> torch.Tensor:
+    """[N] symmetry orders (k: the object looks the same turned by 2 pi / k; 0 = round) ->
+    [N, rows] the period in radians of each pose row's yaw, 0 where it is an ordinary angle."""
+    k = torch.as_tensor(symmetry, dtype=torch.float32)
+    period = torch.where(k > 0, 2 * math.pi / k.clamp(min=1), torch.zeros_like(k))
+    out = torch.zeros(len(k), rows)
+    for r in CARRIED_ROWS:
+        out[:, r] = period
+    return out
+
+
+def wrap_yaw(err, period):
+    """Yaw errors modulo their period (where the period is > 0), into [-period / 2, period / 2]."""
+    p = torch.where(period > 0, period, torch.ones_like(period))
+    wrapped = err - p * torch.round(err / p)
+    return torch.where(period > 0, wrapped, err)
+
+
+def idm_loss(cfg: IDMConfig, pred, y, yaw_period=None):
+    """Mean over outputs of the squared error of the normalised outputs, except: a suction
+    logit's by binary cross-entropy; with `yaw_period` [B] (> 0 where the object is carried
+    and looks the same turned by that period), the yaw's by 2 (1 - cos(k d)) / (k sigma)^2 with
+    k = 2 pi / period and d the error in radians, which is (d / sigma)^2 for small d and zero at
+    every turn the object cannot tell apart, so turning a square block by +44 or -46 degrees
+    costs the same instead of being a discontinuous target."""
+    per = (pred - y) ** 2
+    if yaw_period is not None:
+        sigma = float(cfg.action_std[YAW])
+        k = 2 * math.pi / torch.where(yaw_period > 0, yaw_period, torch.ones_like(yaw_period))
+        d = (pred[:, YAW] - y[:, YAW]) * sigma
+        circular = 2 * (1 - torch.cos(k * d)) / (k * sigma) ** 2
+        per = torch.cat([per[:, :YAW], torch.where(yaw_period > 0, circular, per[:, YAW])[:, None], per[:, YAW + 1 :]], 1)
+    if cfg.suction == "logit":
+        bce = Fn.binary_cross_entropy_with_logits(pred[:, -1], y[:, -1], reduction="none")
+        per = torch.cat([per[:, :-1], bce[:, None]], 1)
+    return per.mean()
 
 
 class IDMTask(Task):
     name = "idm"
 
     def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-                 suction: str = "regress", noise: float = 0.0):
+                 suction: str = "regress", noise: float = 0.0, symmetry=None):
         """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units; mean and std
         are the statistics of `idm_targets(actions, target)`. `noise`: std of Gaussian noise
         added to training latents (in units of the latents' own std, about 1), so the model
-        holds on latents a planner makes rather than only on encoded frames."""
+        holds on latents a planner makes rather than only on encoded frames. `symmetry` [N]: the
+        moved object's symmetry order per clip (episode metadata `moved_symmetry`); with it
+        the carried yaw is scored modulo the object's symmetry (`idm_loss`)."""
         self.z = z.float()
+        self.periods = None if symmetry is None else yaw_periods(symmetry, z.shape[1] - 1)
         self.noise = float(noise)
         self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target, keypoints, suction)
         m, s = torch.tensor(self.cfg.action_mean), torch.tensor(self.cfg.action_std)
@@ -83,28 +124,32 @@ class IDMTask(Task):
         pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
         if self.noise > 0:
             pair = pair + self.noise * torch.randn(pair.shape, generator=gen)
-        return pair, self.target[clip, t]
+        if self.periods is None:
+            return pair, self.target[clip, t]
+        return pair, self.target[clip, t], self.periods[clip, t]
 
     def loss(self, model, batch, gen):
-        pair, y = batch
-        return idm_loss(self.cfg, model(pair).float(), y)
+        pair, y, *period = batch
+        return idm_loss(self.cfg, model(pair).float(), y, period[0] if period else None)
 
     def summary(self):
         return {"clips": int(self.z.shape[0]), "target": self.cfg.target, "keypoints": self.cfg.keypoints,
                 "suction": self.cfg.suction, "latent_noise": self.noise,
+                "yaw_loss": "angle" if self.periods is None else "modulo the object's symmetry",
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
-    def evaluate(self, model, z, actions) -> dict:
-        return evaluate_idm(model, z, actions)
+    def evaluate(self, model, z, actions, symmetry=None) -> dict:
+        return evaluate_idm(model, z, actions, symmetry)
 
 
 @torch.no_grad()
-def evaluate_idm(model, z, actions) -> dict:
+def evaluate_idm(model, z, actions, symmetry=None) -> dict:
     """Validation of an IDM on clips z [N, 7, C, h, w] with recorded actions [N, 6, 7]:
     normalised loss and mean |error| per output dimension (dataset units); the actions executed
     open-loop from the clip's start (`action_mae`); where they put the tool tip at the grasp and
     the release (`tip_error`, see data.tip_errors); suction right per frame and at the two
-    events (on at the grasp, off at the release); yaw error where the tool turns."""
+    events (on at the grasp, off at the release); yaw error where the tool carries the object
+    turned, modulo the object's symmetry when `symmetry` [N] is given."""
     cfg = model.cfg
     model.eval()
     n, f = z.shape[:2]
@@ -134,8 +179,14 @@ def evaluate_idm(model, z, actions) -> dict:
     if cfg.target == "pose":
         out["val_mse_normalised_pose"] = float(Fn.mse_loss(pred[:, :6], model.normalize(y_true)[:, :6]))
         # Yaw where it matters: the frames the tool carries the object turned (transfer, place).
-        turned = y_true[:, 5].abs() > 1e-3
-        yaw_err = (model.denormalize(pred)[:, 5] - y_true[:, 5]).abs()[turned]
+        yaw_err = model.denormalize(pred)[:, YAW] - y_true[:, YAW]
+        if symmetry is None:
+            matters = y_true[:, YAW].abs() > 1e-3  # rows where the tool turns
+        else:
+            # Carried rows of objects whose yaw shows (not round), modulo their symmetry.
+            period = yaw_periods(symmetry, f - 1).reshape(-1)
+            yaw_err, matters = wrap_yaw(yaw_err, period), period > 0
+        yaw_err = yaw_err.abs()[matters]
         out["yaw_median_deg"] = float(yaw_err.median() * 57.29578) if len(yaw_err) else None
         out["yaw_p90_deg"] = float(torch.quantile(yaw_err, 0.9) * 57.29578) if len(yaw_err) else None
     return out

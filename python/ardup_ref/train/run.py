@@ -217,17 +217,22 @@ def run_idm(args) -> int:
     train, val = _eval_split(ds)
     target = str(cfg.extra.get("target", "delta"))
     y = idm_targets(ds.actions[train], target)
+    symmetry, has_symmetry = D.moved_symmetry(ds)
+    if cfg.extra.get("yaw") == "symmetric" and not has_symmetry:
+        raise D.DataError(f"{args.data}: idm yaw 'symmetric' needs episodes with `moved_symmetry` "
+                          "in their metadata (collect them again with this ardup-gpu)")
     mean, std = D.action_stats(y.numpy())
     task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny, target=target,
                    keypoints=int(cfg.extra.get("keypoints", 0)), suction=str(cfg.extra.get("suction", "regress")),
-                   noise=float(cfg.extra.get("latent_noise", 0.0)))
+                   noise=float(cfg.extra.get("latent_noise", 0.0)),
+                   symmetry=symmetry[train] if cfg.extra.get("yaw") == "symmetric" else None)
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
     if code != 0 or not tr.is_main:  # other torchrun ranks: rank 0 evaluates and saves
         return code
     model = tr.final_model()
-    m = task.evaluate(model, z[val], torch.from_numpy(ds.actions[val]))
+    m = task.evaluate(model, z[val], torch.from_numpy(ds.actions[val]), symmetry[val] if has_symmetry else None)
     m["steps"] = tr.step
     atomic_write_text(run / "metrics.json", json.dumps(m, indent=2))
     save_atomic(run / "idm.safetensors", model, "idm")
