@@ -7,7 +7,8 @@ Validation clips are the training split's held-out instances (hashed names, as e
 encoded once by the VAE (the latents are cached like the training chain's). Each IDM is scored by
 `ardup_ref.train.idm.evaluate_idm`: tool-tip error at the grasp and the release (median and p90 of
 the open-loop execution of its actions from the clip's start), suction right per frame and at the
-two events, median yaw error where the tool turns. Prints a Markdown table and, with --json, writes
+two events, median yaw error of carried objects whose yaw shows, modulo their symmetry (when
+the episodes record it). Prints a Markdown table and, with --json, writes
 every figure.
 """
 
@@ -50,6 +51,8 @@ def main() -> int:
     z = frame_latents(ds, args.vae, args.cache)
     _, val = D.split_indices(ds.instances)
     zv, av = z[val], torch.from_numpy(ds.actions[val])
+    symmetry, known = D.moved_symmetry(ds)
+    sym = symmetry[val] if known else None
     results = {}
     print("| IDM | grasp xy mm median (p90) | grasp z | release xy (p90) | release z | suction right % of frames "
           "| on at grasp % | off at release % | yaw median deg |")
@@ -59,7 +62,7 @@ def main() -> int:
         if not path:
             ap.error(f"--idm {spec!r}: expected NAME=FILE")
         model, _ = load_component(Path(path))
-        m = evaluate_idm(model, zv, av)
+        m = evaluate_idm(model, zv, av, sym)
         m["val_clips"] = int(len(val))
         results[name] = m
         print(row(name, m), flush=True)
