@@ -32,7 +32,10 @@ impl Guard {
 impl Drop for Guard {
     fn drop(&mut self) {
         let mut list = REGISTERED.lock().unwrap_or_else(|p| p.into_inner());
-        list.retain(|(id, _)| *id != self.id);
+        // From the end: guards are mostly dropped newest first, which makes this O(1).
+        if let Some(pos) = list.iter().rposition(|(id, _)| *id == self.id) {
+            list.remove(pos);
+        }
     }
 }
 

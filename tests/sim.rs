@@ -721,3 +721,52 @@ fn sharded_collection_merges_into_the_unsharded_dataset() {
         .to_string();
     assert!(e.contains("is missing"), "{e}");
 }
+
+/// SIGTERM during `sim collect` removes the episodes it wrote (no index.json yet, so they are
+/// no dataset) and exits 130: the folder is left as it was, empty.
+#[test]
+fn a_signalled_collect_leaves_no_partial_dataset() {
+    let dir = tmp_dir("sigterm");
+    let out = dir.join("data");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+        .args([
+            "sim",
+            "collect",
+            "--suite",
+            "train",
+            "--episodes",
+            "1000000",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let episodes = |p: &std::path::Path| {
+        std::fs::read_dir(p).map_or(0, |d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().ends_with(".safetensors"))
+                .count()
+        })
+    };
+    let t = std::time::Instant::now();
+    while episodes(&out) < 5 {
+        assert!(t.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none());
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let done = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert_eq!(done.status.code(), Some(130), "{stderr}");
+    let left: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

@@ -414,15 +414,19 @@ pub struct CollectSpec<'a> {
 /// Collects `instances` task instances round-robin over the tasks (instance i: task i mod n,
 /// seed = seed + i) and writes their episodes and `index.json`. `progress` is called after
 /// each instance. On an error (a full disk) the episode files this call wrote are removed
-/// again: a folder holds a whole dataset with its index, or none of it.
+/// again, and so they are on SIGINT/SIGTERM (registered with [`crate::interrupt`] until the
+/// index is written): a folder holds a whole dataset with its index, or none of it.
 pub fn collect(spec: &CollectSpec, progress: &mut dyn FnMut(usize)) -> Result<Index> {
     let mut files = Vec::new();
-    let result = collect_into(spec, progress, &mut files);
+    let mut guards = Vec::new();
+    let result = collect_into(spec, progress, &mut files, &mut guards);
     if result.is_err() {
         for f in &files {
             let _ = std::fs::remove_file(spec.out.join(f));
         }
     }
+    // Newest first, so each unregistration is O(1).
+    while guards.pop().is_some() {}
     result
 }
 
@@ -430,6 +434,7 @@ fn collect_into(
     spec: &CollectSpec,
     progress: &mut dyn FnMut(usize),
     files: &mut Vec<String>,
+    guards: &mut Vec<crate::interrupt::Guard>,
 ) -> Result<Index> {
     let mut counts: Vec<TaskCount> = spec
         .tasks
@@ -452,6 +457,7 @@ fn collect_into(
         } else {
             for ep in &eps {
                 let name = file_name(&ep.meta);
+                guards.push(crate::interrupt::Guard::register(&spec.out.join(&name)));
                 ep.save(&spec.out.join(&name))?;
                 ep.actions.iter().for_each(|a| stats.add(a));
                 files.push(name);
