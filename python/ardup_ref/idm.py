@@ -63,6 +63,9 @@ class IDMConfig:
     action_std: list = field(default_factory=lambda: [1.0] * 7)
     target: str = "delta"  # "delta" | "pose", see the module docs
     keypoints: int = 0  # spatial soft-argmax keypoints on stage 0's features (0: none)
+    # Outputs read from the keypoints alone (indices; with keypoints > 0): the head's weights
+    # from the flattened features to them are zero and stay zero.
+    keypoint_outputs: list = field(default_factory=list)
     suction: str = "regress"  # "regress" | "logit", see the module docs
 
     @property
@@ -80,6 +83,8 @@ class IDMConfig:
         d = dataclasses.asdict(self)
         if not d["keypoints"]:
             del d["keypoints"]
+        if not d["keypoint_outputs"]:
+            del d["keypoint_outputs"]
         if d["suction"] == "regress":
             del d["suction"]
         return d
@@ -148,6 +153,18 @@ class LatentIDM(nn.Module):
             self.kp_norm = nn.GroupNorm(cfg.norm_groups, ch[0], eps=cfg.norm_eps)
             self.kp_conv = nn.Conv2d(ch[0], k, 1)
         self.head = nn.Linear(ch[-1] * h * w + 2 * k, cfg.action_dim)
+        if cfg.keypoint_outputs:
+            if not k:
+                raise ValueError("IDM keypoint_outputs need keypoints > 0")
+            # Positions are where the arm's tip is in the frame, and the camera is orthographic:
+            # read from keypoints only, the head cannot memorise them from the flattened map.
+            mask = torch.ones_like(self.head.weight)
+            mask[list(cfg.keypoint_outputs), : ch[-1] * h * w] = 0
+            self.register_buffer("head_mask", mask, persistent=False)
+            with torch.no_grad():
+                self.head.weight.mul_(mask)
+        else:
+            self.head_mask = None
         if cfg.suction not in ("regress", "logit"):
             raise ValueError(f"IDM suction {cfg.suction!r}: expected 'regress' or 'logit'")
         if cfg.suction == "logit" and cfg.target != "pose":
@@ -170,7 +187,12 @@ class LatentIDM(nn.Module):
             else:
                 x = s(x)
         x = Fn.silu(self.norm_out(x)).flatten(1)
-        return self.head(x if kp is None else torch.cat([x, kp], dim=1))
+        x = x if kp is None else torch.cat([x, kp], dim=1)
+        if self.head_mask is None:
+            return self.head(x)
+        # The masked weights get no gradient, and weight decay keeps a zero at zero: the stored
+        # weights are the ones used, so the exported file needs no mask.
+        return Fn.linear(x, self.head.weight * self.head_mask, self.head.bias)
 
     def denormalize(self, y):
         """Network outputs -> dataset units; a suction logit becomes the command 0 or 1."""

@@ -19,7 +19,7 @@ from .common import Task
 
 
 def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-               suction: str = "regress") -> IDMConfig:
+               suction: str = "regress", keypoint_outputs=()) -> IDMConfig:
     """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages).
     A suction logit keeps its output unnormalised (mean 0, std 1): the target is the 0/1 command."""
     mean, std = list(mean), list(std)
@@ -39,6 +39,7 @@ def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", 
         target=target,
         keypoints=0 if tiny and not keypoints else int(keypoints),
         suction=suction,
+        keypoint_outputs=[int(i) for i in keypoint_outputs],
     )
 
 
@@ -100,7 +101,7 @@ class IDMTask(Task):
     name = "idm"
 
     def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-                 suction: str = "regress", noise: float = 0.0, symmetry=None):
+                 suction: str = "regress", noise: float = 0.0, symmetry=None, keypoint_outputs=()):
         """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units; mean and std
         are the statistics of `idm_targets(actions, target)`. `noise`: std of Gaussian noise
         added to training latents (in units of the latents' own std, about 1), so the model
@@ -110,7 +111,7 @@ class IDMTask(Task):
         self.z = z.float()
         self.periods = None if symmetry is None else yaw_periods(symmetry, z.shape[1] - 1)
         self.noise = float(noise)
-        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target, keypoints, suction)
+        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target, keypoints, suction, keypoint_outputs)
         m, s = torch.tensor(self.cfg.action_mean), torch.tensor(self.cfg.action_std)
         self.target = ((idm_targets(actions, target) - m) / s).float()
 

@@ -225,7 +225,8 @@ def run_idm(args) -> int:
     task = IDMTask(z[train], torch.from_numpy(ds.actions[train]), mean, std, tiny=args.tiny, target=target,
                    keypoints=int(cfg.extra.get("keypoints", 0)), suction=str(cfg.extra.get("suction", "regress")),
                    noise=float(cfg.extra.get("latent_noise", 0.0)),
-                   symmetry=symmetry[train] if cfg.extra.get("yaw") == "symmetric" else None)
+                   symmetry=symmetry[train] if cfg.extra.get("yaw") == "symmetric" else None,
+                   keypoint_outputs=cfg.extra.get("keypoint_outputs", ()))
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
