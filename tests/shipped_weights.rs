@@ -33,6 +33,14 @@ const SIZE: usize = 64;
 /// held-out demonstrations (see the test for the measured values).
 const IDM_LIMIT: f32 = 0.3;
 
+/// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations, and how
+/// many of those events may get the wrong suction command (see the test for the measured values).
+const TIP_LIMIT_MM: f32 = 30.0;
+const SUCTION_WRONG_LIMIT: usize = 1;
+/// Indices of the actions that end at the grasp (suction on) and at the release (suction off).
+const GRASP: usize = 1;
+const RELEASE: usize = 4;
+
 /// Std of each action dimension over the training clips (python/runs/idm/config.json), the
 /// unit of the IDM check whatever the IDM predicts. Roll and pitch never move (the oracle's
 /// suction cup points down) and are left out of the check.
@@ -105,56 +113,81 @@ fn shipped_idm_is_f16_with_its_training_metadata() {
     );
 }
 
-/// Mean |IDM action - oracle action| / dataset std over the steps of oracle demonstrations of
-/// the held-out test tasks, with the frames encoded by the shipped VAE.
+/// The shipped IDM on oracle demonstrations of the held-out test tasks (every pick-and-place of
+/// one instance per task), frames encoded by the shipped VAE: mean |IDM action - oracle action|
+/// / dataset std per task, where executing its actions from the start puts the tool tip at the
+/// grasp and the release, and its suction at those two events.
 #[test]
 fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
     let vae = Vae::open(shipped(VAE_FILE), VaeOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     let idm =
         LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let (mut tips, mut suction_wrong, mut events) = (Vec::new(), 0, 0);
     for (i, task) in TEST_SUITE.iter().enumerate() {
         let (episodes, _) =
             demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE, Rules::Strict).expect("demo");
-        let ep = &episodes[0];
-        let frames: Vec<HostTensor> = (0..ep.actions.len() + 1)
-            .map(|k| {
-                let f = ep.frame(k);
-                image_to_tensor(f.width, f.height, &f.data).unwrap()
-            })
-            .collect();
-        let latents: Vec<f32> = frames
-            .iter()
-            .flat_map(|x| vae.encode(gpu(), x).unwrap().data)
-            .collect();
-        let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
-        let pred = idm
-            .plan_actions(gpu(), &z, &ardup_gpu::sim::world::HOME_POSE)
-            .unwrap_or_else(|e| panic!("{e}"));
-        let moving: Vec<(f32, f32, f32)> = ep
-            .actions
-            .iter()
-            .flatten()
-            .zip(&pred.data)
-            .enumerate()
-            .filter(|(j, _)| ACTION_STD[j % 7] > 0.0)
-            .map(|(j, (gt, p))| (*gt, *p, ACTION_STD[j % 7]))
-            .collect();
-        let err = moving
-            .iter()
-            .map(|(g, p, s)| (g - p).abs() / s)
-            .sum::<f32>()
-            / moving.len() as f32;
+        let mut errs = Vec::new();
+        for (n, ep) in episodes.iter().enumerate() {
+            let frames: Vec<HostTensor> = (0..ep.actions.len() + 1)
+                .map(|k| {
+                    let f = ep.frame(k);
+                    image_to_tensor(f.width, f.height, &f.data).unwrap()
+                })
+                .collect();
+            let latents: Vec<f32> = frames
+                .iter()
+                .flat_map(|x| vae.encode(gpu(), x).unwrap().data)
+                .collect();
+            let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
+            let pred = idm
+                .plan_actions(gpu(), &z, &ardup_gpu::sim::world::HOME_POSE)
+                .unwrap_or_else(|e| panic!("{e}"));
+            let rows: Vec<&[f32]> = pred.data.chunks(7).collect();
+            // The action error over the first pick-and-place, as measured since session 6.
+            for (j, (gt, p)) in ep.actions.iter().flatten().zip(&pred.data).enumerate() {
+                if n == 0 && ACTION_STD[j % 7] > 0.0 {
+                    errs.push((gt - p).abs() / ACTION_STD[j % 7]);
+                }
+            }
+            // Tip at the end of action GRASP (suction turns on) and RELEASE (turns off).
+            for (k, on) in [(GRASP, 1.0), (RELEASE, 0.0)] {
+                let at = |a: &dyn Fn(usize) -> [f32; 2]| {
+                    (0..=k).fold([0.0f32; 2], |s, r| [s[0] + a(r)[0], s[1] + a(r)[1]])
+                };
+                let want = at(&|r| [ep.actions[r][0], ep.actions[r][1]]);
+                let got = at(&|r| [rows[r][0], rows[r][1]]);
+                tips.push(1000.0 * (want[0] - got[0]).hypot(want[1] - got[1]));
+                // The command the simulator executes: on above one half (a logit IDM gives 0 or 1).
+                suction_wrong += usize::from((rows[k][6] > 0.5) != (on > 0.5));
+                events += 1;
+            }
+        }
+        let err = errs.iter().sum::<f32>() / errs.len() as f32;
         eprintln!("{}: normalised action MAE {err:.3}", task.name());
-        // Measured with the pose-target IDM over the moving dimensions: 0.229 (put-block-in-bowl),
-        // 0.206 (packing unseen objects), 0.074 (packing pairs, unseen colours). Predicting the
-        // dataset mean scores about 0.7 on validation clips (train_check_planner.py), and a
-        // random or mis-loaded IDM does worse than that.
+        // Measured with the pose-target IDM over the moving dimensions of the first clip: 0.229
+        // (put-block-in-bowl), 0.206 (packing unseen objects), 0.074 (packing pairs, unseen
+        // colours). Predicting the dataset mean scores about 0.7 on validation clips
+        // (train_check_planner.py), and a random or mis-loaded IDM does worse than that.
         assert!(
             err < IDM_LIMIT,
             "{}: normalised action MAE {err:.3}",
             task.name()
         );
     }
+    tips.sort_by(f32::total_cmp);
+    let median = tips[tips.len() / 2];
+    eprintln!(
+        "tip error at grasp and release: median {median:.1} mm over {} events; suction wrong at {suction_wrong} of {events}",
+        tips.len()
+    );
+    // Measured: median 20.2 mm over the 12 events of these 6 clips, suction right at all 12 (the
+    // validation clips of the training tasks: 9.6 mm at the grasp, 11.1 at the release; issue 19
+    // asks for 3). A mis-loaded IDM misses by tens of centimetres.
+    assert!(median < TIP_LIMIT_MM, "median tip error {median:.1} mm");
+    assert!(
+        suction_wrong <= SUCTION_WRONG_LIMIT,
+        "suction wrong at {suction_wrong} of {events} grasp/release events"
+    );
 }
 
 /// Each trained UNet's weights/ file and its golden output (`python/scripts/make_shipped_fixtures.py`:

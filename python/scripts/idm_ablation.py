@@ -45,11 +45,16 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, help="latent cache (the training chain's RUNS/latents/frames.pt)")
     ap.add_argument("--idm", action="append", required=True, metavar="NAME=FILE")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--all-clips", action="store_true",
+                    help="score every clip (a held-out suite such as `sim collect --suite test`), not the validation split")
+    ap.add_argument("--per-task", action="store_true", help="one row per IDM and task")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ds = D.load_dataset(args.data)
     z = frame_latents(ds, args.vae, args.cache)
     _, val = D.split_indices(ds.instances)
+    if args.all_clips:
+        val = list(range(len(ds)))
     zv, av = z[val], torch.from_numpy(ds.actions[val])
     symmetry, known = D.moved_symmetry(ds)
     sym = symmetry[val] if known else None
@@ -62,10 +67,17 @@ def main() -> int:
         if not path:
             ap.error(f"--idm {spec!r}: expected NAME=FILE")
         model, _ = load_component(Path(path))
-        m = evaluate_idm(model, zv, av, sym)
-        m["val_clips"] = int(len(val))
-        results[name] = m
-        print(row(name, m), flush=True)
+        groups = {"": list(range(len(val)))}
+        if args.per_task:
+            groups = {}
+            for j, i in enumerate(val):
+                groups.setdefault(ds.tasks[i], []).append(j)
+        for task, idx in groups.items():
+            label = f"{name} {task}".strip()
+            m = evaluate_idm(model, zv[idx], av[idx], None if sym is None else sym[idx])
+            m["val_clips"] = len(idx)
+            results[label] = m
+            print(row(label, m), flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
