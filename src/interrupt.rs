@@ -59,3 +59,29 @@ pub fn remove_registered() -> usize {
     }
     removed
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // remove_registered() acts on the whole process: no other unit test in this crate may hold
+    // a registered temporary (integration tests run in processes of their own).
+    #[test]
+    fn guards_register_until_dropped_and_removal_deletes_files_and_folders() {
+        let dir = std::env::temp_dir().join(format!("ardup-interrupt-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("folder/inner")).unwrap();
+        std::fs::write(dir.join("file.tmp"), b"x").unwrap();
+        let folder = Guard::register(&dir.join("folder"));
+        let file = Guard::register(&dir.join("file.tmp"));
+        let kept = Guard::register(&dir.join("never-written"));
+        drop(kept);
+        let now = registered();
+        assert!(now.contains(&dir.join("folder")) && now.contains(&dir.join("file.tmp")));
+        assert!(!now.contains(&dir.join("never-written")));
+        assert!(remove_registered() >= 2);
+        assert!(!dir.join("folder").exists() && !dir.join("file.tmp").exists());
+        drop((folder, file));
+        assert!(!registered().iter().any(|p| p.starts_with(&dir)));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
