@@ -128,6 +128,12 @@ fn idm_rejects_bad_inputs() {
     assert!(e.contains("latent_idm") && e.contains("t5_encoder"), "{e}");
 }
 
+/// A pose fixture's `input.clip` [T, C, H, W] and `input.start_pose`.
+fn clip_and_start(io: &WeightFile) -> (HostTensor, ToolPose) {
+    let start = io.tensor("input.start_pose").unwrap().data;
+    (io.tensor("input.clip").unwrap(), start.try_into().unwrap())
+}
+
 /// A pose-target IDM's actions against PyTorch's `plan_actions` from the same start pose.
 #[test]
 fn pose_target_idm_plans_the_same_actions_as_pytorch() {
@@ -136,13 +142,7 @@ fn pose_target_idm_plans_the_same_actions_as_pytorch() {
     let idm = LatentIdm::open(g, format!("{dir}/weights.safetensors"), DType::F32).unwrap();
     assert_eq!(idm.config.target, IdmTarget::Pose);
     let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
-    let clip = io.tensor("input.clip").unwrap();
-    let start: ToolPose = io
-        .tensor("input.start_pose")
-        .unwrap()
-        .data
-        .try_into()
-        .unwrap();
+    let (clip, start) = clip_and_start(&io);
     let (_, poses) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
     assert_close(
         &poses,
@@ -172,13 +172,7 @@ fn keypoint_idm_with_suction_logit_matches_pytorch() {
     assert_eq!(idm.config.keypoints, 5);
     assert_eq!(idm.config.suction, SuctionOutput::Logit);
     let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
-    let clip = io.tensor("input.clip").unwrap();
-    let start: ToolPose = io
-        .tensor("input.start_pose")
-        .unwrap()
-        .data
-        .try_into()
-        .unwrap();
+    let (clip, start) = clip_and_start(&io);
     let (norm, _) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
     let want_norm = io.tensor("output.action_norm").unwrap();
     let (abs, rel) = errors(&norm, &want_norm);

@@ -581,7 +581,7 @@ fn vae_decode_names_a_channel_mismatch() {
 fn a_signalled_plan_removes_its_temp_folder() {
     let root = scratch("sigterm");
     let out = root.join("out");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
         .args(["plan", "--steps", "2", "--out"])
         .arg(&out)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -590,23 +590,8 @@ fn a_signalled_plan_removes_its_temp_folder() {
         .spawn()
         .unwrap();
     let tmp = root.join(format!(".out.tmp-{}", child.id()));
-    let t = std::time::Instant::now();
-    while !tmp.exists() {
-        assert!(
-            t.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none(),
-            "the plan never created {}",
-            tmp.display()
-        );
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    let killed = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
-    let done = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&done.stderr);
-    assert_eq!(done.status.code(), Some(130), "{stderr}");
+    let (code, stderr) = common::sigterm_when(child, "the plan's temp folder", || tmp.exists());
+    assert_eq!(code, Some(130), "{stderr}");
     assert!(stderr.contains("interrupted"), "{stderr}");
     assert!(!tmp.exists() && !out.exists());
     assert_no_temp(&root);

@@ -728,7 +728,7 @@ fn sharded_collection_merges_into_the_unsharded_dataset() {
 fn a_signalled_collect_leaves_no_partial_dataset() {
     let dir = tmp_dir("sigterm");
     let out = dir.join("data");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_ardup-gpu"))
         .args([
             "sim",
             "collect",
@@ -750,19 +750,8 @@ fn a_signalled_collect_leaves_no_partial_dataset() {
                 .count()
         })
     };
-    let t = std::time::Instant::now();
-    while episodes(&out) < 5 {
-        assert!(t.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none());
-        std::thread::sleep(std::time::Duration::from_millis(10));
-    }
-    let killed = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
-    let done = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&done.stderr);
-    assert_eq!(done.status.code(), Some(130), "{stderr}");
+    let (code, stderr) = common::sigterm_when(child, "5 episodes", || episodes(&out) >= 5);
+    assert_eq!(code, Some(130), "{stderr}");
     let left: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
         .flatten()

@@ -183,3 +183,31 @@ impl ScenePlanner for ConstantPlanner {
             .collect())
     }
 }
+
+/// Waits (up to 120 s, failing if the child exits first) until `ready()` holds, sends the child
+/// SIGTERM, and returns its exit code and stderr (the child must have been spawned with stderr
+/// piped).
+pub fn sigterm_when(
+    mut child: std::process::Child,
+    what: &str,
+    ready: impl Fn() -> bool,
+) -> (Option<i32>, String) {
+    let t = std::time::Instant::now();
+    while !ready() {
+        assert!(
+            t.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none(),
+            "the child never got to: {what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let done = child.wait_with_output().unwrap();
+    (
+        done.status.code(),
+        String::from_utf8_lossy(&done.stderr).into_owned(),
+    )
+}
