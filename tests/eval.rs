@@ -12,6 +12,7 @@ use ardup_gpu::eval::episodes::{
 };
 use ardup_gpu::eval::stats::{clustered_rate_ci, task_loss, wilson, Z95};
 use ardup_gpu::eval::{self, variant, EvalRequest, Row, Variant};
+use ardup_gpu::models::idm::ActionDecoding;
 use ardup_gpu::pipeline::batch::{cond_channels, SceneInput};
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
 use ardup_gpu::sim::env::{Action, Env};
@@ -581,6 +582,29 @@ fn an_interrupted_eval_resumes_from_its_journal_to_the_same_table() {
         e.contains("rules strict in the journal, cliport now"),
         "{e}"
     );
+    // Nor another action decoding; lines from before it was recorded executed the frames'.
+    let mut frames = req.clone();
+    frames.opts.actions = ActionDecoding::Frames;
+    let e = go(&frames).unwrap_err().to_string();
+    assert!(
+        e.contains("actions pick-place in the journal, frames now"),
+        "{e}"
+    );
+    let undecoded: Vec<String> = std::fs::read_to_string(&journal)
+        .unwrap()
+        .lines()
+        .map(|l| l.replace("\"actions\":\"pick-place\",", ""))
+        .collect();
+    assert!(!undecoded[0].contains("actions"), "{}", undecoded[0]);
+    let undecoded_journal = root.join("undecoded.jsonl");
+    std::fs::write(&undecoded_journal, undecoded.join("\n") + "\n").unwrap();
+    let mut on_undecoded = req.clone();
+    on_undecoded.journals = vec![undecoded_journal];
+    let e = go(&on_undecoded).unwrap_err().to_string();
+    assert!(
+        e.contains("actions frames in the journal, pick-place now"),
+        "{e}"
+    );
 
     // A damaged line in the middle is an error naming the line.
     let mut lines: Vec<String> = std::fs::read_to_string(&journal)
@@ -603,6 +627,7 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     use ardup_gpu::eval::demo_video::DemoVideoPlanner;
     use ardup_gpu::pipeline::{image_to_tensor, models};
     use ardup_gpu::sim::dataset::demonstrate;
+    use ardup_gpu::sim::primitive::PickPlace;
     use ardup_gpu::tensor::HostTensor;
 
     let g = common::gpu();
@@ -615,7 +640,7 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let env = Env::reset(task, Split::Test, seed, Rules::Cliport).unwrap();
     let scene = sim_scene(task, seed, s, 0);
     // Batch 2 with one scene: the padding row must not leak into the plan.
-    let mut planner = DemoVideoPlanner::new(g, &models, 2).unwrap();
+    let mut planner = DemoVideoPlanner::new(g, &models, 2, ActionDecoding::Frames).unwrap();
     let plans = planner.plan_scenes(&[scene], &[&env]).unwrap();
     assert_eq!(plans.len(), 1);
     let plan = plans[0].plan.as_ref().expect("latents kept");
@@ -637,6 +662,18 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let got: Vec<f32> = plans[0].actions.iter().flatten().copied().collect();
     let got = HostTensor::new([6, 7], got).unwrap();
     common::assert_close(&got, &want, 1e-4, 1e-3, "oracle-video actions");
+    // The primitive decoding executes the pick and place read from those same actions.
+    let start = env.world.effector.pose();
+    let rows: [[f32; 7]; 6] = plans[0].actions.clone().try_into().unwrap();
+    let primitive = PickPlace::from_actions(&start, &rows).actions(&start);
+    let mut planner = DemoVideoPlanner::new(g, &models, 2, ActionDecoding::PickPlace).unwrap();
+    let plans = planner
+        .plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env])
+        .unwrap();
+    let flat = |a: &[[f32; 7]]| a.iter().flatten().copied().collect::<Vec<f32>>();
+    let got = HostTensor::new([6, 7], flat(&plans[0].actions)).unwrap();
+    let want = HostTensor::new([6, 7], flat(&primitive)).unwrap();
+    common::assert_close(&got, &want, 1e-5, 1e-4, "oracle-video pick-place actions");
     assert_eq!(
         variant::parse_list(&["oracle-video".into()]).unwrap(),
         vec![Variant::OracleVideo]

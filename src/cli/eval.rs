@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ardup_gpu::eval::{self, variant, EvalOutcome, EvalRequest};
+use ardup_gpu::models::idm::ActionDecoding;
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
 use ardup_gpu::shard::Shard;
 use ardup_gpu::sim::rules::Rules;
@@ -20,6 +21,9 @@ pub struct EvalArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
+    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place",
+          help = super::actions::HELP)]
+    pub actions: ActionDecoding,
     /// Episodes per task and variant (scene seeds 10000.., as `sim eval` uses them).
     #[arg(long, default_value_t = 100, allow_negative_numbers = true,
           value_parser = super::bounds::count(1, super::bounds::MAX_EPISODES))]
@@ -58,7 +62,7 @@ pub struct EvalArgs {
     pub out: Option<PathBuf>,
     /// Append each finished episode to FILE (JSON lines) and skip the episodes already in it:
     /// a stopped evaluation resumes when the same command runs again. Refused when FILE was
-    /// written with other rules, steps, guidance, seed, batch or weights. Repeat the flag to
+    /// written with other rules, action decoding, steps, guidance, seed, batch or weights. Repeat the flag to
     /// read several (the shards of one table): new episodes go to the first.
     #[arg(long = "journal", value_name = "FILE")]
     pub journals: Vec<PathBuf>,
@@ -88,6 +92,7 @@ fn request(args: &EvalArgs, batch: usize) -> anyhow::Result<EvalRequest> {
             steps: args.steps,
             guidance: args.guidance,
             seed: args.seed,
+            actions: args.actions,
             ..PlanOptions::default()
         },
         batch,
@@ -146,8 +151,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 
 fn speed_summary(outcome: &EvalOutcome, req: &EvalRequest) {
     eprintln!(
-        "adapter {}; rules {}, steps {}, guidance {}, batch {}, shard {}",
-        outcome.adapter, req.rules, req.opts.steps, req.opts.guidance, req.batch, req.shard
+        "adapter {}; rules {}, actions {}, steps {}, guidance {}, batch {}, shard {}",
+        outcome.adapter,
+        req.rules,
+        req.opts.actions,
+        req.opts.steps,
+        req.opts.guidance,
+        req.batch,
+        req.shard
     );
     for t in &outcome.timing {
         if t.resumed == t.episodes {

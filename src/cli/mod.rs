@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod actions;
 mod bench;
 mod bounds;
 mod eval;

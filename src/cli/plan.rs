@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ardup_gpu::models::idm::ToolPose;
+use ardup_gpu::models::idm::{ActionDecoding, ToolPose};
 use ardup_gpu::pipeline::sim::{run, RunRequest, Scene};
 use ardup_gpu::pipeline::{progress_len, DefaultConfigs, PlanOptions};
 use ardup_gpu::sim::rules::Rules;
@@ -46,6 +46,9 @@ pub struct PlanArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
+    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place",
+          help = super::actions::HELP)]
+    pub actions: ActionDecoding,
     /// With --image: the robot's tool pose x,y,z,yaw (metres, radians) in the image; IDMs that
     /// predict poses start the first action from it. Sim scenes bring their own.
     #[arg(long, requires = "image", value_parser = super::pose::parse_start_pose,
@@ -83,6 +86,7 @@ pub fn run_cli(args: PlanArgs) -> anyhow::Result<()> {
         seed: args.seed,
         decode: !args.no_decode,
         start_pose: args.start_pose,
+        actions: args.actions,
     };
     let bar =
         ProgressBar::with_draw_target(Some(progress_len(&opts)), ProgressDrawTarget::stderr());

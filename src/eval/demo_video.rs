@@ -10,7 +10,7 @@ use super::episodes::{ScenePlanner, StepPlan};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::Executable;
-use crate::models::idm::latent_pairs;
+use crate::models::idm::{latent_pairs, ActionDecoding};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::pipeline::batch::{action_rows, SceneInput, ScenePlan};
 use crate::pipeline::{image_to_tensor, Models, HORIZON};
@@ -29,11 +29,17 @@ pub struct DemoVideoPlanner<'m> {
     encoder: Executable,
     /// `batch * HORIZON` pairs per run.
     idm: Executable,
+    decoding: ActionDecoding,
     pub stage_ms: BTreeMap<&'static str, f64>,
 }
 
 impl<'m> DemoVideoPlanner<'m> {
-    pub fn new(gpu: &'m Gpu, models: &'m Models, batch: usize) -> Result<Self> {
+    pub fn new(
+        gpu: &'m Gpu,
+        models: &'m Models,
+        batch: usize,
+        decoding: ActionDecoding,
+    ) -> Result<Self> {
         let s = models.image_size;
         Ok(DemoVideoPlanner {
             gpu,
@@ -41,6 +47,7 @@ impl<'m> DemoVideoPlanner<'m> {
             batch,
             encoder: models.vae.encoder(gpu, batch * FRAMES, s, s)?,
             idm: models.idm.build(batch * HORIZON)?.compile(gpu)?,
+            decoding,
             stage_ms: BTreeMap::new(),
         })
     }
@@ -129,7 +136,8 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
                     continue;
                 }
                 let clip = &outputs.data[k * HORIZON * d..(k + 1) * HORIZON * d];
-                let actions = action_rows(&cfg.actions_from_outputs(clip, &sc.start_pose), d);
+                let actions =
+                    action_rows(&cfg.decode_clip(clip, &sc.start_pose, self.decoding)?, d);
                 let zc = &z.data[k * per_clip..(k + 1) * per_clip];
                 let plan = ScenePlan {
                     actions: actions.clone(),

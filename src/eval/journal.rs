@@ -2,7 +2,7 @@
 //! flushed as soon as the episode ends, so that an evaluation of many hours can be stopped
 //! and rerun with the same command to go on where it stopped.
 //!
-//! Every line carries the settings that decide an episode's outcome (the simulator's rules, DDIM steps, guidance and
+//! Every line carries the settings that decide an episode's outcome (the simulator's rules, the action decoding, DDIM steps, guidance and
 //! noise seed where the variant samples, batch, image size, and a fingerprint of each weight
 //! file). A rerun with other settings is refused rather than mixing two tables in one; lines
 //! of other variants or tasks are kept and simply not used. A last line cut short by a kill is removed (that episode is
@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::episodes::EpisodeResult;
 use crate::error::{Error, Result};
+use crate::models::idm::ActionDecoding;
 use crate::sim::rules::Rules;
 
 /// What fixes an episode's outcome besides its variant, task and scene seed.
@@ -33,6 +34,10 @@ pub struct JournalSettings {
     pub guidance: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// How the IDM's readings became actions; lines written before it was recorded executed
+    /// the frames' actions.
+    #[serde(default = "ActionDecoding::legacy")]
+    pub actions: ActionDecoding,
     /// Kernels may take shape-dependent paths, so only the same batch promises the same bits.
     pub batch: usize,
     pub image_size: usize,
@@ -277,6 +282,7 @@ fn differences(old: &JournalSettings, new: &JournalSettings) -> String {
         }
     };
     field("rules", old.rules.to_string(), new.rules.to_string());
+    field("actions", old.actions.to_string(), new.actions.to_string());
     field("steps", shown(old.steps), shown(new.steps));
     field("guidance", shown(old.guidance), shown(new.guidance));
     field("seed", shown(old.seed), shown(new.seed));

@@ -164,6 +164,7 @@ fn journal_settings(
         let samples = v.samples_noise();
         let settings = JournalSettings {
             rules: req.rules,
+            actions: req.opts.actions,
             steps: samples.then_some(req.opts.steps),
             guidance: samples.then_some(req.opts.guidance),
             seed: samples.then_some(req.opts.seed),
@@ -331,9 +332,12 @@ pub fn run(
         };
         let t = Instant::now();
         let mut bp = match variant {
-            Variant::OracleVideo => {
-                VariantPlanner::DemoVideo(Box::new(DemoVideoPlanner::new(gpu, &models, req.batch)?))
-            }
+            Variant::OracleVideo => VariantPlanner::DemoVideo(Box::new(DemoVideoPlanner::new(
+                gpu,
+                &models,
+                req.batch,
+                req.opts.actions,
+            )?)),
             _ => VariantPlanner::Engine(Box::new(build_planner(
                 gpu, &models, planner, &what, variant, &opts, req.batch,
             )?)),
@@ -538,6 +542,7 @@ fn write_outputs(
     let report = json!({
         "suite": req.suite,
         "rules": req.rules,
+        "actions": req.opts.actions,
         "episodes": req.episodes,
         "shard": req.shard.to_string(),
         "first_seed": TEST_SEED,

@@ -33,6 +33,8 @@ use crate::ops::elementwise::{Binary, BinaryKind};
 use crate::ops::keypoints::SpatialSoftArgmax;
 use crate::ops::norm::GroupNorm;
 use crate::ops::tensor::Concat;
+use crate::sim::oracle::PHASES;
+use crate::sim::primitive::PickPlace;
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub const ARCH: &str = "latent_idm";
@@ -94,6 +96,56 @@ impl SuctionOutput {
                 "config `suction` {other:?}: expected \"regress\" or \"logit\""
             )),
         }
+    }
+}
+
+/// How a plan's six IDM readings become the chunk the robot executes (`--actions`).
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionDecoding {
+    /// Each frame's action as the IDM reads it (the paper's decoding).
+    Frames,
+    /// CLIPort's action: the pick and place poses read from the six frames
+    /// ([`PickPlace::from_actions`]), executed by the pick-and-place primitive. Three frames
+    /// show the pick and two the place, so their mean halves much of one frame's error.
+    #[default]
+    PickPlace,
+}
+
+pub const ALL_ACTION_DECODINGS: [ActionDecoding; 2] =
+    [ActionDecoding::Frames, ActionDecoding::PickPlace];
+
+impl ActionDecoding {
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionDecoding::Frames => "frames",
+            ActionDecoding::PickPlace => "pick-place",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<ActionDecoding> {
+        ALL_ACTION_DECODINGS
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| {
+                Error::Invalid(format!(
+                    "unknown action decoding {s:?}; valid: {}",
+                    ALL_ACTION_DECODINGS.map(ActionDecoding::name).join(", ")
+                ))
+            })
+    }
+
+    /// Journal lines written before the decoding was recorded executed the frames' actions.
+    pub fn legacy() -> ActionDecoding {
+        ActionDecoding::Frames
+    }
+}
+
+impl std::fmt::Display for ActionDecoding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -231,14 +283,50 @@ impl IdmConfig {
         }
     }
 
+    /// One clip's outputs (T rows) as the actions `decoding` executes from `start`; the
+    /// pick-and-place primitive needs a clip of its six phases and 7-d actions.
+    pub fn decode_clip(
+        &self,
+        outputs: &[f32],
+        start: &ToolPose,
+        decoding: ActionDecoding,
+    ) -> Result<Vec<f32>> {
+        let actions = self.actions_from_outputs(outputs, start);
+        if decoding == ActionDecoding::Frames {
+            return Ok(actions);
+        }
+        let rows: Vec<[f32; 7]> = actions
+            .chunks_exact(7)
+            .map(|r| r.try_into().expect("chunks of 7"))
+            .collect();
+        let rows: [[f32; 7]; PHASES] = match rows.try_into() {
+            Ok(rows) if self.action_dim == 7 => rows,
+            _ => {
+                return Err(Error::Invalid(format!(
+                    "--actions pick-place reads a clip of {PHASES} 7-d actions; this one has {} \
+                     values of {} each (use --actions frames)",
+                    outputs.len(),
+                    self.action_dim
+                )))
+            }
+        };
+        let primitive = PickPlace::from_actions(start, &rows);
+        Ok(primitive.actions(start).into_iter().flatten().collect())
+    }
+
     /// The outputs of whole clips, clip-major, as actions: clip k starts from `starts[k]`.
-    pub fn clip_actions(&self, outputs: &[f32], starts: &[ToolPose]) -> Vec<f32> {
+    pub fn clip_actions(
+        &self,
+        outputs: &[f32],
+        starts: &[ToolPose],
+        decoding: ActionDecoding,
+    ) -> Result<Vec<f32>> {
         let per_clip = outputs.len() / starts.len().max(1);
-        outputs
-            .chunks(per_clip.max(1))
-            .zip(starts)
-            .flat_map(|(clip, start)| self.actions_from_outputs(clip, start))
-            .collect()
+        let mut out = Vec::with_capacity(outputs.len());
+        for (clip, start) in outputs.chunks(per_clip.max(1)).zip(starts) {
+            out.extend(self.decode_clip(clip, start, decoding)?);
+        }
+        Ok(out)
     }
 
     /// Spatial size after the stride-2 convs (ceil halving, one per stage but the last).
@@ -584,7 +672,56 @@ mod tests {
         let pose = config(IdmTarget::Pose);
         let mut want = pose.actions_from_outputs(&flat, &start);
         want.extend(pose.actions_from_outputs(&flat, &other));
-        assert_eq!(pose.clip_actions(&two, &[start, other]), want);
+        assert_eq!(
+            pose.clip_actions(&two, &[start, other], ActionDecoding::Frames)
+                .unwrap(),
+            want
+        );
+        // The primitive needs a clip of six phases: three poses are refused, naming the flag.
+        let err = pose
+            .clip_actions(&flat, &[start], ActionDecoding::PickPlace)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--actions frames"), "{err}");
+    }
+
+    #[test]
+    fn pick_place_decoding_executes_the_primitive_read_from_six_poses() {
+        let primitive = PickPlace {
+            pick: [0.1, 0.3, 0.02],
+            place: [0.35, 0.2, 0.05],
+            turn: 0.4,
+        };
+        let start = [0.25, 0.45, 0.2, 0.0, 0.0, 0.0];
+        let want: Vec<f32> = primitive.actions(&start).into_iter().flatten().collect();
+        // The poses the primitive passes through, one of them read 6 mm off in y and with
+        // suction wrong: the decoding still grasps and releases at the right frames.
+        let mut at = start;
+        let mut poses = Vec::new();
+        for row in want.chunks(7) {
+            for k in 0..6 {
+                at[k] += row[k];
+            }
+            poses.extend_from_slice(&at);
+            poses.push(row[6]);
+        }
+        poses[7 + 1] += 0.006;
+        poses[2 * 7 + 6] = 0.0;
+        let got = config(IdmTarget::Pose)
+            .decode_clip(&poses, &start, ActionDecoding::PickPlace)
+            .unwrap();
+        let suction: Vec<f32> = got.chunks(7).map(|r| r[6]).collect();
+        assert_eq!(suction, [0.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
+        let grasp_y = start[1] + got[1] + got[7 + 1];
+        assert!((grasp_y - (0.3 + 0.002)).abs() < 1e-5, "{grasp_y}");
+        assert_eq!(
+            ActionDecoding::parse("pick-place").unwrap(),
+            ActionDecoding::PickPlace
+        );
+        assert!(ActionDecoding::parse("dense")
+            .unwrap_err()
+            .to_string()
+            .contains("frames"));
     }
 
     #[test]

@@ -23,7 +23,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ToolPose};
+use crate::models::idm::{latent_pairs, ActionDecoding, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
@@ -239,6 +239,7 @@ pub struct BatchPlanner<'m> {
     psi: Option<SamplerGraph>,
     phi: SamplerGraph,
     idm: Executable,
+    decoding: ActionDecoding,
     text_cache: HashMap<String, Vec<f32>>,
     /// Wall time per stage over every plan so far (encode, text, active_region, planner, idm).
     pub stage_ms: BTreeMap<&'static str, f64>,
@@ -315,6 +316,7 @@ impl<'m> BatchPlanner<'m> {
             psi,
             phi,
             idm: models.idm.build(batch * HORIZON)?.compile(gpu)?,
+            decoding: opts.actions,
             text_cache: HashMap::new(),
             stage_ms: BTreeMap::new(),
         })
@@ -452,7 +454,7 @@ impl<'m> BatchPlanner<'m> {
         let cfg = &self.models.idm.config;
         let actions = HostTensor::new(
             [b, f, cfg.action_dim],
-            cfg.clip_actions(&outputs.data, starts),
+            cfg.clip_actions(&outputs.data, starts, self.decoding)?,
         )?;
         actions.ensure_finite(|| "batch plan, idm stage: actions".into())?;
         Ok(actions)

@@ -46,6 +46,7 @@ pub fn time_plans(
         seed: scene.seed,
         decode: true,
         start_pose: scene.start_pose,
+        ..PlanOptions::default()
     };
     super::validate(models, &opts)?;
     let t = Instant::now();

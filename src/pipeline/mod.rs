@@ -29,7 +29,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ToolPose};
+use crate::models::idm::{latent_pairs, ActionDecoding, ToolPose};
 use crate::models::unet::UNet;
 use crate::models::vae::{Half, IMAGE, LATENT};
 use crate::sim::world::HOME_POSE;
@@ -58,6 +58,8 @@ pub struct PlanOptions {
     pub decode: bool,
     /// The robot's tool pose at x0; a pose-target IDM's first action starts from it.
     pub start_pose: ToolPose,
+    /// How the IDM's six readings become the executed actions.
+    pub actions: ActionDecoding,
 }
 
 impl Default for PlanOptions {
@@ -69,6 +71,7 @@ impl Default for PlanOptions {
             seed: 0,
             decode: true,
             start_pose: HOME_POSE,
+            actions: ActionDecoding::default(),
         }
     }
 }
@@ -252,7 +255,7 @@ pub fn plan(
     progress("planner", opts.steps);
 
     let t = Instant::now();
-    let (actions, mem) = run_idm(gpu, models, &z0, &latents, &opts.start_pose)?;
+    let (actions, mem) = run_idm(gpu, models, &z0, &latents, &opts.start_pose, opts.actions)?;
     actions.ensure_finite(|| "plan, idm stage: actions".into())?;
     stages.push(stage("idm", t, 0, mem));
     progress("idm", 0);
@@ -435,6 +438,7 @@ fn run_idm(
     z0: &HostTensor,
     latents: &HostTensor,
     start: &ToolPose,
+    decoding: ActionDecoding,
 ) -> Result<(HostTensor, u64)> {
     let [k, f, l, h, w] = five(&latents.shape)?;
     let per = f * l * h * w;
@@ -454,7 +458,7 @@ fn run_idm(
     let actions = models
         .idm
         .config
-        .clip_actions(&outputs.data, &vec![*start; k]);
+        .clip_actions(&outputs.data, &vec![*start; k], decoding)?;
     Ok((
         HostTensor::new([k, f, d], actions)?,
         exe.memory().peak_bytes(),

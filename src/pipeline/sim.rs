@@ -208,6 +208,7 @@ pub fn run(
         "samples": req.opts.samples,
         "seed": req.opts.seed,
         "decoded": req.opts.decode,
+        "actions": req.opts.actions,
         "image_size": models.image_size,
         "plans": plans.len(),
         "load_ms": load_ms,

@@ -6,6 +6,7 @@
 //! - [`rules`]: CLIPort's task rules or the suite's stricter ones, as a named choice;
 //! - [`tasks`]: task registry, suites, scene and goal sampling;
 //! - [`oracle`]: scripted pick-and-place demonstrations;
+//! - [`primitive`]: the pick-and-place primitive (pick pose, place pose) as six coarse actions;
 //! - [`policy`]: the policy trait, oracle and random policies, evaluation loop;
 //! - [`dataset`]: episode files (safetensors) and collection with `index.json`.
 //!
@@ -17,6 +18,7 @@ pub mod dataset;
 pub mod env;
 pub mod oracle;
 pub mod policy;
+pub mod primitive;
 pub mod render;
 pub mod rng;
 pub mod rules;

@@ -1,11 +1,12 @@
-//! Scripted demonstrations. One pick-and-place is six phases of equal length (approach,
+//! Scripted demonstrations. One pick-and-place ([`PickPlace`]) is six phases of equal length (approach,
 //! descend + suction on, lift, transfer + rotate, descend + release, retract), each a smooth
 //! (smoothstep) interpolation between key poses. Because phases have equal length, sampling the
 //! dense trajectory evenly every `PHASE_STEPS` lands exactly on the key poses, so the 6 coarse
 //! actions (sums of dense deltas per phase) grasp and release exactly where the dense motion did.
 
 use super::env::{Action, Env};
-use super::world::{rotate, wrap_sym, HOME};
+use super::primitive::PickPlace;
+use super::world::{rotate, wrap_sym};
 
 pub const PHASES: usize = 6;
 pub const PHASE_STEPS: usize = 8;
@@ -49,7 +50,7 @@ pub fn coarsen(dense: &[Action], every: usize) -> Vec<Action> {
 }
 
 /// Key pose: tool tip x, y, z, yaw and suction at the end of the phase.
-type Key = ([f32; 3], f32, bool);
+pub type Key = ([f32; 3], f32, bool);
 
 /// Plans the next pick-and-place from the true state (first open goal), or None when done.
 pub fn plan(env: &Env) -> Option<Plan> {
@@ -66,20 +67,15 @@ pub fn plan(env: &Env) -> Option<Plan> {
     let place = [g.target[0] - rel[0], g.target[1] - rel[1]];
     let rest = w.rest_z_at(i, g.target[0], g.target[1], o.yaw + dyaw);
     let place_z = rest + o.height + RELEASE_GAP;
-    let e = w.effector;
-    let y0 = e.yaw;
-    let keys: [Key; PHASES] = [
-        ([grasp[0], grasp[1], HOVER], y0, false),
-        ([grasp[0], grasp[1], pick_z], y0, true),
-        ([grasp[0], grasp[1], HOVER], y0, true),
-        ([place[0], place[1], HOVER], y0 + dyaw, true),
-        ([place[0], place[1], place_z], y0 + dyaw, false),
-        (HOME, 0.0, false),
-    ];
+    let primitive = PickPlace {
+        pick: [grasp[0], grasp[1], pick_z],
+        place: [place[0], place[1], place_z],
+        turn: dyaw,
+    };
     Some(Plan {
         goal,
         object: g.object,
-        dense: densify((e.pos, e.yaw, e.suction), &keys),
+        dense: primitive.dense(&w.effector.pose(), w.effector.suction),
     })
 }
 
@@ -87,7 +83,7 @@ fn smooth(t: f32) -> f32 {
     t * t * (3.0 - 2.0 * t)
 }
 
-fn densify(start: Key, keys: &[Key]) -> Vec<Action> {
+pub fn densify(start: Key, keys: &[Key]) -> Vec<Action> {
     let mut out = Vec::with_capacity(keys.len() * PHASE_STEPS);
     let mut from = start;
     for &to in keys {
