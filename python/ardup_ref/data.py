@@ -240,6 +240,38 @@ def check_home_start(actions, tol: float = 1e-4) -> None:
         )
 
 
+# The pick-and-place primitive (src/sim/primitive.rs): travel height, and the frames (1-based)
+# that show the tool over the pick (approach, grasp, lift) and over the place (transfer, release).
+HOVER = 0.16
+PICK_FRAMES = (1, 2, 3)
+PLACE_FRAMES = (4, 5)
+
+
+def pick_place_actions(actions, start=HOME_POSE):
+    """`--actions pick-place` (src/models/idm.rs `ActionDecoding::PickPlace`): clips of six
+    actions [N, 6, 7] read back into a pick (mean xy of PICK_FRAMES, the grasp frame's height),
+    a place (mean xy of PLACE_FRAMES, the release frame's height) and a turn (mean yaw of the
+    place frames less the start's), then the primitive's six actions from `start`."""
+    import torch
+
+    p = tool_poses(actions, start)
+    s = torch.as_tensor(start, dtype=torch.float32)
+    pick = [p[:, [f - 1 for f in PICK_FRAMES], k].mean(1) for k in (0, 1)]
+    place = [p[:, [f - 1 for f in PLACE_FRAMES], k].mean(1) for k in (0, 1)]
+    yaw = p[:, [f - 1 for f in PLACE_FRAMES], 5].mean(1)
+    q = torch.zeros_like(p)
+    q[:, :3, 0], q[:, :3, 1] = pick[0][:, None], pick[1][:, None]
+    q[:, 3:5, 0], q[:, 3:5, 1] = place[0][:, None], place[1][:, None]
+    q[:, [0, 2, 3], 2] = HOVER
+    q[:, GRASP_FRAME - 1, 2] = p[:, GRASP_FRAME - 1, 2]
+    q[:, RELEASE_FRAME - 1, 2] = p[:, RELEASE_FRAME - 1, 2]
+    q[:, :3, 5] = s[5]
+    q[:, 3:5, 5] = yaw[:, None]
+    q[:, 5, :3] = torch.tensor(HOME_POSE[:3])
+    q[:, :, 6] = torch.tensor([0.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+    return pose_actions(q, start)
+
+
 def tip_errors(pred_actions, demo_actions, start=HOME_POSE) -> dict:
     """How far executing `pred_actions` open-loop puts the tool tip from the demonstration's,
     at the grasp and at the release (median and 90th percentile, millimetres), over [N, 6, 7]."""

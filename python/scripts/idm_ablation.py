@@ -6,7 +6,8 @@
 Validation clips are the training split's held-out instances (hashed names, as every stage uses),
 encoded once by the VAE (the latents are cached like the training chain's). Each IDM is scored by
 `ardup_ref.train.idm.evaluate_idm`: tool-tip error at the grasp and the release (median and p90 of
-the open-loop execution of its actions from the clip's start), suction right per frame and at the
+the open-loop execution of its actions from the clip's start, or with --actions pick-place of
+the primitive read from them), suction right per frame and at the
 two events, median yaw error of carried objects whose yaw shows, modulo their symmetry (when
 the episodes record it). Prints a Markdown table and, with --json, writes
 every figure.
@@ -29,8 +30,9 @@ from ardup_ref.train.idm import evaluate_idm  # noqa: E402
 from ardup_ref.train.prep import frame_latents  # noqa: E402
 
 
-def row(name: str, m: dict) -> str:
-    g, r = m["tip_error"]["grasp"], m["tip_error"]["release"]
+def row(name: str, m: dict, actions: str) -> str:
+    tip = m["tip_error_pick_place" if actions == "pick-place" else "tip_error"]
+    g, r = tip["grasp"], tip["release"]
     yaw = m.get("yaw_median_deg")
     return (f"| {name} | {g['xy_median_mm']:.1f} ({g['xy_p90_mm']:.1f}) | {g['z_median_mm']:.1f} | "
             f"{r['xy_median_mm']:.1f} ({r['xy_p90_mm']:.1f}) | {r['z_median_mm']:.1f} | "
@@ -48,6 +50,8 @@ def main() -> int:
     ap.add_argument("--all-clips", action="store_true",
                     help="score every clip (a held-out suite such as `sim collect --suite test`), not the validation split")
     ap.add_argument("--per-task", action="store_true", help="one row per IDM and task")
+    ap.add_argument("--actions", choices=["frames", "pick-place"], default="frames",
+                    help="tip errors of the frames' actions, or of the pick-and-place primitive read from them")
     args = ap.parse_args()
     torch.set_num_threads(2)
     ds = D.load_dataset(args.data)
@@ -77,7 +81,7 @@ def main() -> int:
             m = evaluate_idm(model, zv[idx], av[idx], None if sym is None else sym[idx])
             m["val_clips"] = len(idx)
             results[label] = m
-            print(row(label, m), flush=True)
+            print(row(label, m, args.actions), flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

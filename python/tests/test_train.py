@@ -505,6 +505,27 @@ def test_tool_poses_and_pose_actions_are_inverse():
     assert torch.allclose(executed[:, 3:], p[:, 3:], atol=1e-6)
 
 
+def _primitive_poses(pick=(0.1, 0.3, 0.02), place=(0.35, 0.2, 0.05), turn=0.4):
+    """The six poses of src/sim/primitive.rs `PickPlace::keys` from HOME."""
+    h = D.HOVER
+    return torch.tensor([[
+        [pick[0], pick[1], h, 0, 0, 0, 0], [*pick, 0, 0, 0, 1], [pick[0], pick[1], h, 0, 0, 0, 1],
+        [place[0], place[1], h, 0, 0, turn, 1], [*place, 0, 0, turn, 0], [*D.HOME_POSE[:3], 0, 0, 0, 0],
+    ]], dtype=torch.float32)
+
+
+def test_pick_place_decoding_reproduces_the_primitive_and_averages_its_frames():
+    acts = D.pose_actions(_primitive_poses())
+    assert torch.allclose(D.pick_place_actions(acts), acts, atol=1e-6)
+    noisy = _primitive_poses()
+    noisy[0, 0, 0] += 0.009  # the approach frame reads the pick 9 mm off in x
+    noisy[0, 2, 6] = 0.0  # and suction wrong at the lift
+    got = D.tool_poses(D.pick_place_actions(D.pose_actions(noisy)))
+    assert abs(float(got[0, D.GRASP_FRAME - 1, 0]) - (0.1 + 0.003)) < 1e-6
+    assert got[0, :, 6].tolist() == [0.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+    assert torch.allclose(got[0, 3:, :3], _primitive_poses()[0, 3:, :3], atol=1e-6)
+
+
 def test_pose_targets_refuse_clips_that_do_not_start_at_home():
     a = _home_clips()
     a[1, 0, 0] += 0.02

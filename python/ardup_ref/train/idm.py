@@ -13,7 +13,9 @@ import math
 import torch
 import torch.nn.functional as Fn
 
-from ..data import ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, tip_errors, tool_poses
+from ..data import (
+    ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, pick_place_actions, tip_errors, tool_poses,
+)
 from ..idm import IDMConfig, LatentIDM
 from .common import Task
 
@@ -148,7 +150,8 @@ def evaluate_idm(model, z, actions, symmetry=None) -> dict:
     """Validation of an IDM on clips z [N, 7, C, h, w] with recorded actions [N, 6, 7]:
     normalised loss and mean |error| per output dimension (dataset units); the actions executed
     open-loop from the clip's start (`action_mae`); where they put the tool tip at the grasp and
-    the release (`tip_error`, see data.tip_errors); suction right per frame and at the two
+    the release (`tip_error`, see data.tip_errors; `tip_error_pick_place` after
+    data.pick_place_actions, as `--actions pick-place` executes them); suction right per frame and at the two
     events (on at the grasp, off at the release); yaw error where the tool carries the object
     turned, modulo the object's symmetry when `symmetry` [N] is given."""
     cfg = model.cfg
@@ -175,6 +178,8 @@ def evaluate_idm(model, z, actions, symmetry=None) -> dict:
         "val_mae": {k: float(v) for k, v in zip(cfg.action_names, err)},
         "action_mae": {k: float(v) for k, v in zip(ACTION_NAMES, a_err)},
         "tip_error": tip_errors(planned, actions),
+        # `--actions pick-place`: the pick and place read from the frames, executed by the primitive.
+        "tip_error_pick_place": tip_errors(pick_place_actions(planned), actions),
         "val_pairs": int(len(pairs)),
     }
     if cfg.target == "pose":
