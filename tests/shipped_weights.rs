@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use ardup_gpu::eval::episodes::{run_episodes, EpisodeSpec};
 use ardup_gpu::eval::{self, EvalRequest, Row, Variant};
-use ardup_gpu::models::idm::{IdmConfig, LatentIdm};
+use ardup_gpu::models::idm::{IdmConfig, LatentIdm, SuctionOutput};
 use ardup_gpu::models::unet::UNet;
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
@@ -20,8 +20,10 @@ use ardup_gpu::pipeline::models::{
 use ardup_gpu::pipeline::{image_to_tensor, tensor_to_rgb, PlanOptions};
 use ardup_gpu::sim::dataset::demonstrate;
 use ardup_gpu::sim::env::{Action, Env};
+use ardup_gpu::sim::primitive::PickPlace;
 use ardup_gpu::sim::rules::Rules;
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
+use ardup_gpu::sim::world::HOME_POSE;
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::gpu;
 use fixture::{errors, Fixture};
@@ -35,8 +37,9 @@ const IDM_LIMIT: f32 = 0.3;
 
 /// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations, and how
 /// many of those events may get the wrong suction command (see the test for the measured values).
-const TIP_LIMIT_MM: f32 = 30.0;
+const TIP_LIMIT_MM: f32 = 18.0;
 const SUCTION_WRONG_LIMIT: usize = 1;
+const PICK_PLACE_TIP_LIMIT_MM: f32 = 18.0;
 /// Indices of the actions that end at the grasp (suction on) and at the release (suction off).
 const GRASP: usize = 1;
 const RELEASE: usize = 4;
@@ -105,12 +108,16 @@ fn shipped_idm_is_f16_with_its_training_metadata() {
     assert_eq!(m.dtype.as_deref(), Some("f16"));
     let cfg = IdmConfig::from_weights(&w).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(cfg.latent_size, [SIZE / 4, SIZE / 4]);
-    // Action statistics come from the training set: a real std per dimension, not a placeholder.
+    // Pose statistics come from the training set: a real std per dimension, not a placeholder.
+    // A suction logit is not normalised (its mean 0, std 1 leave it as the network gives it).
+    assert_eq!(cfg.suction, SuctionOutput::Logit);
+    let (suction, pose) = cfg.action_std.split_last().unwrap();
     assert!(
-        cfg.action_std.iter().all(|s| *s > 0.0 && *s != 1.0),
+        pose.iter().all(|s| *s > 0.0 && *s != 1.0) && *suction == 1.0,
         "{:?}",
         cfg.action_std
     );
+    assert_eq!(cfg.action_mean.last(), Some(&0.0));
 }
 
 /// The shipped IDM on oracle demonstrations of the held-out test tasks (every pick-and-place of
@@ -123,6 +130,7 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
     let idm =
         LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
     let (mut tips, mut suction_wrong, mut events) = (Vec::new(), 0, 0);
+    let mut primitive_tips = Vec::new();
     for (i, task) in TEST_SUITE.iter().enumerate() {
         let (episodes, _) =
             demonstrate(*task, Split::Test, 20_000 + i as u64, SIZE, Rules::Strict).expect("demo");
@@ -140,9 +148,12 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
                 .collect();
             let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
             let pred = idm
-                .plan_actions(gpu(), &z, &ardup_gpu::sim::world::HOME_POSE)
+                .plan_actions(gpu(), &z, &HOME_POSE)
                 .unwrap_or_else(|e| panic!("{e}"));
             let rows: Vec<&[f32]> = pred.data.chunks(7).collect();
+            // What `--actions pick-place` (the default) executes: the primitive read from them.
+            let frame_rows: [[f32; 7]; 6] = std::array::from_fn(|r| rows[r].try_into().unwrap());
+            let primitive = PickPlace::from_actions(&HOME_POSE, &frame_rows).actions(&HOME_POSE);
             // The action error over the first pick-and-place, as measured since session 6.
             for (j, (gt, p)) in ep.actions.iter().flatten().zip(&pred.data).enumerate() {
                 if n == 0 && ACTION_STD[j % 7] > 0.0 {
@@ -157,6 +168,8 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
                 let want = at(&|r| [ep.actions[r][0], ep.actions[r][1]]);
                 let got = at(&|r| [rows[r][0], rows[r][1]]);
                 tips.push(1000.0 * (want[0] - got[0]).hypot(want[1] - got[1]));
+                let got = at(&|r| [primitive[r][0], primitive[r][1]]);
+                primitive_tips.push(1000.0 * (want[0] - got[0]).hypot(want[1] - got[1]));
                 // The command the simulator executes: on above one half (a logit IDM gives 0 or 1).
                 suction_wrong += usize::from((rows[k][6] > 0.5) != (on > 0.5));
                 events += 1;
@@ -174,16 +187,25 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
             task.name()
         );
     }
-    tips.sort_by(f32::total_cmp);
-    let median = tips[tips.len() / 2];
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let (events_tips, primitive) = (tips.len(), median(primitive_tips));
+    let median = median(tips);
     eprintln!(
-        "tip error at grasp and release: median {median:.1} mm over {} events; suction wrong at {suction_wrong} of {events}",
-        tips.len()
+        "tip error at grasp and release: median {median:.1} mm over {events_tips} events \
+         ({primitive:.1} mm executed as pick-place); suction wrong at {suction_wrong} of {events}"
     );
-    // Measured: median 20.2 mm over the 12 events of these 6 clips, suction right at all 12 (the
-    // validation clips of the training tasks: 9.6 mm at the grasp, 11.1 at the release; issue 19
-    // asks for 3). A mis-loaded IDM misses by tens of centimetres.
+    // Measured: median 13.3 mm over the 12 events of these 6 clips (13.8 as pick-place), suction
+    // right at all 12; the IDM before session 12 (python/runs/idm) 20.2 mm. On the 514
+    // validation clips of the training tasks: 8.3 mm at the grasp, 8.5 at the release; issue 19
+    // asks for 3. A mis-loaded IDM misses by tens of centimetres.
     assert!(median < TIP_LIMIT_MM, "median tip error {median:.1} mm");
+    assert!(
+        primitive < PICK_PLACE_TIP_LIMIT_MM,
+        "median tip error of the pick-place primitive {primitive:.1} mm"
+    );
     assert!(
         suction_wrong <= SUCTION_WRONG_LIMIT,
         "suction wrong at {suction_wrong} of {events} grasp/release events"
@@ -315,11 +337,10 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     let floor = Row::new(Variant::GtAr, &task.name(), &results)
         .task_loss
         .expect("task loss");
-    // Measured (lavapipe, 2 episodes of Place Bowl, pose-target IDM): gt-ar 0.0647 against
-    // 0.1257 for the mean action (0.51; 0.0890 with the session-5 delta IDM), no-ar 0.0811 (0.65),
-    // and 0.0425 for the demonstration's own frames. No episode succeeds: Place Bowl needs the
-    // block within about 1 cm of the bowl's centre, and the IDM reads the tool tip to about
-    // 1 cm from 64x64 frames (README, Evaluation).
+    // Measured (lavapipe, 2 episodes of Place Bowl, the session-12 IDM, actions executed as
+    // pick-place): gt-ar 0.0228 against 0.1257 for the mean action (0.18), no-ar 0.0395 (0.31),
+    // and 0.0096 for the demonstration's own frames. With the frames' own actions and the IDM
+    // before it (python/runs/idm): gt-ar 0.0647, no-ar 0.0811, demonstration frames 0.0425.
     for variant in planners {
         let planned = row(variant).task_loss.expect("task loss");
         eprintln!(
