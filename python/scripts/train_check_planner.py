@@ -2,7 +2,7 @@
 clips and the trained IDM turns each plan into actions, compared with the demonstration's.
 
     python scripts/train_check_planner.py --run RUNS/planner --runs RUNS --data DATA \
-        [--checkpoint] [--n 64 --steps 10 --seed 0]
+        [--checkpoint] [--n 64 --steps 10 --seed 0] [--idm FILE] [--actions frames|pick-place]
 
 --checkpoint scores the EMA weights of RUN/checkpoint.pt (a run still training) instead of
 RUN/<name>.safetensors. For each clip: z0 = VAE(x0), and for a planner that takes an active
@@ -64,13 +64,16 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--idm", type=Path, default=None, help="IDM file (default: RUNS/idm/idm.safetensors)")
+    ap.add_argument("--actions", choices=["frames", "pick-place"], default="frames",
+                    help="score the frames' actions, or the pick-and-place primitive read from them (`--actions`)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     runs = args.runs or args.run.parent
     try:
         phi = load_planner(args.run, args.checkpoint)
         vae, _ = load_component(runs / "vae" / "vae.safetensors")
-        idm, _ = load_component(runs / "idm" / "idm.safetensors")
+        idm, _ = load_component(args.idm or runs / "idm" / "idm.safetensors")
         ds = D.load_dataset(args.data, labels_dirs=[])
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -97,7 +100,8 @@ def main() -> int:
 
         def actions(latents):
             # Every clip starts at HOME (checked in training), which a pose-target IDM needs.
-            return idm.plan_actions(torch.cat([z0[:, None], latents], dim=1))
+            a = idm.plan_actions(torch.cat([z0[:, None], latents], dim=1))
+            return D.pick_place_actions(a) if args.actions == "pick-place" else a
 
         demo = torch.from_numpy(ds.actions[idx]).float()
         # Action statistics of the training split: a pose-target IDM's own are of poses.
@@ -106,7 +110,7 @@ def main() -> int:
         moving = std > MOVING_STD
         planned = plan(o, text)
         out = {
-            "run": args.run.name, "clips": int(len(idx)), "steps": args.steps,
+            "run": args.run.name, "clips": int(len(idx)), "steps": args.steps, "actions": args.actions,
             "plan_action_nmae": nmae(actions(planned), demo, std, moving),
             "true_latent_action_nmae": nmae(actions(z[:, 1:]), demo, std, moving),
             "mean_action_nmae": nmae(mean_action.expand_as(demo), demo, std, moving),

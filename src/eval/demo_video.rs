@@ -10,9 +10,9 @@ use super::episodes::{ScenePlanner, StepPlan};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::Executable;
-use crate::models::idm::{latent_pairs, ActionDecoding};
+use crate::models::idm::{ActionDecoding, ToolPose};
 use crate::models::vae::{IMAGE, LATENT};
-use crate::pipeline::batch::{action_rows, SceneInput, ScenePlan};
+use crate::pipeline::batch::{action_rows, idm_actions, SceneInput, ScenePlan};
 use crate::pipeline::{image_to_tensor, Models, HORIZON};
 use crate::sim::dataset::play_coarse_frames;
 use crate::sim::env::Env;
@@ -112,32 +112,24 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
                 ));
             };
             let per_clip = FRAMES * l * h * w;
-            let mut pairs = Vec::with_capacity(self.batch * HORIZON * 2 * l * h * w);
-            for k in 0..self.batch {
-                let clip = HostTensor::new(
-                    [FRAMES, l, h, w],
-                    z.data[k * per_clip..(k + 1) * per_clip].to_vec(),
-                )?;
-                pairs.extend(latent_pairs(&clip)?.data);
-            }
-            let pairs = HostTensor::new([self.batch * HORIZON, 2, l, h, w], pairs)?;
-            self.idm.set_input(self.gpu, "z_pair", &pairs)?;
-            self.idm.run(self.gpu)?;
-            let outputs = self.idm.output("action")?.download(self.gpu)?;
-            self.lap("idm", &mut t);
+            let clips = z.clone().reshape([self.batch, FRAMES, l, h, w])?;
+            // Padding rows start where the batch's first scene does; their actions are dropped.
+            let starts: Vec<ToolPose> = (0..self.batch)
+                .map(|k| chunk_scenes[k.min(chunk_scenes.len() - 1)].start_pose)
+                .collect();
             let cfg = &self.models.idm.config;
+            let actions = idm_actions(self.gpu, &self.idm, cfg, &clips, &starts, self.decoding)?;
+            self.lap("idm", &mut t);
             let d = cfg.action_dim;
-            for (k, sc) in chunk_scenes.iter().enumerate() {
-                if chunk[k].is_none() {
+            for (k, video) in chunk.iter().enumerate() {
+                if video.is_none() {
                     out.push(StepPlan {
                         actions: Vec::new(),
                         plan: None,
                     });
                     continue;
                 }
-                let clip = &outputs.data[k * HORIZON * d..(k + 1) * HORIZON * d];
-                let actions =
-                    action_rows(&cfg.decode_clip(clip, &sc.start_pose, self.decoding)?, d);
+                let actions = action_rows(&actions.data[k * HORIZON * d..(k + 1) * HORIZON * d], d);
                 let zc = &z.data[k * per_clip..(k + 1) * per_clip];
                 let plan = ScenePlan {
                     actions: actions.clone(),

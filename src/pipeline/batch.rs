@@ -23,7 +23,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ActionDecoding, ToolPose};
+use crate::models::idm::{latent_pairs, ActionDecoding, IdmConfig, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
@@ -438,27 +438,83 @@ impl<'m> BatchPlanner<'m> {
         latents: &HostTensor,
         starts: &[ToolPose],
     ) -> Result<HostTensor> {
-        let [b, f, l, h, w] = super::five(&latents.shape)?;
-        let (per_z, per_clip) = (l * h * w, f * l * h * w);
-        let mut pairs = Vec::with_capacity(b * f * 2 * per_z);
-        for i in 0..b {
-            let mut clip = z0.data[i * per_z..(i + 1) * per_z].to_vec();
-            clip.extend_from_slice(&latents.data[i * per_clip..(i + 1) * per_clip]);
-            let clip = HostTensor::new([f + 1, l, h, w], clip)?;
-            pairs.extend(latent_pairs(&clip)?.data);
-        }
-        let pairs = HostTensor::new([b * f, 2, l, h, w], pairs)?;
-        self.idm.set_input(self.gpu, "z_pair", &pairs)?;
-        self.idm.run(self.gpu)?;
-        let outputs = self.idm.output("action")?.download(self.gpu)?;
-        let cfg = &self.models.idm.config;
-        let actions = HostTensor::new(
-            [b, f, cfg.action_dim],
-            cfg.clip_actions(&outputs.data, starts, self.decoding)?,
+        let clips = clips_from(z0, latents)?;
+        let actions = idm_actions(
+            self.gpu,
+            &self.idm,
+            &self.models.idm.config,
+            &clips,
+            starts,
+            self.decoding,
         )?;
         actions.ensure_finite(|| "batch plan, idm stage: actions".into())?;
         Ok(actions)
     }
+}
+
+/// Clips [B, 1 + F, L, h, w]: each row's z0 ([B, ...], or [1, ...] shared by every row)
+/// followed by its F latents [B, F, L, h, w].
+pub fn clips_from(z0: &HostTensor, latents: &HostTensor) -> Result<HostTensor> {
+    let [b, f, l, h, w] = super::five(&latents.shape)?;
+    let (per_z, per_clip) = (l * h * w, f * l * h * w);
+    let shared = z0.shape[0] == 1;
+    if z0.shape[1..] != [l, h, w] || !(shared || z0.shape[0] == b) {
+        return Err(Error::shape(
+            "idm stage",
+            format!(
+                "z0 {:?} does not go with latents {:?}",
+                z0.shape, latents.shape
+            ),
+        ));
+    }
+    let mut data = Vec::with_capacity(b * (per_z + per_clip));
+    for i in 0..b {
+        let r = if shared { 0 } else { i };
+        data.extend_from_slice(&z0.data[r * per_z..(r + 1) * per_z]);
+        data.extend_from_slice(&latents.data[i * per_clip..(i + 1) * per_clip]);
+    }
+    HostTensor::new([b, f + 1, l, h, w], data)
+}
+
+/// The one IDM stage of every planner: clips [B, T, L, h, w] -> adjacent pairs through `exe`
+/// (an IDM graph built for B (T - 1) pairs) -> actions [B, T - 1, action_dim], clip k decoded
+/// from `starts[k]` as `decoding` says.
+pub fn idm_actions(
+    gpu: &Gpu,
+    exe: &Executable,
+    cfg: &IdmConfig,
+    clips: &HostTensor,
+    starts: &[ToolPose],
+    decoding: ActionDecoding,
+) -> Result<HostTensor> {
+    let [b, t, l, h, w] = super::five(&clips.shape)?;
+    if t < 2 || starts.len() != b {
+        return Err(Error::shape(
+            "idm stage",
+            format!(
+                "clips {:?} with {} start poses: expected [B, T >= 2, ...] and B poses",
+                clips.shape,
+                starts.len()
+            ),
+        ));
+    }
+    let per_clip = t * l * h * w;
+    let mut pairs = Vec::with_capacity(b * (t - 1) * 2 * l * h * w);
+    for k in 0..b {
+        let clip = HostTensor::new(
+            [t, l, h, w],
+            clips.data[k * per_clip..(k + 1) * per_clip].to_vec(),
+        )?;
+        pairs.extend(latent_pairs(&clip)?.data);
+    }
+    let pairs = HostTensor::new([b * (t - 1), 2, l, h, w], pairs)?;
+    exe.set_input(gpu, "z_pair", &pairs)?;
+    exe.run(gpu)?;
+    let outputs = exe.output("action")?.download(gpu)?;
+    HostTensor::new(
+        [b, t - 1, cfg.action_dim],
+        cfg.clip_actions(&outputs.data, starts, decoding)?,
+    )
 }
 
 /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1] (compiled per call: for the

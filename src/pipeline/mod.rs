@@ -29,7 +29,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ActionDecoding, ToolPose};
+use crate::models::idm::{ActionDecoding, ToolPose};
 use crate::models::unet::UNet;
 use crate::models::vae::{Half, IMAGE, LATENT};
 use crate::sim::world::HOME_POSE;
@@ -440,29 +440,12 @@ fn run_idm(
     start: &ToolPose,
     decoding: ActionDecoding,
 ) -> Result<(HostTensor, u64)> {
-    let [k, f, l, h, w] = five(&latents.shape)?;
-    let per = f * l * h * w;
-    let mut pairs = Vec::new();
-    for i in 0..k {
-        let clip = concat_batch(
-            z0,
-            &HostTensor::new([f, l, h, w], latents.data[i * per..(i + 1) * per].to_vec())?,
-        )?;
-        pairs.extend(latent_pairs(&clip)?.data);
-    }
-    let pairs = HostTensor::new([k * f, 2, l, h, w], pairs)?;
+    let [k, f, ..] = five(&latents.shape)?;
     let exe = models.idm.build(k * f)?.compile(gpu)?;
-    run_exe(gpu, &exe, "z_pair", &pairs)?;
-    let outputs = exe.output("action")?.download(gpu)?;
-    let d = models.idm.config.action_dim;
-    let actions = models
-        .idm
-        .config
-        .clip_actions(&outputs.data, &vec![*start; k], decoding)?;
-    Ok((
-        HostTensor::new([k, f, d], actions)?,
-        exe.memory().peak_bytes(),
-    ))
+    let clips = batch::clips_from(z0, latents)?;
+    let cfg = &models.idm.config;
+    let actions = batch::idm_actions(gpu, &exe, cfg, &clips, &vec![*start; k], decoding)?;
+    Ok((actions, exe.memory().peak_bytes()))
 }
 
 /// Stage times by name (for reports).
