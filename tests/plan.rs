@@ -474,6 +474,23 @@ fn idm_reads_what_vae_encode_and_plan_write() {
     );
     let p = plan.to_str().unwrap();
     assert_eq!(actions_of(&cli(&["idm", p, "--sample", "1"])), 6);
+    // A plan's seven latents make one pick-and-place; two frames cannot.
+    let primitive = cli(&["idm", p, "--actions", "pick-place"]);
+    assert_eq!(actions_of(&primitive), 6);
+    let v: Value = serde_json::from_slice(&primitive.stdout).unwrap();
+    let suction: Vec<f64> = v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r[6].as_f64().unwrap())
+        .collect();
+    assert_eq!(suction, [0.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
+    let err = cli(&["idm", e, "--actions", "pick-place"]);
+    let text = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success() && text.contains("--actions frames"),
+        "{text}"
+    );
     let err = cli(&["idm", p, "--sample", "2"]);
     assert!(String::from_utf8_lossy(&err.stderr).contains("holds 2 sample(s)"));
 

@@ -6,12 +6,13 @@
 //! `latents.safetensors` (`x0` and `plan` [K, 6, C, H, W]: x0 then sample `--sample`'s six
 //! frames).
 //! The output is T-1 actions in dataset units (denormalised with the weights' statistics):
-//! `{"action_names": [...], "actions": [[...], ...]}`, action i taking frame i to frame i+1.
+//! `{"action_names": [...], "actions": [[...], ...]}`, action i taking frame i to frame i+1
+//! (`--actions pick-place`: the six actions of the primitive read from them).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ardup_gpu::models::idm::{LatentIdm, ToolPose};
+use ardup_gpu::models::idm::{latent_pairs, ActionDecoding, LatentIdm, ToolPose};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 
@@ -35,6 +36,10 @@ pub struct IdmArgs {
     #[arg(long, value_parser = super::pose::parse_start_pose,
           default_value = super::pose::HOME_POSE_ARG)]
     pub start_pose: ToolPose,
+    /// `frames` (default here: each pair's action as the IDM reads it) or `pick-place` (the
+    /// pick-and-place primitive read from a clip of seven latents, as `plan` and `eval` run it).
+    #[arg(long, value_parser = super::actions::parse, default_value = "frames")]
+    pub actions: ActionDecoding,
     /// For a plan's latents.safetensors: which sample's frames (0-based).
     #[arg(long, default_value_t = 0, allow_negative_numbers = true,
           value_parser = super::bounds::count(0, super::bounds::MAX_SAMPLES - 1))]
@@ -59,15 +64,22 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
             args.weights.display()
         );
     }
+    let outputs = latent_pairs(&latents)
+        .and_then(|pairs| idm.predict(&gpu, &pairs))
+        .with_context(|| format!("running the IDM on {}", args.latents.display()))?
+        .1;
     let actions = idm
-        .plan_actions(&gpu, &latents, &args.start_pose)
-        .with_context(|| format!("running the IDM on {}", args.latents.display()))?;
+        .config
+        .decode_clip(&outputs.data, &args.start_pose, args.actions)
+        .with_context(|| format!("decoding the IDM's readings of {}", args.latents.display()))?;
+    let actions = HostTensor::new(outputs.shape.clone(), actions)?;
     actions.ensure_finite(|| format!("idm on {}: actions", args.latents.display()))?;
     let d = idm.config.action_dim;
     let rows: Vec<Vec<f32>> = actions.data.chunks(d).map(<[f32]>::to_vec).collect();
     let out = serde_json::json!({
         "action_names": ardup_gpu::pipeline::ACTION_NAMES,
         "idm_target": idm.config.target.name(),
+        "actions_decoding": args.actions.name(),
         "actions": rows,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
