@@ -674,6 +674,12 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let got = HostTensor::new([6, 7], flat(&plans[0].actions)).unwrap();
     let want = HostTensor::new([6, 7], flat(&primitive)).unwrap();
     common::assert_close(&got, &want, 1e-5, 1e-4, "oracle-video pick-place actions");
+    // A step that changed nothing shows the same video again: the same plan, bit for bit,
+    // without encoding it a second time.
+    let encoded = planner.stage_ms["encode"];
+    let again = planner.plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env]).unwrap();
+    assert_eq!(again[0].actions, plans[0].actions);
+    assert_eq!(planner.stage_ms["encode"], encoded, "the repeated video was encoded again");
     assert_eq!(
         variant::parse_list(&["oracle-video".into()]).unwrap(),
         vec![Variant::OracleVideo]

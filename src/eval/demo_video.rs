@@ -3,7 +3,7 @@
 //! rate is what the action decoding allows when the video plan is perfect: the ceiling of every
 //! planner variant. Privileged: it reads the true state to render the oracle's motion.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
 use super::episodes::{ScenePlanner, StepPlan};
@@ -20,6 +20,8 @@ use crate::sim::oracle;
 use crate::tensor::HostTensor;
 
 const FRAMES: usize = HORIZON + 1;
+/// Remembered plans before the memo starts over (7 frames of 64x64 RGB each: about 6 MB).
+const MEMO_LIMIT: usize = 64;
 
 pub struct DemoVideoPlanner<'m> {
     gpu: &'m Gpu,
@@ -30,6 +32,10 @@ pub struct DemoVideoPlanner<'m> {
     /// `batch * HORIZON` pairs per run.
     idm: Executable,
     decoding: ActionDecoding,
+    /// Plans by their whole input ([`memo_key`]): a step that changed nothing (a missed grasp)
+    /// shows the same video again, and the IDM would read it the same way, so it is not
+    /// encoded twice. Kernels give the same bits for a row whatever shares its batch.
+    memo: HashMap<Vec<u8>, StepPlan>,
     pub stage_ms: BTreeMap<&'static str, f64>,
 }
 
@@ -48,6 +54,7 @@ impl<'m> DemoVideoPlanner<'m> {
             encoder: models.vae.encoder(gpu, batch * FRAMES, s, s)?,
             idm: models.idm.build(batch * HORIZON)?.compile(gpu)?,
             decoding,
+            memo: HashMap::new(),
             stage_ms: BTreeMap::new(),
         })
     }
@@ -77,8 +84,6 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
     }
 
     fn plan_scenes(&mut self, scenes: &[SceneInput], states: &[&Env]) -> Result<Vec<StepPlan>> {
-        let s = self.models.image_size;
-        let frame_len = 3 * s * s;
         let mut t = Instant::now();
         let videos: Vec<Option<Vec<u8>>> = scenes
             .iter()
@@ -86,49 +91,97 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
             .map(|(sc, env)| self.demo_frames(&sc.x0, env))
             .collect();
         self.lap("render", &mut t);
-        let mut out = Vec::with_capacity(scenes.len());
-        for (chunk, chunk_scenes) in videos.chunks(self.batch).zip(scenes.chunks(self.batch)) {
-            let mut images = Vec::with_capacity(self.batch * FRAMES * frame_len);
-            for k in 0..self.batch {
-                // Padding rows (and scenes the oracle has finished) encode x0 repeated.
-                let video = chunk.get(k).and_then(Option::as_ref);
-                for f in 0..FRAMES {
-                    let rgb = match video {
-                        Some(v) => &v[f * frame_len..(f + 1) * frame_len],
-                        None => &chunk_scenes[k.min(chunk_scenes.len() - 1)].x0[..],
-                    };
-                    images.extend(image_to_tensor(s, s, rgb)?.data);
-                }
+        let keys: Vec<Option<Vec<u8>>> = videos
+            .iter()
+            .zip(scenes)
+            .map(|(v, sc)| v.as_ref().map(|v| memo_key(v, &sc.start_pose)))
+            .collect();
+        // Scenes to encode: a video not seen before (each once, however often it repeats here).
+        let mut todo: Vec<usize> = Vec::new();
+        for (i, key) in keys.iter().enumerate() {
+            let Some(key) = key else { continue };
+            let fresh = !self.memo.contains_key(key);
+            if fresh && !todo.iter().any(|&j| keys[j].as_ref() == Some(key)) {
+                todo.push(i);
             }
-            let images = HostTensor::new([self.batch * FRAMES, 3, s, s], images)?;
-            self.encoder.set_input(self.gpu, IMAGE, &images)?;
-            self.encoder.run(self.gpu)?;
-            let z = self.encoder.output(LATENT)?.download(self.gpu)?;
-            self.lap("encode", &mut t);
-            let [_, l, h, w] = z.shape[..] else {
-                return Err(Error::shape(
-                    "oracle-video",
-                    format!("latents {:?}", z.shape),
-                ));
-            };
-            let per_clip = FRAMES * l * h * w;
-            let clips = z.clone().reshape([self.batch, FRAMES, l, h, w])?;
-            // Padding rows start where the batch's first scene does; their actions are dropped.
-            let starts: Vec<ToolPose> = (0..self.batch)
-                .map(|k| chunk_scenes[k.min(chunk_scenes.len() - 1)].start_pose)
+        }
+        if self.memo.len() + todo.len() > MEMO_LIMIT {
+            self.memo.clear();
+        }
+        for chunk in todo.chunks(self.batch) {
+            let chunk_videos: Vec<&[u8]> = chunk
+                .iter()
+                .map(|&i| videos[i].as_deref().expect("todo scenes have a video"))
                 .collect();
-            let cfg = &self.models.idm.config;
-            let actions = idm_actions(self.gpu, &self.idm, cfg, &clips, &starts, self.decoding)?;
-            self.lap("idm", &mut t);
-            let d = cfg.action_dim;
-            for (k, video) in chunk.iter().enumerate() {
-                if video.is_none() {
-                    out.push(StepPlan {
-                        actions: Vec::new(),
-                        plan: None,
-                    });
-                    continue;
-                }
+            let chunk_scenes: Vec<&SceneInput> = chunk.iter().map(|&i| &scenes[i]).collect();
+            let plans = self.plan_videos(&chunk_videos, &chunk_scenes, &mut t)?;
+            for (&i, plan) in chunk.iter().zip(plans) {
+                let key = keys[i].clone().expect("todo scenes have a key");
+                self.memo.insert(key, plan);
+            }
+        }
+        Ok(keys
+            .iter()
+            .map(|key| match key {
+                Some(key) => self.memo[key].clone(),
+                None => StepPlan {
+                    actions: Vec::new(),
+                    plan: None,
+                },
+            })
+            .collect())
+    }
+}
+
+/// A step's whole input to the oracle-video planner: its seven frames and the tool's pose.
+fn memo_key(video: &[u8], start: &ToolPose) -> Vec<u8> {
+    let mut key = video.to_vec();
+    key.extend(start.iter().flat_map(|v| v.to_le_bytes()));
+    key
+}
+
+impl DemoVideoPlanner<'_> {
+    /// Up to `batch` videos (x0 then six frames, RGB8) -> their plans, through the compiled
+    /// encoder and IDM; padding rows repeat the first video and are dropped.
+    fn plan_videos(
+        &mut self,
+        videos: &[&[u8]],
+        scenes: &[&SceneInput],
+        t: &mut Instant,
+    ) -> Result<Vec<StepPlan>> {
+        let s = self.models.image_size;
+        let frame_len = 3 * s * s;
+        let mut images = Vec::with_capacity(self.batch * FRAMES * frame_len);
+        for k in 0..self.batch {
+            let video = videos[k.min(videos.len() - 1)];
+            for f in 0..FRAMES {
+                images.extend(
+                    image_to_tensor(s, s, &video[f * frame_len..(f + 1) * frame_len])?.data,
+                );
+            }
+        }
+        let images = HostTensor::new([self.batch * FRAMES, 3, s, s], images)?;
+        self.encoder.set_input(self.gpu, IMAGE, &images)?;
+        self.encoder.run(self.gpu)?;
+        let z = self.encoder.output(LATENT)?.download(self.gpu)?;
+        self.lap("encode", t);
+        let [_, l, h, w] = z.shape[..] else {
+            return Err(Error::shape(
+                "oracle-video",
+                format!("latents {:?}", z.shape),
+            ));
+        };
+        let per_clip = FRAMES * l * h * w;
+        let clips = z.clone().reshape([self.batch, FRAMES, l, h, w])?;
+        let starts: Vec<ToolPose> = (0..self.batch)
+            .map(|k| scenes[k.min(scenes.len() - 1)].start_pose)
+            .collect();
+        let cfg = &self.models.idm.config;
+        let actions = idm_actions(self.gpu, &self.idm, cfg, &clips, &starts, self.decoding)?;
+        self.lap("idm", t);
+        let d = cfg.action_dim;
+        (0..videos.len())
+            .map(|k| {
                 let actions = action_rows(&actions.data[k * HORIZON * d..(k + 1) * HORIZON * d], d);
                 let zc = &z.data[k * per_clip..(k + 1) * per_clip];
                 let plan = ScenePlan {
@@ -137,12 +190,11 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
                     active_region: None,
                     latents: HostTensor::new([HORIZON, l, h, w], zc[l * h * w..].to_vec())?,
                 };
-                out.push(StepPlan {
+                Ok(StepPlan {
                     actions,
                     plan: Some(plan),
-                });
-            }
-        }
-        Ok(out)
+                })
+            })
+            .collect()
     }
 }
