@@ -1,9 +1,9 @@
-//! Scripted demonstrations. One pick-and-place ([`PickPlace`]) is six phases of equal length (approach,
-//! descend + suction on, lift, transfer + rotate, descend + release, retract), each a smooth
-//! (smoothstep) interpolation between key poses. Because phases have equal length, sampling the
-//! dense trajectory evenly every `PHASE_STEPS` lands exactly on the key poses, so the 6 coarse
-//! actions (sums of dense deltas per phase) grasp and release exactly where the dense motion did.
-
+//! Scripted demonstrations. One pick-and-place ([`PickPlace`]) is six phases of equal length
+//! (approach, descend + suction on, lift, transfer + rotate, descend + release, retract), each a
+//! smooth (smoothstep) interpolation between key poses. Because phases have equal length,
+//! sampling the dense trajectory evenly every `PHASE_STEPS` lands exactly on the key poses, so
+//! the 6 coarse actions (sums of dense deltas per phase) grasp and release exactly where the
+//! dense motion did.
 use super::env::{Action, Env};
 use super::primitive::PickPlace;
 use super::world::{rotate, wrap_sym};
