@@ -677,9 +677,14 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     // A step that changed nothing shows the same video again: the same plan, bit for bit,
     // without encoding it a second time.
     let encoded = planner.stage_ms["encode"];
-    let again = planner.plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env]).unwrap();
+    let again = planner
+        .plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env])
+        .unwrap();
     assert_eq!(again[0].actions, plans[0].actions);
-    assert_eq!(planner.stage_ms["encode"], encoded, "the repeated video was encoded again");
+    assert_eq!(
+        planner.stage_ms["encode"], encoded,
+        "the repeated video was encoded again"
+    );
     assert_eq!(
         variant::parse_list(&["oracle-video".into()]).unwrap(),
         vec![Variant::OracleVideo]

@@ -4,6 +4,7 @@
 //! sampling the dense trajectory evenly every `PHASE_STEPS` lands exactly on the key poses, so
 //! the 6 coarse actions (sums of dense deltas per phase) grasp and release exactly where the
 //! dense motion did.
+
 use super::env::{Action, Env};
 use super::primitive::PickPlace;
 use super::world::{rotate, wrap_sym};
