@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 
 from .idm import IDMConfig, LatentIDM
 from .text import BertConfig, BertEncoder, T5Config, T5Encoder
@@ -81,8 +81,26 @@ def state_tensors(model, dtype: str = "f32") -> dict:
 def save_component(path, model, component: str, dtype: str = "f32") -> None:
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    save_file(state_tensors(model, dtype), str(path), metadata=metadata(model, component, dtype))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = save(state_tensors(model, dtype), metadata=metadata(model, component, dtype))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(canonical_header(blob))
+    tmp.replace(path)
+
+
+def canonical_header(blob: bytes) -> bytes:
+    """A safetensors file with its header's keys sorted. safetensors writes `__metadata__` in
+    hash order, so two exports of the same weights differed in their bytes, and an eval
+    journal (which fingerprints a weight file's bytes) refused the second one."""
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + n])
+    meta = header.pop("__metadata__", None)
+    out = {} if meta is None else {"__metadata__": dict(sorted(meta.items()))}
+    out.update(sorted(header.items()))
+    text = json.dumps(out, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned, as safetensors writes it
+    return len(text).to_bytes(8, "little") + text + blob[8 + n :]
 
 
 def read_metadata(path) -> dict:

@@ -86,3 +86,18 @@ def test_idm_action_stats_in_metadata(tmp_path):
     save_component(p, LatentIDM(cfg), "idm")
     c = json.loads(read_metadata(p)["config"])
     assert c["action_mean"] == [0.5] * 7 and c["action_std"] == [3.0] * 7 and len(c["action_names"]) == 7
+
+
+def test_two_exports_of_the_same_weights_are_the_same_bytes(tmp_path):
+    """Eval journals fingerprint a weight file's bytes, so an export must be a function of its content."""
+    torch.manual_seed(0)
+    m = LatentIDM(IDMConfig(latent_size=[8, 8], channels=[16, 16], norm_groups=8, keypoints=4, suction="logit", target="pose"))
+    a, b = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    save_component(a, m, "idm", "f16")
+    save_component(b, m, "idm", "f16")
+    assert a.read_bytes() == b.read_bytes()
+    assert (8 + int.from_bytes(a.read_bytes()[:8], "little")) % 8 == 0
+    back, meta = load_component(a)
+    assert meta["component"] == "idm" and not list(tmp_path.glob("*.tmp"))
+    for k, v in m.state_dict().items():
+        assert torch.allclose(back.state_dict()[k], v.half().float()), k
