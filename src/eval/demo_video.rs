@@ -172,7 +172,8 @@ impl DemoVideoPlanner<'_> {
             ));
         };
         let per_clip = FRAMES * l * h * w;
-        let clips = z.clone().reshape([self.batch, FRAMES, l, h, w])?;
+        // One host copy of the latents serves the IDM and the plans kept for examples.
+        let clips = z.reshape([self.batch, FRAMES, l, h, w])?;
         let starts: Vec<ToolPose> = (0..self.batch)
             .map(|k| scenes[k.min(scenes.len() - 1)].start_pose)
             .collect();
@@ -183,7 +184,7 @@ impl DemoVideoPlanner<'_> {
         (0..videos.len())
             .map(|k| {
                 let actions = action_rows(&actions.data[k * HORIZON * d..(k + 1) * HORIZON * d], d);
-                let zc = &z.data[k * per_clip..(k + 1) * per_clip];
+                let zc = &clips.data[k * per_clip..(k + 1) * per_clip];
                 let plan = ScenePlan {
                     actions: actions.clone(),
                     z0: HostTensor::new([1, l, h, w], zc[..l * h * w].to_vec())?,
