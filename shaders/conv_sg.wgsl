@@ -88,29 +88,22 @@ fn conv_sg8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
     }
     if (!live) { return; }
     let co0 = q0 * 4u;
-    // One store loop instead of one inlined epilogue per accumulator: the epilogue (bias row,
-    // activation switch, residual) inlined 64 times made pipeline creation several
-    // times slower. The trip count is dynamic so the loop is not unrolled back.
-    var acc: array<vec4<f32>, 64>;
-    acc[0] = a0l; acc[1] = a0h; acc[2] = a1l; acc[3] = a1h;
-    acc[4] = a2l; acc[5] = a2h; acc[6] = a3l; acc[7] = a3h;
-    acc[8] = a4l; acc[9] = a4h; acc[10] = a5l; acc[11] = a5h;
-    acc[12] = a6l; acc[13] = a6h; acc[14] = a7l; acc[15] = a7h;
-    acc[16] = a8l; acc[17] = a8h; acc[18] = a9l; acc[19] = a9h;
-    acc[20] = a10l; acc[21] = a10h; acc[22] = a11l; acc[23] = a11h;
-    acc[24] = a12l; acc[25] = a12h; acc[26] = a13l; acc[27] = a13h;
-    acc[28] = a14l; acc[29] = a14h; acc[30] = a15l; acc[31] = a15h;
-    acc[32] = a16l; acc[33] = a16h; acc[34] = a17l; acc[35] = a17h;
-    acc[36] = a18l; acc[37] = a18h; acc[38] = a19l; acc[39] = a19h;
-    acc[40] = a20l; acc[41] = a20h; acc[42] = a21l; acc[43] = a21h;
-    acc[44] = a22l; acc[45] = a22h; acc[46] = a23l; acc[47] = a23h;
-    acc[48] = a24l; acc[49] = a24h; acc[50] = a25l; acc[51] = a25h;
-    acc[52] = a26l; acc[53] = a26h; acc[54] = a27l; acc[55] = a27h;
-    acc[56] = a28l; acc[57] = a28h; acc[58] = a29l; acc[59] = a29h;
-    acc[60] = a30l; acc[61] = a30h; acc[62] = a31l; acc[63] = a31h;
+    // One store loop instead of one inlined epilogue per accumulator (inlined, the epilogue made
+    // the pipeline several times slower to create). Each iteration stores the first accumulator
+    // row and shifts the others down one: a private array indexed by the loop counter instead
+    // costs lavapipe seconds of LLVM time per pipeline (6.4 s against 0.5 s for conv_sg8).
     let rows = min(32u, p.n * p.ho * p.wo - m0);
     for (var i = 0u; i < rows; i++) {
-        sg_store4(m0 + i, co0, acc[2u * i]);
-        sg_store4(m0 + i, co0 + 4u, acc[2u * i + 1u]);
+        sg_store4(m0 + i, co0, a0l);
+        sg_store4(m0 + i, co0 + 4u, a0h);
+        a0l = a1l; a0h = a1h; a1l = a2l; a1h = a2h; a2l = a3l; a2h = a3h; a3l = a4l; a3h = a4h;
+        a4l = a5l; a4h = a5h; a5l = a6l; a5h = a6h; a6l = a7l; a6h = a7h; a7l = a8l; a7h = a8h;
+        a8l = a9l; a8h = a9h; a9l = a10l; a9h = a10h; a10l = a11l; a10h = a11h; a11l = a12l;
+        a11h = a12h; a12l = a13l; a12h = a13h; a13l = a14l; a13h = a14h; a14l = a15l; a14h = a15h;
+        a15l = a16l; a15h = a16h; a16l = a17l; a16h = a17h; a17l = a18l; a17h = a18h; a18l = a19l;
+        a18h = a19h; a19l = a20l; a19h = a20h; a20l = a21l; a20h = a21h; a21l = a22l; a21h = a22h;
+        a22l = a23l; a22h = a23h; a23l = a24l; a23h = a24h; a24l = a25l; a24h = a25h; a25l = a26l;
+        a25h = a26h; a26l = a27l; a26h = a27h; a27l = a28l; a27h = a28h; a28l = a29l; a28h = a29h;
+        a29l = a30l; a29h = a30h; a30l = a31l; a30h = a31h;
     }
 }

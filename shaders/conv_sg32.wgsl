@@ -104,28 +104,21 @@ fn conv_sg8_c32(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
     }
     if (!live) { return; }
     let co0 = q0 * 4u;
-    // One store loop instead of one inlined epilogue per accumulator: the epilogue (bias row,
-    // activation switch, residual) inlined 64 times made pipeline creation several
-    // times slower. The trip count is dynamic so the loop is not unrolled back.
-    var acc: array<vec4<f32>, 64>;
-    acc[0] = a0l; acc[1] = a1l; acc[2] = a2l; acc[3] = a3l;
-    acc[4] = a4l; acc[5] = a5l; acc[6] = a6l; acc[7] = a7l;
-    acc[8] = a8l; acc[9] = a9l; acc[10] = a10l; acc[11] = a11l;
-    acc[12] = a12l; acc[13] = a13l; acc[14] = a14l; acc[15] = a15l;
-    acc[16] = a16l; acc[17] = a17l; acc[18] = a18l; acc[19] = a19l;
-    acc[20] = a20l; acc[21] = a21l; acc[22] = a22l; acc[23] = a23l;
-    acc[24] = a24l; acc[25] = a25l; acc[26] = a26l; acc[27] = a27l;
-    acc[28] = a28l; acc[29] = a29l; acc[30] = a30l; acc[31] = a31l;
-    acc[32] = a32l; acc[33] = a33l; acc[34] = a34l; acc[35] = a35l;
-    acc[36] = a36l; acc[37] = a37l; acc[38] = a38l; acc[39] = a39l;
-    acc[40] = a40l; acc[41] = a41l; acc[42] = a42l; acc[43] = a43l;
-    acc[44] = a44l; acc[45] = a45l; acc[46] = a46l; acc[47] = a47l;
-    acc[48] = a48l; acc[49] = a49l; acc[50] = a50l; acc[51] = a51l;
-    acc[52] = a52l; acc[53] = a53l; acc[54] = a54l; acc[55] = a55l;
-    acc[56] = a56l; acc[57] = a57l; acc[58] = a58l; acc[59] = a59l;
-    acc[60] = a60l; acc[61] = a61l; acc[62] = a62l; acc[63] = a63l;
+    // One store loop instead of one inlined epilogue per accumulator (inlined, the epilogue made
+    // the pipeline several times slower to create). Each iteration stores the first accumulator
+    // row and shifts the others down one: a private array indexed by the loop counter instead
+    // costs lavapipe seconds of LLVM time per pipeline (6.4 s against 0.5 s for conv_sg8).
     let rows = min(64u, p.n * p.ho * p.wo - m0);
     for (var i = 0u; i < rows; i++) {
-        sg_store4(m0 + i, co0, acc[i]);
+        sg_store4(m0 + i, co0, a0l);
+        a0l = a1l; a1l = a2l; a2l = a3l; a3l = a4l; a4l = a5l; a5l = a6l; a6l = a7l; a7l = a8l;
+        a8l = a9l; a9l = a10l; a10l = a11l; a11l = a12l; a12l = a13l; a13l = a14l; a14l = a15l;
+        a15l = a16l; a16l = a17l; a17l = a18l; a18l = a19l; a19l = a20l; a20l = a21l; a21l = a22l;
+        a22l = a23l; a23l = a24l; a24l = a25l; a25l = a26l; a26l = a27l; a27l = a28l; a28l = a29l;
+        a29l = a30l; a30l = a31l; a31l = a32l; a32l = a33l; a33l = a34l; a34l = a35l; a35l = a36l;
+        a36l = a37l; a37l = a38l; a38l = a39l; a39l = a40l; a40l = a41l; a41l = a42l; a42l = a43l;
+        a43l = a44l; a44l = a45l; a45l = a46l; a46l = a47l; a47l = a48l; a48l = a49l; a49l = a50l;
+        a50l = a51l; a51l = a52l; a52l = a53l; a53l = a54l; a54l = a55l; a55l = a56l; a56l = a57l;
+        a57l = a58l; a58l = a59l; a59l = a60l; a60l = a61l; a61l = a62l; a62l = a63l;
     }
 }

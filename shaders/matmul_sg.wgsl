@@ -207,27 +207,20 @@ fn mm_sg8(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let cb = bi * p.m * p.n;
     let b8 = sg_bias(j0);
     // One store loop instead of 32 inlined epilogues (activation switch included): inlined, they
-    // made creating this pipeline several times slower on lavapipe. The trip count is dynamic
-    // so the loop is not unrolled back.
-    var acc: array<vec4<f32>, 64>;
-    acc[0] = c0l; acc[1] = c0h; acc[2] = c1l; acc[3] = c1h;
-    acc[4] = c2l; acc[5] = c2h; acc[6] = c3l; acc[7] = c3h;
-    acc[8] = c4l; acc[9] = c4h; acc[10] = c5l; acc[11] = c5h;
-    acc[12] = c6l; acc[13] = c6h; acc[14] = c7l; acc[15] = c7h;
-    acc[16] = c8l; acc[17] = c8h; acc[18] = c9l; acc[19] = c9h;
-    acc[20] = c10l; acc[21] = c10h; acc[22] = c11l; acc[23] = c11h;
-    acc[24] = c12l; acc[25] = c12h; acc[26] = c13l; acc[27] = c13h;
-    acc[28] = c14l; acc[29] = c14h; acc[30] = c15l; acc[31] = c15h;
-    acc[32] = c16l; acc[33] = c16h; acc[34] = c17l; acc[35] = c17h;
-    acc[36] = c18l; acc[37] = c18h; acc[38] = c19l; acc[39] = c19h;
-    acc[40] = c20l; acc[41] = c20h; acc[42] = c21l; acc[43] = c21h;
-    acc[44] = c22l; acc[45] = c22h; acc[46] = c23l; acc[47] = c23h;
-    acc[48] = c24l; acc[49] = c24h; acc[50] = c25l; acc[51] = c25h;
-    acc[52] = c26l; acc[53] = c26h; acc[54] = c27l; acc[55] = c27h;
-    acc[56] = c28l; acc[57] = c28h; acc[58] = c29l; acc[59] = c29h;
-    acc[60] = c30l; acc[61] = c30h; acc[62] = c31l; acc[63] = c31h;
+    // made creating this pipeline several times slower on lavapipe. Each iteration stores the
+    // first row and shifts the others down one: a private array indexed by the loop counter
+    // instead costs lavapipe seconds of LLVM time per pipeline.
     let rows = min(32u, p.m - min(r0, p.m));
     for (var i = 0u; i < rows; i++) {
-        sg_store_row(cb, r0 + i, j0, acc[2u * i], acc[2u * i + 1u], b8);
+        sg_store_row(cb, r0 + i, j0, c0l, c0h, b8);
+        c0l = c1l; c0h = c1h; c1l = c2l; c1h = c2h; c2l = c3l; c2h = c3h; c3l = c4l; c3h = c4h;
+        c4l = c5l; c4h = c5h; c5l = c6l; c5h = c6h; c6l = c7l; c6h = c7h; c7l = c8l; c7h = c8h;
+        c8l = c9l; c8h = c9h; c9l = c10l; c9h = c10h; c10l = c11l; c10h = c11h; c11l = c12l;
+        c11h = c12h; c12l = c13l; c12h = c13h; c13l = c14l; c13h = c14h; c14l = c15l; c14h = c15h;
+        c15l = c16l; c15h = c16h; c16l = c17l; c16h = c17h; c17l = c18l; c17h = c18h; c18l = c19l;
+        c18h = c19h; c19l = c20l; c19h = c20h; c20l = c21l; c20h = c21h; c21l = c22l; c21h = c22h;
+        c22l = c23l; c22h = c23h; c23l = c24l; c23h = c24h; c24l = c25l; c24h = c25h; c25l = c26l;
+        c25h = c26h; c26l = c27l; c26h = c27h; c27l = c28l; c27h = c28h; c28l = c29l; c28h = c29h;
+        c29l = c30l; c29h = c30h; c30l = c31l; c30h = c31h;
     }
 }

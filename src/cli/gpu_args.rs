@@ -1,4 +1,4 @@
-use ardup_gpu::gpu::{Gpu, GpuOptions};
+use ardup_gpu::gpu::{mesa_shader_cache, Gpu, GpuOptions, ShaderCache};
 
 /// Device selection flags shared by every GPU subcommand.
 #[derive(Debug, Clone, clap::Args)]
@@ -24,14 +24,32 @@ impl GpuArgs {
         }
     }
 
-    /// Opens the device, announcing a software fallback on stderr.
+    /// Opens the device, announcing on stderr a software fallback and, on a CPU adapter, a
+    /// first run's kernel compilation.
     pub fn open(&self) -> anyhow::Result<Gpu> {
+        // Looked at before the device exists: creating it already compiles wgpu's own kernels.
+        let shader_cache = mesa_shader_cache();
         let gpu = Gpu::new(&self.options())?;
         if gpu.report.software_fallback && self.adapter.is_none() {
             eprintln!(
                 "note: no hardware GPU found; falling back to the software adapter {}",
                 gpu.adapter_name()
             );
+        }
+        if gpu.report.software_fallback {
+            match shader_cache {
+                Some(ShaderCache::Empty(dir)) => eprintln!(
+                    "note: first run on this machine: the CPU Vulkan driver compiles each GPU \
+                     kernel as it is first used (about 25 s for a plan); Mesa keeps them in {} \
+                     for later runs",
+                    dir.display()
+                ),
+                Some(ShaderCache::Disabled) => eprintln!(
+                    "note: MESA_SHADER_CACHE_DISABLE is set, so every run compiles its GPU \
+                     kernels again (about 25 s for a plan)"
+                ),
+                _ => {}
+            }
         }
         Ok(gpu)
     }

@@ -3,12 +3,14 @@
 
 mod buffers;
 mod device;
+mod driver_cache;
 mod pipelines;
 mod profiler;
 pub mod shaders;
 
 pub use buffers::BufferPool;
 pub use device::{AdapterClass, AdapterReport, Gpu, GpuOptions};
+pub use driver_cache::{mesa_shader_cache, ShaderCache};
 pub(crate) use pipelines::CompiledPipeline;
 pub use pipelines::{BindingKind, PipelineCache, PipelineKey};
 pub use profiler::{OpTiming, ProfileReport};
