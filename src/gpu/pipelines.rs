@@ -30,6 +30,8 @@ pub struct PipelineKey {
 pub(crate) struct CompiledPipeline {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
+    /// `shader::entry dtype [constants]`, for logs.
+    pub name: String,
 }
 
 /// Caches shader modules per (file, dtype) and pipelines per [`PipelineKey`], per device.
@@ -37,8 +39,8 @@ pub(crate) struct CompiledPipeline {
 pub struct PipelineCache {
     modules: Mutex<HashMap<(&'static str, DType), Arc<wgpu::ShaderModule>>>,
     pipelines: Mutex<HashMap<PipelineKey, Arc<CompiledPipeline>>>,
-    /// Print each pipeline's creation time on stderr (`ARDUP_LOG_PIPELINES=1`): on lavapipe a
-    /// large unrolled kernel takes most of a second to create even from Mesa's shader cache.
+    /// Print each pipeline's creation time on stderr, and each new graph's dispatch times on a
+    /// first run (`ARDUP_LOG_PIPELINES=1`).
     log_creation: bool,
 }
 
@@ -51,6 +53,11 @@ impl PipelineCache {
             log_creation,
             ..Default::default()
         }
+    }
+
+    /// Whether `ARDUP_LOG_PIPELINES` asked for creation and first-dispatch times.
+    pub fn logs(&self) -> bool {
+        self.log_creation
     }
 
     pub fn len(&self) -> usize {
@@ -191,21 +198,29 @@ impl Gpu {
                 message: err.to_string(),
             });
         }
+        let constants: Vec<String> = key
+            .constants
+            .iter()
+            .map(|(k, v)| format!("{k}={}", f64::from_bits(*v)))
+            .collect();
+        let name = format!(
+            "{}::{} {:?} [{}]",
+            key.shader,
+            key.entry,
+            key.dtype,
+            constants.join(",")
+        );
         if self.pipelines.log_creation {
-            let constants: Vec<String> = key
-                .constants
-                .iter()
-                .map(|(k, v)| format!("{k}={}", f64::from_bits(*v)))
-                .collect();
             eprintln!(
-                "pipeline {}::{} [{}] created in {:.1} ms",
-                key.shader,
-                key.entry,
-                constants.join(","),
+                "pipeline {name} created in {:.1} ms",
                 started.elapsed().as_secs_f64() * 1e3
             );
         }
-        let compiled = Arc::new(CompiledPipeline { pipeline, layout });
+        let compiled = Arc::new(CompiledPipeline {
+            pipeline,
+            layout,
+            name,
+        });
         self.pipelines
             .pipelines
             .lock()

@@ -350,7 +350,7 @@ impl Executable {
             .iter()
             .map(|(n, v)| (n.clone(), tensor(*v)))
             .collect();
-        Ok(Executable {
+        let exec = Executable {
             steps,
             nodes,
             inputs,
@@ -358,7 +358,46 @@ impl Executable {
             memory,
             adapter: gpu.adapter_name(),
             _uniforms: uniforms,
-        })
+        };
+        if gpu.pipelines.logs() {
+            exec.log_first_dispatches(gpu)?;
+        }
+        Ok(exec)
+    }
+
+    /// `ARDUP_LOG_PIPELINES=1`: runs the new graph once on its zero inputs, one submit per
+    /// dispatch, and prints the dispatches that took 20 ms or more. On lavapipe a kernel's first
+    /// dispatch with a new shape includes its LLVM compile (the driver inlines shape uniforms),
+    /// so this names what a cold shader cache pays for.
+    fn log_first_dispatches(&self, gpu: &Gpu) -> Result<()> {
+        let started = std::time::Instant::now();
+        for s in &self.steps {
+            let t = std::time::Instant::now();
+            let mut encoder = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                pass.set_pipeline(&s.pipeline.pipeline);
+                pass.set_bind_group(0, &s.bind_group, &[s.uniform_offset]);
+                pass.dispatch_workgroups(s.workgroups[0], s.workgroups[1], s.workgroups[2]);
+            }
+            gpu.queue.submit([encoder.finish()]);
+            gpu.wait()?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            if ms >= 20.0 {
+                eprintln!(
+                    "first dispatch {ms:.0} ms: {} (node `{}`)",
+                    s.pipeline.name, self.nodes[s.node].name
+                );
+            }
+        }
+        eprintln!(
+            "graph of {} dispatches: {:.1} s dispatch by dispatch on its first run",
+            self.steps.len(),
+            started.elapsed().as_secs_f64()
+        );
+        Ok(())
     }
 
     pub fn memory(&self) -> &MemoryReport {
