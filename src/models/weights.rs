@@ -876,13 +876,14 @@ impl TextEmbeddings {
                     .map_err(|e| Error::file(path, format!("tensor `{k}`: {e}")))
             })
             .collect::<Result<Vec<_>>>()?;
-        let mut meta: HashMap<String, String> = extra.clone().into_iter().collect();
+        let mut meta: std::collections::BTreeMap<String, String> =
+            extra.clone().into_iter().collect();
         meta.insert("ardup_format".into(), FORMAT_VERSION.into());
         meta.insert("component".into(), "text_embeddings".into());
         meta.insert("dtype".into(), "f32".into());
         meta.insert("layout".into(), "BLD".into());
-        let bytes = safetensors::serialize(views, Some(meta))
-            .map_err(|e| Error::file(path, format!("cannot serialize: {e}")))?;
+        let bytes = crate::models::net::safetensors_bytes(views, &meta)
+            .map_err(|e| Error::file(path, e))?;
         std::fs::write(path, bytes).map_err(|e| Error::file(path, format!("cannot write: {e}")))
     }
 }
