@@ -37,9 +37,9 @@ const IDM_LIMIT: f32 = 0.3;
 
 /// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations, and how
 /// many of those events may get the wrong suction command (see the test for the measured values).
-const TIP_LIMIT_MM: f32 = 18.0;
+const TIP_LIMIT_MM: f32 = 12.0;
 const SUCTION_WRONG_LIMIT: usize = 1;
-const PICK_PLACE_TIP_LIMIT_MM: f32 = 18.0;
+const PICK_PLACE_TIP_LIMIT_MM: f32 = 13.0;
 /// Indices of the actions that end at the grasp (suction on) and at the release (suction off).
 const GRASP: usize = 1;
 const RELEASE: usize = 4;
@@ -197,9 +197,10 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
         "tip error at grasp and release: median {median:.1} mm over {events_tips} events \
          ({primitive:.1} mm executed as pick-place); suction wrong at {suction_wrong} of {events}"
     );
-    // Measured: median 13.3 mm over the 12 events of these 6 clips (13.8 as pick-place), suction
-    // right at all 12; the IDM before session 12 (python/runs/idm) 20.2 mm. On the 514
-    // validation clips of the training tasks: 8.3 mm at the grasp, 8.5 at the release; issue 19
+    // Measured: median 8.9 mm over the 12 events of these 6 clips (10.4 as pick-place), suction
+    // right at all 12, for the IDM trained on five times the data (python/runs/idm_kpsym_5x);
+    // the session-12 IDM 13.3 (13.8), the one before it (python/runs/idm) 20.2 mm. On the 514
+    // validation clips of the training tasks: 6.3 mm at the grasp, 6.4 at the release; issue 19
     // asks for 3. A mis-loaded IDM misses by tens of centimetres.
     assert!(median < TIP_LIMIT_MM, "median tip error {median:.1} mm");
     assert!(
@@ -337,10 +338,11 @@ fn shipped_planner_plans_towards_the_oracle_on_held_out_scenes() {
     let floor = Row::new(Variant::GtAr, &task.name(), &results)
         .task_loss
         .expect("task loss");
-    // Measured (lavapipe, 2 episodes of Place Bowl, the session-12 IDM, actions executed as
-    // pick-place): gt-ar 0.0228 against 0.1257 for the mean action (0.18), no-ar 0.0395 (0.31),
-    // and 0.0096 for the demonstration's own frames. With the frames' own actions and the IDM
-    // before it (python/runs/idm): gt-ar 0.0647, no-ar 0.0811, demonstration frames 0.0425.
+    // Measured (lavapipe, 2 episodes of Place Bowl, actions executed as pick-place): with the
+    // shipped 5x-data IDM gt-ar 0.0346 against 0.1257 for the mean action (0.28), no-ar 0.0427
+    // (0.34), the demonstration's own frames 0.0220; with the session-12 IDM 0.0228, 0.0395 and
+    // 0.0096. With the frames' own actions and the IDM before those (python/runs/idm): gt-ar
+    // 0.0647, no-ar 0.0811, demonstration frames 0.0425.
     for variant in planners {
         let planned = row(variant).task_loss.expect("task loss");
         eprintln!(
