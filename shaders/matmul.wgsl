@@ -150,27 +150,29 @@ fn mm_reg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let off = batch_offsets(bi);
 
     var acc: array<vec4<f32>, MAX_ACC>;
-    // Whole K quads take the operands' vec4 paths; a ragged last quad reads guarded elements.
-    let k_full = p.k & ~3u;
-    for (var k = 0u; k < k_full; k += 4u) {
-        reg_step(&acc, off, i0, j0, k, A_VEC, B_VEC);
-    }
-    if (k_full < p.k) {
-        reg_step(&acc, off, i0, j0, k_full, false, false);
+    // Whole K quads take the operands' vec4 paths; a ragged last quad reads guarded elements. One
+    // loop body for both: a separate tail step would be a second copy of the block's code, and
+    // LLVM's compile time on lavapipe grows with it (seconds per variant).
+    for (var k = 0u; k < p.k; k += 4u) {
+        let whole = k + 4u <= p.k;
+        reg_step(&acc, off, i0, j0, k, A_VEC && whole, B_VEC && whole);
     }
 
+    // One row of the block stored per iteration, then the rows below shifted up one: inlined,
+    // the (4 RQ) x (4 CQ) guarded stores are each per-lane code for LLVM (seconds per variant on
+    // lavapipe), and a private array indexed by the loop counter costs as much again. The trip
+    // count depends on the row block, so the loop stays a loop.
     let cbase = bi * p.m * p.n;
-    for (var rq = 0u; rq < RQ; rq++) {
-        for (var r = 0u; r < 4u; r++) {
-            let i = i0 + rq * 4u + r;
-            if (i >= p.m) { continue; }
-            for (var q = 0u; q < CQ; q++) {
-                let v = acc[(rq * 4u + r) * CQ + q];
-                for (var s = 0u; s < 4u; s++) {
-                    let j = j0 + 4u * q + s;
-                    if (j < p.n) { store(cbase, i, j, v[s]); }
-                }
+    let rows = min(4u * RQ, p.m - i0);
+    for (var r = 0u; r < rows; r++) {
+        for (var q = 0u; q < CQ; q++) {
+            for (var s = 0u; s < 4u; s++) {
+                let j = j0 + 4u * q + s;
+                if (j < p.n) { store(cbase, i0 + r, j, acc[q][s]); }
             }
+        }
+        for (var x = CQ; x < 4u * RQ * CQ; x++) {
+            acc[x - CQ] = acc[x];
         }
     }
 }
