@@ -40,13 +40,13 @@ impl GpuArgs {
             match shader_cache {
                 Some(ShaderCache::Empty(dir)) => eprintln!(
                     "note: first run on this machine: the CPU Vulkan driver compiles each GPU \
-                     kernel as it is first used (about 25 s for a plan); Mesa keeps them in {} \
+                     kernel as it is first used (about 15 s for a plan); Mesa keeps them in {} \
                      for later runs",
                     dir.display()
                 ),
                 Some(ShaderCache::Disabled) => eprintln!(
                     "note: MESA_SHADER_CACHE_DISABLE is set, so every run compiles its GPU \
-                     kernels again (about 25 s for a plan)"
+                     kernels again (about 15 s for a plan)"
                 ),
                 _ => {}
             }

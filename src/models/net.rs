@@ -18,6 +18,7 @@ use crate::graph::{Graph, ValueId};
 use crate::ops::attention::{Attention, QkvOrder, MAX_HEAD_DIM};
 use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
+use crate::ops::matmul::Matmul;
 use crate::ops::norm::GroupNorm;
 use crate::ops::tensor::{Concat, Permute, Slice, Upsample2x};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
@@ -512,16 +513,43 @@ impl<'a> Net<'a> {
         let c = x.channels();
         let a = if c <= max_head_dim.min(MAX_HEAD_DIM) {
             let qkv_w = self.qkv_weight(prefix, c)?;
-            let qkv = self.conv(
-                &format!("{name}.qkv"),
-                norm,
-                &qkv_w,
-                ConvSpec::same(1),
-                None,
-            )?;
-            let qkv = qkv.single(name)?;
-            let flat = self.g.reshape(qkv, [x.n, 3 * c, x.h * x.w])?;
-            let a = self.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?;
+            let t = x.h * x.w;
+            // Token-major qkv (a matmul reading the normed frames transposed) lets attention load
+            // head rows as vectors: channel-first rows are loaded element by element, which for
+            // the VAE's one head of 128 dims made that kernel the costliest first-run compile
+            // on lavapipe (about 11 s of a 25 s cold plan).
+            let a = if t.is_multiple_of(4) && c.is_multiple_of(4) && norm.parts.len() == 1 {
+                let xn = self.g.reshape(norm.single(name)?, [x.n, c, t])?;
+                let w = self.weight_value(&format!("{}.w_rows", qkv_w.key), || {
+                    qkv_w.w.clone().reshape([3 * c, c])
+                })?;
+                let b = self.weight_value(&format!("{}.b", qkv_w.key), || {
+                    qkv_w.b.clone().ok_or_else(|| {
+                        Error::Invalid(format!(
+                            "`{}`: attention projections need biases",
+                            qkv_w.key
+                        ))
+                    })
+                })?;
+                let mm = Matmul {
+                    trans_a: true,
+                    ..Matmul::linear()
+                };
+                let qkv = self.g.op(&format!("{name}.qkv"), mm, &[xn, w, b])?;
+                self.g
+                    .op(name, Attention::adm_tokens(1, QkvOrder::New), &[qkv])?
+            } else {
+                let qkv = self.conv(
+                    &format!("{name}.qkv"),
+                    norm,
+                    &qkv_w,
+                    ConvSpec::same(1),
+                    None,
+                )?;
+                let qkv = qkv.single(name)?;
+                let flat = self.g.reshape(qkv, [x.n, 3 * c, t])?;
+                self.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?
+            };
             let a = self.g.reshape(a, [x.n, c, x.h, x.w])?;
             Act {
                 parts: vec![a],
