@@ -725,8 +725,13 @@ impl<'a> Net<'a> {
                     ),
                 ));
             }
+            let bias = lw.b.ok_or_else(|| {
+                Error::Invalid(format!(
+                    "`{prefix}.{part}`: attention projections need a bias"
+                ))
+            })?;
             w.extend_from_slice(&lw.w.data);
-            b.extend_from_slice(&lw.b.expect("linear bias").data);
+            b.extend_from_slice(&bias.data);
         }
         Ok(ConvW {
             key: format!("{prefix}.qkv"),
