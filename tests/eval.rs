@@ -127,6 +127,7 @@ fn chart_axis_fits_the_highest_whisker() {
         picks: 2,
         right_picks,
         placement_mm: None,
+        vs_oracle: None,
     };
     // 1 of 100 successes: Wilson's top is 5.4 %, so a 10 % axis; grasps 100 of 200: 100 %.
     let results: Vec<EpisodeResult> = (0..100).map(|k| result(k, k == 0, 1)).collect();
@@ -204,6 +205,14 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         // The oracle grasps in every step, always an object its goal moves.
         assert_eq!(row.right_pick_rate, Some(1.0), "{}", task.name());
         assert_eq!(row.pick_rate, Some(1.0), "{}", task.name());
+        // Its own pick-and-place, read back from its six actions, is where it planned it.
+        assert_eq!(row.vs_oracle_steps, row.plans, "{}", task.name());
+        for e in results.iter().flat_map(|r| r.vs_oracle.iter().flatten()) {
+            assert!(
+                e.pick_mm < 1e-3 && e.place_mm < 1e-3 && e.turn_deg < 1e-3,
+                "{e:?}"
+            );
+        }
 
         let (bad, _) = run_episodes(&s, &mut still_planner(), &mut |_| Ok(())).unwrap();
         let row = Row::new(Variant::Ardup, &task.name(), &bad);
@@ -212,6 +221,7 @@ fn injected_oracle_actions_give_zero_task_loss_and_oracle_success() {
         // Suction on 0.2 m above the table grasps nothing.
         assert_eq!(row.pick_rate, Some(0.0));
         assert_eq!(row.right_pick_rate, Some(0.0));
+        assert!(row.pick_vs_oracle_mm_median.unwrap() > 20.0, "{row:?}");
         // The budget is spent: every episode took its scene's step limit.
         for r in &bad {
             let env = Env::reset(task, Split::Test, r.seed, Rules::Cliport).unwrap();
@@ -452,6 +462,7 @@ fn finished_episodes_are_taken_as_they_are_and_not_replayed() {
         picks: 2,
         right_picks: 1,
         placement_mm: None,
+        vs_oracle: None,
     };
     let mut s = spec(task, 5);
     s.finished = [first, first + 2, first + 4]

@@ -49,6 +49,29 @@ fn oracle_policy_coarse_chunks_succeed_in_eval() {
 }
 
 #[test]
+fn a_noisy_oracle_is_repeatable_and_fails_where_the_task_needs_precision() {
+    use ardup_gpu::sim::policy::ActionNoise;
+    let pair = TaskId::parse("packing-boxes-pairs-unseen-colors").unwrap();
+    let bowl = TaskId::parse("put-block-in-bowl-seen-colors").unwrap();
+    let score = |task, noise: ActionNoise| {
+        let mut make = |env: &Env| Box::new(OraclePolicy::noisy(env, noise)) as Box<dyn Policy>;
+        evaluate(task, Split::Test, 10000, 20, 32, Rules::Cliport, &mut make).unwrap()
+    };
+    let none = ActionNoise { xy: 0.0, yaw: 0.0 };
+    let coarse = ActionNoise {
+        xy: 0.006,
+        yaw: 10f32.to_radians(),
+    };
+    assert_eq!(score(pair, none).success_rate, 1.0);
+    let noisy = score(pair, coarse);
+    assert_eq!(noisy, score(pair, coarse), "same scenes, same noise");
+    // Pack Pair's tiles leave 6 mm between boxes: a few mm of error already spoils packing.
+    assert!(noisy.success_rate < 0.5, "{noisy:?}");
+    // A bowl 8 cm across (CLIPort's 5 cm pose match) takes the same error in its stride.
+    assert!(score(bowl, coarse).success_rate >= 0.9);
+}
+
+#[test]
 fn random_policy_rarely_succeeds() {
     let (tasks, split) = resolve("test").unwrap();
     for rules in ALL_RULES {
@@ -304,6 +327,9 @@ fn cli_collect_refuses_non_empty_folder_unless_forced_and_eval_prints_json() {
     }
     let out = cli(&["sim", "eval", "--suite", "nope"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("valid suites"));
+    let out = cli(&["sim", "eval", "--policy", "random", "--noise-mm", "3"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("perturb the oracle"));
 }
 
 // ---- Rules: CLIPort's (the default) against the strict ones ----

@@ -16,7 +16,7 @@ from ardup_ref.train.common import CHECKPOINT, STOPPED_EXIT, TrainConfig, Traine
 from ardup_ref.train.configs import train_config
 from ardup_ref.train.diffusion import DiffusionTask, unet_config
 from ardup_ref.train.export_all import export_all
-from ardup_ref.train.idm import IDMTask
+from ardup_ref.train.idm import FRAME_CHANNELS, IDMTask, frames_in_unit_range
 from ardup_ref.train.run import save_atomic
 from ardup_ref.train.vae import DecoderTask, VAETask, tiny_vae_config
 from ardup_ref.vae import AutoencoderKL
@@ -550,6 +550,25 @@ def test_pose_idm_plans_actions_that_reach_its_poses():
     assert m["target"] == "pose" and set(m["tip_error"]) == {"grasp", "release"}
     with pytest.raises(ValueError, match="expected 'delta' or 'pose'"):
         IDMTask(task.z, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="joint")
+
+
+def test_frame_idm_reads_u8_frames_as_rgb_in_unit_range():
+    a = _home_clips(n=3)
+    frames = torch.randint(0, 256, (3, 7, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+    task = IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="pose")
+    assert task.cfg.latent_channels == 3 and task.cfg.latent_size == [16, 16]
+    assert task.z.dtype == torch.uint8  # kept compact; converted per batch
+    pair, _ = task.batch(torch.Generator().manual_seed(0), 5)
+    assert pair.shape == (5, 2, 3, 16, 16) and pair.dtype == torch.float32
+    assert float(pair.min()) >= -1.0 and float(pair.max()) <= 1.0
+    # Pixel (y, x) = (2, 3), channel 1 of frame 0 of clip 0, lands at [c, y, x].
+    x = frames_in_unit_range(frames)
+    assert x.shape == (3, 7, 3, 16, 16)
+    assert float(x[0, 0, 1, 2, 3]) == pytest.approx(float(frames[0, 0, 2, 3, 1]) / 127.5 - 1.0)
+    full = IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, target="pose")
+    assert full.cfg.channels == FRAME_CHANNELS
+    m = task.evaluate(task.build().eval(), frames, torch.from_numpy(a))
+    assert set(m["tip_error"]) == {"grasp", "release"}
 
 
 def _rank_worker(rank, world, port, name, run, steps):

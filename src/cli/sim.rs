@@ -3,7 +3,9 @@
 use anyhow::{bail, Context};
 use ardup_gpu::sim::dataset::{self, CollectSpec, Episode};
 use ardup_gpu::sim::env::Env;
-use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, PolicyFactory, RandomPolicy};
+use ardup_gpu::sim::policy::{
+    evaluate, ActionNoise, OraclePolicy, Policy, PolicyFactory, RandomPolicy,
+};
 use ardup_gpu::sim::render::Image;
 use ardup_gpu::sim::rules::{rule_table, Rules};
 use ardup_gpu::sim::tasks::{resolve, Split, TaskId};
@@ -137,6 +139,13 @@ pub struct EvalArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
+    /// Gaussian error (standard deviation, mm) added to x and y of the oracle's pick and place
+    /// at every step: how precisely an action decoder must read them.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = super::bounds::real32(0.0, 1000.0))]
+    pub noise_mm: f32,
+    /// Gaussian error (standard deviation, degrees) added to the oracle's turn at every step.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = super::bounds::real32(0.0, 360.0))]
+    pub noise_deg: f32,
     /// One JSON object per task instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -376,7 +385,20 @@ fn replay(a: ReplayArgs) -> anyhow::Result<()> {
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     check_size(a.size)?;
     let (tasks, split) = suite_split(&a.suite, &a.split)?;
+    let noise = ActionNoise {
+        xy: a.noise_mm * 1e-3,
+        yaw: a.noise_deg.to_radians(),
+    };
+    if (noise.xy > 0.0 || noise.yaw > 0.0) && a.policy != "oracle" {
+        bail!(
+            "--noise-mm and --noise-deg perturb the oracle; they do not apply to --policy {}",
+            a.policy
+        );
+    }
     let mut make: Box<PolicyFactory> = match a.policy.as_str() {
+        "oracle" if noise.xy > 0.0 || noise.yaw > 0.0 => {
+            Box::new(move |env: &Env| Box::new(OraclePolicy::noisy(env, noise)) as Box<dyn Policy>)
+        }
         "oracle" => Box::new(|env: &Env| Box::new(OraclePolicy::new(env)) as Box<dyn Policy>),
         "random" => Box::new(|env: &Env| Box::new(RandomPolicy::new(env.seed)) as Box<dyn Policy>),
         p => bail!("unknown policy {p:?}; valid policies: oracle, random"),

@@ -16,9 +16,11 @@ use crate::pipeline::batch::{SceneInput, ScenePlan};
 use crate::shard::Shard;
 use crate::sim::env::{Action, Env};
 use crate::sim::oracle;
+use crate::sim::primitive::PickPlace;
 use crate::sim::render::{Frame, ARM_ID};
 use crate::sim::rules::Rules;
 use crate::sim::tasks::{Split, TaskId};
+use crate::sim::world::wrap_sym;
 
 /// Something that plans a batch of scenes: the GPU pipeline, or a scripted stand-in in tests.
 pub trait ScenePlanner {
@@ -84,6 +86,45 @@ pub struct EpisodeResult {
     /// ([`Env::placement_errors_mm`]). None in journals written before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub placement_mm: Option<Vec<f32>>,
+    /// Per step with an oracle plan and six executed actions: how far the pick-and-place read
+    /// from them ([`PickPlace::from_actions`]) is from the oracle's own from the same state.
+    /// For oracle-video, whose video is the oracle's, this is the action decoding's error; for
+    /// a planner it also counts a different (perhaps as good) choice of object or spot. None in
+    /// journals written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_oracle: Option<Vec<StepError>>,
+}
+
+/// One step's executed pick-and-place against the oracle's.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepError {
+    /// xy distance of the pick (mm).
+    pub pick_mm: f32,
+    /// xy distance of the place (mm).
+    pub place_mm: f32,
+    /// Turn difference (degrees), modulo the symmetry of the object the oracle moves.
+    pub turn_deg: f32,
+}
+
+impl StepError {
+    /// `actions` (six coarse actions from `start`) against the oracle's `step` in `env`; None
+    /// unless there are exactly six actions and the oracle's object is still in the scene.
+    pub fn of(env: &Env, step: &oracle::Step, actions: &[Action]) -> Option<StepError> {
+        let actions: &[Action; oracle::PHASES] = actions.try_into().ok()?;
+        let start = env.world.effector.pose();
+        let read = PickPlace::from_actions(&start, actions);
+        let object = env.world.index_of(step.object)?;
+        let symmetry = env.world.objects[object].shape.symmetry();
+        let xy_mm = |a: [f32; 3], b: [f32; 3]| 1e3 * (a[0] - b[0]).hypot(a[1] - b[1]);
+        let truth = &step.primitive;
+        Some(StepError {
+            pick_mm: xy_mm(read.pick, truth.pick),
+            place_mm: xy_mm(read.place, truth.place),
+            turn_deg: wrap_sym(read.turn - truth.turn, symmetry)
+                .abs()
+                .to_degrees(),
+        })
+    }
 }
 
 impl EpisodeResult {
@@ -92,11 +133,13 @@ impl EpisodeResult {
     pub fn replays(&self, earlier: &EpisodeResult) -> bool {
         let placement_same =
             earlier.placement_mm.is_none() || earlier.placement_mm == self.placement_mm;
+        let errors_same = earlier.vs_oracle.is_none() || earlier.vs_oracle == self.vs_oracle;
         let strip = |r: &EpisodeResult| EpisodeResult {
             placement_mm: None,
+            vs_oracle: None,
             ..r.clone()
         };
-        placement_same && strip(self) == strip(earlier)
+        placement_same && errors_same && strip(self) == strip(earlier)
     }
 }
 
@@ -118,6 +161,7 @@ struct Slot {
     pick_steps: usize,
     picks: usize,
     right_picks: usize,
+    vs_oracle: Vec<StepError>,
 }
 
 /// Pixels of `object` in the frame, arm excluded, as 0/1.
@@ -153,10 +197,10 @@ fn splitmix(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// One step's scene and the oracle's actions from the same state.
-fn scene_of(spec: &EpisodeSpec, env: &Env) -> (SceneInput, Option<Vec<Action>>) {
+/// One step's scene and the oracle's choice from the same state.
+fn scene_of(spec: &EpisodeSpec, env: &Env) -> (SceneInput, Option<oracle::Step>) {
     let frame = env.observe(spec.image_size);
-    let demo = oracle::plan(env);
+    let demo = oracle::plan_step(env);
     let region = spec.give_region.then(|| {
         let mask = demo
             .as_ref()
@@ -171,7 +215,7 @@ fn scene_of(spec: &EpisodeSpec, env: &Env) -> (SceneInput, Option<Vec<Action>>) 
         seed: plan_seed(spec.noise_seed, env.seed, env.steps),
         start_pose: env.world.effector.pose(),
     };
-    (scene, demo.map(|p| p.coarse()))
+    (scene, demo)
 }
 
 /// Runs every episode of `spec` not in `spec.finished`; `done` is called after each episode
@@ -208,6 +252,7 @@ pub fn run_episodes(
                 pick_steps: 0,
                 picks: 0,
                 right_picks: 0,
+                vs_oracle: Vec::new(),
             });
             next += 1;
         }
@@ -224,7 +269,7 @@ pub fn run_episodes(
             }
             continue;
         }
-        let (scenes, demos): (Vec<SceneInput>, Vec<Option<Vec<Action>>>) =
+        let (scenes, demos): (Vec<SceneInput>, Vec<Option<oracle::Step>>) =
             active.iter().map(|s| scene_of(spec, &s.env)).unzip();
         let states: Vec<&Env> = active.iter().map(|s| &s.env).collect();
         let plans = planner.plan_scenes(&scenes, &states)?;
@@ -233,9 +278,18 @@ pub fn run_episodes(
             .zip(plans)
             .zip(scenes.into_iter().zip(demos))
         {
-            if let Some(l) = demo.as_deref().and_then(|d| task_loss(&plan.actions, d)) {
-                slot.loss_sum += l;
-                slot.loss_steps += 1;
+            if let Some(step) = &demo {
+                let e = &slot.env.world.effector;
+                let truth = oracle::coarsen(
+                    &step.primitive.dense(&e.pose(), e.suction),
+                    oracle::PHASE_STEPS,
+                );
+                if let Some(l) = task_loss(&plan.actions, &truth) {
+                    slot.loss_sum += l;
+                    slot.loss_steps += 1;
+                }
+                slot.vs_oracle
+                    .extend(StepError::of(&slot.env, step, &plan.actions));
             }
             let first_step = slot.env.steps == 0;
             let wanted = slot.env.wanted_objects();
@@ -281,6 +335,7 @@ fn finish(
         picks: s.picks,
         right_picks: s.right_picks,
         placement_mm: Some(s.env.placement_errors_mm()),
+        vs_oracle: Some(s.vs_oracle),
     };
     done(&r)?;
     results[s.index] = Some(r);

@@ -39,6 +39,14 @@ pub struct Row {
     pub placed: usize,
     pub placement_mm_median: Option<f64>,
     pub placement_mm_p90: Option<f64>,
+    /// Medians over steps of the executed pick-and-place's distance from the oracle's
+    /// ([`StepError`](super::episodes::StepError)): pick and place xy (mm) and turn (degrees),
+    /// and the 90th percentile of the pick's. For oracle-video the action decoding's error.
+    pub vs_oracle_steps: usize,
+    pub pick_vs_oracle_mm_median: Option<f64>,
+    pub pick_vs_oracle_mm_p90: Option<f64>,
+    pub place_vs_oracle_mm_median: Option<f64>,
+    pub turn_vs_oracle_deg_median: Option<f64>,
 }
 
 impl Row {
@@ -53,6 +61,14 @@ impl Row {
             .flat_map(|r| r.placement_mm.iter().flatten())
             .map(|&mm| f64::from(mm))
             .collect();
+        let errors: Vec<_> = results
+            .iter()
+            .flat_map(|r| r.vs_oracle.iter().flatten())
+            .collect();
+        let of = |f: fn(&super::episodes::StepError) -> f32| -> Vec<f64> {
+            errors.iter().map(|e| f64::from(f(e))).collect()
+        };
+        let (picks, places, turns) = (of(|e| e.pick_mm), of(|e| e.place_mm), of(|e| e.turn_deg));
         Row {
             variant: variant.name().to_string(),
             task: task.to_string(),
@@ -79,6 +95,11 @@ impl Row {
             placed: placements.len(),
             placement_mm_median: quantile(&placements, 0.5),
             placement_mm_p90: quantile(&placements, 0.9),
+            vs_oracle_steps: errors.len(),
+            pick_vs_oracle_mm_median: quantile(&picks, 0.5),
+            pick_vs_oracle_mm_p90: quantile(&picks, 0.9),
+            place_vs_oracle_mm_median: quantile(&places, 0.5),
+            turn_vs_oracle_deg_median: quantile(&turns, 0.5),
         }
     }
 }
@@ -201,6 +222,23 @@ pub fn table(rows: &[Row]) -> String {
         "placement error of moved goal objects, mm: median / p90 (objects)",
         &|r| match (r.placement_mm_median, r.placement_mm_p90) {
             (Some(m), Some(p)) => format!("{m:.0} / {p:.0} ({})", r.placed),
+            _ => "-".into(),
+        },
+    );
+    out += "\n";
+    out += &block(
+        "executed pick-and-place vs the oracle's from the same state: pick mm median (p90) / \
+         place mm median / turn deg median (steps)",
+        &|r| match (
+            r.pick_vs_oracle_mm_median,
+            r.pick_vs_oracle_mm_p90,
+            r.place_vs_oracle_mm_median,
+            r.turn_vs_oracle_deg_median,
+        ) {
+            (Some(pick), Some(p90), Some(place), Some(turn)) => format!(
+                "{pick:.1} ({p90:.1}) / {place:.1} / {turn:.1} ({})",
+                r.vs_oracle_steps
+            ),
             _ => "-".into(),
         },
     );

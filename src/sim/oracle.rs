@@ -55,6 +55,25 @@ pub type Key = ([f32; 3], f32, bool);
 
 /// Plans the next pick-and-place from the true state (first open goal), or None when done.
 pub fn plan(env: &Env) -> Option<Plan> {
+    let step = plan_step(env)?;
+    let e = &env.world.effector;
+    Some(Plan {
+        goal: step.goal,
+        object: step.object,
+        dense: step.primitive.dense(&e.pose(), e.suction),
+    })
+}
+
+/// The next pick-and-place as CLIPort's action: which goal, which object, and the primitive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    pub goal: usize,
+    pub object: u8,
+    pub primitive: PickPlace,
+}
+
+/// [`plan`]'s choice before it is made into motion, so a caller can perturb the primitive.
+pub fn plan_step(env: &Env) -> Option<Step> {
     let goal = *env.open_goals().first()?;
     let g = &env.scene.goals[goal];
     let w = &env.world;
@@ -68,15 +87,14 @@ pub fn plan(env: &Env) -> Option<Plan> {
     let place = [g.target[0] - rel[0], g.target[1] - rel[1]];
     let rest = w.rest_z_at(i, g.target[0], g.target[1], o.yaw + dyaw);
     let place_z = rest + o.height + RELEASE_GAP;
-    let primitive = PickPlace {
-        pick: [grasp[0], grasp[1], pick_z],
-        place: [place[0], place[1], place_z],
-        turn: dyaw,
-    };
-    Some(Plan {
+    Some(Step {
         goal,
         object: g.object,
-        dense: primitive.dense(&w.effector.pose(), w.effector.suction),
+        primitive: PickPlace {
+            pick: [grasp[0], grasp[1], pick_z],
+            place: [place[0], place[1], place_z],
+            turn: dyaw,
+        },
     })
 }
 

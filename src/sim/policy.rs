@@ -21,21 +21,53 @@ pub trait Policy {
 /// frame and instruction are ignored.
 pub struct OraclePolicy {
     mirror: Env,
+    noise: Option<(ActionNoise, Rng)>,
+}
+
+/// Gaussian errors added to the oracle's pick-and-place: the precision an action decoder must
+/// reach, measured by how the oracle's success falls as they grow. Heights are left exact
+/// because CLIPort's primitive descends until contact.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ActionNoise {
+    /// Standard deviation (metres) of the error on each of x and y of the pick and the place.
+    pub xy: f32,
+    /// Standard deviation (radians) of the error on the turn between them.
+    pub yaw: f32,
 }
 
 impl OraclePolicy {
     pub fn new(env: &Env) -> Self {
         OraclePolicy {
             mirror: env.clone(),
+            noise: None,
+        }
+    }
+
+    /// The oracle with `noise` on every step, drawn from a stream seeded by the scene's seed,
+    /// so the same scene and noise give the same episode.
+    pub fn noisy(env: &Env, noise: ActionNoise) -> Self {
+        OraclePolicy {
+            mirror: env.clone(),
+            noise: Some((noise, Rng::for_name("oracle-noise", env.seed))),
         }
     }
 }
 
 impl Policy for OraclePolicy {
     fn act(&mut self, _frame: &Image, _instruction: &str) -> Vec<Action> {
-        let chunk = oracle::plan(&self.mirror)
-            .map(|p| p.coarse())
-            .unwrap_or_default();
+        let Some(step) = oracle::plan_step(&self.mirror) else {
+            return Vec::new();
+        };
+        let mut primitive = step.primitive;
+        if let Some((noise, rng)) = &mut self.noise {
+            for p in [&mut primitive.pick, &mut primitive.place] {
+                p[0] += noise.xy * rng.normal();
+                p[1] += noise.xy * rng.normal();
+            }
+            primitive.turn += noise.yaw * rng.normal();
+        }
+        let e = &self.mirror.world.effector;
+        let chunk = oracle::coarsen(&primitive.dense(&e.pose(), e.suction), oracle::PHASE_STEPS);
         self.mirror.execute(&chunk);
         chunk
     }

@@ -39,6 +39,14 @@ impl Rng {
         lo + (hi - lo) * self.unit()
     }
 
+    /// Standard normal (Box-Muller on two uniforms; the first kept away from 0 so its log is
+    /// finite).
+    pub fn normal(&mut self) -> f32 {
+        let u = 1.0 - self.unit();
+        let v = self.unit();
+        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+    }
+
     /// Uniform integer in [lo, hi] (inclusive).
     pub fn int(&mut self, lo: usize, hi: usize) -> usize {
         lo + (self.next_u64() % (hi - lo + 1) as u64) as usize

@@ -20,17 +20,25 @@ from ..idm import IDMConfig, LatentIDM
 from .common import Task
 
 
+# Stage widths of an IDM on the 64 px RGB frames instead of their 16x16 latents: the first
+# stage (where the keypoints are read) at full resolution, then halving down to the latent
+# IDM's 4x4 map, so its cost per pair is about twice the latent IDM's rather than 16 times.
+FRAME_CHANNELS = [16, 32, 64, 64, 64]
+
+
 def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-               suction: str = "regress", keypoint_outputs=()) -> IDMConfig:
+               suction: str = "regress", keypoint_outputs=(), input_channels: int = 4) -> IDMConfig:
     """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages).
-    A suction logit keeps its output unnormalised (mean 0, std 1): the target is the 0/1 command."""
+    A suction logit keeps its output unnormalised (mean 0, std 1): the target is the 0/1 command.
+    `input_channels` 3: the IDM reads RGB frames (in [-1, 1]) with FRAME_CHANNELS."""
     mean, std = list(mean), list(std)
     if suction == "logit":
         mean[-1], std[-1] = 0.0, 1.0
+    widths = FRAME_CHANNELS if input_channels == 3 else [64, 64, 64]
     return IDMConfig(
-        latent_channels=4,
+        latent_channels=int(input_channels),
         latent_size=[int(latent_hw[0]), int(latent_hw[1])],
-        channels=[8, 8] if tiny else [64, 64, 64],
+        channels=[8, 8] if tiny else list(widths),
         blocks_per_stage=1,
         norm_groups=8,
         norm_eps=1e-5,
@@ -109,11 +117,16 @@ class IDMTask(Task):
         added to training latents (in units of the latents' own std, about 1), so the model
         holds on latents a planner makes rather than only on encoded frames. `symmetry` [N]: the
         moved object's symmetry order per clip (episode metadata `moved_symmetry`); with it
-        the carried yaw is scored modulo the object's symmetry (`idm_loss`)."""
-        self.z = z.float()
+        the carried yaw is scored modulo the object's symmetry (`idm_loss`). A u8 `z`
+        [N, 7, S, S, 3] is the clips' frames: the IDM reads them as RGB in [-1, 1], kept as u8
+        and converted per batch."""
+        self.frames = z.dtype == torch.uint8
+        self.z = z if self.frames else z.float()
         self.periods = None if symmetry is None else yaw_periods(symmetry, z.shape[1] - 1)
         self.noise = float(noise)
-        self.cfg = idm_config(z.shape[-2:], mean, std, tiny, target, keypoints, suction, keypoint_outputs)
+        hw = z.shape[2:4] if self.frames else z.shape[-2:]
+        self.cfg = idm_config(hw, mean, std, tiny, target, keypoints, suction, keypoint_outputs,
+                              input_channels=3 if self.frames else 4)
         m, s = torch.tensor(self.cfg.action_mean), torch.tensor(self.cfg.action_std)
         self.target = ((idm_targets(actions, target) - m) / s).float()
 
@@ -125,6 +138,8 @@ class IDMTask(Task):
         clip = torch.randint(0, n, (size,), generator=gen)
         t = torch.randint(0, f - 1, (size,), generator=gen)
         pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
+        if self.frames:
+            pair = frames_in_unit_range(pair)
         if self.noise > 0:
             pair = pair + self.noise * torch.randn(pair.shape, generator=gen)
         if self.periods is None:
@@ -136,13 +151,20 @@ class IDMTask(Task):
         return idm_loss(self.cfg, model(pair).float(), y, period[0] if period else None)
 
     def summary(self):
-        return {"clips": int(self.z.shape[0]), "target": self.cfg.target, "keypoints": self.cfg.keypoints,
+        return {"clips": int(self.z.shape[0]), "input": "frames" if self.frames else "latents",
+                "target": self.cfg.target, "keypoints": self.cfg.keypoints,
                 "suction": self.cfg.suction, "latent_noise": self.noise,
                 "yaw_loss": "angle" if self.periods is None else "modulo the object's symmetry",
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
     def evaluate(self, model, z, actions, symmetry=None) -> dict:
-        return evaluate_idm(model, z, actions, symmetry)
+        return evaluate_idm(model, frames_in_unit_range(z) if z.dtype == torch.uint8 else z, actions, symmetry)
+
+
+def frames_in_unit_range(frames_u8):
+    """u8 [..., S, S, 3] -> f32 [..., 3, S, S] in [-1, 1], as the VAE takes frames."""
+    x = frames_u8.float().div(127.5).sub(1.0)
+    return x.movedim(-1, -3).contiguous()
 
 
 @torch.no_grad()

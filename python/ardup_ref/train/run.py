@@ -213,7 +213,11 @@ def run_idm(args) -> int:
 
     cfg = _cfg(args)
     ds = _need_data(args)
-    z = _latents(args, ds)
+    source = str(cfg.extra.get("input", "latents"))
+    if source not in ("latents", "frames"):
+        raise ValueError(f"idm input {source!r}: expected 'latents' or 'frames'")
+    # Frames stay u8 ([N, 7, S, S, 3]); IDMTask converts them per batch.
+    z = torch.from_numpy(ds.frames) if source == "frames" else _latents(args, ds)
     train, val = _eval_split(ds)
     target = str(cfg.extra.get("target", "delta"))
     y = idm_targets(ds.actions[train], target)
