@@ -426,6 +426,76 @@ fn a_scenes_plan_is_independent_of_its_batch_neighbours() {
     }
 }
 
+/// An IDM that reads frames (config `input` "frames") sees x0 as observed and each future
+/// latent as the VAE decodes it, rounded to 8-bit levels, in every planner: oracle-video's
+/// actions are the IDM's on exactly that clip, and the batch planner plans with it too.
+#[test]
+fn a_frame_idm_reads_x0_and_the_decoded_future_frames() {
+    use ardup_gpu::eval::demo_video::DemoVideoPlanner;
+    use ardup_gpu::models::idm::IdmInput;
+    use ardup_gpu::pipeline::batch::{round_to_image_levels, BatchPlanner, RegionSource};
+    use ardup_gpu::pipeline::{image_to_tensor, models};
+    use ardup_gpu::sim::dataset::demonstrate;
+    use ardup_gpu::tensor::HostTensor;
+
+    let g = common::gpu();
+    let root = scratch("frame-idm");
+    let w = text_only_weights(&root);
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/idm_frames");
+    std::fs::copy(
+        fixture.join("weights.safetensors"),
+        w.join("idm.safetensors"),
+    )
+    .unwrap();
+    let (models, _) = models::load(g, &w, &DefaultConfigs::tiny()).unwrap();
+    assert_eq!(models.idm.config.input, IdmInput::Frames);
+    let s = models.image_size;
+    assert_eq!(s, 16, "the frame IDM's input size is the image size");
+    let task = TEST_SUITE[0];
+    let seed = eval::TEST_SEED + 1;
+    let (demo, _) = demonstrate(task, Split::Test, seed, s, Rules::Cliport).unwrap();
+    let env = Env::reset(task, Split::Test, seed, Rules::Cliport).unwrap();
+    let mut planner = DemoVideoPlanner::new(g, &models, 2, ActionDecoding::Frames).unwrap();
+    let plans = planner
+        .plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env])
+        .unwrap();
+
+    let mut clip = image_to_tensor(s, s, &demo[0].frame(0).data).unwrap().data;
+    for k in 1..7 {
+        let x = image_to_tensor(s, s, &demo[0].frame(k).data).unwrap();
+        let z = models.vae.encode(g, &x).unwrap();
+        let mut frame = models.vae.decode(g, &z).unwrap();
+        round_to_image_levels(&mut frame.data);
+        clip.extend(frame.data);
+    }
+    let clip = HostTensor::new([7, 3, s, s], clip).unwrap();
+    let want = models
+        .idm
+        .plan_actions(g, &clip, &env.world.effector.pose())
+        .unwrap();
+    let got: Vec<f32> = plans[0].actions.iter().flatten().copied().collect();
+    let got = HostTensor::new([6, 7], got).unwrap();
+    common::assert_close(&got, &want, 1e-4, 1e-3, "frame-IDM oracle-video actions");
+
+    let opts = PlanOptions {
+        steps: 2,
+        ..PlanOptions::default()
+    };
+    let mut bp = BatchPlanner::new(
+        g,
+        &models,
+        &models.planner,
+        "planner",
+        RegionSource::Given,
+        &opts,
+        2,
+    )
+    .unwrap();
+    let plan = bp.plan(&[sim_scene(task, seed, s, 5)]).unwrap();
+    assert_eq!(plan[0].actions.len(), 6);
+    assert!(plan[0].actions.iter().flatten().all(|v| v.is_finite()));
+}
+
 /// The oracle, recording the scene seed of every state it is asked to plan.
 struct SeenPlanner {
     oracle: OraclePlanner,

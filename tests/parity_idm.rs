@@ -189,3 +189,36 @@ fn keypoint_idm_with_suction_logit_matches_pytorch() {
         "{suction:?}"
     );
 }
+
+/// An IDM that reads RGB frames (config `input` "frames", 3 channels at 16 px, three stages,
+/// keypoints) against PyTorch on the same pairs.
+#[test]
+fn frame_idm_matches_pytorch() {
+    use ardup_gpu::models::idm::IdmInput;
+    let g = gpu();
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/idm_frames");
+    let idm = LatentIdm::open(g, format!("{dir}/weights.safetensors"), DType::F32).unwrap();
+    assert_eq!(idm.config.input, IdmInput::Frames);
+    assert_eq!(
+        (idm.config.latent_channels, idm.config.latent_size),
+        (3, [16, 16])
+    );
+    let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
+    let (norm, action) = idm.predict(g, &io.tensor("input.z_pair").unwrap()).unwrap();
+    let (abs, rel) = errors(&norm, &io.tensor("output.action_norm").unwrap());
+    eprintln!("frame idm f32: action_norm max abs {abs:.3e} rel {rel:.3e}");
+    assert_close(
+        &norm,
+        &io.tensor("output.action_norm").unwrap(),
+        1e-4,
+        1e-3,
+        "action_norm",
+    );
+    // The pose columns; the suction logit's reading is the pose fixtures' subject.
+    let pose = |t: &HostTensor| {
+        let data = t.data.chunks(7).flat_map(|r| r[..6].to_vec()).collect();
+        HostTensor::new([t.numel() / 7, 6], data).unwrap()
+    };
+    let want = io.tensor("output.action").unwrap();
+    assert_close(&pose(&action), &pose(&want), 1e-4, 1e-3, "pose");
+}

@@ -20,7 +20,9 @@ layer" (models.md section 5); this is our concrete, config-driven version:
                   flatten of [N, C, h, w] (index c*h*w + y*w + x), then the keypoints
 
 Input: z [B, 2, C, H, W] (frames t, t+1 in the clip layout), concatenated on
-channels in frame order. Output: the *normalised* target; `denormalize`
+channels in frame order: the VAE's latents, or with `input` "frames" the RGB frames themselves
+in [-1, 1] (C = 3 at the image size), where a 64 px frame shows the 3 px suction cup that a
+16x16 latent blurs into a quarter of one position. Output: the *normalised* target; `denormalize`
 applies y * std + mean with the per-dimension statistics stored in the
 config (and so in the weights' metadata).
 
@@ -67,6 +69,9 @@ class IDMConfig:
     # from the flattened features to them are zero and stay zero.
     keypoint_outputs: list = field(default_factory=list)
     suction: str = "regress"  # "regress" | "logit", see the module docs
+    # "latents" (the VAE's, `latent_channels` of them at the latent size) or "frames" (RGB in
+    # [-1, 1] at the image size: a planner's latents are decoded by the VAE first).
+    input: str = "latents"
 
     @property
     def out_size(self):
@@ -87,6 +92,8 @@ class IDMConfig:
             del d["keypoint_outputs"]
         if d["suction"] == "regress":
             del d["suction"]
+        if d["input"] == "latents":
+            del d["input"]
         return d
 
     @classmethod

@@ -205,6 +205,32 @@ def make_idm_keypoints(out: Path):
         "inner.keypoints": kp, "output.actions": actions[0], **inner})
 
 
+def make_idm_frames(out: Path):
+    """An IDM that reads RGB frames (config `input` "frames", 3 channels at the 16 px image size
+    of DefaultConfigs::tiny, so a weights folder with it and random tiny components plans):
+    three stages 16 -> 8 -> 4 with keypoints on the full-resolution stage, pose target and a
+    suction logit; inputs in [-1, 1] like images."""
+    torch.manual_seed(0)
+    cfg = IDMConfig(latent_channels=3, latent_size=[16, 16], channels=[8, 16, 16], blocks_per_stage=1,
+                    norm_groups=8, action_names=["x", "y", "z", "roll", "pitch", "yaw", "suction"],
+                    action_mean=[0.25, 0.3, 0.1, 0.0, 0.0, 0.2, 0.0],
+                    action_std=[0.1, 0.1, 0.05, 1e-4, 1e-4, 0.5, 1.0], target="pose",
+                    keypoints=3, suction="logit", input="frames")
+    m = LatentIDM(cfg)
+    randomize_(m, 330)
+    with torch.no_grad():
+        m.kp_conv.weight.mul_(30.0)
+    save_component(out / "idm_frames/weights.safetensors", m, "idm")
+    m, _ = load_component(out / "idm_frames/weights.safetensors")
+    assert m.cfg.input == "frames"
+    g = torch.Generator().manual_seed(331)
+    with torch.no_grad():
+        pairs = (torch.rand(3, 2, 3, 16, 16, generator=g) * 2 - 1)
+        y = m(pairs)
+    write_io(out / "idm_frames/io.safetensors", {"input.z_pair": pairs, "output.action_norm": y,
+                                                 "output.action": m.denormalize(y)})
+
+
 # ---------------------------------------------------------------------------
 # UNets
 # ---------------------------------------------------------------------------
@@ -410,6 +436,7 @@ MODULES = {
     "idm": make_idm,
     "idm_pose": make_idm_pose,
     "idm_keypoints": make_idm_keypoints,
+    "idm_frames": make_idm_frames,
     "unet_ar": lambda o: make_unet(o, "unet_ar", UNET_AR_CFG, 400, "active_region"),
     "unet_video": lambda o: make_unet(o, "unet_video", UNET_VIDEO_CFG, 450, "planner"),
     "ddim_step": make_ddim_step,

@@ -12,7 +12,7 @@ use crate::gpu::Gpu;
 use crate::graph::Executable;
 use crate::models::idm::{ActionDecoding, ToolPose};
 use crate::models::vae::{IMAGE, LATENT};
-use crate::pipeline::batch::{action_rows, idm_actions, SceneInput, ScenePlan};
+use crate::pipeline::batch::{action_rows, IdmStage, SceneInput, ScenePlan};
 use crate::pipeline::{image_to_tensor, Models, HORIZON};
 use crate::sim::dataset::play_coarse_frames;
 use crate::sim::env::Env;
@@ -29,8 +29,8 @@ pub struct DemoVideoPlanner<'m> {
     batch: usize,
     /// `batch * FRAMES` images per run.
     encoder: Executable,
-    /// `batch * HORIZON` pairs per run.
-    idm: Executable,
+    /// `batch` clips of `HORIZON` frames per run.
+    idm: IdmStage,
     decoding: ActionDecoding,
     /// Plans by their whole input ([`memo_key`]): a step that changed nothing (a missed grasp)
     /// shows the same video again, and the IDM would read it the same way, so it is not
@@ -52,7 +52,7 @@ impl<'m> DemoVideoPlanner<'m> {
             models,
             batch,
             encoder: models.vae.encoder(gpu, batch * FRAMES, s, s)?,
-            idm: models.idm.build(batch * HORIZON)?.compile(gpu)?,
+            idm: IdmStage::new(gpu, models, batch)?,
             decoding,
             memo: HashMap::new(),
             stage_ms: BTreeMap::new(),
@@ -133,6 +133,36 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
     }
 }
 
+/// Clips [B, T, L, h, w] -> (first frames [B, L, h, w], the rest [B, T - 1, L, h, w]).
+fn split_first_frame(clips: &HostTensor) -> Result<(HostTensor, HostTensor)> {
+    let [b, t, l, h, w] = crate::pipeline::five(&clips.shape)?;
+    let frame = l * h * w;
+    let (mut first, mut rest) = (Vec::with_capacity(b * frame), Vec::new());
+    for clip in clips.data.chunks(t * frame) {
+        first.extend_from_slice(&clip[..frame]);
+        rest.extend_from_slice(&clip[frame..]);
+    }
+    Ok((
+        HostTensor::new([b, l, h, w], first)?,
+        HostTensor::new([b, t - 1, l, h, w], rest)?,
+    ))
+}
+
+/// Frame 0 of each of `batch` clips laid out as [batch * FRAMES, 3, S, S] -> [batch, 3, S, S].
+fn first_frames(images: &HostTensor, batch: usize) -> Result<HostTensor> {
+    let [_, c, s, t] = images.shape[..] else {
+        return Err(Error::shape(
+            "oracle-video",
+            format!("images {:?}", images.shape),
+        ));
+    };
+    let frame = c * s * t;
+    let data = (0..batch)
+        .flat_map(|k| images.data[k * FRAMES * frame..][..frame].iter().copied())
+        .collect();
+    HostTensor::new([batch, c, s, t], data)
+}
+
 /// A step's whole input to the oracle-video planner: its seven frames and the tool's pose.
 fn memo_key(video: &[u8], start: &ToolPose) -> Vec<u8> {
     let mut key = video.to_vec();
@@ -177,10 +207,25 @@ impl DemoVideoPlanner<'_> {
         let starts: Vec<ToolPose> = (0..self.batch)
             .map(|k| scenes[k.min(scenes.len() - 1)].start_pose)
             .collect();
-        let cfg = &self.models.idm.config;
-        let actions = idm_actions(self.gpu, &self.idm, cfg, &clips, &starts, self.decoding)?;
+        let (z0, future) = split_first_frame(&clips)?;
+        // A frame IDM reads x0 as observed and the six future frames as the VAE decodes their
+        // latents: the best a planner's decoded video can be.
+        let x0 = self
+            .idm
+            .reads_frames()
+            .then(|| first_frames(&images, self.batch))
+            .transpose()?;
+        let actions = self.idm.actions(
+            self.gpu,
+            self.models,
+            x0.as_ref(),
+            &z0,
+            &future,
+            &starts,
+            self.decoding,
+        )?;
         self.lap("idm", t);
-        let d = cfg.action_dim;
+        let d = self.models.idm.config.action_dim;
         (0..videos.len())
             .map(|k| {
                 let actions = action_rows(&actions.data[k * HORIZON * d..(k + 1) * HORIZON * d], d);

@@ -99,6 +99,37 @@ impl SuctionOutput {
     }
 }
 
+/// What the IDM reads (config `input`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum IdmInput {
+    /// The VAE's frame latents, `latent_channels` at the latent size.
+    #[default]
+    Latents,
+    /// RGB frames in [-1, 1] at the image size (`latent_channels` 3): a plan's latents go
+    /// through the VAE decoder first. A 64 px frame shows the 3 px suction cup that a 16x16
+    /// latent blurs into a quarter of one position.
+    Frames,
+}
+
+impl IdmInput {
+    fn parse(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "latents" => Ok(IdmInput::Latents),
+            "frames" => Ok(IdmInput::Frames),
+            other => Err(format!(
+                "config `input` {other:?}: expected \"latents\" or \"frames\""
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            IdmInput::Latents => "latents",
+            IdmInput::Frames => "frames",
+        }
+    }
+}
+
 /// How a plan's six IDM readings become the chunk the robot executes (`--actions`).
 #[derive(
     Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
@@ -167,6 +198,7 @@ pub struct IdmConfig {
     /// Spatial soft-argmax keypoints on stage 0's features (0: none).
     pub keypoints: usize,
     pub suction: SuctionOutput,
+    pub input: IdmInput,
 }
 
 impl IdmConfig {
@@ -199,6 +231,10 @@ impl IdmConfig {
             None => SuctionOutput::Regress,
             Some(v) => SuctionOutput::parse(v.as_str().unwrap_or("?")).map_err(bad)?,
         };
+        let input = match c.get("input") {
+            None => IdmInput::Latents,
+            Some(v) => IdmInput::parse(v.as_str().unwrap_or("?")).map_err(bad)?,
+        };
         let cfg = IdmConfig {
             latent_channels: c.usize("latent_channels")?,
             latent_size,
@@ -213,6 +249,7 @@ impl IdmConfig {
             target,
             keypoints: c.usize_or("keypoints", 0)?,
             suction,
+            input,
         };
         cfg.validate().map_err(bad)?;
         Ok(cfg)
@@ -240,6 +277,12 @@ impl IdmConfig {
             return Err(format!(
                 "config: a pose target has {POSE_DIM} outputs (x, y, z, roll, pitch, yaw, \
                  suction), action_dim is {d}"
+            ));
+        }
+        if self.input == IdmInput::Frames && self.latent_channels != 3 {
+            return Err(format!(
+                "config: an IDM with input \"frames\" reads RGB (latent_channels 3), found {}",
+                self.latent_channels
             ));
         }
         if self.suction == SuctionOutput::Logit && self.target != IdmTarget::Pose {
@@ -640,6 +683,7 @@ mod tests {
             target,
             keypoints: 0,
             suction: SuctionOutput::Regress,
+            input: IdmInput::Latents,
         }
     }
 

@@ -23,7 +23,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ActionDecoding, IdmConfig, ToolPose};
+use crate::models::idm::{latent_pairs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
@@ -238,7 +238,7 @@ pub struct BatchPlanner<'m> {
     encoder: Executable,
     psi: Option<SamplerGraph>,
     phi: SamplerGraph,
-    idm: Executable,
+    idm: IdmStage,
     decoding: ActionDecoding,
     text_cache: HashMap<String, Vec<f32>>,
     /// Wall time per stage over every plan so far (encode, text, active_region, planner, idm).
@@ -315,7 +315,7 @@ impl<'m> BatchPlanner<'m> {
             encoder: models.vae.encoder(gpu, batch, s, s)?,
             psi,
             phi,
-            idm: models.idm.build(batch * HORIZON)?.compile(gpu)?,
+            idm: IdmStage::new(gpu, models, batch)?,
             decoding: opts.actions,
             text_cache: HashMap::new(),
             stage_ms: BTreeMap::new(),
@@ -387,7 +387,7 @@ impl<'m> BatchPlanner<'m> {
         let latents = self.phi.run(self.gpu, x_cond.as_ref(), &text, &seeds(2))?;
         self.lap("planner", &mut t);
         let starts: Vec<ToolPose> = padded.iter().map(|s| s.start_pose).collect();
-        let actions = self.actions(&z0, &latents, &starts)?;
+        let actions = self.actions(&x0s, &z0, &latents, &starts)?;
         self.lap("idm", &mut t);
         split_plans(n, &z0, region.as_ref(), &latents, &actions)
     }
@@ -431,19 +431,30 @@ impl<'m> BatchPlanner<'m> {
         }
     }
 
-    /// [B, 6, 7] from [z0, x1..x6] per clip through the compiled IDM.
+    /// [B, 6, 7] from each clip's x0 (image and latent) and six planned latents.
     fn actions(
         &self,
+        x0s: &[&[u8]],
         z0: &HostTensor,
         latents: &HostTensor,
         starts: &[ToolPose],
     ) -> Result<HostTensor> {
-        let clips = clips_from(z0, latents)?;
-        let actions = idm_actions(
+        let x0 = if self.idm.reads_frames() {
+            let s = self.models.image_size;
+            let mut images = Vec::with_capacity(x0s.len() * 3 * s * s);
+            for rgb in x0s {
+                images.extend(image_to_tensor(s, s, rgb)?.data);
+            }
+            Some(HostTensor::new([x0s.len(), 3, s, s], images)?)
+        } else {
+            None
+        };
+        let actions = self.idm.actions(
             self.gpu,
-            &self.idm,
-            &self.models.idm.config,
-            &clips,
+            self.models,
+            x0.as_ref(),
+            z0,
+            latents,
             starts,
             self.decoding,
         )?;
@@ -517,6 +528,101 @@ pub fn idm_actions(
     )
 }
 
+/// The IDM stage of every planner, compiled once for `clips` clips of `HORIZON` planned frames:
+/// the IDM (on `clips * HORIZON` pairs) and, for an IDM that reads frames
+/// ([`IdmInput::Frames`]), the VAE decoder that turns the planned latents into frames first.
+pub struct IdmStage {
+    clips: usize,
+    idm: Executable,
+    decoder: Option<Executable>,
+}
+
+impl IdmStage {
+    pub fn new(gpu: &Gpu, models: &Models, clips: usize) -> Result<Self> {
+        let idm = models.idm.build(clips * HORIZON)?.compile(gpu)?;
+        let decoder = match models.idm.config.input {
+            IdmInput::Latents => None,
+            IdmInput::Frames => {
+                let side = models.image_size / models.vae.cfg.factor();
+                Some(models.vae.decoder(gpu, clips * HORIZON, side, side)?)
+            }
+        };
+        Ok(IdmStage {
+            clips,
+            idm,
+            decoder,
+        })
+    }
+
+    /// Whether the IDM reads frames (and so needs x0's image in [`IdmStage::actions`]).
+    pub fn reads_frames(&self) -> bool {
+        self.decoder.is_some()
+    }
+
+    /// Peak device memory of the stage's executables.
+    pub fn peak_bytes(&self) -> u64 {
+        let decoder = self.decoder.as_ref().map_or(0, |d| d.memory().peak_bytes());
+        self.idm.memory().peak_bytes().max(decoder)
+    }
+
+    /// Actions [B, HORIZON, action_dim] of B clips: `x0` the observed images [B or 1, 3, S, S]
+    /// in [-1, 1] (needed only by a frame IDM, see [`IdmStage::reads_frames`]), `z0` their
+    /// latents [B or 1, L, h, w], `latents` the planned frames [B, HORIZON, L, h, w]. A latent
+    /// IDM reads [z0, latents]; a frame IDM reads [x0, the decoded latents rounded to 8-bit
+    /// levels], as it was trained on images.
+    #[allow(clippy::too_many_arguments)]
+    pub fn actions(
+        &self,
+        gpu: &Gpu,
+        models: &Models,
+        x0: Option<&HostTensor>,
+        z0: &HostTensor,
+        latents: &HostTensor,
+        starts: &[ToolPose],
+        decoding: ActionDecoding,
+    ) -> Result<HostTensor> {
+        let [b, f, l, h, w] = super::five(&latents.shape)?;
+        if b != self.clips || f != HORIZON {
+            return Err(Error::shape(
+                "idm stage",
+                format!(
+                    "latents {:?}: the stage is compiled for [{}, {HORIZON}, ...]",
+                    latents.shape, self.clips
+                ),
+            ));
+        }
+        let clips = match &self.decoder {
+            None => clips_from(z0, latents)?,
+            Some(decoder) => {
+                let x0 = x0.ok_or_else(|| {
+                    Error::Invalid("idm stage: an IDM that reads frames needs x0's image".into())
+                })?;
+                let flat = HostTensor::new([b * f, l, h, w], latents.data.clone())?;
+                decoder.set_input(gpu, LATENT, &flat)?;
+                decoder.run(gpu)?;
+                let mut frames = decoder.output(IMAGE)?.download(gpu)?;
+                round_to_image_levels(&mut frames.data);
+                let [_, c, s, t] = frames.shape[..] else {
+                    return Err(Error::shape(
+                        "idm stage",
+                        format!("decoded frames {:?}", frames.shape),
+                    ));
+                };
+                clips_from(x0, &frames.reshape([b, f, c, s, t])?)?
+            }
+        };
+        idm_actions(gpu, &self.idm, &models.idm.config, &clips, starts, decoding)
+    }
+}
+
+/// Values in [-1, 1] as an 8-bit image stores them: clamped, then at the nearest of the 256
+/// levels v / 127.5 - 1 (what a decoded frame saved as RGB8 reads back as).
+pub fn round_to_image_levels(data: &mut [f32]) {
+    for v in data {
+        *v = ((v.clamp(-1.0, 1.0) + 1.0) * 127.5).round() / 127.5 - 1.0;
+    }
+}
+
 /// Decodes latents [N, L, h, w] to images [N, 3, S, S] in [-1, 1] (compiled per call: for the
 /// few example plans only).
 pub fn decode_latents(gpu: &Gpu, models: &Models, latents: &HostTensor) -> Result<HostTensor> {
@@ -563,4 +669,23 @@ fn split_plans(
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::round_to_image_levels;
+
+    #[test]
+    fn image_levels_are_fixed_points_and_everything_else_snaps_to_them() {
+        let levels: Vec<f32> = (0..=255).map(|b| b as f32 / 127.5 - 1.0).collect();
+        let mut same = levels.clone();
+        round_to_image_levels(&mut same);
+        assert_eq!(same, levels);
+        let mut v = vec![-3.0, 2.0, 0.0, 0.5 / 127.5 + 0.0001 - 1.0];
+        round_to_image_levels(&mut v);
+        assert_eq!(v[..2], [-1.0, 1.0]);
+        // 0 lies halfway between levels 127 and 128: rounds up, to 0.5 / 127.5.
+        assert!((v[2] - 0.5 / 127.5).abs() < 1e-7, "{}", v[2]);
+        assert_eq!(v[3], levels[1]);
+    }
 }

@@ -255,7 +255,15 @@ pub fn plan(
     progress("planner", opts.steps);
 
     let t = Instant::now();
-    let (actions, mem) = run_idm(gpu, models, &z0, &latents, &opts.start_pose, opts.actions)?;
+    let (actions, mem) = run_idm(
+        gpu,
+        models,
+        x0,
+        &z0,
+        &latents,
+        &opts.start_pose,
+        opts.actions,
+    )?;
     actions.ensure_finite(|| "plan, idm stage: actions".into())?;
     stages.push(stage("idm", t, 0, mem));
     progress("idm", 0);
@@ -319,7 +327,7 @@ fn mix_seed(seed: u64, stream: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn five(s: &[usize]) -> Result<[usize; 5]> {
+pub(crate) fn five(s: &[usize]) -> Result<[usize; 5]> {
     s.try_into()
         .map_err(|_| Error::shape("plan", format!("expected a rank-5 latent, found {s:?}")))
 }
@@ -431,21 +439,21 @@ fn sample(
     })
 }
 
-/// Actions of every sample in one batch: pairs of [z0, x1..x6] -> [K, 6, 7].
+/// Actions of every sample in one batch: [x0, x1..x6] -> [K, 6, 7] ([`batch::IdmStage`]).
 fn run_idm(
     gpu: &Gpu,
     models: &Models,
+    x0: &HostTensor,
     z0: &HostTensor,
     latents: &HostTensor,
     start: &ToolPose,
     decoding: ActionDecoding,
 ) -> Result<(HostTensor, u64)> {
-    let [k, f, ..] = five(&latents.shape)?;
-    let exe = models.idm.build(k * f)?.compile(gpu)?;
-    let clips = batch::clips_from(z0, latents)?;
-    let cfg = &models.idm.config;
-    let actions = batch::idm_actions(gpu, &exe, cfg, &clips, &vec![*start; k], decoding)?;
-    Ok((actions, exe.memory().peak_bytes()))
+    let [k, ..] = five(&latents.shape)?;
+    let stage = batch::IdmStage::new(gpu, models, k)?;
+    let starts = vec![*start; k];
+    let actions = stage.actions(gpu, models, Some(x0), z0, latents, &starts, decoding)?;
+    Ok((actions, stage.peak_bytes()))
 }
 
 /// Stage times by name (for reports).

@@ -9,7 +9,9 @@ use serde_json::json;
 use super::batch::{cond_channels, CondInput};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::models::idm::{IdmConfig, IdmTarget, LatentIdm, SuctionOutput, ARCH as IDM_ARCH};
+use crate::models::idm::{
+    IdmConfig, IdmInput, IdmTarget, LatentIdm, SuctionOutput, ARCH as IDM_ARCH,
+};
 use crate::models::text::TextEncoder;
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{Vae, VaeConfig, VaeOptions};
@@ -151,6 +153,7 @@ impl DefaultConfigs {
             target: IdmTarget::Delta,
             keypoints: 0,
             suction: SuctionOutput::Regress,
+            input: IdmInput::Latents,
         }
     }
 }
@@ -308,7 +311,11 @@ pub fn load(gpu: &Gpu, dir: &Path, defaults: &DefaultConfigs) -> Result<(Models,
     let text = TextEncoder::load(gpu, &WeightFile::open(&text_file)?, dtype)?;
     let tokenizer = TextTokenizer::from_dir(&text_dir)?;
 
-    let image_size = idm.config.latent_size[0] * vae.cfg.factor();
+    // The IDM fixes the frame size: it reads the frames themselves or their latents.
+    let image_size = match idm.config.input {
+        IdmInput::Frames => idm.config.latent_size[0],
+        IdmInput::Latents => idm.config.latent_size[0] * vae.cfg.factor(),
+    };
     let models = Models {
         vae,
         active_region,
@@ -345,12 +352,22 @@ impl Models {
             )))
         };
         // in_channels against `cond` is checked by `cond_channels` below.
+        let idm_reads = match idm.input {
+            IdmInput::Latents => lat,
+            IdmInput::Frames => 3,
+        };
         let checks: [(&str, &str, &str, usize, usize); 6] = [
             ("active_region", "vae", "out_channels", lat, ar.out_channels),
             ("active_region", "planner", "frames", 1, ar.frames),
             ("planner", "vae", "out_channels", lat, pl.out_channels),
             ("planner", "idm", "frames", HORIZON, pl.frames),
-            ("idm", "vae", "latent_channels", lat, idm.latent_channels),
+            (
+                "idm",
+                "vae",
+                "latent_channels",
+                idm_reads,
+                idm.latent_channels,
+            ),
             ("idm", "planner", "action_dim", ACTION_DIM, idm.action_dim),
         ];
         for (a, b, field, want, found) in checks {
@@ -368,6 +385,18 @@ impl Models {
                 format!("{:?}", idm.latent_size),
             );
         }
+        let factor = self.vae.cfg.factor();
+        if !self.image_size.is_multiple_of(factor) {
+            return mismatch(
+                "idm",
+                "vae",
+                "latent_size (frames)",
+                format!("a multiple of the VAE's factor {factor}"),
+                self.image_size.to_string(),
+            );
+        }
+        // The UNets' latent side.
+        let h = self.image_size / factor;
         for (name, cfg) in [("active_region", ar), ("planner", pl)] {
             cond_channels(cfg, &self.path_of(name))?;
             if cfg.text_emb_dim != TEXT_DIM {

@@ -50,6 +50,7 @@ def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", 
         keypoints=0 if tiny and not keypoints else int(keypoints),
         suction=suction,
         keypoint_outputs=[int(i) for i in keypoint_outputs],
+        input="frames" if input_channels == 3 else "latents",
     )
 
 

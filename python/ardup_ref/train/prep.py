@@ -79,6 +79,37 @@ def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None) -> tor
     return z
 
 
+@torch.no_grad()
+def roundtrip_frames(ds: Dataset, vae_path: Path, cache: Path | None = None, bf16: bool = True,
+                     batch: int = 256) -> torch.Tensor:
+    """u8 [N, 7, S, S, 3]: every clip's x0 as it is and frames 1..6 through the VAE (posterior
+    mean encoded, decoded, rounded to u8), the best a planner's decoded video can look like, so
+    an IDM that reads frames trains on what it will see. `bf16` runs the VAE under CPU bf16
+    autocast (about twice as fast here; reconstructions within a few levels of f32's)."""
+    from .vae import reconstruct
+
+    names = [Path(f).name for f in ds.files]
+    stamp = f"{_vae_stamp(vae_path)}:{'bf16' if bf16 else 'f32'}"
+    if cache is not None and Path(cache).exists():
+        c = torch.load(cache, weights_only=False)
+        if c.get("files") == names and c.get("vae") == stamp:
+            return c["frames"]
+    model = load_vae(vae_path)
+    n, f = ds.frames.shape[:2]
+    later = ds.frames[:, 1:].reshape(n * (f - 1), *ds.frames.shape[2:])
+    out = torch.from_numpy(ds.frames.copy())
+    rec = []
+    for i in range(0, len(later), batch):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            r = reconstruct(model, later[i : i + batch]).float()
+        rec.append(((r + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(1, -1))
+    out[:, 1:] = torch.cat(rec).reshape(n, f - 1, *ds.frames.shape[2:])
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        atomic_torch_save({"files": names, "vae": stamp, "frames": out}, Path(cache))
+    return out
+
+
 def active_latents(ds: Dataset, idx: np.ndarray, vae_path: Path) -> torch.Tensor:
     """Latents of o = x0 * M + white * (1 - M) from the pseudo masks of clips `idx`: [len, C, h, w]."""
     from .vae import encode_frames

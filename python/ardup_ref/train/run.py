@@ -214,10 +214,18 @@ def run_idm(args) -> int:
     cfg = _cfg(args)
     ds = _need_data(args)
     source = str(cfg.extra.get("input", "latents"))
-    if source not in ("latents", "frames"):
-        raise ValueError(f"idm input {source!r}: expected 'latents' or 'frames'")
-    # Frames stay u8 ([N, 7, S, S, 3]); IDMTask converts them per batch.
-    z = torch.from_numpy(ds.frames) if source == "frames" else _latents(args, ds)
+    if source not in ("latents", "frames", "roundtrip"):
+        raise ValueError(f"idm input {source!r}: expected 'latents', 'frames' or 'roundtrip'")
+    # Frames stay u8 ([N, 7, S, S, 3]); IDMTask converts them per batch. "roundtrip": frames
+    # 1..6 as the VAE reconstructs them (prep.roundtrip_frames), what the IDM reads in a plan.
+    if source == "frames":
+        z = torch.from_numpy(ds.frames)
+    elif source == "roundtrip":
+        from .prep import roundtrip_frames
+
+        z = roundtrip_frames(ds, _vae_path(args), _runs_root(args) / "latents" / "roundtrip.pt")
+    else:
+        z = _latents(args, ds)
     train, val = _eval_split(ds)
     target = str(cfg.extra.get("target", "delta"))
     y = idm_targets(ds.actions[train], target)
