@@ -557,6 +557,7 @@ def test_frame_idm_reads_u8_frames_as_rgb_in_unit_range():
     frames = torch.randint(0, 256, (3, 7, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
     task = IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="pose")
     assert task.cfg.latent_channels == 3 and task.cfg.latent_size == [16, 16]
+    assert task.cfg.input == "frames"
     assert task.z.dtype == torch.uint8  # kept compact; converted per batch
     pair, _ = task.batch(torch.Generator().manual_seed(0), 5)
     assert pair.shape == (5, 2, 3, 16, 16) and pair.dtype == torch.float32
@@ -569,6 +570,36 @@ def test_frame_idm_reads_u8_frames_as_rgb_in_unit_range():
     assert full.cfg.channels == FRAME_CHANNELS
     m = task.evaluate(task.build().eval(), frames, torch.from_numpy(a))
     assert set(m["tip_error"]) == {"grasp", "release"}
+
+
+def test_roundtrip_frames_keep_x0_and_reconstruct_the_rest(tmp_path):
+    from types import SimpleNamespace
+
+    from ardup_ref.export import save_component
+    from ardup_ref.train.prep import roundtrip_frames
+    from ardup_ref.train.vae import reconstruct
+
+    torch.manual_seed(3)
+    vae = AutoencoderKL(tiny_vae_config())
+    save_component(tmp_path / "vae.safetensors", vae, "vae")
+    vae, _ = load_component(tmp_path / "vae.safetensors")
+    frames = np.random.default_rng(0).integers(0, 256, (2, 7, 16, 16, 3), dtype=np.uint8)
+    ds = SimpleNamespace(frames=frames, files=["a.safetensors", "b.safetensors"])
+    cache = tmp_path / "roundtrip.pt"
+    out = roundtrip_frames(ds, tmp_path / "vae.safetensors", cache, bf16=False)
+    assert out.shape == frames.shape and out.dtype == torch.uint8
+    assert torch.equal(out[:, 0], torch.from_numpy(frames[:, 0]))  # x0 as recorded
+    rec = reconstruct(vae, frames[1, 3:4])
+    want = ((rec + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(1, -1)[0]
+    assert torch.equal(out[1, 3], want)
+    assert not torch.equal(out[:, 1:], torch.from_numpy(frames[:, 1:]))
+    # The cache serves the same clips; other clips recompute.
+    again = roundtrip_frames(SimpleNamespace(frames=np.zeros_like(frames), files=ds.files),
+                             tmp_path / "vae.safetensors", cache, bf16=False)
+    assert torch.equal(again, out)
+    other = roundtrip_frames(SimpleNamespace(frames=frames[:1], files=ds.files[:1]),
+                             tmp_path / "vae.safetensors", cache, bf16=False)
+    assert torch.equal(other, out[:1])
 
 
 def _rank_worker(rank, world, port, name, run, steps):
