@@ -426,6 +426,12 @@ fn a_scenes_plan_is_independent_of_its_batch_neighbours() {
     }
 }
 
+/// A plan's six actions as a [6, 7] tensor, to compare with the IDM's.
+fn six_actions(actions: &[Action]) -> ardup_gpu::tensor::HostTensor {
+    let flat = actions.iter().flatten().copied().collect();
+    ardup_gpu::tensor::HostTensor::new([6, 7], flat).unwrap()
+}
+
 /// An IDM that reads frames (config `input` "frames") sees x0 as observed and each future
 /// latent as the VAE decodes it, rounded to 8-bit levels, in every planner: oracle-video's
 /// actions are the IDM's on exactly that clip, and the batch planner plans with it too.
@@ -473,8 +479,7 @@ fn a_frame_idm_reads_x0_and_the_decoded_future_frames() {
         .idm
         .plan_actions(g, &clip, &env.world.effector.pose())
         .unwrap();
-    let got: Vec<f32> = plans[0].actions.iter().flatten().copied().collect();
-    let got = HostTensor::new([6, 7], got).unwrap();
+    let got = six_actions(&plans[0].actions);
     common::assert_close(&got, &want, 1e-4, 1e-3, "frame-IDM oracle-video actions");
 
     let opts = PlanOptions {
@@ -740,8 +745,7 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
         .idm
         .plan_actions(g, &clip, &env.world.effector.pose())
         .unwrap();
-    let got: Vec<f32> = plans[0].actions.iter().flatten().copied().collect();
-    let got = HostTensor::new([6, 7], got).unwrap();
+    let got = six_actions(&plans[0].actions);
     common::assert_close(&got, &want, 1e-4, 1e-3, "oracle-video actions");
     // The primitive decoding executes the pick and place read from those same actions.
     let start = env.world.effector.pose();
@@ -751,9 +755,8 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let plans = planner
         .plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env])
         .unwrap();
-    let flat = |a: &[[f32; 7]]| a.iter().flatten().copied().collect::<Vec<f32>>();
-    let got = HostTensor::new([6, 7], flat(&plans[0].actions)).unwrap();
-    let want = HostTensor::new([6, 7], flat(&primitive)).unwrap();
+    let got = six_actions(&plans[0].actions);
+    let want = six_actions(&primitive);
     common::assert_close(&got, &want, 1e-5, 1e-4, "oracle-video pick-place actions");
     // A step that changed nothing shows the same video again: the same plan, bit for bit,
     // without encoding it a second time.

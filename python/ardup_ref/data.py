@@ -296,6 +296,15 @@ def to_unit_range(frames_u8):
     return x / 127.5 - 1.0
 
 
+def from_unit_range(images):
+    """f32 torch [..., 3, S, S] in about [-1, 1] -> u8 torch [..., S, S, 3]: clamped and rounded
+    to the nearest level, as a decoded frame saved as RGB8 reads back (the inverse of
+    `to_unit_range` on its levels)."""
+    import torch
+
+    return ((images + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(-3, -1)
+
+
 def active_images(x0_u8: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """o = x0 * M + white * (1 - M), as `ardup-gpu label` writes `<stem>.active.png`."""
     return np.where(masks[..., None] != 0, x0_u8, np.uint8(255)).astype(np.uint8)

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ardup_ref import data as D  # noqa: E402
 from ardup_ref.export import load_component  # noqa: E402
-from ardup_ref.train.idm import evaluate_idm, frames_in_unit_range  # noqa: E402
+from ardup_ref.train.idm import evaluate_idm  # noqa: E402
 from ardup_ref.train.prep import frame_latents, load_vae  # noqa: E402
 from ardup_ref.train.vae import encode_frames, reconstruct  # noqa: E402
 
@@ -87,8 +87,7 @@ def main() -> int:
     inputs = {"": (zv, fv)}
     if args.roundtrip:
         rec = torch.cat([reconstruct(vae, flat[i : i + 256]) for i in range(0, len(flat), 256)])
-        rec = ((rec + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(1, -1)
-        inputs["on VAE round trip"] = (None, rec.reshape(fv.shape))
+        inputs["on VAE round trip"] = (None, D.from_unit_range(rec).reshape(fv.shape))
     av = torch.from_numpy(ds.actions[val])
     symmetry, known = D.moved_symmetry(ds)
     sym = symmetry[val] if known else None
@@ -105,7 +104,7 @@ def main() -> int:
         for how, (z, fr) in inputs.items():
             if (z if not frames else fr) is None:
                 continue
-            x = frames_in_unit_range(fr) if frames else z
+            x = D.to_unit_range(fr) if frames else z
             for task, idx in groups.items():
                 label = " ".join(p for p in (name, task, how) if p)
                 m = evaluate_idm(model, x[idx], av[idx], None if sym is None else sym[idx])

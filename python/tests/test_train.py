@@ -16,7 +16,7 @@ from ardup_ref.train.common import CHECKPOINT, STOPPED_EXIT, TrainConfig, Traine
 from ardup_ref.train.configs import train_config
 from ardup_ref.train.diffusion import DiffusionTask, unet_config
 from ardup_ref.train.export_all import export_all
-from ardup_ref.train.idm import FRAME_CHANNELS, IDMTask, frames_in_unit_range
+from ardup_ref.train.idm import FRAME_CHANNELS, IDMTask
 from ardup_ref.train.run import save_atomic
 from ardup_ref.train.vae import DecoderTask, VAETask, tiny_vae_config
 from ardup_ref.vae import AutoencoderKL
@@ -563,7 +563,8 @@ def test_frame_idm_reads_u8_frames_as_rgb_in_unit_range():
     assert pair.shape == (5, 2, 3, 16, 16) and pair.dtype == torch.float32
     assert float(pair.min()) >= -1.0 and float(pair.max()) <= 1.0
     # Pixel (y, x) = (2, 3), channel 1 of frame 0 of clip 0, lands at [c, y, x].
-    x = frames_in_unit_range(frames)
+    x = D.to_unit_range(frames)
+    assert torch.equal(D.from_unit_range(x), frames)  # the levels survive the round trip
     assert x.shape == (3, 7, 3, 16, 16)
     assert float(x[0, 0, 1, 2, 3]) == pytest.approx(float(frames[0, 0, 2, 3, 1]) / 127.5 - 1.0)
     full = IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, target="pose")
@@ -590,7 +591,7 @@ def test_roundtrip_frames_keep_x0_and_reconstruct_the_rest(tmp_path):
     assert out.shape == frames.shape and out.dtype == torch.uint8
     assert torch.equal(out[:, 0], torch.from_numpy(frames[:, 0]))  # x0 as recorded
     rec = reconstruct(vae, frames[1, 3:4])
-    want = ((rec + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(1, -1)[0]
+    want = D.from_unit_range(rec)[0]
     assert torch.equal(out[1, 3], want)
     assert not torch.equal(out[:, 1:], torch.from_numpy(frames[:, 1:]))
     # The cache serves the same clips; other clips recompute.

@@ -133,21 +133,6 @@ impl ScenePlanner for DemoVideoPlanner<'_> {
     }
 }
 
-/// Clips [B, T, L, h, w] -> (first frames [B, L, h, w], the rest [B, T - 1, L, h, w]).
-fn split_first_frame(clips: &HostTensor) -> Result<(HostTensor, HostTensor)> {
-    let [b, t, l, h, w] = crate::pipeline::five(&clips.shape)?;
-    let frame = l * h * w;
-    let (mut first, mut rest) = (Vec::with_capacity(b * frame), Vec::new());
-    for clip in clips.data.chunks(t * frame) {
-        first.extend_from_slice(&clip[..frame]);
-        rest.extend_from_slice(&clip[frame..]);
-    }
-    Ok((
-        HostTensor::new([b, l, h, w], first)?,
-        HostTensor::new([b, t - 1, l, h, w], rest)?,
-    ))
-}
-
 /// Frame 0 of each of `batch` clips laid out as [batch * FRAMES, 3, S, S] -> [batch, 3, S, S].
 fn first_frames(images: &HostTensor, batch: usize) -> Result<HostTensor> {
     let [_, c, s, t] = images.shape[..] else {
@@ -207,7 +192,6 @@ impl DemoVideoPlanner<'_> {
         let starts: Vec<ToolPose> = (0..self.batch)
             .map(|k| scenes[k.min(scenes.len() - 1)].start_pose)
             .collect();
-        let (z0, future) = split_first_frame(&clips)?;
         // A frame IDM reads x0 as observed and the six future frames as the VAE decodes their
         // latents: the best a planner's decoded video can be.
         let x0 = self
@@ -219,8 +203,7 @@ impl DemoVideoPlanner<'_> {
             self.gpu,
             self.models,
             x0.as_ref(),
-            &z0,
-            &future,
+            &clips,
             &starts,
             self.decoding,
         )?;

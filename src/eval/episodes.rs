@@ -279,11 +279,7 @@ pub fn run_episodes(
             .zip(scenes.into_iter().zip(demos))
         {
             if let Some(step) = &demo {
-                let e = &slot.env.world.effector;
-                let truth = oracle::coarsen(
-                    &step.primitive.dense(&e.pose(), e.suction),
-                    oracle::PHASE_STEPS,
-                );
+                let truth = step.motion(&slot.env).coarse();
                 if let Some(l) = task_loss(&plan.actions, &truth) {
                     slot.loss_sum += l;
                     slot.loss_steps += 1;

@@ -326,18 +326,19 @@ impl<'m> BatchPlanner<'m> {
         self.batch
     }
 
-    /// Images (RGB8, one per row) -> latents [B, L, h, w] through the compiled encoder.
-    fn encode(&self, images: &[&[u8]]) -> Result<HostTensor> {
+    /// Images (RGB8, one per row) -> [B, 3, S, S] in [-1, 1].
+    fn image_batch(&self, images: &[&[u8]]) -> Result<HostTensor> {
         let s = self.models.image_size;
-        let mut data = Vec::with_capacity(self.batch * 3 * s * s);
+        let mut data = Vec::with_capacity(images.len() * 3 * s * s);
         for rgb in images {
             data.extend(image_to_tensor(s, s, rgb)?.data);
         }
-        self.encoder.set_input(
-            self.gpu,
-            IMAGE,
-            &HostTensor::new([self.batch, 3, s, s], data)?,
-        )?;
+        HostTensor::new([images.len(), 3, s, s], data)
+    }
+
+    /// Images [B, 3, S, S] -> latents [B, L, h, w] through the compiled encoder.
+    fn encode(&self, images: &HostTensor) -> Result<HostTensor> {
+        self.encoder.set_input(self.gpu, IMAGE, images)?;
         self.encoder.run(self.gpu)?;
         self.encoder.output(LATENT)?.download(self.gpu)
     }
@@ -370,6 +371,7 @@ impl<'m> BatchPlanner<'m> {
             .map(|i| &scenes[if i < n { i } else { 0 }])
             .collect();
         let x0s: Vec<&[u8]> = padded.iter().map(|s| s.x0.as_slice()).collect();
+        let x0 = self.image_batch(&x0s)?;
         let seeds = |stream: u64| -> Vec<u64> {
             padded
                 .iter()
@@ -377,7 +379,7 @@ impl<'m> BatchPlanner<'m> {
                 .collect()
         };
         let mut t = Instant::now();
-        let z0 = self.encode(&x0s)?;
+        let z0 = self.encode(&x0)?;
         self.lap("encode", &mut t);
         let text = self.texts(&padded)?;
         self.lap("text", &mut t);
@@ -387,7 +389,7 @@ impl<'m> BatchPlanner<'m> {
         let latents = self.phi.run(self.gpu, x_cond.as_ref(), &text, &seeds(2))?;
         self.lap("planner", &mut t);
         let starts: Vec<ToolPose> = padded.iter().map(|s| s.start_pose).collect();
-        let actions = self.actions(&x0s, &z0, &latents, &starts)?;
+        let actions = self.actions(&x0, &z0, &latents, &starts)?;
         self.lap("idm", &mut t);
         split_plans(n, &z0, region.as_ref(), &latents, &actions)
     }
@@ -416,7 +418,7 @@ impl<'m> BatchPlanner<'m> {
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
-                Ok(Some(self.encode(&images)?))
+                Ok(Some(self.encode(&self.image_batch(&images)?)?))
             }
             RegionSource::Predict => {
                 let psi = self
@@ -434,27 +436,16 @@ impl<'m> BatchPlanner<'m> {
     /// [B, 6, 7] from each clip's x0 (image and latent) and six planned latents.
     fn actions(
         &self,
-        x0s: &[&[u8]],
+        x0: &HostTensor,
         z0: &HostTensor,
         latents: &HostTensor,
         starts: &[ToolPose],
     ) -> Result<HostTensor> {
-        let x0 = if self.idm.reads_frames() {
-            let s = self.models.image_size;
-            let mut images = Vec::with_capacity(x0s.len() * 3 * s * s);
-            for rgb in x0s {
-                images.extend(image_to_tensor(s, s, rgb)?.data);
-            }
-            Some(HostTensor::new([x0s.len(), 3, s, s], images)?)
-        } else {
-            None
-        };
         let actions = self.idm.actions(
             self.gpu,
             self.models,
-            x0.as_ref(),
-            z0,
-            latents,
+            Some(x0),
+            &clips_from(z0, latents)?,
             starts,
             self.decoding,
         )?;
@@ -565,53 +556,67 @@ impl IdmStage {
         self.idm.memory().peak_bytes().max(decoder)
     }
 
-    /// Actions [B, HORIZON, action_dim] of B clips: `x0` the observed images [B or 1, 3, S, S]
-    /// in [-1, 1] (needed only by a frame IDM, see [`IdmStage::reads_frames`]), `z0` their
-    /// latents [B or 1, L, h, w], `latents` the planned frames [B, HORIZON, L, h, w]. A latent
-    /// IDM reads [z0, latents]; a frame IDM reads [x0, the decoded latents rounded to 8-bit
-    /// levels], as it was trained on images.
-    #[allow(clippy::too_many_arguments)]
+    /// Actions [B, HORIZON, action_dim] of B clips of latents [B, 1 + HORIZON, L, h, w] (z0,
+    /// then the planned frames; [`clips_from`]). A latent IDM reads them as they are; a frame
+    /// IDM reads `x0`, the observed images [B or 1, 3, S, S] in [-1, 1] (needed only then, see
+    /// [`IdmStage::reads_frames`]), then the planned latents as the VAE decodes them, rounded
+    /// to 8-bit levels, as it was trained on images.
     pub fn actions(
         &self,
         gpu: &Gpu,
         models: &Models,
         x0: Option<&HostTensor>,
-        z0: &HostTensor,
-        latents: &HostTensor,
+        clips: &HostTensor,
         starts: &[ToolPose],
         decoding: ActionDecoding,
     ) -> Result<HostTensor> {
-        let [b, f, l, h, w] = super::five(&latents.shape)?;
-        if b != self.clips || f != HORIZON {
+        let [b, t, l, h, w] = super::five(&clips.shape)?;
+        if b != self.clips || t != 1 + HORIZON {
             return Err(Error::shape(
                 "idm stage",
                 format!(
-                    "latents {:?}: the stage is compiled for [{}, {HORIZON}, ...]",
-                    latents.shape, self.clips
+                    "clips {:?}: the stage is compiled for [{}, {}, ...]",
+                    clips.shape,
+                    self.clips,
+                    1 + HORIZON
                 ),
             ));
         }
-        let clips = match &self.decoder {
-            None => clips_from(z0, latents)?,
-            Some(decoder) => {
-                let x0 = x0.ok_or_else(|| {
-                    Error::Invalid("idm stage: an IDM that reads frames needs x0's image".into())
-                })?;
-                let flat = HostTensor::new([b * f, l, h, w], latents.data.clone())?;
-                decoder.set_input(gpu, LATENT, &flat)?;
-                decoder.run(gpu)?;
-                let mut frames = decoder.output(IMAGE)?.download(gpu)?;
-                round_to_image_levels(&mut frames.data);
-                let [_, c, s, t] = frames.shape[..] else {
-                    return Err(Error::shape(
-                        "idm stage",
-                        format!("decoded frames {:?}", frames.shape),
-                    ));
-                };
-                clips_from(x0, &frames.reshape([b, f, c, s, t])?)?
-            }
+        let Some(decoder) = &self.decoder else {
+            return idm_actions(gpu, &self.idm, &models.idm.config, clips, starts, decoding);
         };
-        idm_actions(gpu, &self.idm, &models.idm.config, &clips, starts, decoding)
+        let x0 = x0.ok_or_else(|| {
+            Error::Invalid("idm stage: an IDM that reads frames needs x0's image".into())
+        })?;
+        let frame = l * h * w;
+        let planned: Vec<f32> = clips
+            .data
+            .chunks(t * frame)
+            .flat_map(|clip| clip[frame..].iter().copied())
+            .collect();
+        decoder.set_input(
+            gpu,
+            LATENT,
+            &HostTensor::new([b * HORIZON, l, h, w], planned)?,
+        )?;
+        decoder.run(gpu)?;
+        let mut frames = decoder.output(IMAGE)?.download(gpu)?;
+        round_to_image_levels(&mut frames.data);
+        let [_, c, s, r] = frames.shape[..] else {
+            return Err(Error::shape(
+                "idm stage",
+                format!("decoded frames {:?}", frames.shape),
+            ));
+        };
+        let image_clips = clips_from(x0, &frames.reshape([b, HORIZON, c, s, r])?)?;
+        idm_actions(
+            gpu,
+            &self.idm,
+            &models.idm.config,
+            &image_clips,
+            starts,
+            decoding,
+        )
     }
 }
 

@@ -327,7 +327,7 @@ fn mix_seed(seed: u64, stream: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-pub(crate) fn five(s: &[usize]) -> Result<[usize; 5]> {
+fn five(s: &[usize]) -> Result<[usize; 5]> {
     s.try_into()
         .map_err(|_| Error::shape("plan", format!("expected a rank-5 latent, found {s:?}")))
 }
@@ -452,7 +452,8 @@ fn run_idm(
     let [k, ..] = five(&latents.shape)?;
     let stage = batch::IdmStage::new(gpu, models, k)?;
     let starts = vec![*start; k];
-    let actions = stage.actions(gpu, models, Some(x0), z0, latents, &starts, decoding)?;
+    let clips = batch::clips_from(z0, latents)?;
+    let actions = stage.actions(gpu, models, Some(x0), &clips, &starts, decoding)?;
     Ok((actions, stage.peak_bytes()))
 }
 

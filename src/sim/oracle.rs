@@ -55,13 +55,7 @@ pub type Key = ([f32; 3], f32, bool);
 
 /// Plans the next pick-and-place from the true state (first open goal), or None when done.
 pub fn plan(env: &Env) -> Option<Plan> {
-    let step = plan_step(env)?;
-    let e = &env.world.effector;
-    Some(Plan {
-        goal: step.goal,
-        object: step.object,
-        dense: step.primitive.dense(&e.pose(), e.suction),
-    })
+    plan_step(env).map(|step| step.motion(env))
 }
 
 /// The next pick-and-place as CLIPort's action: which goal, which object, and the primitive.
@@ -70,6 +64,18 @@ pub struct Step {
     pub goal: usize,
     pub object: u8,
     pub primitive: PickPlace,
+}
+
+impl Step {
+    /// The step as motion from the tool's pose and suction state in `env`.
+    pub fn motion(&self, env: &Env) -> Plan {
+        let e = &env.world.effector;
+        Plan {
+            goal: self.goal,
+            object: self.object,
+            dense: self.primitive.dense(&e.pose(), e.suction),
+        }
+    }
 }
 
 /// [`plan`]'s choice before it is made into motion, so a caller can perturb the primitive.

@@ -55,19 +55,18 @@ impl OraclePolicy {
 
 impl Policy for OraclePolicy {
     fn act(&mut self, _frame: &Image, _instruction: &str) -> Vec<Action> {
-        let Some(step) = oracle::plan_step(&self.mirror) else {
+        let Some(mut step) = oracle::plan_step(&self.mirror) else {
             return Vec::new();
         };
-        let mut primitive = step.primitive;
         if let Some((noise, rng)) = &mut self.noise {
-            for p in [&mut primitive.pick, &mut primitive.place] {
-                p[0] += noise.xy * rng.normal();
-                p[1] += noise.xy * rng.normal();
+            let p = &mut step.primitive;
+            for xy in [&mut p.pick, &mut p.place] {
+                xy[0] += noise.xy * rng.normal();
+                xy[1] += noise.xy * rng.normal();
             }
-            primitive.turn += noise.yaw * rng.normal();
+            p.turn += noise.yaw * rng.normal();
         }
-        let e = &self.mirror.world.effector;
-        let chunk = oracle::coarsen(&primitive.dense(&e.pose(), e.suction), oracle::PHASE_STEPS);
+        let chunk = step.motion(&self.mirror).coarse();
         self.mirror.execute(&chunk);
         chunk
     }

@@ -14,7 +14,8 @@ import torch
 import torch.nn.functional as Fn
 
 from ..data import (
-    ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, pick_place_actions, tip_errors, tool_poses,
+    ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, pick_place_actions, tip_errors, to_unit_range,
+    tool_poses,
 )
 from ..idm import IDMConfig, LatentIDM
 from .common import Task
@@ -140,7 +141,7 @@ class IDMTask(Task):
         t = torch.randint(0, f - 1, (size,), generator=gen)
         pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
         if self.frames:
-            pair = frames_in_unit_range(pair)
+            pair = to_unit_range(pair)
         if self.noise > 0:
             pair = pair + self.noise * torch.randn(pair.shape, generator=gen)
         if self.periods is None:
@@ -159,13 +160,8 @@ class IDMTask(Task):
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
     def evaluate(self, model, z, actions, symmetry=None) -> dict:
-        return evaluate_idm(model, frames_in_unit_range(z) if z.dtype == torch.uint8 else z, actions, symmetry)
+        return evaluate_idm(model, to_unit_range(z) if z.dtype == torch.uint8 else z, actions, symmetry)
 
-
-def frames_in_unit_range(frames_u8):
-    """u8 [..., S, S, 3] -> f32 [..., 3, S, S] in [-1, 1], as the VAE takes frames."""
-    x = frames_u8.float().div(127.5).sub(1.0)
-    return x.movedim(-1, -3).contiguous()
 
 
 @torch.no_grad()

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data import Dataset, active_images
+from ..data import Dataset, active_images, from_unit_range
 from .common import atomic_torch_save
 
 
@@ -59,24 +59,31 @@ def load_vae(vae_path: Path):
     return model
 
 
+def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute) -> torch.Tensor:
+    """`compute()`, or the cache's `key` when it was computed from the same episode files and
+    VAE stamp; a fresh result is written to the cache."""
+    names = [Path(f).name for f in ds.files]
+    if cache is not None and Path(cache).exists():
+        c = torch.load(cache, weights_only=False)
+        if c.get("files") == names and c.get("vae") == stamp:
+            return c[key]
+    value = compute()
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        atomic_torch_save({"files": names, "vae": stamp, key: value}, Path(cache))
+    return value
+
+
 def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None) -> torch.Tensor:
     """Scaled posterior-mean latents of every frame: [N, 7, C, h, w]."""
     from .vae import encode_frames
 
-    names = [Path(f).name for f in ds.files]
-    stamp = _vae_stamp(vae_path)
-    if cache is not None and Path(cache).exists():
-        c = torch.load(cache, weights_only=False)
-        if c.get("files") == names and c.get("vae") == stamp:
-            return c["z"]
-    model = load_vae(vae_path)
-    n, f = ds.frames.shape[:2]
-    z = encode_frames(model, ds.frames.reshape(n * f, *ds.frames.shape[2:]))
-    z = z.reshape(n, f, *z.shape[1:])
-    if cache is not None:
-        Path(cache).parent.mkdir(parents=True, exist_ok=True)
-        atomic_torch_save({"files": names, "vae": stamp, "z": z}, Path(cache))
-    return z
+    def compute():
+        n, f = ds.frames.shape[:2]
+        z = encode_frames(load_vae(vae_path), ds.frames.reshape(n * f, *ds.frames.shape[2:]))
+        return z.reshape(n, f, *z.shape[1:])
+
+    return _cached(cache, ds, _vae_stamp(vae_path), "z", compute)
 
 
 @torch.no_grad()
@@ -88,26 +95,20 @@ def roundtrip_frames(ds: Dataset, vae_path: Path, cache: Path | None = None, bf1
     autocast (about twice as fast here; reconstructions within a few levels of f32's)."""
     from .vae import reconstruct
 
-    names = [Path(f).name for f in ds.files]
+    def compute():
+        model = load_vae(vae_path)
+        n, f = ds.frames.shape[:2]
+        later = ds.frames[:, 1:].reshape(n * (f - 1), *ds.frames.shape[2:])
+        out = torch.from_numpy(ds.frames.copy())
+        rec = []
+        for i in range(0, len(later), batch):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                rec.append(from_unit_range(reconstruct(model, later[i : i + batch]).float()))
+        out[:, 1:] = torch.cat(rec).reshape(n, f - 1, *ds.frames.shape[2:])
+        return out
+
     stamp = f"{_vae_stamp(vae_path)}:{'bf16' if bf16 else 'f32'}"
-    if cache is not None and Path(cache).exists():
-        c = torch.load(cache, weights_only=False)
-        if c.get("files") == names and c.get("vae") == stamp:
-            return c["frames"]
-    model = load_vae(vae_path)
-    n, f = ds.frames.shape[:2]
-    later = ds.frames[:, 1:].reshape(n * (f - 1), *ds.frames.shape[2:])
-    out = torch.from_numpy(ds.frames.copy())
-    rec = []
-    for i in range(0, len(later), batch):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            r = reconstruct(model, later[i : i + batch]).float()
-        rec.append(((r + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).movedim(1, -1))
-    out[:, 1:] = torch.cat(rec).reshape(n, f - 1, *ds.frames.shape[2:])
-    if cache is not None:
-        Path(cache).parent.mkdir(parents=True, exist_ok=True)
-        atomic_torch_save({"files": names, "vae": stamp, "frames": out}, Path(cache))
-    return out
+    return _cached(cache, ds, stamp, "frames", compute)
 
 
 def active_latents(ds: Dataset, idx: np.ndarray, vae_path: Path) -> torch.Tensor:
