@@ -45,9 +45,26 @@ pub fn registered() -> Vec<PathBuf> {
     list.iter().map(|(_, p)| p.clone()).collect()
 }
 
-/// Removes every registered temporary; returns how many existed. Called by the signal handler.
+/// Removes every registered temporary; returns how many existed.
 pub fn remove_registered() -> usize {
+    sweep(&REGISTERED.lock().unwrap_or_else(|p| p.into_inner()))
+}
+
+/// [`remove_registered`] for a process about to exit (the signal handler): the registry stays
+/// locked for good, so the command's threads, still running until the exit, cannot register
+/// (and so write) another output after the sweep. A write already past its registration may
+/// still finish renaming into place; a second sweep after a pause long enough for that one
+/// file operation removes it too.
+pub fn remove_registered_for_exit() -> usize {
     let list = REGISTERED.lock().unwrap_or_else(|p| p.into_inner());
+    let mut removed = sweep(&list);
+    std::thread::sleep(std::time::Duration::from_millis(50));
+    removed += sweep(&list);
+    std::mem::forget(list);
+    removed
+}
+
+fn sweep(list: &[(u64, PathBuf)]) -> usize {
     let mut removed = 0;
     for (_, p) in list.iter() {
         let gone = if p.is_dir() {

@@ -20,7 +20,7 @@ fn main() -> std::process::ExitCode {
 /// an interrupted command; journals need nothing, their lines are whole or absent.
 fn remove_temporaries_on_signal() {
     let installed = ctrlc::set_handler(|| {
-        let n = ardup_gpu::interrupt::remove_registered();
+        let n = ardup_gpu::interrupt::remove_registered_for_exit();
         eprintln!("interrupted: removed {n} unfinished output(s)");
         std::process::exit(130);
     });

@@ -141,6 +141,7 @@ fn label_writes_into_out_instead_of_the_dataset() {
         size: 32,
         rules: Rules::Strict,
         shard: ardup_gpu::shard::Shard::WHOLE,
+        instructions: Default::default(),
         out: &data,
     };
     let index = collect(&spec, &mut |_| {}).unwrap();

@@ -94,6 +94,7 @@ fn collect_into(dir: &std::path::Path, suite: &str, instances: usize) -> dataset
         size: 32,
         rules: Rules::Cliport,
         shard: ardup_gpu::shard::Shard::WHOLE,
+        instructions: Default::default(),
         out: dir,
     };
     dataset::collect(&spec, &mut |_| {}).unwrap()
@@ -678,6 +679,7 @@ fn a_failed_collection_leaves_nothing_half_written() {
         size: 16,
         rules: Rules::Cliport,
         shard: ardup_gpu::shard::Shard::WHOLE,
+        instructions: Default::default(),
         out: &dir,
     };
     let err = dataset::collect(&spec, &mut |_| {})
@@ -720,6 +722,7 @@ fn sharded_collection_merges_into_the_unsharded_dataset() {
                 index: i + 1,
                 count: 3,
             },
+            instructions: Default::default(),
             out: dir,
         };
         let ix = dataset::collect(&spec, &mut |_| {}).unwrap();
@@ -784,4 +787,95 @@ fn a_signalled_collect_leaves_no_partial_dataset() {
         .map(|e| e.file_name().to_string_lossy().to_string())
         .collect();
     assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+#[test]
+fn alternative_instructions_send_other_objects_from_the_same_first_frame() {
+    use ardup_gpu::sim::tasks::{alternative, sample, Probe};
+    use ardup_gpu::sim::world::Color;
+    let task = TaskId::parse("put-block-in-bowl-seen-colors").unwrap();
+    let mut kinds = Vec::new();
+    for rules in ALL_RULES {
+        for seed in 0..40 {
+            let scene = sample(task, Split::Test, seed, rules).unwrap();
+            let Some((alt, probe)) = alternative(task, &scene, rules) else {
+                continue;
+            };
+            kinds.push(probe);
+            assert_eq!(
+                alt.objects, scene.objects,
+                "seed {seed}: the objects are the scene's own"
+            );
+            assert_ne!(alt.instruction, scene.instruction);
+            let colour = |id: u8| Color::of_rgb(alt.objects[id as usize - 1].rgb).unwrap();
+            let named = colour(alt.goals[0].object);
+            assert!(
+                alt.instruction
+                    .starts_with(&format!("put the {} block", named.name())),
+                "seed {seed}: {:?} moves a {} block",
+                alt.instruction,
+                named.name()
+            );
+            for g in &alt.goals {
+                assert!(scene.goals.iter().all(|o| o.object != g.object));
+                assert_eq!(colour(g.object), named);
+            }
+            if probe == Probe::Swap {
+                let (b, w) = (&scene.instruction, &alt.instruction);
+                let words = |s: &str| s.split(' ').map(String::from).collect::<Vec<_>>();
+                let (b, w) = (words(b), words(w));
+                assert_eq!(
+                    (b[2].as_str(), b[6].as_str()),
+                    (w[6].as_str(), w[2].as_str()),
+                    "{b:?} / {w:?}"
+                );
+            }
+            let env = Env::with_scene(task, Split::Test, seed, rules, alt.clone());
+            let (eps, reward) = dataset::demonstrate_in(env, 32).unwrap();
+            assert!(
+                reward > 0.99,
+                "seed {seed} {rules}: the oracle fails the alternative ({reward})"
+            );
+            let (own, _) = dataset::demonstrate(task, Split::Test, seed, 32, rules).unwrap();
+            assert_eq!(eps[0].frames[..32 * 32 * 3], own[0].frames[..32 * 32 * 3]);
+            assert_ne!(eps[0].active_mask, own[0].active_mask);
+        }
+    }
+    assert!(
+        kinds.contains(&Probe::Swap) && kinds.contains(&Probe::OtherBlock),
+        "{kinds:?}"
+    );
+    let other = TaskId::parse("packing-unseen-objects-group").unwrap();
+    let scene = sample(other, Split::Test, 0, Rules::Cliport).unwrap();
+    assert!(alternative(other, &scene, Rules::Cliport).is_none());
+}
+
+#[test]
+fn an_alternative_collection_marks_its_probes_and_counts_what_it_skipped() {
+    let dir = tmp_dir("alternative");
+    let (tasks, split) = resolve("test").unwrap();
+    let spec = CollectSpec {
+        suite: "test",
+        tasks,
+        split,
+        instances: 6,
+        seed: 10_000,
+        size: 16,
+        rules: Rules::Cliport,
+        shard: ardup_gpu::shard::Shard::WHOLE,
+        instructions: dataset::Instructions::Alternative,
+        out: &dir,
+    };
+    let ix = dataset::collect(&spec, &mut |_| {}).unwrap();
+    assert_eq!(ix.instructions, dataset::Instructions::Alternative);
+    let skipped: usize = ix.tasks.iter().map(|t| t.without_alternative).sum();
+    // Only Place Bowl has alternatives: the four Pack Object and Pack Pair instances are skipped.
+    assert!(skipped >= 4, "{:?}", ix.tasks);
+    assert!(!ix.files.is_empty());
+    for f in &ix.files {
+        let ep = Episode::load(&dir.join(f)).unwrap();
+        assert!(ep.meta.probe.is_some() && ep.meta.task.starts_with("put-block-in-bowl"));
+    }
+    let text = std::fs::read_to_string(dir.join("index.json")).unwrap();
+    assert!(text.contains("\"instructions\": \"alternative\""));
 }

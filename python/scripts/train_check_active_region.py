@@ -28,17 +28,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ardup_ref import data as D  # noqa: E402
-from ardup_ref.diffusion import ddim_sample, make_schedule  # noqa: E402
 from ardup_ref.export import load_component  # noqa: E402
+from ardup_ref.regions import decoded_white, iou, region_mask, roundtrip, sample_regions  # noqa: E402
 from ardup_ref.train.prep import text_embeddings  # noqa: E402
-from ardup_ref.unet import build_input  # noqa: E402
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-image IoU of boolean masks [N, S, S]; 1 where both are empty."""
-    inter = (a & b).reshape(len(a), -1).sum(1)
-    union = (a | b).reshape(len(a), -1).sum(1)
-    return np.where(union == 0, 1.0, inter / np.maximum(union, 1))
 
 
 def foreground(frames_u8: np.ndarray, thresh: float) -> np.ndarray:
@@ -71,29 +63,20 @@ def main() -> int:
         return 1
     _, val = D.split_indices(ds.instances)
     idx = val[:: max(1, len(val) // args.n)][: args.n]
-    cfg = psi.cfg
-    g = torch.Generator().manual_seed(args.seed)
     with torch.no_grad():
-        z0 = vae.encode(D.to_unit_range(ds.frames[idx, 0])).float()
         text = text_embeddings([ds.instructions[i] for i in idx]).float()
-        sched = make_schedule(cfg.schedule, cfg.timesteps)
-        x_T = torch.randn(len(idx), 1, cfg.out_channels, *z0.shape[-2:], generator=g)
-        o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text), sched, cfg.objective, x_T, args.steps)
-        o = ((vae.decode(o_lat[:, 0]).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
-        # The VAE saw only tabletop frames in training, and it decodes an all-white image grey
-        # (mean 0.33): masks come from the difference to the decoded all-white image.
-        white = np.full((1, *ds.frames.shape[2:]), 255, np.uint8)
-        bg = ((vae.decode(vae.encode(D.to_unit_range(white))).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
+        o_lat, o = sample_regions(psi, vae, ds.frames[idx, 0], text, args.steps, args.seed)
+        bg = decoded_white(vae, ds.size)
         gt_o = D.active_images(ds.frames[idx, 0], ds.gt_masks[idx])
-        o_ref = ((vae.decode(vae.encode(D.to_unit_range(gt_o))).clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1).numpy()
+        o_ref = roundtrip(vae, gt_o)
         # VAE-free: is each sample nearer (L2 in latent space) to its own clip's ground-truth o
         # latent than to any other clip's? Chance is 1 / clips.
         z_gt = vae.encode(D.to_unit_range(gt_o)).float().flatten(1)
-        dist = torch.cdist(o_lat[:, 0].flatten(1), z_gt)
+        dist = torch.cdist(o_lat.flatten(1), z_gt)
         retrieval = float((dist.argmin(1) == torch.arange(len(idx))).float().mean())
-    pred = np.abs(o - bg).mean(-1) > args.thresh
+    pred = region_mask(o, bg, args.thresh)
     gt = ds.gt_masks[idx] != 0
-    vae_ceiling = iou(np.abs(o_ref - bg).mean(-1) > args.thresh, gt)
+    vae_ceiling = iou(region_mask(o_ref, bg, args.thresh), gt)
     scores = iou(pred, gt)
     fg = iou(foreground(ds.frames[idx, 0], args.thresh), gt)
     lab = np.flatnonzero(ds.has_label)

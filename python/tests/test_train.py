@@ -594,13 +594,58 @@ def test_roundtrip_frames_keep_x0_and_reconstruct_the_rest(tmp_path):
     want = D.from_unit_range(rec)[0]
     assert torch.equal(out[1, 3], want)
     assert not torch.equal(out[:, 1:], torch.from_numpy(frames[:, 1:]))
-    # The cache serves the same clips; other clips recompute.
-    again = roundtrip_frames(SimpleNamespace(frames=np.zeros_like(frames), files=ds.files),
-                             tmp_path / "vae.safetensors", cache, bf16=False)
-    assert torch.equal(again, out)
-    other = roundtrip_frames(SimpleNamespace(frames=frames[:1], files=ds.files[:1]),
-                             tmp_path / "vae.safetensors", cache, bf16=False)
-    assert torch.equal(other, out[:1])
+    # The cache serves the same clips (no VAE is even loaded), in any order.
+    import ardup_ref.train.prep as prep
+
+    real_load = prep.load_vae
+
+    def no_vae(path):
+        raise AssertionError("the cache should have served these clips")
+
+    prep.load_vae = no_vae
+    try:
+        again = roundtrip_frames(SimpleNamespace(frames=frames[::-1].copy(), files=ds.files[::-1]),
+                                 tmp_path / "vae.safetensors", cache, bf16=False)
+        assert torch.equal(again, out.flip(0))
+    finally:
+        prep.load_vae = real_load
+    # A clip whose frames changed under the same name is recomputed, not served stale.
+    changed = frames.copy()
+    changed[1, 1:] = 255 - changed[1, 1:]
+    other = roundtrip_frames(SimpleNamespace(frames=changed, files=ds.files), tmp_path / "vae.safetensors", cache, bf16=False)
+    assert torch.equal(other[0], out[0]) and not torch.equal(other[1], out[1])
+
+
+def test_a_grown_or_interrupted_cache_computes_only_the_clips_it_lacks(tmp_path):
+    from types import SimpleNamespace
+
+    from ardup_ref.train.prep import _cached
+
+    frames = np.random.default_rng(1).integers(0, 256, (5, 7, 4, 4, 3), dtype=np.uint8)
+    names = [f"c{i}.safetensors" for i in range(5)]
+    cache = tmp_path / "c.pt"
+    asked = []
+
+    def compute(idx):
+        asked.append(list(idx))
+        if len(asked) == 2 and fail:
+            raise KeyboardInterrupt
+        return torch.from_numpy(frames[idx].astype(np.float32).sum(axis=(1, 2, 3, 4)))
+
+    fail = True
+    with pytest.raises(KeyboardInterrupt):
+        _cached(cache, SimpleNamespace(frames=frames[:3], files=names[:3]), "s", "v", compute, chunk=2)
+    assert asked == [[0, 1], [2]]
+    fail, asked[:] = False, []
+    want = torch.from_numpy(frames.astype(np.float32).sum(axis=(1, 2, 3, 4)))
+    got = _cached(cache, SimpleNamespace(frames=frames, files=names), "s", "v", compute, chunk=2)
+    assert asked == [[2, 3], [4]] and torch.equal(got, want)
+    asked[:] = []
+    assert torch.equal(_cached(cache, SimpleNamespace(frames=frames, files=names), "s", "v", compute), want)
+    assert asked == []
+    # Another stamp (another VAE) recomputes everything.
+    _cached(cache, SimpleNamespace(frames=frames, files=names), "t", "v", compute, chunk=8)
+    assert asked == [[0, 1, 2, 3, 4]]
 
 
 def _rank_worker(rank, world, port, name, run, steps):

@@ -65,11 +65,22 @@ pub struct CollectArgs {
     /// then joins the shard folders.
     #[arg(long, value_name = "I/N", value_parser = super::shard::parse, default_value = "1/1")]
     pub shard: ardup_gpu::shard::Shard,
+    /// `task` (each task's own instruction) or `alternative`: on Place Bowl scenes, another
+    /// instruction naming other objects on the same scene (block and bowl colours swapped
+    /// where the scene allows, else another block colour; metadata `probe`); other tasks'
+    /// scenes are skipped. With a `task` collection of the same seeds, the grounding probe
+    /// of `python/scripts/check_grounding.py`.
+    #[arg(long, default_value = "task", value_parser = parse_instructions)]
+    pub instructions: dataset::Instructions,
     #[arg(long)]
     pub out: PathBuf,
     /// Write into an existing non-empty folder (old episode files there are removed first).
     #[arg(long)]
     pub force: bool,
+}
+
+fn parse_instructions(s: &str) -> Result<dataset::Instructions, String> {
+    dataset::Instructions::parse(s).map_err(|e| e.to_string())
 }
 
 #[derive(Debug, clap::Args)]
@@ -254,6 +265,7 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
         size: a.size,
         rules: a.rules,
         shard: a.shard,
+        instructions: a.instructions,
         out: &a.out,
     };
     let start = std::time::Instant::now();
@@ -261,6 +273,10 @@ fn collect(a: CollectArgs) -> anyhow::Result<()> {
         .with_context(|| format!("collecting {} into {}", a.suite, a.out.display()))?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
+    let skipped: usize = index.tasks.iter().map(|t| t.without_alternative).sum();
+    if skipped > 0 {
+        println!("{skipped} scenes without an alternative instruction skipped");
+    }
     println!(
         "{} instances -> {} episode files ({} rejected) in {:.2} s: {:.1} instances/s, {:.1} episode files/s; index at {}",
         index.instances,

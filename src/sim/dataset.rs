@@ -17,7 +17,7 @@ use super::env::{Action, Env};
 use super::oracle::{self, PHASE_STEPS};
 use super::render::{Frame, ARM_ID};
 use super::rules::Rules;
-use super::tasks::{Split, TaskId};
+use super::tasks::{alternative, sample, Probe, Split, TaskId};
 use crate::error::{Error, Result};
 use crate::shard::Shard;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -56,6 +56,10 @@ pub struct EpisodeMeta {
     /// Task reward before and after this step.
     pub reward_before: f32,
     pub reward_after: f32,
+    /// Set when the instruction is not the task's own but an alternative on the same scene
+    /// (`sim collect --instructions alternative`), and how it differs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe: Option<Probe>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -76,7 +80,12 @@ pub fn demonstrate(
     size: usize,
     rules: Rules,
 ) -> Result<(Vec<Episode>, f32)> {
-    let mut env = Env::reset(task, split, seed, rules)?;
+    demonstrate_in(Env::reset(task, split, seed, rules)?, size)
+}
+
+/// [`demonstrate`] from a given environment (a scene with other goals, say).
+pub fn demonstrate_in(mut env: Env, size: usize) -> Result<(Vec<Episode>, f32)> {
+    let (task, split, seed, rules) = (env.task, env.split, env.seed, env.rules);
     let mut eps = Vec::new();
     let mut staged = Vec::new();
     while !env.done() {
@@ -117,6 +126,7 @@ pub fn demonstrate(
                 moved_symmetry: vec![symmetry],
                 reward_before: before,
                 reward_after: after,
+                probe: None,
             },
             active_mask: mask_of(&x0, plan.object),
             object_ids: x0.ids,
@@ -374,6 +384,43 @@ pub struct TaskCount {
     /// Instances whose demonstration did not reach reward > 0.99 (not written; CLIPort keeps
     /// only successful demos).
     pub rejected: usize,
+    /// `--instructions alternative`: instances whose scene has no alternative instruction
+    /// (not written).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub without_alternative: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+/// Which instruction each collected scene is demonstrated under.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Instructions {
+    /// The task's own.
+    #[default]
+    Task,
+    /// [`alternative`]'s: another object named on the same scene, so that with a `Task`
+    /// collection of the same seeds every first episode has a twin with the same first frame
+    /// and another instruction and active region (the grounding probe).
+    Alternative,
+}
+
+impl Instructions {
+    pub fn parse(s: &str) -> Result<Instructions> {
+        match s {
+            "task" => Ok(Instructions::Task),
+            "alternative" => Ok(Instructions::Alternative),
+            _ => Err(Error::Invalid(format!(
+                "instructions {s:?}: expected `task` or `alternative`"
+            ))),
+        }
+    }
+
+    fn is_task(&self) -> bool {
+        *self == Instructions::Task
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -396,6 +443,8 @@ pub struct Index {
     /// unsharded index, without it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<Shard>,
+    #[serde(default, skip_serializing_if = "Instructions::is_task")]
+    pub instructions: Instructions,
 }
 
 pub struct CollectSpec<'a> {
@@ -408,6 +457,7 @@ pub struct CollectSpec<'a> {
     pub rules: Rules,
     /// The instances (by index) this run collects.
     pub shard: Shard,
+    pub instructions: Instructions,
     pub out: &'a Path,
 }
 
@@ -444,14 +494,31 @@ fn collect_into(
             instances: 0,
             episodes: 0,
             rejected: 0,
+            without_alternative: 0,
         })
         .collect();
     let mut stats = StatsAcc::default();
     for i in (0..spec.instances).filter(|&i| spec.shard.owns(i)) {
         let ti = i % spec.tasks.len();
         let seed = spec.seed + i as u64;
-        let (eps, reward) = demonstrate(spec.tasks[ti], spec.split, seed, spec.size, spec.rules)?;
+        let (task, split, rules) = (spec.tasks[ti], spec.split, spec.rules);
         counts[ti].instances += 1;
+        let (eps, reward) = match spec.instructions {
+            Instructions::Task => demonstrate(task, split, seed, spec.size, rules)?,
+            Instructions::Alternative => {
+                let Some((scene, probe)) =
+                    alternative(task, &sample(task, split, seed, rules)?, rules)
+                else {
+                    counts[ti].without_alternative += 1;
+                    progress(i + 1);
+                    continue;
+                };
+                let env = Env::with_scene(task, split, seed, rules, scene);
+                let (mut eps, reward) = demonstrate_in(env, spec.size)?;
+                eps.iter_mut().for_each(|e| e.meta.probe = Some(probe));
+                (eps, reward)
+            }
+        };
         if reward <= 0.99 {
             counts[ti].rejected += 1;
         } else {
@@ -481,6 +548,7 @@ fn collect_into(
         action_stats: stats.finish(),
         files: files.clone(),
         shard: (!spec.shard.is_whole()).then_some(spec.shard),
+        instructions: spec.instructions,
     };
     let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
     write_atomic(&spec.out.join("index.json"), json.as_bytes())?;
@@ -515,6 +583,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Index> {
             && ix.seed == first.seed
             && ix.size == first.size
             && ix.rules == first.rules
+            && ix.instructions == first.instructions
             && ix
                 .tasks
                 .iter()
@@ -593,6 +662,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Index> {
                 instances: of(|u| u.instances),
                 episodes: of(|u| u.episodes),
                 rejected: of(|u| u.rejected),
+                without_alternative: of(|u| u.without_alternative),
             }
         })
         .collect::<Vec<_>>();
@@ -611,6 +681,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Index> {
         action_stats: stats.finish(),
         files: files.into_iter().map(|f| f.2).collect(),
         shard: None,
+        instructions: first.instructions,
     };
     let json = serde_json::to_string_pretty(&index).map_err(|e| Error::Invalid(e.to_string()))?;
     write_atomic(&out.join("index.json"), json.as_bytes())?;

@@ -44,7 +44,13 @@ pub struct Env {
 impl Env {
     pub fn reset(task: TaskId, split: Split, seed: u64, rules: Rules) -> Result<Env> {
         let scene = sample(task, split, seed, rules)?;
-        Ok(Env {
+        Ok(Env::with_scene(task, split, seed, rules, scene))
+    }
+
+    /// An episode on a given scene of (task, split, seed): [`sample`]'s, or one with other
+    /// goals such as [`super::tasks::alternative`]'s.
+    pub fn with_scene(task: TaskId, split: Split, seed: u64, rules: Rules, scene: Scene) -> Env {
+        Env {
             task,
             split,
             seed,
@@ -55,7 +61,7 @@ impl Env {
             steps: 0,
             reward: 0.0,
             grasps: Vec::new(),
-        })
+        }
     }
 
     pub fn observe(&self, size: usize) -> Frame {

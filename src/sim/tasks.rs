@@ -8,6 +8,7 @@ use super::world::{
     UNSEEN_PIECES,
 };
 use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
 use std::f32::consts::PI;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -461,25 +462,37 @@ fn put_block_in_bowl(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scen
             p.scatter(Kind::Bowl, bowl, c.rgb(), 0.03)?;
         }
     }
-    let noun = if n_blocks == 1 { "block" } else { "blocks" };
-    let instr = format!(
-        "put the {} {noun} in a {} bowl",
-        block_c.name(),
-        bowl_c.name()
-    );
-    let goals = blocks
+    let instr = bowl_instruction(block_c, n_blocks, bowl_c);
+    let goals = bowl_goals(&p.objects, &blocks, &bowls, &instr, rules);
+    group(p.objects, goals, instr)
+}
+
+fn bowl_instruction(block: Color, blocks: usize, bowl: Color) -> String {
+    let noun = if blocks == 1 { "block" } else { "blocks" };
+    format!("put the {} {noun} in a {} bowl", block.name(), bowl.name())
+}
+
+/// Block k into bowl k; any of the bowls counts.
+fn bowl_goals(
+    objects: &[Object],
+    blocks: &[u8],
+    bowls: &[u8],
+    instr: &str,
+    rules: Rules,
+) -> Vec<Goal> {
+    blocks
         .iter()
-        .zip(&bowls)
+        .zip(bowls)
         .map(|(&b, &w)| {
-            let o = &p.objects[w as usize - 1];
+            let o = &objects[w as usize - 1];
             let check = match rules {
                 Rules::Strict => Check::InRegion {
-                    regions: bowls.clone(),
+                    regions: bowls.to_vec(),
                 },
                 // Blocks have symmetry 0 in CLIPort's goal ("(block_id, (0, None))").
                 Rules::Cliport => Check::Match {
                     eps: rules::BOWL_POS_EPS,
-                    anchors: bowls.clone(),
+                    anchors: bowls.to_vec(),
                     yaw: false,
                 },
             };
@@ -487,11 +500,98 @@ fn put_block_in_bowl(mut p: Placer, cols: &[Color], rules: Rules) -> Result<Scen
                 object: b,
                 check,
                 target: [o.pos[0], o.pos[1], o.yaw],
-                instruction: instr.clone(),
+                instruction: instr.into(),
             }
         })
-        .collect();
-    group(p.objects, goals, instr)
+        .collect()
+}
+
+/// How an alternative instruction differs from the task's own on the same scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Probe {
+    /// Block and bowl colours exchanged ("green block in a gray bowl" becomes "gray block in a
+    /// green bowl"): nearly the same sentence to a pooled text embedding, other objects.
+    Swap,
+    /// A distractor block's colour named instead of the instructed one, same bowls.
+    OtherBlock,
+}
+
+impl Probe {
+    pub fn name(self) -> &'static str {
+        match self {
+            Probe::Swap => "swap",
+            Probe::OtherBlock => "other-block",
+        }
+    }
+}
+
+/// The same scene under another instruction that sends another object (`Probe` says how the
+/// sentence changed), for measuring whether a model takes *which* object from the text rather
+/// than guessing it from the scene: a demonstration of it starts from the same first frame as
+/// the task's own. Place Bowl scenes only (their distractors are blocks and bowls of other
+/// colours); a swap where the scene holds the objects for it, else another block colour; None
+/// for other tasks and scenes without a usable distractor.
+pub fn alternative(task: TaskId, scene: &Scene, rules: Rules) -> Option<(Scene, Probe)> {
+    if task.family != F::PutBlockInBowl {
+        return None;
+    }
+    let goal = scene.goals.first()?;
+    let block_c = Color::of_rgb(scene.objects[goal.object as usize - 1].rgb)?;
+    let moved: Vec<u8> = scene.goals.iter().map(|g| g.object).collect();
+    let bowls_of = |c: Color| -> Vec<u8> {
+        let f = |o: &&Object| o.kind == Kind::Bowl && o.rgb == c.rgb();
+        scene.objects.iter().filter(f).map(|o| o.id).collect()
+    };
+    let blocks_of = |c: Color| -> Vec<u8> {
+        let f = |o: &&Object| o.kind == Kind::Solid && o.rgb == c.rgb() && !moved.contains(&o.id);
+        scene.objects.iter().filter(f).map(|o| o.id).collect()
+    };
+    let bowl_c = Color::of_rgb(
+        scene.objects[match &goal.check {
+            Check::Match { anchors, .. } => *anchors.first()?,
+            Check::InRegion { regions } => *regions.first()?,
+            _ => return None,
+        } as usize
+            - 1]
+        .rgb,
+    )?;
+    let fits = |blocks: &[u8], bowls: &[u8]| !blocks.is_empty() && blocks.len() <= bowls.len();
+    let (blocks, bowls, block, bowl, probe) = {
+        let (sb, sw) = (blocks_of(bowl_c), bowls_of(block_c));
+        if fits(&sb, &sw) {
+            (sb, sw, bowl_c, block_c, Probe::Swap)
+        } else {
+            let others: Vec<Color> = scene
+                .objects
+                .iter()
+                .filter(|o| o.kind == Kind::Solid && !moved.contains(&o.id))
+                .filter_map(|o| Color::of_rgb(o.rgb))
+                .collect();
+            let pick = others
+                .into_iter()
+                .find(|&c| fits(&blocks_of(c), &bowls_of(bowl_c)))?;
+            (
+                blocks_of(pick),
+                bowls_of(bowl_c),
+                pick,
+                bowl_c,
+                Probe::OtherBlock,
+            )
+        }
+    };
+    let instr = bowl_instruction(block, blocks.len(), bowl);
+    let goals = bowl_goals(&scene.objects, &blocks, &bowls, &instr, rules);
+    Some((
+        Scene {
+            objects: scene.objects.clone(),
+            goals,
+            sequential: false,
+            instruction: instr,
+            max_steps: budget(task.family, blocks.len(), rules),
+        },
+        probe,
+    ))
 }
 
 fn without(cols: &[Color], drop: &[Color]) -> Vec<Color> {

@@ -45,6 +45,25 @@ pub const EVAL_COLORS: [Color; 7] = [
 ];
 
 impl Color {
+    pub const ALL: [Color; 11] = [
+        Color::Blue,
+        Color::Red,
+        Color::Green,
+        Color::Orange,
+        Color::Yellow,
+        Color::Purple,
+        Color::Pink,
+        Color::Cyan,
+        Color::Brown,
+        Color::Gray,
+        Color::White,
+    ];
+
+    /// The colour an object was given (objects keep only their RGB).
+    pub fn of_rgb(rgb: [u8; 3]) -> Option<Color> {
+        Color::ALL.into_iter().find(|c| c.rgb() == rgb)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Color::Blue => "blue",

@@ -1,13 +1,15 @@
 """Computed once, kept in RAM: MiniLM sentence embeddings of the instructions, VAE latents of
 every frame, and latents of the pseudo-labelled active-region images o.
 
-Caches are torch files written atomically; each records what it was computed from (file
-names, the VAE file's size and mtime), and a stale cache is recomputed instead of used.
+Caches are torch files written atomically; each records what it was computed from (per clip
+its file name and a CRC of its frames, and the VAE file's size and mtime): clips it holds are
+reused, others computed and added, so a grown dataset or an interrupted run costs only the rest.
 """
 
 from __future__ import annotations
 
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -59,28 +61,63 @@ def load_vae(vae_path: Path):
     return model
 
 
-def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute) -> torch.Tensor:
-    """`compute()`, or the cache's `key` when it was computed from the same episode files and
-    VAE stamp; a fresh result is written to the cache."""
-    names = [Path(f).name for f in ds.files]
+def _clip_keys(ds: Dataset) -> list:
+    """One key per clip: its file name and a CRC of its frames, so that a cached row is reused
+    only for the very clip it was computed from, whatever folder or order it comes in."""
+    return [f"{Path(f).name}:{zlib.crc32(np.ascontiguousarray(ds.frames[i]).data):08x}"
+            for i, f in enumerate(ds.files)]
+
+
+def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute, chunk: int = 4096) -> torch.Tensor:
+    """Row i of the result is `compute(idx)`'s row for clip i, where `compute` maps an index array
+    of clips to their rows. Clips the cache already holds (same key, same stamp) are not
+    recomputed, so a grown dataset costs only its new clips; the rest are computed `chunk` clips
+    at a time and the cache is rewritten after each chunk, so an interrupted run resumes there."""
+    keys = _clip_keys(ds)
+    known, rows = {}, None
     if cache is not None and Path(cache).exists():
         c = torch.load(cache, weights_only=False)
-        if c.get("files") == names and c.get("vae") == stamp:
-            return c[key]
-    value = compute()
-    if cache is not None:
-        Path(cache).parent.mkdir(parents=True, exist_ok=True)
-        atomic_torch_save({"files": names, "vae": stamp, key: value}, Path(cache))
-    return value
+        if c.get("stamp") == stamp and "keys" in c:
+            known, rows = {k: i for i, k in enumerate(c["keys"])}, c[key]
+    missing = np.array([i for i, k in enumerate(keys) if k not in known], dtype=np.int64)
+    if rows is not None and len(missing) == 0 and c["keys"] == keys:
+        return rows
+    out, done = None, np.zeros(len(keys), dtype=bool)
+    if rows is not None:
+        have = np.array([i for i, k in enumerate(keys) if k in known], dtype=np.int64)
+        if len(have):
+            out = torch.empty((len(keys), *rows.shape[1:]), dtype=rows.dtype)
+            out[torch.from_numpy(have)] = rows[torch.tensor([known[keys[i]] for i in have])]
+            done[have] = True
+        del rows
+    for start in range(0, len(missing), chunk):
+        idx = missing[start : start + chunk]
+        fresh = compute(idx)
+        if out is None:
+            out = torch.empty((len(keys), *fresh.shape[1:]), dtype=fresh.dtype)
+        out[torch.from_numpy(idx)] = fresh
+        done[idx] = True
+        if cache is not None:
+            print(f"{Path(cache).name}: {int(done.sum())} / {len(keys)} clips", flush=True)
+            Path(cache).parent.mkdir(parents=True, exist_ok=True)
+            mask = torch.from_numpy(done)
+            atomic_torch_save({"stamp": stamp, "keys": [k for k, d in zip(keys, done) if d], key: out[mask]},
+                              Path(cache))
+    return out
 
 
 def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None) -> torch.Tensor:
     """Scaled posterior-mean latents of every frame: [N, 7, C, h, w]."""
     from .vae import encode_frames
 
-    def compute():
-        n, f = ds.frames.shape[:2]
-        z = encode_frames(load_vae(vae_path), ds.frames.reshape(n * f, *ds.frames.shape[2:]))
+    model = None
+
+    def compute(idx):
+        nonlocal model
+        model = model or load_vae(vae_path)
+        clips = ds.frames[idx]
+        n, f = clips.shape[:2]
+        z = encode_frames(model, clips.reshape(n * f, *clips.shape[2:]))
         return z.reshape(n, f, *z.shape[1:])
 
     return _cached(cache, ds, _vae_stamp(vae_path), "z", compute)
@@ -95,16 +132,20 @@ def roundtrip_frames(ds: Dataset, vae_path: Path, cache: Path | None = None, bf1
     autocast (about twice as fast here; reconstructions within a few levels of f32's)."""
     from .vae import reconstruct
 
-    def compute():
-        model = load_vae(vae_path)
-        n, f = ds.frames.shape[:2]
-        later = ds.frames[:, 1:].reshape(n * (f - 1), *ds.frames.shape[2:])
-        out = torch.from_numpy(ds.frames.copy())
+    model = None
+
+    def compute(idx):
+        nonlocal model
+        model = model or load_vae(vae_path)
+        clips = ds.frames[idx]
+        n, f = clips.shape[:2]
+        later = clips[:, 1:].reshape(n * (f - 1), *clips.shape[2:])
+        out = torch.from_numpy(np.ascontiguousarray(clips))
         rec = []
         for i in range(0, len(later), batch):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 rec.append(from_unit_range(reconstruct(model, later[i : i + batch]).float()))
-        out[:, 1:] = torch.cat(rec).reshape(n, f - 1, *ds.frames.shape[2:])
+        out[:, 1:] = torch.cat(rec).reshape(n, f - 1, *clips.shape[2:])
         return out
 
     stamp = f"{_vae_stamp(vae_path)}:{'bf16' if bf16 else 'f32'}"
