@@ -14,7 +14,7 @@ from ardup_ref import data as D
 from ardup_ref.export import load_component
 from ardup_ref.train.common import CHECKPOINT, STOPPED_EXIT, TrainConfig, Trainer, lr_at, read_log
 from ardup_ref.train.configs import train_config
-from ardup_ref.train.diffusion import DiffusionTask, unet_config
+from ardup_ref.train.diffusion import DiffusionTask, scaled_config, unet_config
 from ardup_ref.train.export_all import export_all
 from ardup_ref.train.idm import FRAME_CHANNELS, IDMTask
 from ardup_ref.train.run import save_atomic
@@ -66,7 +66,17 @@ def tasks():
         "active_region": DiffusionTask("active_region", psi, z[:, :1], [z[:, 0]], text),
         "planner": DiffusionTask("planner", phi, z[:, 1:], [z[:, 3], z[:, 0]], text),
         "planner_no_ar": DiffusionTask("planner_no_ar", phi_no, z[:, 1:], [z[:, 0]], text),
+        "active_region_tokens": DiffusionTask("active_region", scaled_config(psi, {"text_ctx_dim": 384}), z[:, :1],
+                                              [z[:, 0]], text, tokens=token_table(n)),
     }
+
+
+def token_table(n, rows=3, width=5):
+    """Token states of `rows` made-up instructions (row k has 2 + k real tokens) and each clip's row."""
+    g = torch.Generator().manual_seed(4)
+    mask = (torch.arange(width)[None] < torch.arange(2, 2 + rows)[:, None]).long()
+    states = torch.randn(rows, width, 384, generator=g) * mask[..., None]
+    return states, mask, torch.arange(n) % rows
 
 
 def fixed_loss(task, model, seed=123, size=16):
@@ -81,7 +91,8 @@ def cfg(**kw):
     return TrainConfig(**base)
 
 
-@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"])
+@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar",
+                                  "active_region_tokens"])
 def test_a_few_steps_reduce_the_loss(tmp_path, name):
     task = tasks()[name]
     tr = Trainer(task, cfg(steps=40 if name != "planner" else 30), tmp_path, quiet=True)
@@ -92,6 +103,31 @@ def test_a_few_steps_reduce_the_loss(tmp_path, name):
     rows = read_log(tmp_path)
     assert rows[-1]["step"] == tr.cfg.steps and all(np.isfinite(r["loss"]) for r in rows)
     assert (tmp_path / "loss.png").stat().st_size > 1000
+
+
+def test_token_conditioning_reads_the_tokens_and_drops_them_with_the_vector():
+    task = tasks()["active_region_tokens"]
+    model = task.build().eval()
+    g = torch.Generator().manual_seed(0)
+    task.p_uncond = 0.5
+    x0, conds, text, t, a, s, noise, (tokens, mask) = task.batch(g, 64)
+    dropped = text.abs().sum(1) == 0
+    assert 0 < int(dropped.sum()) < 64
+    assert torch.all(tokens[dropped] == 0) and torch.all(tokens[~dropped].abs().sum((1, 2)) > 0)
+    assert torch.all(mask.sum(1) >= 2), "the key mask is kept when the text is dropped"
+    x_t = a * x0 + s * noise
+    from ardup_ref.unet import build_input
+
+    with torch.no_grad():
+        one = model(build_input(x_t, *conds), t, text_emb=text, text_tokens=tokens, text_mask=mask)
+        other = model(build_input(x_t, *conds), t, text_emb=text, text_tokens=tokens.flip(0), text_mask=mask.flip(0))
+    assert not torch.allclose(one, other), "the output must depend on the token states"
+    n = len(task.target)
+    with pytest.raises(ValueError, match="token states"):
+        DiffusionTask("active_region", task.cfg, task.target, task.conds, task.text)
+    with pytest.raises(ValueError, match="for 3 clips"):
+        states, m, _ = token_table(n)
+        DiffusionTask("active_region", task.cfg, task.target, task.conds, task.text, tokens=(states, m, torch.arange(3)))
 
 
 def state_equal(a: dict, b: dict) -> bool:
@@ -419,7 +455,8 @@ def test_device_auto_falls_back_to_cpu_and_bad_names_are_refused(monkeypatch):
     assert resolve_precision("auto", torch.device("cuda")) == "fp32"
 
 
-@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar"])
+@pytest.mark.parametrize("name", ["vae", "idm", "vae_decoder", "active_region", "planner", "planner_no_ar",
+                                  "active_region_tokens"])
 def test_batches_are_device_free_tensors_that_the_trainer_can_move(name):
     """Every task's batch holds only tensors (nested in tuples), drawn on the CPU; moved to
     another device (meta: shapes only) they keep their structure, so the loss can run there."""
@@ -646,6 +683,13 @@ def test_a_grown_or_interrupted_cache_computes_only_the_clips_it_lacks(tmp_path)
     # Another stamp (another VAE) recomputes everything.
     _cached(cache, SimpleNamespace(frames=frames, files=names), "t", "v", compute, chunk=8)
     assert asked == [[0, 1, 2, 3, 4]]
+    # So does other content keyed beside the frames (a clip's mask): only the changed clip.
+    masks = np.zeros((5, 4, 4), np.uint8)
+    _cached(cache, SimpleNamespace(frames=frames, files=names), "t", "v", compute, extra=masks)
+    asked[:] = []
+    masks[3, 1, 1] = 1
+    _cached(cache, SimpleNamespace(frames=frames, files=names), "t", "v", compute, extra=masks)
+    assert asked == [[3]]
 
 
 def _rank_worker(rank, world, port, name, run, steps):

@@ -52,6 +52,37 @@ def text_embeddings(instructions, cache: Path | None = None, batch: int = 64) ->
     return table[torch.tensor([pos[t] for t in instructions])]
 
 
+@torch.no_grad()
+def text_tokens(instructions, cache: Path | None = None, batch: int = 64):
+    """MiniLM's last hidden states of each distinct instruction, for the UNets' key/value prefix:
+    (states [U, S, 384] f32, key mask [U, S] int64 right-padded to the longest, index [N] int64 of
+    each instruction's row). The same states the engine's text encoder gives `plan`."""
+    from ..text import load_minilm, tokenize
+
+    uniq = sorted(set(instructions))
+    table = None
+    if cache is not None and Path(cache).exists():
+        c = torch.load(cache, weights_only=False)
+        if c.get("texts") == uniq:
+            table = (c["states"], c["mask"])
+    if table is None:
+        model, tok = load_minilm()
+        _, full = tokenize(tok, uniq)
+        width = full.shape[1]
+        states = torch.zeros(len(uniq), width, model.cfg.hidden_size)
+        mask = torch.zeros(len(uniq), width, dtype=torch.long)
+        for i in range(0, len(uniq), batch):
+            ids, m = tokenize(tok, uniq[i : i + batch])
+            states[i : i + batch, : ids.shape[1]] = model(ids, m)["hidden"].float() * m[..., None]
+            mask[i : i + batch, : ids.shape[1]] = m
+        table = (states, mask)
+        if cache is not None:
+            Path(cache).parent.mkdir(parents=True, exist_ok=True)
+            atomic_torch_save({"texts": uniq, "states": states, "mask": mask}, Path(cache))
+    pos = {t: i for i, t in enumerate(uniq)}
+    return table[0], table[1], torch.tensor([pos[t] for t in instructions], dtype=torch.long)
+
+
 def load_vae(vae_path: Path):
     from ..export import load_component
 
@@ -61,19 +92,24 @@ def load_vae(vae_path: Path):
     return model
 
 
-def _clip_keys(ds: Dataset) -> list:
-    """One key per clip: its file name and a CRC of its frames, so that a cached row is reused
-    only for the very clip it was computed from, whatever folder or order it comes in."""
-    return [f"{Path(f).name}:{zlib.crc32(np.ascontiguousarray(ds.frames[i]).data):08x}"
+def _clip_keys(ds: Dataset, extra: np.ndarray | None = None) -> list:
+    """One key per clip: its file name and a CRC of its frames (and of its row of `extra`, such
+    as its mask), so that a cached row is reused only for the very clip it was computed from,
+    whatever folder or order it comes in."""
+    def crc(a) -> str:
+        return f"{zlib.crc32(np.ascontiguousarray(a).data):08x}"
+
+    return [f"{Path(f).name}:{crc(ds.frames[i])}" + ("" if extra is None else f":{crc(extra[i])}")
             for i, f in enumerate(ds.files)]
 
 
-def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute, chunk: int = 4096) -> torch.Tensor:
+def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute, chunk: int = 4096,
+            extra: np.ndarray | None = None) -> torch.Tensor:
     """Row i of the result is `compute(idx)`'s row for clip i, where `compute` maps an index array
     of clips to their rows. Clips the cache already holds (same key, same stamp) are not
     recomputed, so a grown dataset costs only its new clips; the rest are computed `chunk` clips
     at a time and the cache is rewritten after each chunk, so an interrupted run resumes there."""
-    keys = _clip_keys(ds)
+    keys = _clip_keys(ds, extra)
     known, rows = {}, None
     if cache is not None and Path(cache).exists():
         c = torch.load(cache, weights_only=False)
@@ -106,8 +142,9 @@ def _cached(cache: Path | None, ds: Dataset, stamp: str, key: str, compute, chun
     return out
 
 
-def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None) -> torch.Tensor:
-    """Scaled posterior-mean latents of every frame: [N, 7, C, h, w]."""
+def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None, first_only: bool = False) -> torch.Tensor:
+    """Scaled posterior-mean latents of every frame: [N, 7, C, h, w]; `first_only`: of x0 alone,
+    [N, 1, C, h, w] (all psi reads, a seventh of the encoding)."""
     from .vae import encode_frames
 
     model = None
@@ -115,12 +152,12 @@ def frame_latents(ds: Dataset, vae_path: Path, cache: Path | None = None) -> tor
     def compute(idx):
         nonlocal model
         model = model or load_vae(vae_path)
-        clips = ds.frames[idx]
+        clips = ds.frames[idx][:, :1] if first_only else ds.frames[idx]
         n, f = clips.shape[:2]
         z = encode_frames(model, clips.reshape(n * f, *clips.shape[2:]))
         return z.reshape(n, f, *z.shape[1:])
 
-    return _cached(cache, ds, _vae_stamp(vae_path), "z", compute)
+    return _cached(cache, ds, _vae_stamp(vae_path) + (":x0" if first_only else ""), "z", compute)
 
 
 @torch.no_grad()
@@ -152,10 +189,24 @@ def roundtrip_frames(ds: Dataset, vae_path: Path, cache: Path | None = None, bf1
     return _cached(cache, ds, stamp, "frames", compute)
 
 
-def active_latents(ds: Dataset, idx: np.ndarray, vae_path: Path) -> torch.Tensor:
-    """Latents of o = x0 * M + white * (1 - M) from the pseudo masks of clips `idx`: [len, C, h, w]."""
+def active_latents(ds: Dataset, idx: np.ndarray, vae_path: Path, masks: str = "pseudo",
+                   cache: Path | None = None) -> torch.Tensor:
+    """Latents of o = x0 * M + white * (1 - M) of clips `idx`: [len, C, h, w]. M: the pseudo
+    masks (`ardup-gpu label`), or with masks="simulator" the ground truth (the paper's
+    supervised active regions). Cached per clip and mask, like the frame latents."""
+    from types import SimpleNamespace
+
     from .vae import encode_frames
 
-    model = load_vae(vae_path)
-    o = active_images(ds.frames[idx, 0], ds.pseudo_masks[idx])
-    return encode_frames(model, o)
+    if masks not in ("pseudo", "simulator"):
+        raise ValueError(f"masks {masks!r}: expected 'pseudo' or 'simulator'")
+    m = (ds.pseudo_masks if masks == "pseudo" else ds.gt_masks)[idx]
+    sub = SimpleNamespace(frames=ds.frames[idx, :1], files=[ds.files[i] for i in idx])
+    model = None
+
+    def compute(rows):
+        nonlocal model
+        model = model or load_vae(vae_path)
+        return encode_frames(model, active_images(sub.frames[rows, 0], m[rows]))
+
+    return _cached(cache, sub, _vae_stamp(vae_path), "o", compute, extra=m)

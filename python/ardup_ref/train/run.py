@@ -255,22 +255,34 @@ def run_idm(args) -> int:
 
 def run_diffusion(args) -> int:
     from .diffusion import DiffusionTask, scaled_config, unet_config
-    from .prep import active_latents, text_embeddings
+    from .prep import active_latents, text_embeddings, text_tokens
+
+    from .prep import frame_latents
 
     cfg = _cfg(args)
     ds = _need_data(args)
-    z = _latents(args, ds)
-    train, _ = D.split_indices(ds.instances)
     name = args.model
+    if name == "active_region":  # psi reads x0 only
+        z = frame_latents(ds, _vae_path(args), _runs_root(args) / "latents" / "first_frames.pt", first_only=True)
+    else:
+        z = _latents(args, ds)
+    train, _ = D.split_indices(ds.instances)
     use_o = name in ("active_region", "planner")
     clips = cfg.extra.get("clips", "labelled")
+    # o from the pseudo labels (label-free ARDuP) or the simulator's masks (the paper's
+    # supervised row); with simulator masks every clip has a label.
+    masks = cfg.extra.get("masks", "pseudo")
+    if masks not in ("pseudo", "simulator"):
+        raise ValueError(f"{name}: `masks` must be 'pseudo' or 'simulator', got {masks!r}")
     if clips == "labelled":
         # The planner without o sees the same clips as the one with o (a fair ablation).
-        train = train[ds.has_label[train]]
+        if masks == "pseudo":
+            train = train[ds.has_label[train]]
+        label = ds.pseudo_masks if masks == "pseudo" else ds.gt_masks
         # `ardup-gpu label` writes an empty mask where it finds no moving region (about 15 % of
         # clips here); o would be an all-white image, a label failure rather than a target.
         min_px = int(cfg.extra.get("min_mask_pixels", 1))
-        pixels = ds.pseudo_masks[train].reshape(len(train), -1).sum(1)
+        pixels = label[train].reshape(len(train), -1).sum(1)
         print(f"{name}: {int((pixels < min_px).sum())} of {len(train)} labelled clips have masks under {min_px} px: left out", flush=True)
         train = train[pixels >= min_px]
         if len(train) == 0:
@@ -280,18 +292,25 @@ def run_diffusion(args) -> int:
     text = text_embeddings(ds.instructions, _runs_root(args) / "latents" / "text.pt")[train]
     z0 = z[train, 0]
     conds = []
+    o_cache = _runs_root(args) / "latents" / f"active_{masks}.pt"
     if name == "active_region":
-        target = active_latents(ds, train, _vae_path(args))[:, None]
+        target = active_latents(ds, train, _vae_path(args), masks, o_cache)[:, None]
         conds = [z0]
     else:
         target = z[train, 1:]
         if use_o:
-            conds = [active_latents(ds, train, _vae_path(args)), z0]
+            conds = [active_latents(ds, train, _vae_path(args), masks, o_cache), z0]
         else:
             conds = [z0]
     ucfg = scaled_config(unet_config(name, tiny=args.tiny, latent_hw=z.shape[-2:]), cfg.extra.get("unet"))
+    tokens = None
+    if ucfg.text_ctx_dim:
+        states, key_mask, row = text_tokens(ds.instructions, _runs_root(args) / "latents" / "text_tokens.pt")
+        tokens = (states, key_mask, row[torch.as_tensor(train)])
     task = DiffusionTask(name, ucfg, target, conds, text, p_uncond=float(cfg.extra.get("p_uncond", 0.1)),
-                         summary={"clips": int(len(train)), "clip_set": clips, "dataset": dataset_label(args.data)})
+                         summary={"clips": int(len(train)), "clip_set": clips, "masks": masks,
+                                  "dataset": dataset_label(args.data)},
+                         tokens=tokens)
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
