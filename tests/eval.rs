@@ -903,3 +903,72 @@ fn the_batch_is_capped_at_the_episodes() {
         serde_json::from_str(std::fs::read_to_string(&journal).unwrap().trim()).unwrap();
     assert_eq!(line["settings"]["batch"], 1);
 }
+
+/// UNets trained with token conditioning (`text_ctx_dim`) read the instruction's token states
+/// in both planners, padded to the engine's slots; an instruction longer than the slots is an
+/// error naming the limit for them, and no matter for UNets that read the sentence vector only.
+#[test]
+fn token_conditioned_unets_read_the_instruction_in_both_planners() {
+    use ardup_gpu::pipeline::batch::{BatchPlanner, RegionSource};
+    use ardup_gpu::pipeline::{models, plan, TEXT_TOKEN_SLOTS};
+    let root = scratch("tokens");
+    let w = text_only_weights(&root);
+    let mut defaults = DefaultConfigs::tiny();
+    defaults.active_region.text_ctx_dim = 384;
+    defaults.planner.text_ctx_dim = 384;
+    let (m, _) = models::load(common::gpu(), &w, &defaults).unwrap();
+    let opts = PlanOptions {
+        steps: 2,
+        guidance: 1.0,
+        ..PlanOptions::default()
+    };
+    let s = m.image_size;
+    let scene = sim_scene(TEST_SUITE[0], 3, s, 9);
+    let mut other = scene.clone();
+    other.instruction = "put the blue blocks in a yellow bowl".into();
+    let mut bp = BatchPlanner::new(
+        common::gpu(),
+        &m,
+        &m.planner,
+        "planner",
+        RegionSource::Predict,
+        &opts,
+        2,
+    )
+    .unwrap();
+    let both = bp.plan(&[scene.clone(), other.clone()]).unwrap();
+    assert!(both
+        .iter()
+        .all(|p| p.latents.data.iter().all(|v| v.is_finite())));
+    assert_ne!(
+        both[0].latents.data, both[1].latents.data,
+        "the instruction changes the plan"
+    );
+    let alone = bp.plan(std::slice::from_ref(&other)).unwrap();
+    assert_eq!(alone[0].latents.data, both[1].latents.data);
+    let x0 = ardup_gpu::pipeline::image_to_tensor(s, s, &scene.x0).unwrap();
+    let single = plan(
+        common::gpu(),
+        &m,
+        &x0,
+        &scene.instruction,
+        &opts,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(single.latents.data.iter().all(|v| v.is_finite()));
+
+    let long = format!(
+        "put the {} block in a red bowl",
+        "very ".repeat(TEXT_TOKEN_SLOTS)
+    );
+    let err = plan(common::gpu(), &m, &x0, &long, &opts, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("at most 32") && err.contains("active-region weights"),
+        "{err}"
+    );
+    let (pooled, _) = models::load(common::gpu(), &w, &DefaultConfigs::tiny()).unwrap();
+    assert!(plan(common::gpu(), &pooled, &x0, &long, &opts, &mut |_, _| {}).is_ok());
+}

@@ -39,16 +39,21 @@ def decoded_white(vae, size: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def sample_regions(psi, vae, x0_u8: np.ndarray, text: torch.Tensor, steps: int, seed: int):
+def sample_regions(psi, vae, x0_u8: np.ndarray, text: torch.Tensor, steps: int, seed: int, tokens=None):
     """psi's DDIM sample (eta 0, no guidance, as `plan` runs it) of o for each first frame and
     sentence embedding -> (latents [N, C, h, w], decoded images [N, S, S, 3] in [0, 1]). The
-    starting noise comes from one generator seeded with `seed`: the same for the same N."""
+    starting noise comes from one generator seeded with `seed`: the same for the same N.
+    `tokens` (states [N, S, E], key mask [N, S]) for a psi with token conditioning."""
     cfg = psi.cfg
     z0 = vae.encode(D.to_unit_range(x0_u8)).float()
     g = torch.Generator().manual_seed(seed)
     x_T = torch.randn(len(z0), 1, cfg.out_channels, *z0.shape[-2:], generator=g)
     sched = make_schedule(cfg.schedule, cfg.timesteps)
-    o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text), sched, cfg.objective, x_T, steps)
+    if cfg.text_ctx_dim and tokens is None:
+        raise ValueError(f"psi has text_ctx_dim {cfg.text_ctx_dim}: it needs the instructions' token states")
+    states, mask = tokens if cfg.text_ctx_dim else (None, None)
+    o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text, text_tokens=states, text_mask=mask),
+                        sched, cfg.objective, x_T, steps)
     return o_lat[:, 0], decode(vae, o_lat[:, 0])
 
 

@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ardup_ref import data as D  # noqa: E402
 from ardup_ref.export import load_component  # noqa: E402
 from ardup_ref.regions import decoded_white, iou, region_mask, sample_regions  # noqa: E402
-from ardup_ref.train.prep import text_embeddings  # noqa: E402
+from ardup_ref.train.prep import text_embeddings, text_tokens  # noqa: E402
 
 
 def twins(task: D.Dataset, alt: D.Dataset) -> list:
@@ -53,6 +53,11 @@ def twins(task: D.Dataset, alt: D.Dataset) -> list:
     if not pairs:
         raise D.DataError(f"{alt.root}: no first episode shares a name with {task.root}")
     return pairs
+
+
+def instruction_tokens(texts):
+    states, mask, row = text_tokens(texts)
+    return states[row], mask[row]
 
 
 def scores(pred_a, pred_b, mask_a, mask_b, emb_a, emb_b) -> dict:
@@ -96,8 +101,9 @@ def main() -> int:
     with torch.no_grad():
         emb_t = text_embeddings([task.instructions[i] for i in ti]).float()
         emb_a = text_embeddings([alt.instructions[j] for j in ai]).float()
-        _, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed)
-        _, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed)
+        tok_t, tok_a = instruction_tokens([task.instructions[i] for i in ti]), instruction_tokens([alt.instructions[j] for j in ai])
+        _, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed, tok_t)
+        _, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed, tok_a)
     white = decoded_white(vae, task.size)
     pred_t, pred_a = region_mask(o_t, white, args.thresh), region_mask(o_a, white, args.thresh)
     mask_t, mask_a = task.gt_masks[ti] != 0, alt.gt_masks[ai] != 0

@@ -69,6 +69,14 @@ impl<'a> UNetDenoiser<'a> {
         cond: UNetCond,
         uncond: Option<Uncond>,
     ) -> Result<Self> {
+        if unet.cfg.text_ctx_dim > 0 && cond.text_tokens.is_none() {
+            // Without them the attention blocks would silently skip the text prefix the
+            // weights were trained with.
+            return Err(Error::Invalid(format!(
+                "a UNet with text_ctx_dim {} needs the instruction's token states",
+                unet.cfg.text_ctx_dim
+            )));
+        }
         let guided = uncond.is_some();
         let n = if guided { 2 * batch } else { batch };
         let ones = g.constant(

@@ -17,7 +17,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
 use super::models::{Models, HORIZON};
-use super::{image_to_tensor, sampler_for, text_vector, PlanOptions};
+use super::{
+    image_to_tensor, sampler_for, text_condition, PlanOptions, TextCondition, TEXT_TOKEN_SLOTS,
+};
 use crate::diffusion::sampler::Noise;
 use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
@@ -148,17 +150,21 @@ pub struct ScenePlan {
 }
 
 /// A compiled DDIM loop at a fixed batch: inputs `x_T`, `x_cond` (if any), `text`.
-struct SamplerGraph {
+struct SamplerGraph<'m> {
     exe: Executable,
     /// Elements of one clip's x_T.
     clip_numel: usize,
     has_cond: bool,
+    unet: &'m UNet,
+    /// The weights' name in errors.
+    what: String,
 }
 
-impl SamplerGraph {
+impl<'m> SamplerGraph<'m> {
     fn build(
         gpu: &Gpu,
-        unet: &UNet,
+        unet: &'m UNet,
+        what: &str,
         opts: &PlanOptions,
         batch: usize,
         latent_hw: [usize; 2],
@@ -178,10 +184,25 @@ impl SamplerGraph {
             "text",
             TensorDesc::new(vec![batch, unet.cfg.text_emb_dim], dtype),
         );
+        let e = unet.cfg.text_ctx_dim;
+        let reads_tokens = e > 0;
+        let text_tokens = reads_tokens.then(|| {
+            g.input(
+                "text_tokens",
+                TensorDesc::new(vec![batch, TEXT_TOKEN_SLOTS, e], dtype),
+            )
+        });
+        let text_mask = reads_tokens.then(|| {
+            g.input(
+                "text_mask",
+                TensorDesc::new(vec![batch, TEXT_TOKEN_SLOTS], dtype),
+            )
+        });
         let cond = UNetCond {
             x_cond,
             text_emb: Some(text),
-            ..UNetCond::default()
+            text_tokens,
+            text_mask,
         };
         let uncond = sampler.guided().then_some(Uncond::Zero);
         let model = UNetDenoiser::new(gpu, unet, &mut g, batch, cond, uncond)?;
@@ -195,6 +216,8 @@ impl SamplerGraph {
             exe: g.compile(gpu)?,
             clip_numel,
             has_cond: x_cond.is_some(),
+            unet,
+            what: what.to_string(),
         })
     }
 
@@ -212,7 +235,7 @@ impl SamplerGraph {
         &self,
         gpu: &Gpu,
         x_cond: Option<&HostTensor>,
-        text: &HostTensor,
+        text: &TextCondition,
         seeds: &[u64],
     ) -> Result<HostTensor> {
         if let (true, Some(c)) = (self.has_cond, x_cond) {
@@ -220,7 +243,11 @@ impl SamplerGraph {
         } else if self.has_cond {
             return Err(Error::Invalid("sampler: missing x_cond".into()));
         }
-        self.exe.set_input(gpu, "text", text)?;
+        self.exe.set_input(gpu, "text", &text.vector)?;
+        if let Some((tokens, mask)) = text.tokens_for(self.unet, &self.what)? {
+            self.exe.set_input(gpu, "text_tokens", tokens)?;
+            self.exe.set_input(gpu, "text_mask", mask)?;
+        }
         self.exe.set_input(gpu, "x_T", &self.noise(seeds)?)?;
         self.exe.run(gpu)?;
         self.exe.output("x0")?.download(gpu)
@@ -236,11 +263,11 @@ pub struct BatchPlanner<'m> {
     planner_cond: Vec<CondInput>,
     psi_cond: Vec<CondInput>,
     encoder: Executable,
-    psi: Option<SamplerGraph>,
-    phi: SamplerGraph,
+    psi: Option<SamplerGraph<'m>>,
+    phi: SamplerGraph<'m>,
     idm: IdmStage,
     decoding: ActionDecoding,
-    text_cache: HashMap<String, Vec<f32>>,
+    text_cache: HashMap<String, TextCondition>,
     /// Wall time per stage over every plan so far (encode, text, active_region, planner, idm).
     pub stage_ms: BTreeMap<&'static str, f64>,
 }
@@ -290,6 +317,7 @@ impl<'m> BatchPlanner<'m> {
             RegionSource::Predict => Some(SamplerGraph::build(
                 gpu,
                 &models.active_region,
+                "active-region weights",
                 opts,
                 batch,
                 [side, side],
@@ -300,6 +328,7 @@ impl<'m> BatchPlanner<'m> {
         let phi = SamplerGraph::build(
             gpu,
             planner,
+            what,
             opts,
             batch,
             [side, side],
@@ -343,19 +372,20 @@ impl<'m> BatchPlanner<'m> {
         self.encoder.output(LATENT)?.download(self.gpu)
     }
 
-    /// Sentence vectors [B, D], each instruction embedded once per planner.
-    fn texts(&mut self, scenes: &[&SceneInput]) -> Result<HostTensor> {
-        let mut data = Vec::new();
+    /// The instructions' sentence vectors and token states, each embedded once per planner.
+    fn texts(&mut self, scenes: &[&SceneInput]) -> Result<TextCondition> {
         for sc in scenes {
             if !self.text_cache.contains_key(&sc.instruction) {
                 // The suite's instructions are a few words, far below any encoder's limit.
-                let (v, _) = text_vector(self.gpu, self.models, &sc.instruction)?;
-                self.text_cache.insert(sc.instruction.clone(), v.data);
+                let (v, _) = text_condition(self.gpu, self.models, &sc.instruction)?;
+                self.text_cache.insert(sc.instruction.clone(), v);
             }
-            data.extend_from_slice(&self.text_cache[&sc.instruction]);
         }
-        let d = data.len() / scenes.len();
-        HostTensor::new([scenes.len(), d], data)
+        let rows: Vec<&TextCondition> = scenes
+            .iter()
+            .map(|sc| &self.text_cache[&sc.instruction])
+            .collect();
+        TextCondition::gather(&rows)
     }
 
     /// Plans up to `batch` scenes.
@@ -404,7 +434,7 @@ impl<'m> BatchPlanner<'m> {
         &self,
         scenes: &[&SceneInput],
         z0: &HostTensor,
-        text: &HostTensor,
+        text: &TextCondition,
         seeds: &[u64],
     ) -> Result<Option<HostTensor>> {
         match self.source {

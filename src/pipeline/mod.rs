@@ -215,12 +215,12 @@ pub fn plan(
     progress("encode", 0);
 
     let t = Instant::now();
-    let (text, warnings) = text_vector(gpu, models, instruction)?;
+    let (text, warnings) = text_condition(gpu, models, instruction)?;
     stages.push(stage("text", t, 0, 0));
     progress("text", 0);
 
     let z0k = repeat_batch(&z0, k)?;
-    let textk = repeat_batch(&text, k)?;
+    let textk = TextCondition::gather(&vec![&text; k])?;
 
     let t = Instant::now();
     let psi_cond = batch::cond_channels(&models.active_region.cfg, "active-region weights")?;
@@ -232,6 +232,7 @@ pub fn plan(
         psi_x_cond.as_ref(),
         &textk,
         mix_seed(opts.seed, 1),
+        "active-region weights",
     )?;
     o.ensure_finite(|| "plan, active-region stage: psi's sampled region latent".into())?;
     stages.push(sampling_stage("active_region", t, timing));
@@ -249,6 +250,7 @@ pub fn plan(
         cond.as_ref(),
         &textk,
         mix_seed(opts.seed, 2),
+        "planner weights",
     )?;
     latents.ensure_finite(|| "plan, planner stage: phi's planned latents".into())?;
     stages.push(sampling_stage("planner", t, timing));
@@ -352,19 +354,117 @@ fn run_vae(gpu: &Gpu, models: &Models, half: Half, x: &HostTensor) -> Result<(Ho
     Ok((out, exe.memory().peak_bytes()))
 }
 
-/// The instruction's sentence vector, and the tokenizer's warnings (a cut instruction).
-fn text_vector(gpu: &Gpu, models: &Models, instruction: &str) -> Result<(HostTensor, Vec<String>)> {
+/// Token slots of the UNets' text key/value prefix: token states are padded to this many (the
+/// key mask removes the padding exactly), so graphs compiled once take any instruction up to
+/// it; the suite's instructions have 10-16 tokens.
+pub const TEXT_TOKEN_SLOTS: usize = 32;
+
+/// An instruction as the UNets read it.
+#[derive(Debug, Clone)]
+pub struct TextCondition {
+    /// Sentence vectors [B, D].
+    pub vector: HostTensor,
+    /// Token states [B, TEXT_TOKEN_SLOTS, E] and key mask [B, TEXT_TOKEN_SLOTS] (1 = a real
+    /// token), for UNets with `text_ctx_dim`; None when an instruction has more tokens than
+    /// the slots (an error only for such a UNet).
+    pub tokens: Option<(HostTensor, HostTensor)>,
+    /// The longest instruction's token count.
+    pub token_count: usize,
+}
+
+impl TextCondition {
+    /// Rows `rows` of `parts` (one row each) stacked: [rows.len(), ...].
+    pub fn gather(parts: &[&TextCondition]) -> Result<TextCondition> {
+        let stack = |ts: Vec<&HostTensor>| -> Result<HostTensor> {
+            let mut shape = ts[0].shape.clone();
+            shape[0] = ts.iter().map(|t| t.shape[0]).sum();
+            HostTensor::new(
+                shape,
+                ts.iter().flat_map(|t| t.data.iter().copied()).collect(),
+            )
+        };
+        let tokens = match parts
+            .iter()
+            .map(|p| p.tokens.as_ref())
+            .collect::<Option<Vec<_>>>()
+        {
+            Some(ts) => Some((
+                stack(ts.iter().map(|t| &t.0).collect())?,
+                stack(ts.iter().map(|t| &t.1).collect())?,
+            )),
+            None => None,
+        };
+        Ok(TextCondition {
+            vector: stack(parts.iter().map(|p| &p.vector).collect())?,
+            tokens,
+            token_count: parts.iter().map(|p| p.token_count).max().unwrap_or(0),
+        })
+    }
+
+    /// The token states and mask for `unet`, or None when it reads no tokens.
+    fn tokens_for(&self, unet: &UNet, what: &str) -> Result<Option<&(HostTensor, HostTensor)>> {
+        if unet.cfg.text_ctx_dim == 0 {
+            return Ok(None);
+        }
+        let t = self.tokens.as_ref().ok_or_else(|| {
+            Error::Invalid(format!(
+                "{what} reads the instruction's tokens (text_ctx_dim {}), at most {TEXT_TOKEN_SLOTS}; \
+                 the instruction has {}",
+                unet.cfg.text_ctx_dim, self.token_count
+            ))
+        })?;
+        let e = t.0.shape[2];
+        if e != unet.cfg.text_ctx_dim {
+            return Err(Error::shape(
+                what,
+                format!(
+                    "text_ctx_dim {} does not match the text encoder's token width {e}",
+                    unet.cfg.text_ctx_dim
+                ),
+            ));
+        }
+        Ok(Some(t))
+    }
+}
+
+/// The instruction's sentence vector and token states, and the tokenizer's warnings (a cut
+/// instruction).
+fn text_condition(
+    gpu: &Gpu,
+    models: &Models,
+    instruction: &str,
+) -> Result<(TextCondition, Vec<String>)> {
     let batch = models.tokenizer.encode_batch(&[instruction])?;
     let emb = models.text.embed(gpu, &batch)?;
-    let pooled = emb
+    let vector = emb
         .pooled
         .ok_or_else(|| Error::Invalid("the text encoder gives no sentence vector".into()))?;
+    let count = batch.lengths[0];
+    let tokens = match emb.hidden {
+        Some(h) if count <= TEXT_TOKEN_SLOTS => {
+            let (l, e) = (h.shape[1], h.shape[2]);
+            let mut states = HostTensor::zeros([1, TEXT_TOKEN_SLOTS, e]);
+            states.data[..count * e].copy_from_slice(&h.data[..count * e]);
+            let mask =
+                HostTensor::from_fn([1, TEXT_TOKEN_SLOTS], |i| f32::from(u8::from(i < count)));
+            debug_assert!(count <= l);
+            Some((states, mask))
+        }
+        _ => None,
+    };
     let warnings = batch
         .warnings
         .iter()
         .map(|w| format!("WARNING: instruction {w}"))
         .collect();
-    Ok((pooled, warnings))
+    Ok((
+        TextCondition {
+            vector,
+            tokens,
+            token_count: count,
+        },
+        warnings,
+    ))
 }
 
 /// [1, ...] -> [k, ...].
@@ -403,12 +503,14 @@ fn sample(
     unet: &UNet,
     opts: &PlanOptions,
     x_cond: Option<&HostTensor>,
-    text: &HostTensor,
+    text: &TextCondition,
     seed: u64,
+    what: &str,
 ) -> Result<(HostTensor, SampleTiming)> {
     let sampler = sampler_for(unet, opts)?;
     let dtype = unet.dtype;
-    let k = text.shape[0];
+    let k = text.vector.shape[0];
+    let tokens = text.tokens_for(unet, what)?;
     // A plan always conditions on x0, so x_cond gives the latent size.
     let (h, w) = match x_cond {
         Some(c) if c.shape.len() == 4 => (c.shape[2], c.shape[3]),
@@ -428,11 +530,19 @@ fn sample(
         let c = x_cond
             .map(|c| Ok::<_, Error>(g.constant("x_cond", Tensor::upload(gpu, c, dtype)?)))
             .transpose()?;
-        let e = g.constant("text", Tensor::upload(gpu, text, dtype)?);
+        let e = g.constant("text", Tensor::upload(gpu, &text.vector, dtype)?);
+        let (text_tokens, text_mask) = match tokens {
+            Some((t, m)) => (
+                Some(g.constant("text_tokens", Tensor::upload(gpu, t, dtype)?)),
+                Some(g.constant("text_mask", Tensor::upload(gpu, m, dtype)?)),
+            ),
+            None => (None, None),
+        };
         let cond = UNetCond {
             x_cond: c,
             text_emb: Some(e),
-            ..UNetCond::default()
+            text_tokens,
+            text_mask,
         };
         let model = UNetDenoiser::new(gpu, unet, g, k, cond, uncond)?;
         Ok(Box::new(model) as Box<dyn Denoiser + '_>)
