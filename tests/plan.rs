@@ -613,3 +613,64 @@ fn a_signalled_plan_removes_its_temp_folder() {
     assert!(!tmp.exists() && !out.exists());
     assert_no_temp(&root);
 }
+
+/// `idm` with an IDM that reads frames decodes the latents through `--vae` (here the tiny VAE
+/// fixture, 4x4 latents to 16 px frames), with `--x0`'s image as the first frame when given.
+#[test]
+fn idm_decodes_latents_for_an_idm_that_reads_frames() {
+    let root = scratch("frame-idm-cli");
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let (idm, vae) = (
+        fx.join("idm_frames/weights.safetensors"),
+        fx.join("vae/weights.safetensors"),
+    );
+    let clip = root.join("clip.safetensors");
+    write_latent_file(&clip, &[("latents", vec![3, 4, 4, 4])]);
+    let (x0a, x0b) = (root.join("a.png"), root.join("b.png"));
+    write_png(&x0a, 16, 1);
+    write_png(&x0b, 16, 2);
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "idm",
+            clip.to_str().unwrap(),
+            "--weights",
+            idm.to_str().unwrap(),
+            "--vae",
+            vae.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        let out = cli(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["actions"].as_array().unwrap().clone()
+    };
+    let decoded = run(&[]);
+    assert_eq!(decoded.len(), 2);
+    let (a, b) = (
+        run(&["--x0", x0a.to_str().unwrap()]),
+        run(&["--x0", x0b.to_str().unwrap()]),
+    );
+    assert_ne!(a[0], b[0], "the first pair reads x0's image");
+    assert_ne!(a[0], decoded[0]);
+    assert_eq!(run(&["--x0", x0a.to_str().unwrap()]), a, "repeatable");
+    write_png(&x0a, 20, 1);
+    let err = cli(&[
+        "idm",
+        clip.to_str().unwrap(),
+        "--weights",
+        idm.to_str().unwrap(),
+        "--vae",
+        vae.to_str().unwrap(),
+        "--x0",
+        x0a.to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success() && text.contains("x0 is 20x20, the decoded frames 16x16"),
+        "{text}"
+    );
+}

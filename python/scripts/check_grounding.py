@@ -68,6 +68,8 @@ def scores(pred_a, pred_b, mask_a, mask_b, emb_a, emb_b) -> dict:
     return {
         "pairs": int(len(own_a)),
         "instructed_iou_mean": float(own.mean()),
+        "task_instruction_iou_mean": float(own_a.mean()),
+        "alternative_iou_mean": float(own_b.mean()),
         "instructed_iou_ge_0_5": float((own >= 0.5).mean()),
         "follows_text": float(follows.mean()),
         "pair_region_iou_mean": float(iou(pred_a, pred_b).mean()),

@@ -8,12 +8,18 @@
 //! The output is T-1 actions in dataset units (denormalised with the weights' statistics):
 //! `{"action_names": [...], "actions": [[...], ...]}`, action i taking frame i to frame i+1
 //! (`--actions pick-place`: the six actions of the primitive read from them).
+//!
+//! An IDM that reads frames (config `input` "frames") gets the latents as `--vae` decodes them,
+//! rounded to 8-bit levels, as in a plan; the first frame is `--x0`'s image when given (a plan
+//! reads the observed x0), else its latent decoded too.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ardup_gpu::models::idm::{latent_pairs, ActionDecoding, LatentIdm, ToolPose};
+use ardup_gpu::models::idm::{latent_pairs, ActionDecoding, IdmInput, LatentIdm, ToolPose};
+use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::weights::WeightFile;
+use ardup_gpu::pipeline::batch::round_to_image_levels;
 use ardup_gpu::tensor::{DType, HostTensor};
 
 use super::gpu_args::GpuArgs;
@@ -40,6 +46,13 @@ pub struct IdmArgs {
     /// pick-and-place primitive read from a clip of seven latents, as `plan` and `eval` run it).
     #[arg(long, value_parser = super::actions::parse, default_value = "frames")]
     pub actions: ActionDecoding,
+    /// The VAE that decodes the latents for an IDM that reads frames (unused otherwise).
+    #[arg(long, default_value = "weights/vae.safetensors")]
+    pub vae: PathBuf,
+    /// The observed first frame (an image file of the VAE's size) for an IDM that reads
+    /// frames; without it the first latent is decoded like the others.
+    #[arg(long)]
+    pub x0: Option<PathBuf>,
     /// For a plan's latents.safetensors: which sample's frames (0-based).
     #[arg(long, default_value_t = 0, allow_negative_numbers = true,
           value_parser = super::bounds::count(0, super::bounds::MAX_SAMPLES - 1))]
@@ -54,7 +67,10 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
         .with_context(|| format!("loading IDM weights {}", args.weights.display()))?;
     // The IDM is small; f16 storage buys nothing and costs accuracy.
     let idm = LatentIdm::load(&gpu, &weights, DType::F32)?;
-    let latents = read_latents(&args.latents, args.sample)?;
+    let mut latents = read_latents(&args.latents, args.sample)?;
+    if idm.config.input == IdmInput::Frames {
+        latents = frames_of(&gpu, &args, &latents)?;
+    }
     let c = idm.config.latent_channels;
     if latents.shape[1] != c {
         anyhow::bail!(
@@ -84,6 +100,45 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())
+}
+
+/// Latents [T, L, h, w] -> frames [T, 3, S, S] in [-1, 1] at 8-bit levels, the first one
+/// `--x0`'s image when given.
+fn frames_of(
+    gpu: &ardup_gpu::gpu::Gpu,
+    args: &IdmArgs,
+    latents: &HostTensor,
+) -> anyhow::Result<HostTensor> {
+    let vae = Vae::open(&args.vae, VaeOptions::default()).with_context(|| {
+        format!(
+            "loading the VAE {} that decodes the latents for the frame-reading IDM {}",
+            args.vae.display(),
+            args.weights.display()
+        )
+    })?;
+    let mut frames = vae
+        .decode(gpu, latents)
+        .with_context(|| format!("decoding the latents of {}", args.latents.display()))?;
+    round_to_image_levels(&mut frames.data);
+    if let Some(path) = &args.x0 {
+        let [_, _, s, _] = frames.shape[..] else {
+            anyhow::bail!("decoded frames {:?}", frames.shape);
+        };
+        let img = image::open(path)
+            .with_context(|| format!("reading x0 {}", path.display()))?
+            .to_rgb8();
+        if (img.width() as usize, img.height() as usize) != (s, s) {
+            anyhow::bail!(
+                "{}: x0 is {}x{}, the decoded frames {s}x{s}",
+                path.display(),
+                img.width(),
+                img.height()
+            );
+        }
+        let x0 = ardup_gpu::pipeline::image_to_tensor(s, s, img.as_raw())?;
+        frames.data[..x0.numel()].copy_from_slice(&x0.data);
+    }
+    Ok(frames)
 }
 
 /// The clip [T, C, H, W] in a latent file of any of the three kinds (see the module doc).
