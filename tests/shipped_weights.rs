@@ -9,10 +9,11 @@ use std::path::{Path, PathBuf};
 
 use ardup_gpu::eval::episodes::{run_episodes, EpisodeSpec};
 use ardup_gpu::eval::{self, EvalRequest, Row, Variant};
-use ardup_gpu::models::idm::{IdmConfig, LatentIdm, SuctionOutput};
+use ardup_gpu::models::idm::{IdmConfig, IdmInput, LatentIdm, SuctionOutput};
 use ardup_gpu::models::unet::UNet;
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
+use ardup_gpu::pipeline::batch::round_to_image_levels;
 use ardup_gpu::pipeline::models::DefaultConfigs;
 use ardup_gpu::pipeline::models::{
     ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE, VAE_FILE,
@@ -107,7 +108,11 @@ fn shipped_idm_is_f16_with_its_training_metadata() {
     assert_eq!(m.component.as_deref(), Some("idm"));
     assert_eq!(m.dtype.as_deref(), Some("f16"));
     let cfg = IdmConfig::from_weights(&w).unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(cfg.latent_size, [SIZE / 4, SIZE / 4]);
+    let side = match cfg.input {
+        IdmInput::Latents => SIZE / 4,
+        IdmInput::Frames => SIZE,
+    };
+    assert_eq!(cfg.latent_size, [side, side]);
     // Pose statistics come from the training set: a real std per dimension, not a placeholder.
     // A suction logit is not normalised (its mean 0, std 1 leave it as the network gives it).
     assert_eq!(cfg.suction, SuctionOutput::Logit);
@@ -121,7 +126,8 @@ fn shipped_idm_is_f16_with_its_training_metadata() {
 }
 
 /// The shipped IDM on oracle demonstrations of the held-out test tasks (every pick-and-place of
-/// one instance per task), frames encoded by the shipped VAE: mean |IDM action - oracle action|
+/// one instance per task), frames encoded by the shipped VAE (and for an IDM that reads frames,
+/// decoded again at 8-bit levels after x0, as a plan gives them): mean |IDM action - oracle action|
 /// / dataset std per task, where executing its actions from the start puts the tool tip at the
 /// grasp and the release, and its suction at those two events.
 #[test]
@@ -146,7 +152,13 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
                 .iter()
                 .flat_map(|x| vae.encode(gpu(), x).unwrap().data)
                 .collect();
-            let z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
+            let mut z = HostTensor::new([frames.len(), 4, SIZE / 4, SIZE / 4], latents).unwrap();
+            if idm.config.input == IdmInput::Frames {
+                let mut seen = vae.decode(gpu(), &z).unwrap();
+                round_to_image_levels(&mut seen.data);
+                seen.data[..frames[0].numel()].copy_from_slice(&frames[0].data);
+                z = seen;
+            }
             let pred = idm
                 .plan_actions(gpu(), &z, &HOME_POSE)
                 .unwrap_or_else(|e| panic!("{e}"));
