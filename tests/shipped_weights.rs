@@ -271,6 +271,32 @@ fn shipped_unets_match_pytorch_on_their_run_weights() {
     }
 }
 
+/// The shipped IDM (f16 file, f32 arithmetic as `plan` runs it) against PyTorch on the run's f32
+/// weights (`tests/fixtures/shipped/idm.safetensors`, `make_shipped_fixtures.py --idm`).
+#[test]
+fn shipped_idm_matches_pytorch_on_its_run_weights() {
+    let fx = "shipped/idm.safetensors";
+    if !fixture::path(fx).exists() {
+        // The latent IDM of session 13 shipped before this fixture; its parity is in
+        // weights/README (train_check_idm.py).
+        eprintln!("{fx} not made: nothing to compare");
+        return;
+    }
+    let io = Fixture::open(fx);
+    assert_eq!(io.meta["weights"], IDM_FILE, "{fx}");
+    let idm =
+        LatentIdm::open(gpu(), shipped(IDM_FILE), DType::F32).unwrap_or_else(|e| panic!("{e}"));
+    let (got, _) = idm
+        .predict(gpu(), &io.get("input.z_pair"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let want = io.get("output.action_norm");
+    let (abs, _) = errors(&got, &want);
+    let peak = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    eprintln!("{IDM_FILE}: max abs {abs:.3e} against PyTorch f32 (output peak {peak:.3})");
+    // As for the UNets: the f16 weights' rounding, 1 % of the output's peak at most.
+    assert!(abs <= 0.01 * peak, "max abs {abs:.3e}, peak {peak:.3}");
+}
+
 /// The shipped planner, given the ground-truth active region (the `gt-ar` variant of `eval`,
 /// 10 DDIM steps), plans actions nearer the oracle's than the mean action is: the whole
 /// pipeline (VAE, planner, IDM) is trained and wired. The same holds for the planner without

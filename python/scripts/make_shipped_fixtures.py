@@ -10,6 +10,10 @@ unit-variance like the scaled latents), `input.t` (an early and a late timestep)
 unit vectors, as MiniLM's normalised output is) and `output.y`. The metadata names the
 weights/ file the fixture belongs to and the sha256 of the run file it was made from, so a
 test can tell a stale fixture from a wrong engine. Runs not trained yet are skipped.
+
+`--idm RUN_FILE` also writes `idm.safetensors`: `input.z_pair` [8, 2, C, H, W] (for an IDM that
+reads frames, random images at 8-bit levels in [-1, 1]; else unit-variance latents) and
+`output.action_norm`, the network's normalised output, for the shipped weights/idm.safetensors.
 """
 
 from __future__ import annotations
@@ -55,23 +59,48 @@ def make(run_file: Path, weights_name: str, seed: int) -> tuple[dict, dict]:
     return tensors, info
 
 
+def make_idm(run_file: Path, seed: int) -> tuple[dict, dict]:
+    model, meta = load_component(run_file)
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    shape = (8, 2, cfg.latent_channels, *cfg.latent_size)
+    if getattr(cfg, "input", "latents") == "frames":
+        x = torch.randint(0, 256, shape, generator=g).float() / 127.5 - 1
+    else:
+        x = torch.randn(shape, generator=g)
+    with torch.no_grad():
+        y = model(x)
+    tensors = {"input.z_pair": x.contiguous(), "output.action_norm": y.float().contiguous()}
+    return tensors, {"weights": "idm.safetensors", "run_sha256": sha256(run_file), "config": meta["config"]}
+
+
+def save(tensors: dict, info: dict, out: Path) -> None:
+    tmp = out.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata=info)
+    tmp.replace(out)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=Path, default=ROOT / "python" / "runs")
     ap.add_argument("--out", type=Path, default=ROOT / "tests" / "fixtures" / "shipped")
+    ap.add_argument("--idm", type=Path, default=None, help="the run file weights/idm.safetensors was exported from")
+    ap.add_argument("--skip-unets", action="store_true", help="only the IDM fixture")
     args = ap.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    for i, run in enumerate(UNET_RUNS):
+    if args.idm is not None:
+        tensors, info = make_idm(args.idm, 2000)
+        save(tensors, info, args.out / "idm.safetensors")
+        print(f"idm: {args.out / 'idm.safetensors'} (output peak {float(tensors['output.action_norm'].abs().max()):.3f})")
+    for i, run in enumerate([] if args.skip_unets else UNET_RUNS):
         run_file = args.runs / run / f"{run}.safetensors"
         if not run_file.exists():
             print(f"{run}: not trained yet, skipped")
             continue
         tensors, info = make(run_file, FILES[run][1], 1000 + i)
         out = args.out / f"{run}.safetensors"
-        tmp = out.with_suffix(".tmp")
-        save_file(tensors, str(tmp), metadata=info)
-        tmp.replace(out)
+        save(tensors, info, out)
         print(f"{run}: {out} (output peak {float(tensors['output.y'].abs().max()):.3f})")
     return 0
 
