@@ -15,7 +15,8 @@ Per probe kind and overall, one JSON object: psi's IoU on the instructed object 
 share >= 0.5, the grounding goal's measure), the share of samples whose region overlaps the
 instructed object more than the twin's ("follows the text"; 0.5 for a coin, and a model that
 ignores the text scores 0.5 on the pairs), the IoU between the two samples of a pair (1 when
-the text changes nothing), and the cosine of the two sentence vectors. --png: x0 | region for
+the text changes nothing), the cosine of the two sentence vectors, and the ceiling the mask
+extraction allows (the true o through the VAE, read back the same way). --png: x0 | region for
 the task's instruction | region for the alternative, first eight pairs.
 """
 
@@ -33,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ardup_ref import data as D  # noqa: E402
 from ardup_ref.export import load_component  # noqa: E402
-from ardup_ref.regions import decoded_white, iou, region_mask, sample_regions  # noqa: E402
+from ardup_ref.regions import decoded_white, iou, region_mask, roundtrip, sample_regions  # noqa: E402
 from ardup_ref.train.prep import text_embeddings, text_tokens  # noqa: E402
 
 
@@ -110,7 +111,10 @@ def main() -> int:
     pred_t, pred_a = region_mask(o_t, white, args.thresh), region_mask(o_a, white, args.thresh)
     mask_t, mask_a = task.gt_masks[ti] != 0, alt.gt_masks[ai] != 0
     kinds = np.array([alt.meta[j].get("probe", "?") for j in ai])
+    # The ceiling this mask extraction allows: the true o through the VAE, read back the same way.
+    ceiling = iou(region_mask(roundtrip(vae, D.active_images(x0, mask_t)), white, args.thresh), mask_t)
     out = {"psi": args.psi.name, "steps": args.steps, "seed": args.seed,
+           "vae_roundtrip_ceiling_iou_mean": float(ceiling.mean()),
            "all": scores(pred_t, pred_a, mask_t, mask_a, emb_t, emb_a)}
     for k in sorted(set(kinds)):
         m = kinds == k
