@@ -15,7 +15,9 @@ Per probe kind and overall, one JSON object: psi's IoU on the instructed object 
 share >= 0.5, the grounding goal's measure), the share of samples whose region overlaps the
 instructed object more than the twin's ("follows the text"; 0.5 for a coin, and a model that
 ignores the text scores 0.5 on the pairs), the IoU between the two samples of a pair (1 when
-the text changes nothing), the cosine of the two sentence vectors, and the ceiling the mask
+the text changes nothing), the same "follows" free of the decoding (`follows_text_latent`: the
+sample's latent nearer to its own instruction's true o latent than to the twin's), the cosine
+of the two sentence vectors, and the ceiling the mask
 extraction allows (the true o through the VAE, read back the same way). --png: x0 | region for
 the task's instruction | region for the alternative, first eight pairs.
 """
@@ -61,7 +63,14 @@ def instruction_tokens(texts):
     return states[row], mask[row]
 
 
-def scores(pred_a, pred_b, mask_a, mask_b, emb_a, emb_b) -> dict:
+def latent_follows(lat_a, lat_b, z_a, z_b) -> np.ndarray:
+    """Per sample: is it nearer (L2) to the latent of its own instruction's true o than to the
+    twin's? Free of the VAE's decoding; 0.5 for a coin."""
+    d = lambda x, y: (x - y).flatten(1).norm(dim=1)  # noqa: E731
+    return torch.cat([d(lat_a, z_a) < d(lat_a, z_b), d(lat_b, z_b) < d(lat_b, z_a)]).numpy()
+
+
+def scores(pred_a, pred_b, mask_a, mask_b, emb_a, emb_b, follows_latent=None) -> dict:
     own_a, own_b = iou(pred_a, mask_a), iou(pred_b, mask_b)
     cross_a, cross_b = iou(pred_a, mask_b), iou(pred_b, mask_a)
     own = np.concatenate([own_a, own_b])
@@ -73,6 +82,7 @@ def scores(pred_a, pred_b, mask_a, mask_b, emb_a, emb_b) -> dict:
         "alternative_iou_mean": float(own_b.mean()),
         "instructed_iou_ge_0_5": float((own >= 0.5).mean()),
         "follows_text": float(follows.mean()),
+        **({} if follows_latent is None else {"follows_text_latent": float(follows_latent.mean())}),
         "pair_region_iou_mean": float(iou(pred_a, pred_b).mean()),
         "text_cosine_mean": float(torch.nn.functional.cosine_similarity(emb_a, emb_b).mean()),
     }
@@ -105,8 +115,12 @@ def main() -> int:
         emb_t = text_embeddings([task.instructions[i] for i in ti]).float()
         emb_a = text_embeddings([alt.instructions[j] for j in ai]).float()
         tok_t, tok_a = instruction_tokens([task.instructions[i] for i in ti]), instruction_tokens([alt.instructions[j] for j in ai])
-        _, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed, tok_t)
-        _, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed, tok_a)
+        lat_t, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed, tok_t)
+        lat_a, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed, tok_a)
+        z_t = vae.encode(D.to_unit_range(D.active_images(x0, task.gt_masks[ti]))).float()
+        z_a = vae.encode(D.to_unit_range(D.active_images(x0, alt.gt_masks[ai]))).float()
+    fl = latent_follows(lat_t, lat_a, z_t, z_a)
+    half = len(ti)
     white = decoded_white(vae, task.size)
     pred_t, pred_a = region_mask(o_t, white, args.thresh), region_mask(o_a, white, args.thresh)
     mask_t, mask_a = task.gt_masks[ti] != 0, alt.gt_masks[ai] != 0
@@ -115,10 +129,11 @@ def main() -> int:
     ceiling = iou(region_mask(roundtrip(vae, D.active_images(x0, mask_t)), white, args.thresh), mask_t)
     out = {"psi": args.psi.name, "steps": args.steps, "seed": args.seed,
            "vae_roundtrip_ceiling_iou_mean": float(ceiling.mean()),
-           "all": scores(pred_t, pred_a, mask_t, mask_a, emb_t, emb_a)}
+           "all": scores(pred_t, pred_a, mask_t, mask_a, emb_t, emb_a, fl)}
     for k in sorted(set(kinds)):
         m = kinds == k
-        out[k] = scores(pred_t[m], pred_a[m], mask_t[m], mask_a[m], emb_t[m], emb_a[m])
+        out[k] = scores(pred_t[m], pred_a[m], mask_t[m], mask_a[m], emb_t[m], emb_a[m],
+                        np.concatenate([fl[:half][m], fl[half:][m]]))
     print(json.dumps(out))
     if args.png is not None:
         from PIL import Image

@@ -49,3 +49,11 @@ def test_twins_pair_first_episodes_by_name_and_refuse_another_scene():
         G.twins(task, moved)
     with pytest.raises(D.DataError, match="no first episode"):
         G.twins(task, _ds("a", ["q-p00.safetensors"], f[[0]], [0]))
+
+
+def test_latent_follows_compares_each_sample_with_both_true_regions():
+    za, zb = torch.zeros(3, 4, 2, 2), torch.ones(3, 4, 2, 2)
+    near_a, near_b = za + 0.1, zb - 0.1
+    assert G.latent_follows(near_a, near_b, za, zb).all()
+    assert not G.latent_follows(near_b, near_a, za, zb).any()
+    assert G.latent_follows(near_a, near_a, za, zb).mean() == 0.5
