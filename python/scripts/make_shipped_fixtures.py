@@ -7,7 +7,8 @@ shipped in weights/ on the same inputs.
 Writes `<run>.safetensors` per trained UNet run (active_region, planner, planner_no_ar) with
 `input.x` [B, F, C_in, 16, 16] (x_t with its conditions concatenated by `build_input`, all
 unit-variance like the scaled latents), `input.t` (an early and a late timestep), `input.text_emb` (random
-unit vectors, as MiniLM's normalised output is) and `output.y`. The metadata names the
+unit vectors, as MiniLM's normalised output is), for a UNet with `text_ctx_dim` also
+`input.text_tokens` [B, 6, E] and `input.text_mask` [B, 6], and `output.y`. The metadata names the
 weights/ file the fixture belongs to and the sha256 of the run file it was made from, so a
 test can tell a stale fixture from a wrong engine. Runs not trained yet are skipped.
 
@@ -52,9 +53,18 @@ def make(run_file: Path, weights_name: str, seed: int) -> tuple[dict, dict]:
     t = torch.tensor([3, cfg.timesteps - 8], dtype=torch.int64)
     text = torch.randn(b, cfg.text_emb_dim, generator=g)
     text = text / text.norm(dim=1, keepdim=True)
+    tensors = {"input.x": x, "input.t": t, "input.text_emb": text}
+    kw = {}
+    if cfg.text_ctx_dim:
+        # Token states as MiniLM gives them (zero at padding); the second sample has two
+        # padded slots, so the key mask is exercised.
+        mask = torch.tensor([[1] * 6, [1] * 4 + [0] * 2], dtype=torch.int64)
+        tokens = torch.randn(b, 6, cfg.text_ctx_dim, generator=g) * mask[..., None]
+        tensors.update({"input.text_tokens": tokens, "input.text_mask": mask})
+        kw = {"text_tokens": tokens, "text_mask": mask}
     with torch.no_grad():
-        y = model(x, t, text_emb=text)
-    tensors = {"input.x": x, "input.t": t, "input.text_emb": text, "output.y": y.float().contiguous()}
+        y = model(x, t, text_emb=text, **kw)
+    tensors["output.y"] = y.float().contiguous()
     info = {"weights": weights_name, "run_sha256": sha256(run_file), "config": meta["config"], "layout": "BFCHW"}
     return tensors, info
 
