@@ -373,7 +373,7 @@ pub struct TextCondition {
 }
 
 impl TextCondition {
-    /// Rows `rows` of `parts` (one row each) stacked: [rows.len(), ...].
+    /// The rows of `parts` (each one instruction or more) stacked along the batch axis.
     pub fn gather(parts: &[&TextCondition]) -> Result<TextCondition> {
         let stack = |ts: Vec<&HostTensor>| -> Result<HostTensor> {
             let mut shape = ts[0].shape.clone();
