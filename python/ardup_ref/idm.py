@@ -20,7 +20,9 @@ layer" (models.md section 5); this is our concrete, config-driven version:
                   flatten of [N, C, h, w] (index c*h*w + y*w + x), then the keypoints
 
 Input: z [B, 2, C, H, W] (frames t, t+1 in the clip layout), concatenated on
-channels in frame order: the VAE's latents, or with `input` "frames" the RGB frames themselves
+channels in frame order; with `first_frame` z [B, 3, C, H, W] = (the clip's first frame x0, t,
+t+1), because a pose target's yaw is the turn since the grasp, which two frames of an object
+already carried turned cannot show (its yaw at x0 is the reference). The images are: the VAE's latents, or with `input` "frames" the RGB frames themselves
 in [-1, 1] (C = 3 at the image size), where a 64 px frame shows the 3 px suction cup that a
 16x16 latent blurs into a quarter of one position. Output: the *normalised* target; `denormalize`
 applies y * std + mean with the per-dimension statistics stored in the
@@ -72,6 +74,13 @@ class IDMConfig:
     # "latents" (the VAE's, `latent_channels` of them at the latent size) or "frames" (RGB in
     # [-1, 1] at the image size: a planner's latents are decoded by the VAE first).
     input: str = "latents"
+    # The stem also reads the clip's first frame (see the module docs).
+    first_frame: bool = False
+
+    @property
+    def frames_in(self) -> int:
+        """Frames the stem reads per action: (t, t+1), or (x0, t, t+1)."""
+        return 3 if self.first_frame else 2
 
     @property
     def out_size(self):
@@ -94,6 +103,8 @@ class IDMConfig:
             del d["suction"]
         if d["input"] == "latents":
             del d["input"]
+        if not d["first_frame"]:
+            del d["first_frame"]
         return d
 
     @classmethod
@@ -111,6 +122,15 @@ def spatial_soft_argmax(maps):
     ex = (p.sum(2) * xs).sum(-1)
     ey = (p.sum(3) * ys).sum(-1)
     return torch.stack([ex, ey], dim=-1).reshape(b, 2 * k).to(maps.dtype)
+
+
+def action_inputs(z_seq, first_frame: bool):
+    """z_seq [B, T+1, C, H, W] -> [B, T, frames_in, C, H, W]: per action its frames (t, t+1),
+    after the clip's first frame when `first_frame`."""
+    pairs = [z_seq[:, :-1], z_seq[:, 1:]]
+    if first_frame:
+        pairs.insert(0, z_seq[:, :1].expand_as(pairs[0]))
+    return torch.stack(pairs, dim=2)
 
 
 class IDMResBlock(nn.Module):
@@ -147,7 +167,7 @@ class LatentIDM(nn.Module):
         super().__init__()
         self.cfg = cfg
         ch = cfg.channels
-        self.stem = nn.Conv2d(2 * cfg.latent_channels, ch[0], 3, padding=1)
+        self.stem = nn.Conv2d(cfg.frames_in * cfg.latent_channels, ch[0], 3, padding=1)
         self.stages = nn.ModuleList()
         prev = ch[0]
         for s, c in enumerate(ch):
@@ -182,9 +202,9 @@ class LatentIDM(nn.Module):
         self.register_buffer("action_std", torch.tensor(cfg.action_std, dtype=torch.float32), persistent=False)
 
     def forward(self, z_pair):
-        """z_pair [B, 2, C, H, W] -> normalised action [B, action_dim]."""
+        """z_pair [B, frames_in, C, H, W] -> normalised action [B, action_dim]."""
         b, f, c, h, w = z_pair.shape
-        assert f == 2, "the IDM takes two adjacent frame latents"
+        assert f == self.cfg.frames_in, f"the IDM takes {self.cfg.frames_in} frames per action, found {f}"
         x = self.stem(z_pair.reshape(b, f * c, h, w))
         kp = None
         for i, s in enumerate(self.stages):
@@ -215,7 +235,7 @@ class LatentIDM(nn.Module):
         """z_seq [B, T+1, C, H, W] -> T actions [B, T, action_dim] in dataset units; `start` is
         the tool pose at z_seq[:, 0] for a pose target (default: data.HOME_POSE)."""
         b, t1 = z_seq.shape[:2]
-        pairs = torch.stack([z_seq[:, :-1], z_seq[:, 1:]], dim=2).flatten(0, 1)
+        pairs = action_inputs(z_seq, self.cfg.first_frame).flatten(0, 1)
         out = self.denormalize(self(pairs)).reshape(b, t1 - 1, -1)
         if self.cfg.target == "delta":
             return out

@@ -610,6 +610,39 @@ def test_frame_idm_reads_u8_frames_as_rgb_in_unit_range():
     assert set(m["tip_error"]) == {"grasp", "release"}
 
 
+def test_first_frame_idm_reads_x0_beside_every_pair():
+    a = _home_clips(n=3)
+    frames = torch.randint(0, 256, (3, 7, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
+    task = IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True, target="pose", first_frame=True)
+    assert task.cfg.first_frame and task.cfg.frames_in == 3
+    assert task.cfg.to_dict()["first_frame"] is True
+    gen = torch.Generator().manual_seed(0)
+    state = gen.get_state()
+    triple, _ = task.batch(gen, 5)
+    assert triple.shape == (5, 3, 3, 16, 16)
+    # The batch draws the same clips and steps as a pair IDM's: its first frame is the clip's x0.
+    gen.set_state(state)
+    clip = torch.randint(0, 3, (5,), generator=gen)
+    t = torch.randint(0, 6, (5,), generator=gen)
+    x = D.to_unit_range(frames)
+    assert torch.equal(triple[:, 0], x[clip, 0]) and torch.equal(triple[:, 2], x[clip, t + 1])
+    model = task.build().eval()
+    assert model.stem.in_channels == 9
+    with torch.no_grad():
+        acts = model.plan_actions(x)
+        # x0 matters: another first frame changes the actions.
+        other = x.clone()
+        other[:, 0] = -other[:, 0]
+        assert not torch.allclose(model.plan_actions(other), acts)
+    assert acts.shape == (3, 6, 7)
+    with pytest.raises(AssertionError, match="3 frames per action"):
+        model(triple[:, 1:])
+    assert "first_frame" not in IDMTask(frames, torch.from_numpy(a), [0.0] * 7, [1.0] * 7, tiny=True,
+                                        target="pose").cfg.to_dict()
+    m = task.evaluate(model, frames, torch.from_numpy(a))
+    assert set(m["tip_error"]) == {"grasp", "release"}
+
+
 def test_roundtrip_frames_keep_x0_and_reconstruct_the_rest(tmp_path):
     from types import SimpleNamespace
 

@@ -17,7 +17,7 @@ from ..data import (
     ACTION_NAMES, GRASP_FRAME, POSE_NAMES, RELEASE_FRAME, check_home_start, pick_place_actions, tip_errors, to_unit_range,
     tool_poses,
 )
-from ..idm import IDMConfig, LatentIDM
+from ..idm import IDMConfig, LatentIDM, action_inputs
 from .common import Task
 
 
@@ -28,7 +28,8 @@ FRAME_CHANNELS = [16, 32, 64, 64, 64]
 
 
 def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-               suction: str = "regress", keypoint_outputs=(), input_channels: int = 4) -> IDMConfig:
+               suction: str = "regress", keypoint_outputs=(), input_channels: int = 4,
+               first_frame: bool = False) -> IDMConfig:
     """DefaultConfigs::ardup().idm_config() in src/pipeline/models.rs (tiny: 8-channel, 2 stages).
     A suction logit keeps its output unnormalised (mean 0, std 1): the target is the 0/1 command.
     `input_channels` 3: the IDM reads RGB frames (in [-1, 1]) with FRAME_CHANNELS."""
@@ -52,6 +53,7 @@ def idm_config(latent_hw, mean, std, tiny: bool = False, target: str = "delta", 
         suction=suction,
         keypoint_outputs=[int(i) for i in keypoint_outputs],
         input="frames" if input_channels == 3 else "latents",
+        first_frame=bool(first_frame),
     )
 
 
@@ -113,7 +115,8 @@ class IDMTask(Task):
     name = "idm"
 
     def __init__(self, z, actions, mean, std, tiny: bool = False, target: str = "delta", keypoints: int = 0,
-                 suction: str = "regress", noise: float = 0.0, symmetry=None, keypoint_outputs=()):
+                 suction: str = "regress", noise: float = 0.0, symmetry=None, keypoint_outputs=(),
+                 first_frame: bool = False):
         """z [N, 7, C, h, w] scaled latents; actions [N, 6, 7] in dataset units; mean and std
         are the statistics of `idm_targets(actions, target)`. `noise`: std of Gaussian noise
         added to training latents (in units of the latents' own std, about 1), so the model
@@ -121,14 +124,14 @@ class IDMTask(Task):
         moved object's symmetry order per clip (episode metadata `moved_symmetry`); with it
         the carried yaw is scored modulo the object's symmetry (`idm_loss`). A u8 `z`
         [N, 7, S, S, 3] is the clips' frames: the IDM reads them as RGB in [-1, 1], kept as u8
-        and converted per batch."""
+        and converted per batch. `first_frame`: the IDM also reads the clip's first frame."""
         self.frames = z.dtype == torch.uint8
         self.z = z if self.frames else z.float()
         self.periods = None if symmetry is None else yaw_periods(symmetry, z.shape[1] - 1)
         self.noise = float(noise)
         hw = z.shape[2:4] if self.frames else z.shape[-2:]
         self.cfg = idm_config(hw, mean, std, tiny, target, keypoints, suction, keypoint_outputs,
-                              input_channels=3 if self.frames else 4)
+                              input_channels=3 if self.frames else 4, first_frame=first_frame)
         m, s = torch.tensor(self.cfg.action_mean), torch.tensor(self.cfg.action_std)
         self.target = ((idm_targets(actions, target) - m) / s).float()
 
@@ -139,7 +142,10 @@ class IDMTask(Task):
         n, f = self.z.shape[:2]
         clip = torch.randint(0, n, (size,), generator=gen)
         t = torch.randint(0, f - 1, (size,), generator=gen)
-        pair = torch.stack([self.z[clip, t], self.z[clip, t + 1]], dim=1)
+        frames = [self.z[clip, t], self.z[clip, t + 1]]
+        if self.cfg.first_frame:
+            frames.insert(0, self.z[clip, 0])
+        pair = torch.stack(frames, dim=1)
         if self.frames:
             pair = to_unit_range(pair)
         if self.noise > 0:
@@ -156,6 +162,7 @@ class IDMTask(Task):
         return {"clips": int(self.z.shape[0]), "input": "frames" if self.frames else "latents",
                 "target": self.cfg.target, "keypoints": self.cfg.keypoints,
                 "suction": self.cfg.suction, "latent_noise": self.noise,
+                "first_frame": self.cfg.first_frame,
                 "yaw_loss": "angle" if self.periods is None else "modulo the object's symmetry",
                 "action_mean": self.cfg.action_mean, "action_std": self.cfg.action_std}
 
@@ -176,7 +183,7 @@ def evaluate_idm(model, z, actions, symmetry=None) -> dict:
     cfg = model.cfg
     model.eval()
     n, f = z.shape[:2]
-    pairs = torch.stack([z[:, :-1], z[:, 1:]], dim=2).reshape(n * (f - 1), 2, *z.shape[2:])
+    pairs = action_inputs(z, cfg.first_frame).flatten(0, 1)
     pred = torch.cat([model(pairs[i : i + 1024]) for i in range(0, len(pairs), 1024)])
     y_true = idm_targets(actions, cfg.target).reshape(len(pairs), -1)
     err = (model.denormalize(pred) - y_true).abs().mean(0)

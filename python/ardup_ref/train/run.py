@@ -238,7 +238,8 @@ def run_idm(args) -> int:
                    keypoints=int(cfg.extra.get("keypoints", 0)), suction=str(cfg.extra.get("suction", "regress")),
                    noise=float(cfg.extra.get("latent_noise", 0.0)),
                    symmetry=symmetry[train] if cfg.extra.get("yaw") == "symmetric" else None,
-                   keypoint_outputs=cfg.extra.get("keypoint_outputs", ()))
+                   keypoint_outputs=cfg.extra.get("keypoint_outputs", ()),
+                   first_frame=bool(cfg.extra.get("first_frame", False)))
     run = _run_dir(args)
     tr = Trainer(task, cfg, run)
     code = tr.fit()
