@@ -1,7 +1,7 @@
 //! Latent IDM against the PyTorch reference (tests/fixtures/idm, python/ardup_ref/idm.py).
 mod common;
 
-use ardup_gpu::models::idm::{latent_pairs, IdmTarget, LatentIdm, ToolPose};
+use ardup_gpu::models::idm::{action_inputs, IdmTarget, LatentIdm, ToolPose};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::{assert_close, gpu};
@@ -96,7 +96,7 @@ fn idm_pairs_adjacent_frames() {
     let want0 = HostTensor::new([7], want.data[..7].to_vec()).unwrap();
     // Same f32 computation as parity_idm on the same pair.
     assert_close(&first, &want0, 1e-4, 1e-3, "clip action 0");
-    let pairs = latent_pairs(&clip).unwrap();
+    let pairs = action_inputs(&clip, false).unwrap();
     assert_eq!(
         &pairs.data[2 * frame..3 * frame],
         &clip.data[frame..2 * frame]
@@ -143,7 +143,9 @@ fn pose_target_idm_plans_the_same_actions_as_pytorch() {
     assert_eq!(idm.config.target, IdmTarget::Pose);
     let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
     let (clip, start) = clip_and_start(&io);
-    let (_, poses) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
+    let (_, poses) = idm
+        .predict(g, &action_inputs(&clip, false).unwrap())
+        .unwrap();
     assert_close(
         &poses,
         &io.tensor("output.pose").unwrap(),
@@ -173,7 +175,9 @@ fn keypoint_idm_with_suction_logit_matches_pytorch() {
     assert_eq!(idm.config.suction, SuctionOutput::Logit);
     let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
     let (clip, start) = clip_and_start(&io);
-    let (norm, _) = idm.predict(g, &latent_pairs(&clip).unwrap()).unwrap();
+    let (norm, _) = idm
+        .predict(g, &action_inputs(&clip, false).unwrap())
+        .unwrap();
     let want_norm = io.tensor("output.action_norm").unwrap();
     let (abs, rel) = errors(&norm, &want_norm);
     eprintln!("keypoint idm f32: action_norm max abs {abs:.3e} rel {rel:.3e}");
@@ -221,4 +225,43 @@ fn frame_idm_matches_pytorch() {
     };
     let want = io.tensor("output.action").unwrap();
     assert_close(&pose(&action), &pose(&want), 1e-4, 1e-3, "pose");
+}
+
+/// A frame IDM whose stem also reads the clip's first frame: the network on PyTorch's (x0, t,
+/// t+1) triples, the triples `action_inputs` builds from the clip, and the actions decoded
+/// from the start pose, all against PyTorch.
+#[test]
+fn first_frame_idm_reads_x0_beside_each_pair_as_pytorch_does() {
+    let g = gpu();
+    let dir = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/idm_first_frame"
+    );
+    let idm = LatentIdm::open(g, format!("{dir}/weights.safetensors"), DType::F32).unwrap();
+    assert!(idm.config.first_frame);
+    assert_eq!(idm.config.frames_in(), 3);
+    let io = WeightFile::open(format!("{dir}/io.safetensors")).unwrap();
+    let (clip, start) = clip_and_start(&io);
+    let triples = action_inputs(&clip, true).unwrap();
+    assert_eq!(triples.shape, [6, 3, 3, 16, 16]);
+    assert_eq!(triples.data, io.tensor("input.z_pair").unwrap().data);
+    let (norm, _) = idm.predict(g, &triples).unwrap();
+    let want_norm = io.tensor("output.action_norm").unwrap();
+    let (abs, rel) = errors(&norm, &want_norm);
+    eprintln!("first-frame idm f32: action_norm max abs {abs:.3e} rel {rel:.3e}");
+    assert_close(&norm, &want_norm, 1e-4, 1e-3, "action_norm");
+    let actions = idm.plan_actions(g, &clip, &start).unwrap();
+    assert_close(
+        &actions,
+        &io.tensor("output.actions").unwrap(),
+        1e-4,
+        1e-3,
+        "actions",
+    );
+    // Pairs alone are refused, naming the three frames it reads.
+    let e = idm
+        .predict(g, &action_inputs(&clip, false).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("expected [B >= 1, 3, 3, 16, 16]"), "{e}");
 }

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "python"))
 
 from ardup_ref import diffusion as D  # noqa: E402
 from ardup_ref.export import save_component, load_component  # noqa: E402
-from ardup_ref.idm import IDMConfig, LatentIDM  # noqa: E402
+from ardup_ref.idm import IDMConfig, LatentIDM, action_inputs  # noqa: E402
 from ardup_ref.text import T5Config, T5Encoder  # noqa: E402
 from ardup_ref.unet import UNet, UNetConfig, build_input  # noqa: E402
 from ardup_ref.vae import AutoencoderKL, TAESDConfig, TAESDDecoder, VAEConfig  # noqa: E402
@@ -229,6 +229,35 @@ def make_idm_frames(out: Path):
         y = m(pairs)
     write_io(out / "idm_frames/io.safetensors", {"input.z_pair": pairs, "output.action_norm": y,
                                                  "output.action": m.denormalize(y)})
+
+
+def make_idm_first_frame(out: Path):
+    """A frame IDM whose stem also reads the clip's first frame (config `first_frame`): the
+    network on a clip's (x0, t, t+1) triples and the actions PyTorch's `plan_actions` decodes
+    from a start pose, so the Rust side's triple building is checked as well as the network."""
+    torch.manual_seed(0)
+    cfg = IDMConfig(latent_channels=3, latent_size=[16, 16], channels=[8, 16], blocks_per_stage=1,
+                    norm_groups=8, action_names=["x", "y", "z", "roll", "pitch", "yaw", "suction"],
+                    action_mean=[0.25, 0.3, 0.1, 0.0, 0.0, 0.2, 0.0],
+                    action_std=[0.1, 0.1, 0.05, 1e-4, 1e-4, 0.5, 1.0], target="pose",
+                    keypoints=2, suction="logit", input="frames", first_frame=True)
+    m = LatentIDM(cfg)
+    randomize_(m, 340)
+    with torch.no_grad():
+        m.kp_conv.weight.mul_(30.0)
+    save_component(out / "idm_first_frame/weights.safetensors", m, "idm")
+    m, _ = load_component(out / "idm_first_frame/weights.safetensors")
+    assert m.cfg.first_frame and m.stem.in_channels == 9
+    g = torch.Generator().manual_seed(341)
+    start = torch.tensor([0.21, 0.28, 0.12, 0.0, 0.0, 0.1, 0.0])
+    with torch.no_grad():
+        clip = torch.rand(7, 3, 16, 16, generator=g) * 2 - 1
+        triples = action_inputs(clip[None], True)[0]
+        y = m(triples)
+        actions = m.plan_actions(clip[None], start=tuple(start.tolist()))[0]
+    write_io(out / "idm_first_frame/io.safetensors", {"input.clip": clip, "input.start_pose": start[:6],
+                                                      "input.z_pair": triples, "output.action_norm": y,
+                                                      "output.actions": actions})
 
 
 # ---------------------------------------------------------------------------
@@ -437,6 +466,7 @@ MODULES = {
     "idm_pose": make_idm_pose,
     "idm_keypoints": make_idm_keypoints,
     "idm_frames": make_idm_frames,
+    "idm_first_frame": make_idm_first_frame,
     "unet_ar": lambda o: make_unet(o, "unet_ar", UNET_AR_CFG, 400, "active_region"),
     "unet_video": lambda o: make_unet(o, "unet_video", UNET_VIDEO_CFG, 450, "planner"),
     "ddim_step": make_ddim_step,

@@ -16,7 +16,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ardup_gpu::models::idm::{latent_pairs, ActionDecoding, IdmInput, LatentIdm, ToolPose};
+use ardup_gpu::models::idm::{action_inputs, ActionDecoding, IdmInput, LatentIdm, ToolPose};
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::pipeline::batch::round_to_image_levels;
@@ -80,7 +80,7 @@ pub fn run(args: IdmArgs) -> anyhow::Result<()> {
             args.weights.display()
         );
     }
-    let outputs = latent_pairs(&latents)
+    let outputs = action_inputs(&latents, idm.config.first_frame)
         .and_then(|pairs| idm.predict(&gpu, &pairs))
         .with_context(|| format!("running the IDM on {}", args.latents.display()))?
         .1;

@@ -199,6 +199,10 @@ pub struct IdmConfig {
     pub keypoints: usize,
     pub suction: SuctionOutput,
     pub input: IdmInput,
+    /// The stem also reads the clip's first frame beside (t, t+1) (config `first_frame`): a
+    /// pose target's yaw is the turn since the grasp, which two frames of an object already
+    /// carried turned cannot show.
+    pub first_frame: bool,
 }
 
 impl IdmConfig {
@@ -250,6 +254,7 @@ impl IdmConfig {
             keypoints: c.usize_or("keypoints", 0)?,
             suction,
             input,
+            first_frame: c.bool_or("first_frame", false)?,
         };
         cfg.validate().map_err(bad)?;
         Ok(cfg)
@@ -373,6 +378,15 @@ impl IdmConfig {
     }
 
     /// Spatial size after the stride-2 convs (ceil halving, one per stage but the last).
+    /// Frames the stem reads per action: (t, t+1), or (x0, t, t+1) with `first_frame`.
+    pub fn frames_in(&self) -> usize {
+        if self.first_frame {
+            3
+        } else {
+            2
+        }
+    }
+
     pub fn out_size(&self) -> [usize; 2] {
         let [mut h, mut w] = self.latent_size;
         for _ in 1..self.channels.len() {
@@ -394,7 +408,13 @@ impl IdmConfig {
     pub fn spec(&self) -> WeightSpec {
         let mut spec = WeightSpec::new();
         let ch = &self.channels;
-        spec.conv2d("stem", ch[0], 2 * self.latent_channels, 3, true);
+        spec.conv2d(
+            "stem",
+            ch[0],
+            self.frames_in() * self.latent_channels,
+            3,
+            true,
+        );
         for (s, &c) in ch.iter().enumerate() {
             for j in 0..self.blocks_per_stage {
                 let p = format!("stages.{s}.blocks.{j}");
@@ -479,8 +499,9 @@ impl LatentIdm {
         })
     }
 
-    /// Graph for `batch` pairs: input `z_pair` [B, 2, C, H, W] (frames t, t+1), outputs
-    /// `action_norm` (network output) and `action` (denormalised), both [B, action_dim].
+    /// Graph for `batch` actions: input `z_pair` [B, F, C, H, W] (F = `frames_in`: frames t,
+    /// t+1, after x0 with `first_frame`), outputs `action_norm` (network output) and `action`
+    /// (denormalised), both [B, action_dim].
     pub fn build(&self, batch: usize) -> Result<Graph> {
         let c = &self.config;
         let [h, w] = c.latent_size;
@@ -488,11 +509,12 @@ impl LatentIdm {
             g: Graph::new(),
             model: self,
         };
+        let f = c.frames_in();
         let z = b.g.input(
             "z_pair",
-            TensorDesc::new([batch, 2, c.latent_channels, h, w], self.dtype),
+            TensorDesc::new([batch, f, c.latent_channels, h, w], self.dtype),
         );
-        let x = b.g.reshape(z, [batch, 2 * c.latent_channels, h, w])?;
+        let x = b.g.reshape(z, [batch, f * c.latent_channels, h, w])?;
         let mut x = b.conv("stem", x, 1, None)?;
         let mut keypoints = None;
         for s in 0..c.channels.len() {
@@ -521,13 +543,14 @@ impl LatentIdm {
         Ok(b.g)
     }
 
-    /// Runs `z_pair` [B, 2, C, H, W]; returns (normalised, denormalised) actions [B, action_dim].
+    /// Runs `z_pair` [B, F, C, H, W] (see [`LatentIdm::build`]); returns (normalised,
+    /// denormalised) actions [B, action_dim].
     pub fn predict(&self, gpu: &Gpu, z_pair: &HostTensor) -> Result<(HostTensor, HostTensor)> {
         let c = &self.config;
         let [h, w] = c.latent_size;
         let want = [
             z_pair.shape.first().copied().unwrap_or(0),
-            2,
+            c.frames_in(),
             c.latent_channels,
             h,
             w,
@@ -536,8 +559,8 @@ impl LatentIdm {
             return Err(Error::shape(
                 "latent_idm",
                 format!(
-                    "z_pair: expected [B >= 1, 2, {}, {h}, {w}], found {:?}",
-                    c.latent_channels, z_pair.shape
+                    "z_pair: expected [B >= 1, {}, {}, {h}, {w}], found {:?}",
+                    want[1], c.latent_channels, z_pair.shape
                 ),
             ));
         }
@@ -558,15 +581,16 @@ impl LatentIdm {
         latents: &HostTensor,
         start: &ToolPose,
     ) -> Result<HostTensor> {
-        let pairs = latent_pairs(latents)?;
-        let out = self.predict(gpu, &pairs)?.1;
+        let inputs = action_inputs(latents, self.config.first_frame)?;
+        let out = self.predict(gpu, &inputs)?.1;
         let actions = self.config.actions_from_outputs(&out.data, start);
         HostTensor::new(out.shape.clone(), actions)
     }
 }
 
-/// [T, C, H, W] -> [T-1, 2, C, H, W] adjacent pairs (frame i, frame i+1).
-pub fn latent_pairs(latents: &HostTensor) -> Result<HostTensor> {
+/// [T, C, H, W] -> what the IDM reads per action: [T-1, 2, C, H, W] adjacent pairs (frame i,
+/// frame i+1), or with `first_frame` [T-1, 3, C, H, W] (frame 0, frame i, frame i+1).
+pub fn action_inputs(latents: &HostTensor, first_frame: bool) -> Result<HostTensor> {
     let s = &latents.shape;
     if s.len() != 4 || s[0] < 2 {
         return Err(Error::shape(
@@ -576,11 +600,15 @@ pub fn latent_pairs(latents: &HostTensor) -> Result<HostTensor> {
     }
     let frame: usize = s[1..].iter().product();
     let t = s[0];
-    let mut data = Vec::with_capacity((t - 1) * 2 * frame);
+    let per_action = if first_frame { 3 } else { 2 };
+    let mut data = Vec::with_capacity((t - 1) * per_action * frame);
     for i in 0..t - 1 {
+        if first_frame {
+            data.extend_from_slice(&latents.data[..frame]);
+        }
         data.extend_from_slice(&latents.data[i * frame..(i + 2) * frame]);
     }
-    HostTensor::new([t - 1, 2, s[1], s[2], s[3]], data)
+    HostTensor::new([t - 1, per_action, s[1], s[2], s[3]], data)
 }
 
 /// Appends the IDM's nodes to a graph, one method per PyTorch module.
@@ -684,6 +712,7 @@ mod tests {
             keypoints: 0,
             suction: SuctionOutput::Regress,
             input: IdmInput::Latents,
+            first_frame: false,
         }
     }
 

@@ -25,7 +25,7 @@ use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::models::idm::{latent_pairs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
+use crate::models::idm::{action_inputs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
@@ -508,7 +508,8 @@ pub fn clips_from(z0: &HostTensor, latents: &HostTensor) -> Result<HostTensor> {
     HostTensor::new([b, f + 1, l, h, w], data)
 }
 
-/// The one IDM stage of every planner: clips [B, T, L, h, w] -> adjacent pairs through `exe`
+/// The one IDM stage of every planner: clips [B, T, L, h, w] -> what the IDM reads per action
+/// ([`action_inputs`]: adjacent pairs, after the clip's first frame if it reads that) through `exe`
 /// (an IDM graph built for B (T - 1) pairs) -> actions [B, T - 1, action_dim], clip k decoded
 /// from `starts[k]` as `decoding` says.
 pub fn idm_actions(
@@ -531,15 +532,16 @@ pub fn idm_actions(
         ));
     }
     let per_clip = t * l * h * w;
-    let mut pairs = Vec::with_capacity(b * (t - 1) * 2 * l * h * w);
+    let f = cfg.frames_in();
+    let mut pairs = Vec::with_capacity(b * (t - 1) * f * l * h * w);
     for k in 0..b {
         let clip = HostTensor::new(
             [t, l, h, w],
             clips.data[k * per_clip..(k + 1) * per_clip].to_vec(),
         )?;
-        pairs.extend(latent_pairs(&clip)?.data);
+        pairs.extend(action_inputs(&clip, cfg.first_frame)?.data);
     }
-    let pairs = HostTensor::new([b * (t - 1), 2, l, h, w], pairs)?;
+    let pairs = HostTensor::new([b * (t - 1), f, l, h, w], pairs)?;
     exe.set_input(gpu, "z_pair", &pairs)?;
     exe.run(gpu)?;
     let outputs = exe.output("action")?.download(gpu)?;

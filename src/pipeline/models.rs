@@ -154,6 +154,7 @@ impl DefaultConfigs {
             keypoints: 0,
             suction: SuctionOutput::Regress,
             input: IdmInput::Latents,
+            first_frame: false,
         }
     }
 }
