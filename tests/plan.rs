@@ -499,7 +499,7 @@ fn idm_reads_what_vae_encode_and_plan_write() {
     let err = cli(&["idm", three.to_str().unwrap()]);
     let text = String::from_utf8_lossy(&err.stderr);
     assert!(
-        !err.status.success() && text.contains("3 channels where the IDM"),
+        !err.status.success() && text.contains("have 3 channels where the"),
         "{text}"
     );
 }

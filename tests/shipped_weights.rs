@@ -34,13 +34,13 @@ const SIZE: usize = 64;
 
 /// Mean |IDM action - oracle action| / dataset std that the shipped IDM must stay under on the
 /// held-out demonstrations (see the test for the measured values).
-const IDM_LIMIT: f32 = 0.3;
+const IDM_LIMIT: f32 = 0.2;
 
 /// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations, and how
 /// many of those events may get the wrong suction command (see the test for the measured values).
-const TIP_LIMIT_MM: f32 = 12.0;
-const SUCTION_WRONG_LIMIT: usize = 1;
-const PICK_PLACE_TIP_LIMIT_MM: f32 = 13.0;
+const TIP_LIMIT_MM: f32 = 8.0;
+const SUCTION_WRONG_LIMIT: usize = 0;
+const PICK_PLACE_TIP_LIMIT_MM: f32 = 7.5;
 /// Indices of the actions that end at the grasp (suction on) and at the release (suction off).
 const GRASP: usize = 1;
 const RELEASE: usize = 4;
@@ -189,9 +189,10 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
         }
         let err = errs.iter().sum::<f32>() / errs.len() as f32;
         eprintln!("{}: normalised action MAE {err:.3}", task.name());
-        // Measured with the pose-target IDM over the moving dimensions of the first clip: 0.229
-        // (put-block-in-bowl), 0.206 (packing unseen objects), 0.074 (packing pairs, unseen
-        // colours). Predicting the dataset mean scores about 0.7 on validation clips
+        // Measured with the frame IDM (python/runs/idm_frames_rt_5x) over the moving dimensions
+        // of the first clip: 0.110 (put-block-in-bowl), 0.161 (packing unseen objects), 0.086
+        // (packing pairs, unseen colours); the latent IDM it replaced 0.229 / 0.206 / 0.074.
+        // Predicting the dataset mean scores about 0.7 on validation clips
         // (train_check_planner.py), and a random or mis-loaded IDM does worse than that.
         assert!(
             err < IDM_LIMIT,
@@ -209,11 +210,12 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
         "tip error at grasp and release: median {median:.1} mm over {events_tips} events \
          ({primitive:.1} mm executed as pick-place); suction wrong at {suction_wrong} of {events}"
     );
-    // Measured: median 8.9 mm over the 12 events of these 6 clips (10.4 as pick-place), suction
-    // right at all 12, for the IDM trained on five times the data (python/runs/idm_kpsym_5x);
-    // the session-12 IDM 13.3 (13.8), the one before it (python/runs/idm) 20.2 mm. On the 514
-    // validation clips of the training tasks: 6.3 mm at the grasp, 6.4 at the release; issue 19
-    // asks for 3. A mis-loaded IDM misses by tens of centimetres.
+    // Measured: median 6.7 mm over the 12 events of these 6 clips (5.9 as pick-place), suction
+    // right at all 12, for the frame IDM trained on VAE round trips of five times the data
+    // (python/runs/idm_frames_rt_5x); the latent IDM before it (python/runs/idm_kpsym_5x) 8.9
+    // (10.4), the session-12 IDM 13.3 (13.8), the one before it (python/runs/idm) 20.2 mm. On
+    // the 1123 validation clips of the training tasks, as pick-place: 2.7 mm at the grasp, 3.3
+    // at the release. A mis-loaded IDM misses by tens of centimetres.
     assert!(median < TIP_LIMIT_MM, "median tip error {median:.1} mm");
     assert!(
         primitive < PICK_PLACE_TIP_LIMIT_MM,
@@ -277,10 +279,7 @@ fn shipped_unets_match_pytorch_on_their_run_weights() {
 fn shipped_idm_matches_pytorch_on_its_run_weights() {
     let fx = "shipped/idm.safetensors";
     if !fixture::path(fx).exists() {
-        // The latent IDM of session 13 shipped before this fixture; its parity is in
-        // weights/README (train_check_idm.py).
-        eprintln!("{fx} not made: nothing to compare");
-        return;
+        panic!("{fx} is missing: make it with make_shipped_fixtures.py --idm RUN_FILE");
     }
     let io = Fixture::open(fx);
     assert_eq!(io.meta["weights"], IDM_FILE, "{fx}");
@@ -293,7 +292,8 @@ fn shipped_idm_matches_pytorch_on_its_run_weights() {
     let (abs, _) = errors(&got, &want);
     let peak = want.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     eprintln!("{IDM_FILE}: max abs {abs:.3e} against PyTorch f32 (output peak {peak:.3})");
-    // As for the UNets: the f16 weights' rounding, 1 % of the output's peak at most.
+    // As for the UNets: the f16 weights' rounding, 1 % of the output's peak at most. Measured
+    // for the frame IDM of python/runs/idm_frames_rt_5x: 2.2e-3 at peak 9.32 (0.02 %).
     assert!(abs <= 0.01 * peak, "max abs {abs:.3e}, peak {peak:.3}");
 }
 

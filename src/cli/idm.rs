@@ -116,6 +116,17 @@ fn frames_of(
             args.weights.display()
         )
     })?;
+    let c = vae.cfg.latent_channels;
+    if latents.shape[1] != c {
+        anyhow::bail!(
+            "{}: the latents have {} channels where the VAE ({}) that decodes them for the \
+             frame-reading IDM ({}) takes {c}",
+            args.latents.display(),
+            latents.shape[1],
+            args.vae.display(),
+            args.weights.display()
+        );
+    }
     let mut frames = vae
         .decode(gpu, latents)
         .with_context(|| format!("decoding the latents of {}", args.latents.display()))?;
