@@ -36,10 +36,9 @@ const SIZE: usize = 64;
 /// held-out demonstrations (see the test for the measured values).
 const IDM_LIMIT: f32 = 0.2;
 
-/// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations, and how
-/// many of those events may get the wrong suction command (see the test for the measured values).
+/// Median tool-tip error (mm) at the grasps and releases of the held-out demonstrations (see the
+/// test for the measured values); every one of those events must get the right suction command.
 const TIP_LIMIT_MM: f32 = 8.0;
-const SUCTION_WRONG_LIMIT: usize = 0;
 const PICK_PLACE_TIP_LIMIT_MM: f32 = 7.5;
 /// Indices of the actions that end at the grasp (suction on) and at the release (suction off).
 const GRASP: usize = 1;
@@ -221,8 +220,8 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
         primitive < PICK_PLACE_TIP_LIMIT_MM,
         "median tip error of the pick-place primitive {primitive:.1} mm"
     );
-    assert!(
-        suction_wrong <= SUCTION_WRONG_LIMIT,
+    assert_eq!(
+        suction_wrong, 0,
         "suction wrong at {suction_wrong} of {events} grasp/release events"
     );
 }
