@@ -426,6 +426,87 @@ fn a_scenes_plan_is_independent_of_its_batch_neighbours() {
     }
 }
 
+/// `ardup-gpu plan` is the evaluation's planner at batch K with one noise source: for the same
+/// scene, instruction and seed, `pipeline::plan`'s sample 0 is bit for bit the plan the eval's
+/// planner at the same batch size makes of it (at K = 2 beside another scene, in row 1), and
+/// sample 1 draws other noise. (Across batch sizes kernels may take other code paths, so
+/// bit-identity is promised at one batch size only.)
+#[test]
+fn plan_and_the_eval_planner_make_bit_identical_plans() {
+    use ardup_gpu::eval::episodes::plan_seed;
+    use ardup_gpu::pipeline::batch::BatchPlanner;
+    use ardup_gpu::pipeline::{image_to_tensor, models, plan};
+    let g = common::gpu();
+    let root = scratch("one-driver");
+    let (m, _) = models::load(g, &text_only_weights(&root), &DefaultConfigs::tiny()).unwrap();
+    let s = m.image_size;
+    let noise_seed = 7;
+    let scene_seed = eval::TEST_SEED + 4;
+    // The seed the evaluation gives the first plan of this episode.
+    let seed = plan_seed(noise_seed, scene_seed, 0);
+    let scene = sim_scene(TEST_SUITE[1], scene_seed, s, seed);
+    let neighbour = sim_scene(TEST_SUITE[0], scene_seed + 1, s, seed + 1);
+    let x0 = image_to_tensor(s, s, &scene.x0).unwrap();
+    let bits = |d: &[f32]| d.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let sample = |t: &ardup_gpu::tensor::HostTensor, k: usize| {
+        let per = t.numel() / t.shape[0];
+        bits(&t.data[k * per..(k + 1) * per])
+    };
+    for samples in [1, 2] {
+        let ctx = format!("K = {samples}");
+        let eval_opts = PlanOptions {
+            steps: 2,
+            guidance: 1.0,
+            seed: noise_seed,
+            samples: 1,
+            decode: false,
+            ..PlanOptions::default()
+        };
+        let mut bp = BatchPlanner::new(
+            g,
+            &m,
+            &m.planner,
+            "planner weights",
+            Variant::Ardup.region_source(),
+            &eval_opts,
+            samples,
+        )
+        .unwrap();
+        let mut scenes = vec![neighbour.clone(); samples - 1];
+        scenes.push(scene.clone());
+        let want = bp.plan(&scenes).unwrap().pop().unwrap();
+        let want_region = want.active_region.as_ref().expect("psi's region");
+
+        let opts = PlanOptions {
+            steps: 2,
+            guidance: 1.0,
+            samples,
+            seed,
+            start_pose: scene.start_pose,
+            ..PlanOptions::default()
+        };
+        let got = plan(g, &m, &x0, &scene.instruction, &opts, &mut |_, _| {}).unwrap();
+        assert_eq!(bits(&got.z0.data), bits(&want.z0.data), "{ctx}: z0");
+        assert_eq!(
+            sample(&got.active_region, 0),
+            bits(&want_region.data),
+            "{ctx}: region latent"
+        );
+        assert_eq!(
+            sample(&got.latents, 0),
+            bits(&want.latents.data),
+            "{ctx}: latents"
+        );
+        let got_actions: Vec<f32> = got.action_rows(0).into_iter().flatten().collect();
+        let want_actions: Vec<f32> = want.actions.iter().flatten().copied().collect();
+        assert_eq!(bits(&got_actions), bits(&want_actions), "{ctx}: actions");
+        if samples == 2 {
+            assert_ne!(sample(&got.active_region, 0), sample(&got.active_region, 1));
+            assert_ne!(sample(&got.latents, 0), sample(&got.latents, 1));
+        }
+    }
+}
+
 /// A plan's six actions as a [6, 7] tensor, to compare with the IDM's.
 fn six_actions(actions: &[Action]) -> ardup_gpu::tensor::HostTensor {
     let flat = actions.iter().flatten().copied().collect();

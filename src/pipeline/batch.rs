@@ -1,12 +1,17 @@
-//! Planning many scenes at once with graphs compiled once and reused: the evaluation's engine.
+//! Planning many scenes, or many samples of one scene, with graphs compiled once and reused:
+//! the engine of both `ardup-gpu eval` and `ardup-gpu plan`.
 //!
 //! [`BatchPlanner`] compiles, for one batch size B, the VAE encoder (B images), the two DDIM
 //! loops (B clips each, 2B rows under guidance; one graph and one submit per loop) and the IDM
 //! (6B pairs), then plans batch after batch by uploading new inputs into the same executables.
-//! Each scene brings its own noise seed: x_T is drawn on the CPU from that scene's Philox stream
-//! and uploaded, so a scene's plan does not depend on which scenes share its batch or where it
-//! sits in it. A batch with fewer than B scenes is padded by repeating its first scene (the
-//! padding rows are computed and dropped).
+//! The evaluation plans B scenes at once ([`BatchPlanner::plan`]); `plan` plans the K samples of
+//! one scene at batch K ([`BatchPlanner::for_plan`], which adds the VAE decoder for its
+//! pictures, and [`BatchPlanner::plan_samples`]). Every row's noise is drawn on the CPU by
+//! [`clip_noise`] from its scene's seed and its sample number and uploaded, so a row's plan does
+//! not depend on which rows share its batch or where it sits in it, and a scene planned by
+//! `plan` (sample 0) and by the evaluation with the same seed is the same plan. A batch with
+//! fewer than B scenes is padded by repeating its first scene (the padding rows are computed and
+//! dropped).
 //!
 //! What conditions the planner is read from its config's `cond` list ([`cond_channels`]): the
 //! ARDuP planner takes ["x_t", "active_region", "x0"], the ablation planner ["x_t", "x0"].
@@ -18,13 +23,14 @@ use std::time::Instant;
 
 use super::models::{Models, HORIZON};
 use super::{
-    image_to_tensor, sampler_for, text_condition, PlanOptions, TextCondition, TEXT_TOKEN_SLOTS,
+    image_to_tensor, sampler_for, text_condition, Plan, PlanOptions, Progress, StageReport,
+    TextCondition, STAGES, TEXT_TOKEN_SLOTS,
 };
-use crate::diffusion::sampler::Noise;
+use crate::diffusion::sampler::{Noise, SampleTiming};
 use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::graph::{Executable, Graph};
+use crate::graph::{Executable, Graph, ValueId};
 use crate::models::idm::{latent_pairs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{IMAGE, LATENT};
@@ -130,7 +136,7 @@ pub struct SceneInput {
     pub instruction: String,
     /// RGB8 active-region image, for [`RegionSource::Given`].
     pub region: Option<Vec<u8>>,
-    /// Seeds this scene's noise (psi from stream 1 of it, phi from stream 2).
+    /// Seeds this scene's noise ([`clip_noise`], sample 0).
     pub seed: u64,
     /// The robot's tool pose at x0 (a pose-target IDM's actions start from it).
     pub start_pose: ToolPose,
@@ -149,27 +155,70 @@ pub struct ScenePlan {
     pub latents: HostTensor,
 }
 
-/// A compiled DDIM loop at a fixed batch: inputs `x_T`, `x_cond` (if any), `text`.
+/// Philox streams of the two samplers, mixed into the seed by [`mix_seed`].
+const PSI_STREAM: u64 = 1;
+const PHI_STREAM: u64 = 2;
+
+/// SplitMix64 of (seed, stream): decorrelated seeds for the two samplers.
+fn mix_seed(seed: u64, stream: u64) -> u64 {
+    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The noise of every plan, `plan` and `eval` alike, drawn here and nowhere else.
+///
+/// Sample `sample` of `seed` takes, in sampler `stream` (1 = psi, 2 = phi), the Philox stream
+/// `mix_seed(seed, stream)`: its x_T is counter offset 0 and the noise of DDIM step i (0-based;
+/// only a step with sigma > 0 takes any) is offset 1 + i, each as the `n` stream elements from
+/// `sample * n` on, n being one clip's element count. So a seed's K samples together are one
+/// [K, ...] draw from that stream, sample 0 is the one the evaluation plans, and no row's noise
+/// depends on the rows that share its batch.
+pub fn clip_noise(seed: u64, stream: u64, offset: u64, sample: usize, n: usize) -> Vec<f32> {
+    let start = sample as u64 * n as u64;
+    stream_normals(mix_seed(seed, stream), offset, start, n)
+}
+
+/// Whose noise a batch row draws ([`clip_noise`]).
+#[derive(Debug, Clone, Copy)]
+struct NoiseRow {
+    seed: u64,
+    sample: usize,
+}
+
+/// A compiled DDIM loop at a fixed batch: inputs `x_T`, `x_cond` (if any), `text` (and the
+/// token states for a UNet that reads them), and one noise input per step that adds noise.
 struct SamplerGraph<'m> {
     exe: Executable,
     /// Elements of one clip's x_T.
     clip_numel: usize,
     has_cond: bool,
+    /// The Philox stream of [`clip_noise`] this sampler draws from.
+    stream: u64,
+    /// Per-step noise inputs and their counter offsets (none for DDIM with eta 0).
+    step_noise: Vec<(String, u64)>,
+    steps: usize,
+    build_ms: f64,
+    compile_ms: f64,
     unet: &'m UNet,
     /// The weights' name in errors.
     what: String,
 }
 
 impl<'m> SamplerGraph<'m> {
+    #[allow(clippy::too_many_arguments)]
     fn build(
         gpu: &Gpu,
         unet: &'m UNet,
         what: &str,
+        stream: u64,
         opts: &PlanOptions,
         batch: usize,
         latent_hw: [usize; 2],
         cond_channels: usize,
     ) -> Result<Self> {
+        let t0 = Instant::now();
         let sampler = sampler_for(unet, opts)?;
         let dtype = unet.dtype;
         let [h, w] = latent_hw;
@@ -208,36 +257,66 @@ impl<'m> SamplerGraph<'m> {
         let model = UNetDenoiser::new(gpu, unet, &mut g, batch, cond, uncond)?;
         let shape = vec![batch, unet.cfg.frames, unet.cfg.out_channels, h, w];
         let clip_numel = shape[1..].iter().product();
-        let x_t = g.input("x_T", TensorDesc::new(shape, dtype));
-        // DDIM with eta 0 adds no noise after x_T, so the seed here is never drawn from.
-        let (x0, _) = sampler.build(&mut g, &model, x_t, &Noise::Seeded(0))?;
+        let x_t = g.input("x_T", TensorDesc::new(shape.clone(), dtype));
+        let steps = sampler.plan();
+        let mut step_noise = Vec::new();
+        let noise: Vec<ValueId> = steps
+            .iter()
+            .enumerate()
+            .map(|(i, step)| {
+                if step.sigma > 0.0 {
+                    let name = format!("step{i}.noise");
+                    step_noise.push((name.clone(), 1 + i as u64));
+                    g.input(&name, TensorDesc::new(shape.clone(), dtype))
+                } else {
+                    // The sampler reads no noise for this step; any value stands in.
+                    x_t
+                }
+            })
+            .collect();
+        let (x0, _) = sampler.build(&mut g, &model, x_t, &Noise::Injected(&noise))?;
         g.output("x0", x0);
+        let t1 = Instant::now();
+        let exe = g.compile(gpu)?;
         Ok(SamplerGraph {
-            exe: g.compile(gpu)?,
+            exe,
             clip_numel,
             has_cond: x_cond.is_some(),
+            stream,
+            step_noise,
+            steps: steps.len(),
+            build_ms: (t1 - t0).as_secs_f64() * 1e3,
+            compile_ms: t1.elapsed().as_secs_f64() * 1e3,
             unet,
             what: what.to_string(),
         })
     }
 
-    /// x_T of each clip from its own seed: stream elements 0.. at offset 0.
-    fn noise(&self, seeds: &[u64]) -> Result<HostTensor> {
+    /// One input's noise for every row, at counter `offset` ([`clip_noise`]).
+    fn noise(&self, offset: u64, rows: &[NoiseRow]) -> Result<HostTensor> {
         let shape = self.exe.input("x_T")?.desc.shape.clone();
-        let mut data = Vec::with_capacity(seeds.len() * self.clip_numel);
-        for &s in seeds {
-            data.extend(stream_normals(s, 0, 0, self.clip_numel));
+        let mut data = Vec::with_capacity(rows.len() * self.clip_numel);
+        for r in rows {
+            data.extend(clip_noise(
+                r.seed,
+                self.stream,
+                offset,
+                r.sample,
+                self.clip_numel,
+            ));
         }
         HostTensor::new(shape, data)
     }
 
+    /// Samples x0 [B, F, L, h, w]; the timing's build and compile times are the graph's,
+    /// paid once when it was built.
     fn run(
         &self,
         gpu: &Gpu,
         x_cond: Option<&HostTensor>,
         text: &TextCondition,
-        seeds: &[u64],
-    ) -> Result<HostTensor> {
+        rows: &[NoiseRow],
+    ) -> Result<(HostTensor, SampleTiming)> {
         if let (true, Some(c)) = (self.has_cond, x_cond) {
             self.exe.set_input(gpu, "x_cond", c)?;
         } else if self.has_cond {
@@ -248,9 +327,95 @@ impl<'m> SamplerGraph<'m> {
             self.exe.set_input(gpu, "text_tokens", tokens)?;
             self.exe.set_input(gpu, "text_mask", mask)?;
         }
-        self.exe.set_input(gpu, "x_T", &self.noise(seeds)?)?;
-        self.exe.run(gpu)?;
-        self.exe.output("x0")?.download(gpu)
+        self.exe.set_input(gpu, "x_T", &self.noise(0, rows)?)?;
+        for (name, offset) in &self.step_noise {
+            self.exe.set_input(gpu, name, &self.noise(*offset, rows)?)?;
+        }
+        let t0 = Instant::now();
+        let mut encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("sample"),
+            });
+        self.exe.encode(&mut encoder);
+        let commands = encoder.finish();
+        let t1 = Instant::now();
+        gpu.queue.submit([commands]);
+        let t2 = Instant::now();
+        let x0 = self.exe.output("x0")?.download(gpu)?;
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let timing = SampleTiming {
+            steps: self.steps,
+            build_ms: self.build_ms,
+            compile_ms: self.compile_ms,
+            encode_ms: ms(t0, t1),
+            submit_ms: ms(t1, t2),
+            gpu_wait_ms: t2.elapsed().as_secs_f64() * 1e3,
+            dispatches: self.exe.dispatch_count(),
+            peak_bytes: self.exe.memory().peak_bytes(),
+        };
+        Ok((x0, timing))
+    }
+}
+
+/// One row of a batch: its scene's instruction, pose and given region, and whose noise.
+struct Row<'a> {
+    instruction: &'a str,
+    noise: NoiseRow,
+    start_pose: ToolPose,
+    region: Option<&'a [u8]>,
+}
+
+impl<'a> Row<'a> {
+    fn of_scene(scene: &'a SceneInput) -> Self {
+        Row {
+            instruction: &scene.instruction,
+            noise: NoiseRow {
+                seed: scene.seed,
+                sample: 0,
+            },
+            start_pose: scene.start_pose,
+            region: scene.region.as_deref(),
+        }
+    }
+}
+
+/// What one batch produced, every row (padding included).
+struct BatchOutput {
+    /// [B, L, h, w].
+    z0: HostTensor,
+    /// [B, L, h, w] when the planner used an active region.
+    region: Option<HostTensor>,
+    /// [B, 6, L, h, w].
+    latents: HostTensor,
+    /// [B, 6, action_dim].
+    actions: HostTensor,
+    /// With the plan decoder ([`BatchPlanner::for_plan`]): the B region images, then the 6B
+    /// frames when it decodes them, [N, 3, S, S].
+    images: Option<HostTensor>,
+    stages: Vec<StageReport>,
+    warnings: Vec<String>,
+}
+
+/// The stages of one batch as they finish: their reports, and the progress callback told.
+struct Laps<'p, 'q> {
+    t: Instant,
+    stages: Vec<StageReport>,
+    progress: &'p mut Progress<'q>,
+}
+
+impl Laps<'_, '_> {
+    fn done(&mut self, name: &str, peak_bytes: u64, sampling: Option<SampleTiming>) {
+        let steps = sampling.map_or(0, |s| s.steps);
+        self.stages.push(StageReport {
+            name: name.to_string(),
+            ms: self.t.elapsed().as_secs_f64() * 1e3,
+            steps,
+            peak_bytes: sampling.map_or(peak_bytes, |s| s.peak_bytes),
+            sampling,
+        });
+        (self.progress)(name, steps);
+        self.t = Instant::now();
     }
 }
 
@@ -267,8 +432,15 @@ pub struct BatchPlanner<'m> {
     phi: SamplerGraph<'m>,
     idm: IdmStage,
     decoding: ActionDecoding,
-    text_cache: HashMap<String, TextCondition>,
-    /// Wall time per stage over every plan so far (encode, text, active_region, planner, idm).
+    /// The `plan` command's pictures ([`BatchPlanner::for_plan`]): a VAE decoder for the B
+    /// active regions, then the 6B frames when `decode_frames`.
+    decoder: Option<Executable>,
+    decode_frames: bool,
+    compile_ms: f64,
+    /// Each instruction's condition and the tokenizer's warnings about it, embedded once.
+    text_cache: HashMap<String, (TextCondition, Vec<String>)>,
+    /// Wall time per stage over every plan so far (encode, text, active_region, planner, idm,
+    /// and decode for a planner with the plan decoder).
     pub stage_ms: BTreeMap<&'static str, f64>,
 }
 
@@ -284,6 +456,7 @@ impl<'m> BatchPlanner<'m> {
         opts: &PlanOptions,
         batch: usize,
     ) -> Result<Self> {
+        let t = Instant::now();
         if batch == 0 {
             return Err(Error::Invalid("--batch must be at least 1".into()));
         }
@@ -318,6 +491,7 @@ impl<'m> BatchPlanner<'m> {
                 gpu,
                 &models.active_region,
                 "active-region weights",
+                PSI_STREAM,
                 opts,
                 batch,
                 [side, side],
@@ -329,11 +503,14 @@ impl<'m> BatchPlanner<'m> {
             gpu,
             planner,
             what,
+            PHI_STREAM,
             opts,
             batch,
             [side, side],
             lat * planner_cond.len(),
         )?;
+        let encoder = models.vae.encoder(gpu, batch, s, s)?;
+        let idm = IdmStage::new(gpu, models, batch)?;
         Ok(BatchPlanner {
             gpu,
             models,
@@ -341,18 +518,55 @@ impl<'m> BatchPlanner<'m> {
             source,
             planner_cond,
             psi_cond,
-            encoder: models.vae.encoder(gpu, batch, s, s)?,
+            encoder,
             psi,
             phi,
-            idm: IdmStage::new(gpu, models, batch)?,
+            idm,
             decoding: opts.actions,
+            decoder: None,
+            decode_frames: false,
+            compile_ms: t.elapsed().as_secs_f64() * 1e3,
             text_cache: HashMap::new(),
             stage_ms: BTreeMap::new(),
         })
     }
 
+    /// The `plan` command's planner: ARDuP (psi's active region, then `models.planner`) for
+    /// the K = `opts.samples` samples of one scene, with the VAE decoder for its pictures (the
+    /// active regions, and the six frames when `opts.decode`). Plan with
+    /// [`BatchPlanner::plan_samples`], as often as the options stay the same.
+    pub fn for_plan(gpu: &'m Gpu, models: &'m Models, opts: &PlanOptions) -> Result<Self> {
+        let t = Instant::now();
+        super::validate(models, opts)?;
+        let mut planner = BatchPlanner::new(
+            gpu,
+            models,
+            &models.planner,
+            "planner weights",
+            RegionSource::Predict,
+            opts,
+            opts.samples,
+        )?;
+        let side = models.image_size / models.vae.cfg.factor();
+        let per_sample = if opts.decode { 1 + HORIZON } else { 1 };
+        planner.decoder = Some(
+            models
+                .vae
+                .decoder(gpu, opts.samples * per_sample, side, side)?,
+        );
+        planner.decode_frames = opts.decode;
+        planner.compile_ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok(planner)
+    }
+
     pub fn batch(&self) -> usize {
         self.batch
+    }
+
+    /// Wall time of building and compiling every graph (before the first plan; on lavapipe a
+    /// kernel's machine code is made at its first dispatch, which the first plan pays).
+    pub fn compile_ms(&self) -> f64 {
+        self.compile_ms
     }
 
     /// Images (RGB8, one per row) -> [B, 3, S, S] in [-1, 1].
@@ -372,23 +586,30 @@ impl<'m> BatchPlanner<'m> {
         self.encoder.output(LATENT)?.download(self.gpu)
     }
 
-    /// The instructions' sentence vectors and token states, each embedded once per planner.
-    fn texts(&mut self, scenes: &[&SceneInput]) -> Result<TextCondition> {
-        for sc in scenes {
-            if !self.text_cache.contains_key(&sc.instruction) {
-                // The suite's instructions are a few words, far below any encoder's limit.
-                let (v, _) = text_condition(self.gpu, self.models, &sc.instruction)?;
-                self.text_cache.insert(sc.instruction.clone(), v);
+    /// The rows' sentence vectors and token states, each instruction embedded once per
+    /// planner, and the tokenizer's warnings about them (an instruction cut to its limit).
+    fn texts(&mut self, rows: &[Row]) -> Result<(TextCondition, Vec<String>)> {
+        let mut warnings: Vec<String> = Vec::new();
+        for row in rows {
+            if !self.text_cache.contains_key(row.instruction) {
+                let embedded = text_condition(self.gpu, self.models, row.instruction)?;
+                self.text_cache
+                    .insert(row.instruction.to_string(), embedded);
+            }
+            for w in &self.text_cache[row.instruction].1 {
+                if !warnings.contains(w) {
+                    warnings.push(w.clone());
+                }
             }
         }
-        let rows: Vec<&TextCondition> = scenes
+        let conditions: Vec<&TextCondition> = rows
             .iter()
-            .map(|sc| &self.text_cache[&sc.instruction])
+            .map(|row| &self.text_cache[row.instruction].0)
             .collect();
-        TextCondition::gather(&rows)
+        Ok((TextCondition::gather(&conditions)?, warnings))
     }
 
-    /// Plans up to `batch` scenes.
+    /// Plans up to `batch` scenes, each its sample 0 ([`clip_noise`]).
     pub fn plan(&mut self, scenes: &[SceneInput]) -> Result<Vec<ScenePlan>> {
         let n = scenes.len();
         if n == 0 || n > self.batch {
@@ -402,53 +623,176 @@ impl<'m> BatchPlanner<'m> {
             .collect();
         let x0s: Vec<&[u8]> = padded.iter().map(|s| s.x0.as_slice()).collect();
         let x0 = self.image_batch(&x0s)?;
-        let seeds = |stream: u64| -> Vec<u64> {
-            padded
-                .iter()
-                .map(|s| super::mix_seed(s.seed, stream))
-                .collect()
+        let rows: Vec<Row> = padded.iter().map(|s| Row::of_scene(s)).collect();
+        let out = self.plan_rows(&x0, &rows, &mut |_, _| {})?;
+        split_plans(n, &out.z0, out.region.as_ref(), &out.latents, &out.actions)
+    }
+
+    /// The batch's K samples of one scene: x0 [1, 3, S, S] in [-1, 1] and its instruction,
+    /// sample k drawing the noise of (`seed`, k) ([`clip_noise`]); needs the plan decoder
+    /// ([`BatchPlanner::for_plan`]). `progress` hears of each stage as it finishes.
+    pub fn plan_samples(
+        &mut self,
+        x0: &HostTensor,
+        instruction: &str,
+        seed: u64,
+        start_pose: ToolPose,
+        progress: &mut Progress,
+    ) -> Result<Plan> {
+        let s = self.models.image_size;
+        if x0.shape != [1, 3, s, s] {
+            return Err(Error::shape(
+                "plan",
+                format!("x0: expected [1, 3, {s}, {s}], found {:?}", x0.shape),
+            ));
+        }
+        if self.decoder.is_none() {
+            return Err(Error::Invalid(
+                "a plan's samples need the planner built for plans (BatchPlanner::for_plan)".into(),
+            ));
+        }
+        let k = self.batch;
+        let rows: Vec<Row> = (0..k)
+            .map(|sample| Row {
+                instruction,
+                noise: NoiseRow { seed, sample },
+                start_pose,
+                region: None,
+            })
+            .collect();
+        let x0k = HostTensor::new([k, 3, s, s], x0.data.repeat(k))?;
+        let out = self.plan_rows(&x0k, &rows, progress)?;
+        let (Some(active_region), Some(images)) = (out.region, out.images) else {
+            return Err(Error::Invalid(
+                "a plan's samples need psi's active region and the plan decoder".into(),
+            ));
         };
-        let mut t = Instant::now();
-        let z0 = self.encode(&x0)?;
-        self.lap("encode", &mut t);
-        let text = self.texts(&padded)?;
-        self.lap("text", &mut t);
-        let region = self.active_region(&padded, &z0, &text, &seeds(1))?;
-        self.lap("active_region", &mut t);
+        let per = 3 * s * s;
+        let active_region_image = HostTensor::new([k, 3, s, s], images.data[..k * per].to_vec())?;
+        let frames = self
+            .decode_frames
+            .then(|| HostTensor::new([k, HORIZON, 3, s, s], images.data[k * per..].to_vec()))
+            .transpose()?;
+        Ok(Plan {
+            x0: x0.clone(),
+            z0: row(&out.z0, 0)?,
+            active_region,
+            latents: out.latents,
+            actions: out.actions,
+            active_region_image,
+            frames,
+            stages: out.stages,
+            warnings: out.warnings,
+        })
+    }
+
+    /// Every stage for `rows` (exactly `batch` of them) from their images x0 [B, 3, S, S].
+    fn plan_rows(
+        &mut self,
+        x0: &HostTensor,
+        rows: &[Row],
+        progress: &mut Progress,
+    ) -> Result<BatchOutput> {
+        let noise: Vec<NoiseRow> = rows.iter().map(|r| r.noise).collect();
+        let mut laps = Laps {
+            t: Instant::now(),
+            stages: Vec::with_capacity(STAGES.len()),
+            progress,
+        };
+        let z0 = self.encode(x0)?;
+        z0.ensure_finite(|| "plan, encode stage: latent z0 of x0".into())?;
+        laps.done("encode", self.encoder.memory().peak_bytes(), None);
+        let (text, warnings) = self.texts(rows)?;
+        laps.done("text", 0, None);
+        let (region, timing) = self.active_region(rows, &z0, &text, &noise)?;
+        if let Some(r) = &region {
+            r.ensure_finite(|| "plan, active-region stage: the region latent".into())?;
+        }
+        let encoded_region = self.source == RegionSource::Given;
+        let region_peak = if encoded_region {
+            self.encoder.memory().peak_bytes()
+        } else {
+            0
+        };
+        laps.done("active_region", region_peak, timing);
         let x_cond = build_x_cond(&self.planner_cond, region.as_ref(), &z0)?;
-        let latents = self.phi.run(self.gpu, x_cond.as_ref(), &text, &seeds(2))?;
-        self.lap("planner", &mut t);
-        let starts: Vec<ToolPose> = padded.iter().map(|s| s.start_pose).collect();
-        let actions = self.actions(&x0, &z0, &latents, &starts)?;
-        self.lap("idm", &mut t);
-        split_plans(n, &z0, region.as_ref(), &latents, &actions)
+        let (latents, timing) = self.phi.run(self.gpu, x_cond.as_ref(), &text, &noise)?;
+        latents.ensure_finite(|| "plan, planner stage: phi's planned latents".into())?;
+        laps.done("planner", 0, Some(timing));
+        let starts: Vec<ToolPose> = rows.iter().map(|r| r.start_pose).collect();
+        let actions = self.idm.actions(
+            self.gpu,
+            self.models,
+            Some(x0),
+            &clips_from(&z0, &latents)?,
+            &starts,
+            self.decoding,
+        )?;
+        actions.ensure_finite(|| "plan, idm stage: actions".into())?;
+        laps.done("idm", self.idm.peak_bytes(), None);
+        let images = match &self.decoder {
+            Some(decoder) => {
+                let region = region.as_ref().ok_or_else(|| {
+                    Error::Invalid(
+                        "the plan decoder decodes an active region; none was made".into(),
+                    )
+                })?;
+                let mut to_decode = region.data.clone();
+                if self.decode_frames {
+                    to_decode.extend_from_slice(&latents.data);
+                }
+                let [_, l, h, w] = region.shape[..] else {
+                    return Err(Error::shape(
+                        "decode stage",
+                        format!("region latent {:?}", region.shape),
+                    ));
+                };
+                let n = to_decode.len() / (l * h * w);
+                decoder.set_input(self.gpu, LATENT, &HostTensor::new([n, l, h, w], to_decode)?)?;
+                decoder.run(self.gpu)?;
+                let images = decoder.output(IMAGE)?.download(self.gpu)?;
+                images.ensure_finite(|| "plan, decode stage: images".into())?;
+                laps.done("decode", decoder.memory().peak_bytes(), None);
+                Some(images)
+            }
+            None => None,
+        };
+        for s in &laps.stages {
+            if let Some(&name) = STAGES.iter().find(|n| **n == s.name) {
+                *self.stage_ms.entry(name).or_default() += s.ms;
+            }
+        }
+        Ok(BatchOutput {
+            z0,
+            region,
+            latents,
+            actions,
+            images,
+            stages: laps.stages,
+            warnings,
+        })
     }
 
-    fn lap(&mut self, stage: &'static str, t: &mut Instant) {
-        *self.stage_ms.entry(stage).or_default() += t.elapsed().as_secs_f64() * 1e3;
-        *t = Instant::now();
-    }
-
-    /// o's latent [B, L, h, w] per the region source.
+    /// o's latent [B, L, h, w] per the region source, and psi's timing when it sampled it.
     fn active_region(
         &self,
-        scenes: &[&SceneInput],
+        rows: &[Row],
         z0: &HostTensor,
         text: &TextCondition,
-        seeds: &[u64],
-    ) -> Result<Option<HostTensor>> {
+        noise: &[NoiseRow],
+    ) -> Result<(Option<HostTensor>, Option<SampleTiming>)> {
         match self.source {
-            RegionSource::None => Ok(None),
+            RegionSource::None => Ok((None, None)),
             RegionSource::Given => {
-                let images = scenes
+                let images = rows
                     .iter()
-                    .map(|s| {
-                        s.region.as_deref().ok_or_else(|| {
+                    .map(|r| {
+                        r.region.ok_or_else(|| {
                             Error::Invalid("a scene lacks its given active-region image".into())
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
-                Ok(Some(self.encode(&self.image_batch(&images)?)?))
+                Ok((Some(self.encode(&self.image_batch(&images)?)?), None))
             }
             RegionSource::Predict => {
                 let psi = self
@@ -456,31 +800,11 @@ impl<'m> BatchPlanner<'m> {
                     .as_ref()
                     .ok_or_else(|| Error::Invalid("psi graph not built".into()))?;
                 let x_cond = build_x_cond(&self.psi_cond, None, z0)?;
-                let o = psi.run(self.gpu, x_cond.as_ref(), text, seeds)?;
+                let (o, timing) = psi.run(self.gpu, x_cond.as_ref(), text, noise)?;
                 let [b, _, l, h, w] = super::five(&o.shape)?;
-                Ok(Some(o.reshape([b, l, h, w])?))
+                Ok((Some(o.reshape([b, l, h, w])?), Some(timing)))
             }
         }
-    }
-
-    /// [B, 6, 7] from each clip's x0 (image and latent) and six planned latents.
-    fn actions(
-        &self,
-        x0: &HostTensor,
-        z0: &HostTensor,
-        latents: &HostTensor,
-        starts: &[ToolPose],
-    ) -> Result<HostTensor> {
-        let actions = self.idm.actions(
-            self.gpu,
-            self.models,
-            Some(x0),
-            &clips_from(z0, latents)?,
-            starts,
-            self.decoding,
-        )?;
-        actions.ensure_finite(|| "batch plan, idm stage: actions".into())?;
-        Ok(actions)
     }
 }
 

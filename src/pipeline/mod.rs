@@ -10,9 +10,11 @@
 //! 5. `idm`: actions between adjacent latents of [z0, x1..x6];
 //! 6. `decode`: VAE decoder on o (always) and x1..x6 (unless `decode` is off).
 //!
-//! `samples` K > 1 runs stages 3-6 once over a batch of K (z0 and the text repeated), each
-//! sample with its own noise. Seeds: psi draws from `seed`'s stream 1, phi from stream 2, so a
-//! seed fixes the whole plan on a given adapter.
+//! A plan is the evaluation's planner, [`batch::BatchPlanner`], at batch K = `samples`: the
+//! stages run once over the K samples of the scene (x0 and the text repeated), sample k with the
+//! noise of (`seed`, k) ([`batch::clip_noise`]: psi draws from `seed`'s stream 1, phi from
+//! stream 2, sample k the k-th clip of each), so a seed fixes the whole plan on a given adapter
+//! and sample 0 is the plan the evaluation makes of the same scene with the same seed.
 
 pub mod batch;
 pub mod bench;
@@ -21,19 +23,15 @@ pub mod output;
 pub mod sim;
 
 use std::collections::BTreeMap;
-use std::time::Instant;
 
-use crate::diffusion::sampler::{Denoiser, Method, SampleTiming, Sampler, SamplerConfig};
+use crate::diffusion::sampler::{Method, SampleTiming, Sampler, SamplerConfig};
 use crate::diffusion::schedule::Schedule;
-use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::graph::{Executable, Graph};
 use crate::models::idm::{ActionDecoding, ToolPose};
 use crate::models::unet::UNet;
-use crate::models::vae::{Half, IMAGE, LATENT};
 use crate::sim::world::HOME_POSE;
-use crate::tensor::{HostTensor, Tensor};
+use crate::tensor::HostTensor;
 
 /// A plan's stages in execution order, the keys of every per-stage time table.
 pub const STAGES: [&str; 6] = [
@@ -76,14 +74,16 @@ impl Default for PlanOptions {
     }
 }
 
-/// Wall time and planned device memory of one stage.
+/// Wall time and planned device memory of one stage. The graphs are compiled before the first
+/// plan ([`batch::BatchPlanner::compile_ms`]), so `ms` is the stage's run alone.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct StageReport {
     pub name: String,
     pub ms: f64,
     pub steps: usize,
     pub peak_bytes: u64,
-    /// The sampling stages' host-side cost (graph build, compile, recording, submit, wait).
+    /// The sampling stages' host-side cost: graph build and compile (paid once, when the
+    /// planner was built), and this run's recording, submit and wait.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sampling: Option<SampleTiming>,
 }
@@ -188,7 +188,8 @@ fn sampler_for(unet: &UNet, opts: &PlanOptions) -> Result<Sampler> {
     })
 }
 
-/// Image [1, 3, S, S] in [-1, 1] and an instruction -> a plan.
+/// Image [1, 3, S, S] in [-1, 1] and an instruction -> a plan. Compiles the graphs for this one
+/// plan; to plan again with the same options, keep a [`batch::BatchPlanner::for_plan`].
 pub fn plan(
     gpu: &Gpu,
     models: &Models,
@@ -197,161 +198,18 @@ pub fn plan(
     opts: &PlanOptions,
     progress: &mut Progress,
 ) -> Result<Plan> {
-    validate(models, opts)?;
-    let s = models.image_size;
-    if x0.shape != [1, 3, s, s] {
-        return Err(Error::shape(
-            "plan",
-            format!("x0: expected [1, 3, {s}, {s}], found {:?}", x0.shape),
-        ));
-    }
-    let mut stages = Vec::new();
-    let k = opts.samples;
-
-    let t = Instant::now();
-    let (z0, mem) = run_vae(gpu, models, Half::Encoder, x0)?;
-    z0.ensure_finite(|| "plan, encode stage: latent z0 of x0".into())?;
-    stages.push(stage("encode", t, 0, mem));
-    progress("encode", 0);
-
-    let t = Instant::now();
-    let (text, warnings) = text_condition(gpu, models, instruction)?;
-    stages.push(stage("text", t, 0, 0));
-    progress("text", 0);
-
-    let z0k = repeat_batch(&z0, k)?;
-    let textk = TextCondition::gather(&vec![&text; k])?;
-
-    let t = Instant::now();
-    let psi_cond = batch::cond_channels(&models.active_region.cfg, "active-region weights")?;
-    let psi_x_cond = batch::build_x_cond(&psi_cond, None, &z0k)?;
-    let (o, timing) = sample(
-        gpu,
-        &models.active_region,
-        opts,
-        psi_x_cond.as_ref(),
-        &textk,
-        mix_seed(opts.seed, 1),
-        "active-region weights",
-    )?;
-    o.ensure_finite(|| "plan, active-region stage: psi's sampled region latent".into())?;
-    stages.push(sampling_stage("active_region", t, timing));
-    progress("active_region", opts.steps);
-    let [_, _, l, h, w] = five(&o.shape)?;
-    let o = o.reshape([k, l, h, w])?;
-
-    let t = Instant::now();
-    let phi_cond = batch::cond_channels(&models.planner.cfg, "planner weights")?;
-    let cond = batch::build_x_cond(&phi_cond, Some(&o), &z0k)?;
-    let (latents, timing) = sample(
-        gpu,
-        &models.planner,
-        opts,
-        cond.as_ref(),
-        &textk,
-        mix_seed(opts.seed, 2),
-        "planner weights",
-    )?;
-    latents.ensure_finite(|| "plan, planner stage: phi's planned latents".into())?;
-    stages.push(sampling_stage("planner", t, timing));
-    progress("planner", opts.steps);
-
-    let t = Instant::now();
-    let (actions, mem) = run_idm(
-        gpu,
-        models,
+    batch::BatchPlanner::for_plan(gpu, models, opts)?.plan_samples(
         x0,
-        &z0,
-        &latents,
-        &opts.start_pose,
-        opts.actions,
-    )?;
-    actions.ensure_finite(|| "plan, idm stage: actions".into())?;
-    stages.push(stage("idm", t, 0, mem));
-    progress("idm", 0);
-
-    let t = Instant::now();
-    let mut to_decode = o.clone();
-    if opts.decode {
-        let frames = latents.clone().reshape([k * HORIZON, l, h, w])?;
-        to_decode = concat_batch(&to_decode, &frames)?;
-    }
-    let (images, mem) = run_vae(gpu, models, Half::Decoder, &to_decode)?;
-    images.ensure_finite(|| "plan, decode stage: images".into())?;
-    let per = 3 * s * s;
-    let active_region_image = HostTensor::new([k, 3, s, s], images.data[..k * per].to_vec())?;
-    let frames = if opts.decode {
-        Some(HostTensor::new(
-            [k, HORIZON, 3, s, s],
-            images.data[k * per..].to_vec(),
-        )?)
-    } else {
-        None
-    };
-    stages.push(stage("decode", t, 0, mem));
-    progress("decode", 0);
-
-    Ok(Plan {
-        x0: x0.clone(),
-        z0,
-        active_region: o,
-        latents,
-        actions,
-        active_region_image,
-        frames,
-        stages,
-        warnings,
-    })
-}
-
-fn stage(name: &str, t: Instant, steps: usize, peak_bytes: u64) -> StageReport {
-    StageReport {
-        name: name.to_string(),
-        ms: t.elapsed().as_secs_f64() * 1e3,
-        steps,
-        peak_bytes,
-        sampling: None,
-    }
-}
-
-fn sampling_stage(name: &str, t: Instant, timing: SampleTiming) -> StageReport {
-    StageReport {
-        sampling: Some(timing),
-        ..stage(name, t, timing.steps, timing.peak_bytes)
-    }
-}
-
-/// SplitMix64 of (seed, stream): decorrelated seeds for the two samplers.
-fn mix_seed(seed: u64, stream: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+        instruction,
+        opts.seed,
+        opts.start_pose,
+        progress,
+    )
 }
 
 fn five(s: &[usize]) -> Result<[usize; 5]> {
     s.try_into()
         .map_err(|_| Error::shape("plan", format!("expected a rank-5 latent, found {s:?}")))
-}
-
-fn run_exe(gpu: &Gpu, exe: &Executable, input: &str, x: &HostTensor) -> Result<()> {
-    exe.set_input(gpu, input, x)?;
-    exe.run(gpu)
-}
-
-/// One VAE half; returns the output and the graph's peak device memory.
-fn run_vae(gpu: &Gpu, models: &Models, half: Half, x: &HostTensor) -> Result<(HostTensor, u64)> {
-    let [n, _, h, w] = x.shape[..]
-        .try_into()
-        .map_err(|_| Error::shape("plan", format!("vae input rank 4, found {:?}", x.shape)))?;
-    let vae = &models.vae;
-    let (exe, input, output) = match half {
-        Half::Encoder => (vae.encoder(gpu, n, h, w)?, IMAGE, LATENT),
-        Half::Decoder => (vae.decoder(gpu, n, h, w)?, LATENT, IMAGE),
-    };
-    run_exe(gpu, &exe, input, x)?;
-    let out = exe.output(output)?.download(gpu)?;
-    Ok((out, exe.memory().peak_bytes()))
 }
 
 /// Token slots of the UNets' text key/value prefix: token states are padded to this many (the
@@ -467,21 +325,6 @@ fn text_condition(
     ))
 }
 
-/// [1, ...] -> [k, ...].
-fn repeat_batch(x: &HostTensor, k: usize) -> Result<HostTensor> {
-    let mut shape = x.shape.clone();
-    shape[0] *= k;
-    HostTensor::new(shape, x.data.repeat(k))
-}
-
-fn concat_batch(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
-    let mut shape = a.shape.clone();
-    shape[0] += b.shape[0];
-    let mut data = a.data.clone();
-    data.extend_from_slice(&b.data);
-    HostTensor::new(shape, data)
-}
-
 /// [N, Ca, h, w] ++ [N, Cb, h, w] along channels.
 fn concat_channels(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
     let (n, pa) = (a.shape[0], a.numel() / a.shape[0]);
@@ -494,77 +337,6 @@ fn concat_channels(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
     let mut shape = a.shape.clone();
     shape[1] += b.shape[1];
     HostTensor::new(shape, data)
-}
-
-/// The whole DDIM loop of `unet` as one graph and one submit; returns x0 [K, F, L, h, w] and
-/// the loop's host-side timing and peak device memory.
-fn sample(
-    gpu: &Gpu,
-    unet: &UNet,
-    opts: &PlanOptions,
-    x_cond: Option<&HostTensor>,
-    text: &TextCondition,
-    seed: u64,
-    what: &str,
-) -> Result<(HostTensor, SampleTiming)> {
-    let sampler = sampler_for(unet, opts)?;
-    let dtype = unet.dtype;
-    let k = text.vector.shape[0];
-    let tokens = text.tokens_for(unet, what)?;
-    // A plan always conditions on x0, so x_cond gives the latent size.
-    let (h, w) = match x_cond {
-        Some(c) if c.shape.len() == 4 => (c.shape[2], c.shape[3]),
-        other => {
-            return Err(Error::shape(
-                "plan",
-                format!(
-                    "x_cond: expected [K, C, h, w], found {:?}",
-                    other.map(|c| c.shape.clone())
-                ),
-            ))
-        }
-    };
-    let shape = [k, unet.cfg.frames, unet.cfg.out_channels, h, w];
-    let uncond = sampler.guided().then_some(Uncond::Zero);
-    sampler.sample(gpu, &shape, dtype, seed, |g: &mut Graph| {
-        let c = x_cond
-            .map(|c| Ok::<_, Error>(g.constant("x_cond", Tensor::upload(gpu, c, dtype)?)))
-            .transpose()?;
-        let e = g.constant("text", Tensor::upload(gpu, &text.vector, dtype)?);
-        let (text_tokens, text_mask) = match tokens {
-            Some((t, m)) => (
-                Some(g.constant("text_tokens", Tensor::upload(gpu, t, dtype)?)),
-                Some(g.constant("text_mask", Tensor::upload(gpu, m, dtype)?)),
-            ),
-            None => (None, None),
-        };
-        let cond = UNetCond {
-            x_cond: c,
-            text_emb: Some(e),
-            text_tokens,
-            text_mask,
-        };
-        let model = UNetDenoiser::new(gpu, unet, g, k, cond, uncond)?;
-        Ok(Box::new(model) as Box<dyn Denoiser + '_>)
-    })
-}
-
-/// Actions of every sample in one batch: [x0, x1..x6] -> [K, 6, 7] ([`batch::IdmStage`]).
-fn run_idm(
-    gpu: &Gpu,
-    models: &Models,
-    x0: &HostTensor,
-    z0: &HostTensor,
-    latents: &HostTensor,
-    start: &ToolPose,
-    decoding: ActionDecoding,
-) -> Result<(HostTensor, u64)> {
-    let [k, ..] = five(&latents.shape)?;
-    let stage = batch::IdmStage::new(gpu, models, k)?;
-    let starts = vec![*start; k];
-    let clips = batch::clips_from(z0, latents)?;
-    let actions = stage.actions(gpu, models, Some(x0), &clips, &starts, decoding)?;
-    Ok((actions, stage.peak_bytes()))
 }
 
 /// Stage times by name (for reports).

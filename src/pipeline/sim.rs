@@ -12,9 +12,10 @@ use std::time::Instant;
 
 use serde_json::{json, Value};
 
-use super::models::{self, DefaultConfigs, Models};
+use super::batch::BatchPlanner;
+use super::models::{self, DefaultConfigs};
 use super::output::{self, OutDir};
-use super::{image_to_tensor, plan, validate, Plan, PlanOptions, Progress};
+use super::{image_to_tensor, Plan, PlanOptions, Progress};
 use crate::diffusion::SampleTiming;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
@@ -64,10 +65,11 @@ fn pick_task(name: Option<&str>, seed: u64) -> Result<TaskId> {
     }
 }
 
-/// One episode of `task`, planning and executing until done; plans are written under `dir`.
+/// One episode of `task`, planning with `planner` ([`BatchPlanner::for_plan`] for `opts`) and
+/// executing until done; plans are written under `dir`.
 pub fn run_episode(
-    gpu: &Gpu,
-    models: &Models,
+    planner: &mut BatchPlanner,
+    image_size: usize,
     task: TaskId,
     rules: Rules,
     opts: &PlanOptions,
@@ -79,15 +81,12 @@ pub fn run_episode(
     let mut instructions = Vec::new();
     let mut plans = Vec::new();
     while !env.done() {
-        let frame = env.observe(models.image_size);
+        let frame = env.observe(image_size);
         let img = &frame.image;
         let x0 = image_to_tensor(img.width, img.height, &img.data)?;
         let instruction = env.instruction().to_string();
-        let opts = PlanOptions {
-            start_pose: env.world.effector.pose(),
-            ..opts.clone()
-        };
-        let p = plan(gpu, models, &x0, &instruction, &opts, progress)?;
+        let start_pose = env.world.effector.pose();
+        let p = planner.plan_samples(&x0, &instruction, opts.seed, start_pose, progress)?;
         let sub = match plans.len() {
             0 => dir.to_path_buf(),
             n => dir.join("steps").join(format!("{n:02}")),
@@ -172,7 +171,8 @@ pub fn run(
     let (models, warnings) = models::load(gpu, &req.weights, &req.defaults)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     warnings.iter().for_each(|w| log(w));
-    validate(&models, &req.opts)?;
+    // Compiled once: a suite episode replans with the same graphs.
+    let mut planner = BatchPlanner::for_plan(gpu, &models, &req.opts)?;
 
     let (plans, sim, instruction) = match &req.scene {
         Scene::Image { path, instruction } => {
@@ -182,14 +182,27 @@ pub fn run(
             }
             let s = models.image_size;
             let x0 = image_to_tensor(s, s, &rgb)?;
-            let p = plan(gpu, &models, &x0, instruction, &req.opts, progress)?;
+            let p = planner.plan_samples(
+                &x0,
+                instruction,
+                req.opts.seed,
+                req.opts.start_pose,
+                progress,
+            )?;
             output::write_plan(out.path(), &p)?;
             (vec![p], None, instruction.clone())
         }
         Scene::Sim { task } => {
             let id = pick_task(task.as_deref(), req.opts.seed)?;
-            let (outcome, plans) =
-                run_episode(gpu, &models, id, req.rules, &req.opts, out.path(), progress)?;
+            let (outcome, plans) = run_episode(
+                &mut planner,
+                models.image_size,
+                id,
+                req.rules,
+                &req.opts,
+                out.path(),
+                progress,
+            )?;
             let first = outcome.instructions.first().cloned().unwrap_or_default();
             (plans, Some(outcome), first)
         }
@@ -212,6 +225,7 @@ pub fn run(
         "image_size": models.image_size,
         "plans": plans.len(),
         "load_ms": load_ms,
+        "compile_ms": planner.compile_ms(),
         "stages": stages_json(&plans),
         "first_plan_stages": plans.first().map(|p| json!(p.stages)).unwrap_or(Value::Null),
         "total_ms": t_all.elapsed().as_secs_f64() * 1e3,
