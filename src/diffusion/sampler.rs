@@ -57,8 +57,9 @@ pub struct SamplerConfig {
 pub enum Noise<'a> {
     /// Philox stream `seed` on the GPU (offset 0 for x_T, 1 + i for step i).
     Seeded(u64),
-    /// Given per-step noise values (one per step; steps without noise ignore theirs), for
-    /// reproducing a run of another RNG.
+    /// Given per-step noise values (one per step; steps without noise ignore theirs): graph
+    /// inputs the batch planner fills from its CPU noise source, or another RNG's values to
+    /// reproduce its run.
     Injected(&'a [ValueId]),
 }
 
