@@ -236,6 +236,7 @@ impl Executable {
                         limit: max_wg,
                     });
                 }
+                d.check_bindings().map_err(|m| Error::Graph(ctx(&m)))?;
                 if d.bindings.len() > max_bindings {
                     return Err(Error::Graph(ctx(&format!(
                         "uses {} storage bindings; the adapter allows {max_bindings}",
@@ -295,7 +296,7 @@ impl Executable {
                         .iter()
                         .map(|(k, v)| (k.clone(), v.to_bits()))
                         .collect(),
-                    bindings: d.bindings.iter().map(|b| b.kind).collect(),
+                    bindings: d.binding_kinds.to_vec(),
                 };
                 let pipeline = gpu.pipeline(&key)?;
                 let mut entries = vec![wgpu::BindGroupEntry {

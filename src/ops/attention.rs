@@ -13,12 +13,12 @@
 //! Prefix keys are attended as if concatenated before the self keys; neither the bias nor the
 //! causal mask touches them. The causal mask is aligned top-left: query t sees self keys 0..=t.
 
-use bytemuck::{Pod, Zeroable};
-
+use super::contract::{self, uniform_struct, KernelContract};
 use super::matmul::has_8_lane_subgroups;
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "attention";
@@ -505,16 +505,16 @@ impl Attention {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Lay {
-    off: u32,
-    b1: u32,
-    b2: u32,
-    head: u32,
-    tok: u32,
-    dim: u32,
-    pad: [u32; 2],
+uniform_struct! {
+    struct Lay {
+        off: u32,
+        b1: u32,
+        b2: u32,
+        head: u32,
+        tok: u32,
+        dim: u32,
+        pad: [u32; 2],
+    }
 }
 
 impl From<Strided> for Lay {
@@ -531,26 +531,37 @@ impl From<Strided> for Lay {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    n_b1: u32,
-    n_b2: u32,
-    heads: u32,
-    tq: u32,
-    tk: u32,
-    d: u32,
-    plen: u32,
-    scale: f32,
-    rows: u32,
-    pad: [u32; 3],
-    q: Lay,
-    k: Lay,
-    v: Lay,
-    o: Lay,
-    pk: Lay,
-    pv: Lay,
+uniform_struct! {
+    struct Params {
+        n_b1: u32,
+        n_b2: u32,
+        heads: u32,
+        tq: u32,
+        tk: u32,
+        d: u32,
+        plen: u32,
+        scale: f32,
+        rows: u32,
+        pad: [u32; 3],
+        q: Lay,
+        k: Lay,
+        v: Lay,
+        o: Lay,
+        pk: Lay,
+        pv: Lay,
+    }
 }
+
+/// q, k, v, bias, prefix k, prefix v, prefix mask (absent ones bound to q), out.
+const BINDINGS: &[BindingKind] = &[
+    ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite,
+];
+const ROWS: contract::Kernel<Params> = contract::Kernel::new(SHADER, "rows", BINDINGS);
+const ROWS_SG8: contract::Kernel<Params> =
+    contract::Kernel::new(SUBGROUP_SHADER, "rows_sg8", BINDINGS);
+const TILED: contract::Kernel<Params> = contract::Kernel::new(SHADER, "tiled", BINDINGS);
+
+pub const KERNELS: &[KernelContract] = &[ROWS.contract(), ROWS_SG8.contract(), TILED.contract()];
 
 /// Which kernel runs and its workgroup size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -643,19 +654,20 @@ impl Op for Attention {
         let kernel = choose_kernel(gpu, self.kernel, &r, d4);
         let groups = (r.n_b1 * r.n_b2 * self.heads) as u64;
         let per_group = |wg: u32| groups * (r.tq as u64).div_ceil(wg as u64);
-        let (shader, entry, wg, workgroups) = match kernel {
-            Kernel::Rows { wg } => (SHADER, "rows", wg, (rows as u64).div_ceil(wg as u64)),
-            Kernel::RowsSg8 { wg } => (SUBGROUP_SHADER, "rows_sg8", wg, per_group(wg)),
-            Kernel::Tiled { wg, .. } => (SHADER, "tiled", wg, per_group(wg)),
+        let (declared, wg, workgroups) = match kernel {
+            Kernel::Rows { wg } => (ROWS, wg, (rows as u64).div_ceil(wg as u64)),
+            Kernel::RowsSg8 { wg } => (ROWS_SG8, wg, per_group(wg)),
+            Kernel::Tiled { wg, .. } => (TILED, wg, per_group(wg)),
         };
         let opt = |i: Option<usize>| Bind::input(i.unwrap_or(r.q_in));
-        let mut dispatch = Dispatch::new(shader, entry, outputs[0].dtype).label(entry);
+        let mut dispatch = declared
+            .dispatch(outputs[0].dtype, &params)
+            .label(declared.entry);
         if let Kernel::Tiled { bk, .. } = kernel {
             dispatch = dispatch.constant("BK", bk as f64);
         }
         Ok(KernelPlan::single(
             dispatch
-                .params(&params)
                 .constant("WG", wg as f64)
                 .constant("D4", d4 as f64)
                 .constant("VEC", vec as u32 as f64)

@@ -3,26 +3,34 @@
 //! pixel joins its neighbour when every channel differs by at most `thresh`), which is how the
 //! label pipeline segments flat-coloured objects.
 
-use bytemuck::{Pod, Zeroable};
-
-use super::{expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "ccl";
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    images: u32,
-    channels: u32,
-    h: u32,
-    w: u32,
-    thresh: f32,
-    skip_zero: u32,
-    _pad: [u32; 2],
+uniform_struct! {
+    struct Params {
+        images: u32,
+        channels: u32,
+        h: u32,
+        w: u32,
+        thresh: f32,
+        skip_zero: u32,
+        _pad: [u32; 2],
+    }
 }
+
+/// Every pass binds the image, the labels and the union-find parents.
+const PASS_BINDINGS: &[BindingKind] = &[ReadOnly, ReadWrite, ReadWrite];
+const INIT: Kernel<Params> = Kernel::new(SHADER, "init", PASS_BINDINGS);
+const MERGE: Kernel<Params> = Kernel::new(SHADER, "merge", PASS_BINDINGS);
+const FLATTEN: Kernel<Params> = Kernel::new(SHADER, "flatten", PASS_BINDINGS);
+
+pub const KERNELS: &[KernelContract] = &[INIT.contract(), MERGE.contract(), FLATTEN.contract()];
 
 /// Input [B, C, H, W]; output u32 labels [B, H, W]: 0 for background, otherwise 1 + the smallest
 /// row-major pixel index of the component in its image. 4-connectivity.
@@ -89,19 +97,19 @@ impl Op for Ccl {
             AdapterClass::Lavapipe => 64,
             _ => 256,
         };
-        let dispatch = |entry: &'static str| {
-            Dispatch::new(SHADER, entry, inputs[0].dtype)
-                .params(&params)
+        let dispatch = |kernel: Kernel<Params>| {
+            kernel
+                .dispatch(inputs[0].dtype, &params)
                 .constant("WG", wg as f64)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0))
                 .bind(Bind::scratch(0))
                 .workgroups(grid(gpu, n.div_ceil(wg as usize) as u64))
-                .label(entry)
+                .label(kernel.entry)
         };
         Ok(KernelPlan {
             scratch: vec![4 * n as u64],
-            dispatches: vec![dispatch("init"), dispatch("merge"), dispatch("flatten")],
+            dispatches: vec![dispatch(INIT), dispatch(MERGE), dispatch(FLATTEN)],
         })
     }
 

@@ -13,22 +13,45 @@
 //! Activations over `max_storage_buffer_binding_size` are handled by splitting the batch over
 //! several dispatches, each binding its images' sub-range of every activation tensor.
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
+use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::elementwise::UnaryKind;
 use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "conv";
-/// Subgroup entries as (module, entry, pixels, output channels per 8-lane subgroup): conv_sg8
-/// and, for layers of at most 32 channels, conv_sg8_c32. The modules only compile where
-/// subgroups are enabled.
-const SG_BLOCKS: [(&str, &str, usize, usize); 2] = [
-    ("conv_sg", "conv_sg8", 32, 64),
-    ("conv_sg32", "conv_sg8_c32", 64, 32),
+/// x, second input of a fused concat (x again without one), weight, bias, residual (absent ones
+/// bound to x), y: conv2d's bindings for every entry, and the temporal conv's on the subgroup GEMM.
+const CONV_BINDINGS: &[BindingKind] = &[
+    ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite,
 ];
+const CONV_REG: Kernel<Params> = Kernel::new(SHADER, "conv_reg", CONV_BINDINGS);
+const CONV_WG: Kernel<Params> = Kernel::new(SHADER, "conv_wg", CONV_BINDINGS);
+const CONV_SG8: Kernel<Params> = Kernel::new("conv_sg", "conv_sg8", CONV_BINDINGS);
+const CONV_SG8_C32: Kernel<Params> = Kernel::new("conv_sg32", "conv_sg8_c32", CONV_BINDINGS);
+/// x, weight, bias, residual (absent ones bound to x), y.
+const TEMPORAL: Kernel<TParams> = Kernel::new(
+    SHADER,
+    "temporal",
+    &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite],
+);
+
+pub const KERNELS: &[KernelContract] = &[
+    CONV_REG.contract(),
+    CONV_WG.contract(),
+    CONV_SG8.contract(),
+    CONV_SG8_C32.contract(),
+    TEMPORAL.contract(),
+];
+
+/// Subgroup entries as (kernel, pixels, output channels per 8-lane subgroup): conv_sg8 and, for
+/// layers of at most 32 channels, conv_sg8_c32. Their modules only compile where subgroups are
+/// enabled.
+const SG_BLOCKS: [(Kernel<Params>, usize, usize); 2] = [(CONV_SG8, 32, 64), (CONV_SG8_C32, 64, 32)];
 /// Most invocations per subgroup-entry workgroup (8 subgroups).
 const SG_WG: u32 = 64;
 const WG: u32 = 64;
@@ -346,38 +369,38 @@ fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>) -> ConvTile {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    n: u32,
-    c1: u32,
-    c2: u32,
-    h: u32,
-    w: u32,
-    cout: u32,
-    ho: u32,
-    wo: u32,
-    kh: u32,
-    kw: u32,
-    stride: u32,
-    pad_t: u32,
-    pad_l: u32,
-    ktot: u32,
-    cout4: u32,
-    wo_tiles: u32,
-    co_tiles: u32,
-    tiles: u32,
-    m_tiles: u32,
-    x_off: u32,
-    x2_off: u32,
-    res_off: u32,
-    y_off: u32,
-    alpha: f32,
-    beta: f32,
-    bias_frames: u32,
-    img0: u32,
-    /// `epilogue_bits` for kernels with RUNTIME_EPILOGUE.
-    epilogue: u32,
+uniform_struct! {
+    struct Params {
+        n: u32,
+        c1: u32,
+        c2: u32,
+        h: u32,
+        w: u32,
+        cout: u32,
+        ho: u32,
+        wo: u32,
+        kh: u32,
+        kw: u32,
+        stride: u32,
+        pad_t: u32,
+        pad_l: u32,
+        ktot: u32,
+        cout4: u32,
+        wo_tiles: u32,
+        co_tiles: u32,
+        tiles: u32,
+        m_tiles: u32,
+        x_off: u32,
+        x2_off: u32,
+        res_off: u32,
+        y_off: u32,
+        alpha: f32,
+        beta: f32,
+        bias_frames: u32,
+        img0: u32,
+        /// `epilogue_bits` for kernels with RUNTIME_EPILOGUE.
+        epilogue: u32,
+    }
 }
 
 /// The conv epilogue as one uniform word: activation code, then bias (bit 8) and residual (9).
@@ -665,8 +688,7 @@ impl Conv2d {
                 ("HAS_RES", self.residual as u32),
             ]);
         }
-        let mut shader = SHADER;
-        let (entry, workgroups, tiles) = match tile {
+        let (kernel, workgroups, tiles) = match tile {
             ConvTile::Register { tp, tc4 } => {
                 let (tp, tc4) = (if tp > 4 { 8 } else { 4 }, tc4.clamp(1, 2));
                 p.wo_tiles = g.wo.div_ceil(tp as usize) as u32;
@@ -675,7 +697,7 @@ impl Conv2d {
                 p.tiles = tiles as u32;
                 let win3 = (g.k == 3 && self.stride == 1) as u32;
                 (
-                    "conv_reg",
+                    CONV_REG,
                     grid(gpu, tiles.div_ceil(WG as u64)),
                     vec![("WG", WG), ("TP", tp), ("TC4", tc4), ("WIN3", win3)],
                 )
@@ -684,24 +706,22 @@ impl Conv2d {
                 p.m_tiles = (nb * g.ho * g.wo).div_ceil(WG_BM) as u32;
                 let tiles = p.m_tiles as u64 * g.cout.div_ceil(WG_BN) as u64;
                 p.tiles = tiles as u32;
-                ("conv_wg", grid(gpu, tiles), vec![])
+                (CONV_WG, grid(gpu, tiles), vec![])
             }
             ConvTile::Subgroup8 => {
                 let ksize = if matches!(g.k, 1 | 3) { g.k as u32 } else { 0 };
-                let (module, entry, workgroups, wg) =
-                    subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
-                shader = module;
+                let (kernel, workgroups, wg) = subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
                 (
-                    entry,
+                    kernel,
                     workgroups,
                     vec![("WG", wg), ("KH", ksize), ("KW", ksize)],
                 )
             }
         };
-        let mut d = Dispatch::new(shader, entry, dtype)
-            .params(&p)
+        let mut d = kernel
+            .dispatch(dtype, &p)
             .workgroups(workgroups)
-            .label(entry);
+            .label(kernel.entry);
         for (k, v) in tiles.into_iter().chain(flags) {
             d = d.constant(k, v as f64);
         }
@@ -711,17 +731,17 @@ impl Conv2d {
 
 /// Picks the subgroup entry for `pixels` x `cout` outputs (the block that wastes fewest channels,
 /// conv_sg8 on ties: it loads fewer inputs per FMA) and the workgroup size; fills the tile counts
-/// of `p`. Returns (module, entry, workgroups, invocations per workgroup).
+/// of `p`. Returns (kernel, workgroups, invocations per workgroup).
 fn subgroup_grid(
     gpu: &Gpu,
     p: &mut Params,
     pixels: usize,
     cout: usize,
-) -> (&'static str, &'static str, [u32; 3], u32) {
+) -> (Kernel<Params>, [u32; 3], u32) {
     let waste = |co: usize| cout.div_ceil(co) * co - cout;
-    let &(module, entry, px, co) = SG_BLOCKS
+    let &(kernel, px, co) = SG_BLOCKS
         .iter()
-        .min_by_key(|&&(_, _, _, co)| waste(co))
+        .min_by_key(|&&(_, _, co)| waste(co))
         .expect("two blocks");
     p.m_tiles = pixels.div_ceil(px) as u32;
     p.co_tiles = cout.div_ceil(co) as u32;
@@ -729,8 +749,7 @@ fn subgroup_grid(
     p.tiles = tiles as u32;
     let per_wg = sg_per_workgroup(tiles);
     (
-        module,
-        entry,
+        kernel,
         grid(gpu, tiles.div_ceil(per_wg as u64)),
         8 * per_wg,
     )
@@ -818,25 +837,25 @@ pub fn pack_temporal_weight(w: &HostTensor) -> Result<HostTensor> {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct TParams {
-    b: u32,
-    f: u32,
-    cin: u32,
-    cout: u32,
-    hw: u32,
-    kt: u32,
-    pad: u32,
-    hw_tiles: u32,
-    co_tiles: u32,
-    tiles: u32,
-    x_off: u32,
-    y_off: u32,
-    res_off: u32,
-    clip0: u32,
-    cout4: u32,
-    bias_per_clip: u32,
+uniform_struct! {
+    struct TParams {
+        b: u32,
+        f: u32,
+        cin: u32,
+        cout: u32,
+        hw: u32,
+        kt: u32,
+        pad: u32,
+        hw_tiles: u32,
+        co_tiles: u32,
+        tiles: u32,
+        x_off: u32,
+        y_off: u32,
+        res_off: u32,
+        clip0: u32,
+        cout4: u32,
+        bias_per_clip: u32,
+    }
 }
 
 /// Sizes of a temporal conv.
@@ -962,7 +981,7 @@ impl TemporalConv1d {
             epilogue: epilogue_bits(0, self.bias, self.residual),
             ..Zeroable::zeroed()
         };
-        let (module, entry, workgroups, wg) = subgroup_grid(gpu, &mut p, c.nb * g.f * g.hw, g.cout);
+        let (kernel, workgroups, wg) = subgroup_grid(gpu, &mut p, c.nb * g.f * g.hw, g.cout);
         let kh = if matches!(g.kt, 1 | 3) {
             g.kt as u32
         } else {
@@ -979,8 +998,8 @@ impl TemporalConv1d {
                 matches!(self.weight, WeightLayout::Packed { .. }) as u32,
             ),
         ];
-        let mut d = Dispatch::new(module, entry, dtype)
-            .params(&p)
+        let mut d = kernel
+            .dispatch(dtype, &p)
             .workgroups(workgroups)
             .label("temporal_sg8");
         for (k, v) in constants {
@@ -1019,8 +1038,8 @@ impl TemporalConv1d {
             bias_per_clip: self.bias_per_clip as u32,
         };
         let packed = matches!(self.weight, WeightLayout::Packed { .. });
-        Dispatch::new(SHADER, "temporal", dtype)
-            .params(&p)
+        TEMPORAL
+            .dispatch(dtype, &p)
             .constant("WG", WG as f64)
             .constant("HAS_BIAS", self.bias as u32 as f64)
             .constant("HAS_RES", self.residual as u32 as f64)

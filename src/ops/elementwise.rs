@@ -1,9 +1,11 @@
 //! Elementwise unary ops (activations, affine) and broadcast binary ops (add, sub, mul, div).
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::Gpu;
 use crate::tensor::{HostTensor, TensorDesc};
 
@@ -11,17 +13,24 @@ const SHADER: &str = "elementwise";
 const WG: u32 = 256;
 const MAX_RANK: usize = 8;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    n: u32,
-    rank: u32,
-    alpha: f32,
-    beta: f32,
-    out_shape: [u32; 8],
-    a_strides: [u32; 8],
-    b_strides: [u32; 8],
+uniform_struct! {
+    struct Params {
+        n: u32,
+        rank: u32,
+        alpha: f32,
+        beta: f32,
+        out_shape: [u32; 8],
+        a_strides: [u32; 8],
+        b_strides: [u32; 8],
+    }
 }
+
+/// x, y.
+const UNARY: Kernel<Params> = Kernel::new(SHADER, "unary", &[ReadOnly, ReadWrite]);
+/// lhs, rhs, out.
+const BINARY: Kernel<Params> = Kernel::new(SHADER, "binary", &[ReadOnly, ReadOnly, ReadWrite]);
+
+pub const KERNELS: &[KernelContract] = &[UNARY.contract(), BINARY.contract()];
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum UnaryKind {
@@ -123,8 +132,8 @@ impl Op for Unary {
             ..Zeroable::zeroed()
         };
         Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "unary", inputs[0].dtype)
-                .params(&params)
+            UNARY
+                .dispatch(inputs[0].dtype, &params)
                 .constant("OP", self.0.code() as f64)
                 .constant("WG", WG as f64)
                 .bind(Bind::input(0))
@@ -294,8 +303,8 @@ impl Op for Binary {
             b_strides: pack(&sb),
         };
         Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "binary", outputs[0].dtype)
-                .params(&params)
+            BINARY
+                .dispatch(outputs[0].dtype, &params)
                 .constant("OP", self.0.code() as f64)
                 .constant("WG", WG as f64)
                 .bind(Bind::input(0))

@@ -8,10 +8,12 @@
 //! is matched against frame 0's patch (no drift), starting from the last visible position, and
 //! a forward-backward check plus a matching-cost bound decide visibility.
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
@@ -51,18 +53,32 @@ pub fn default_levels(h: usize, w: usize) -> usize {
     l.clamp(1, 5)
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct PyrParams {
-    planes: u32,
-    src_off: u32,
-    dst_off: u32,
-    sw: u32,
-    sh: u32,
-    dw: u32,
-    dh: u32,
-    _pad: u32,
+uniform_struct! {
+    struct PyrParams {
+        planes: u32,
+        src_off: u32,
+        dst_off: u32,
+        sw: u32,
+        sh: u32,
+        dw: u32,
+        dh: u32,
+        _pad: u32,
+    }
 }
+
+/// Frames in, pyramid out (level 0).
+const PYR_COPY: Kernel<PyrParams> = Kernel::new(SHADER, "pyr_copy", &[ReadOnly, ReadWrite]);
+/// The pyramid, read at one level and written at the next.
+const PYR_DOWN: Kernel<PyrParams> = Kernel::new(SHADER, "pyr_down", &[ReadWrite]);
+/// Pyramid, points, tracks, visibility.
+const TRACK: Kernel<TrackParams> =
+    Kernel::new(SHADER, "track", &[ReadOnly, ReadOnly, ReadWrite, ReadWrite]);
+
+pub const KERNELS: &[KernelContract] = &[
+    PYR_COPY.contract(),
+    PYR_DOWN.contract(),
+    TRACK.contract(),
+];
 
 /// [T, C, H, W] frames to a flat pyramid of `levels` levels (see [`pyramid_layout`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -117,8 +133,8 @@ impl Op for Pyramid {
             ..Zeroable::zeroed()
         };
         plan.dispatches.push(
-            Dispatch::new(SHADER, "pyr_copy", dtype)
-                .params(&copy)
+            PYR_COPY
+                .dispatch(dtype, &copy)
                 .constant("WG", wg as f64)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0))
@@ -138,8 +154,8 @@ impl Op for Pyramid {
                 _pad: 0,
             };
             plan.dispatches.push(
-                Dispatch::new(SHADER, "pyr_down", dtype)
-                    .params(&p)
+                PYR_DOWN
+                    .dispatch(dtype, &p)
                     .constant("WG", wg as f64)
                     .bind(Bind::output(0))
                     .workgroups(grid(gpu, (planes * dw * dh).div_ceil(wg as usize) as u64))
@@ -192,22 +208,22 @@ pub fn build_pyramid(x: &[f32], planes: usize, h: usize, w: usize, levels: usize
     out
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct TrackParams {
-    n: u32,
-    frames: u32,
-    channels: u32,
-    levels: u32,
-    radius: u32,
-    _pad0: u32,
-    fb_thresh: f32,
-    cost_thresh: f32,
-    prior: f32,
-    _pad1: [f32; 3],
-    level_off: [u32; 8],
-    level_w: [u32; 8],
-    level_h: [u32; 8],
+uniform_struct! {
+    struct TrackParams {
+        n: u32,
+        frames: u32,
+        channels: u32,
+        levels: u32,
+        radius: u32,
+        _pad0: u32,
+        fb_thresh: f32,
+        cost_thresh: f32,
+        prior: f32,
+        _pad1: [f32; 3],
+        level_off: [u32; 8],
+        level_w: [u32; 8],
+        level_h: [u32; 8],
+    }
 }
 
 /// Tracks query points through a clip. Inputs: the flat pyramid of [`Pyramid`] over frames
@@ -324,8 +340,8 @@ impl Op for PatchTrack {
             _ => 64,
         };
         Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "track", inputs[0].dtype)
-                .params(&params)
+            TRACK
+                .dispatch(inputs[0].dtype, &params)
                 .constant("WG", wg as f64)
                 .constant("REFINE", self.refine as f64)
                 .bind(Bind::input(0))

@@ -2,10 +2,10 @@
 //! each map, so a network reads positions finer than its feature grid (Levine et al.'s spatial
 //! soft-argmax; `spatial_soft_argmax` in `python/ardup_ref/idm.py`).
 
-use bytemuck::{Pod, Zeroable};
-
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::Gpu;
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
@@ -13,14 +13,19 @@ const SHADER: &str = "keypoints";
 /// Threads per map (the kernel's tree reduction needs a power of two, at most 256).
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    h: u32,
-    w: u32,
-    _pad: u32,
+uniform_struct! {
+    struct Params {
+        rows: u32,
+        h: u32,
+        w: u32,
+        _pad: u32,
+    }
 }
+
+/// x, y.
+const SOFT_ARGMAX: Kernel<Params> = Kernel::new(SHADER, "soft_argmax", &[ReadOnly, ReadWrite]);
+
+pub const KERNELS: &[KernelContract] = &[SOFT_ARGMAX.contract()];
 
 /// x [B, K, H, W] -> [B, 2K]: for each map, softmax over its H*W positions, then the expected
 /// pixel centre `(x, y)`, each in [-1, 1] (x along W: column j sits at (2j + 1) / W - 1),
@@ -83,8 +88,8 @@ impl Op for SpatialSoftArgmax {
         // The largest power of two the device allows, for the tree reduction.
         let wg = 1u32 << (31 - wg.leading_zeros());
         Ok(KernelPlan::single(
-            Dispatch::new(SHADER, "soft_argmax", x.dtype)
-                .params(&params)
+            SOFT_ARGMAX
+                .dispatch(x.dtype, &params)
                 .constant("WG", wg as f64)
                 .workgroups(grid(gpu, rows as u64))
                 .bind(Bind::input(0))

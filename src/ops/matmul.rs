@@ -5,12 +5,14 @@
 //! ([batch.., N, K] with `trans_b`, the Linear weight layout), and with `bias` a third input [N].
 //! Batch dims broadcast numpy-style. Output [batch.., M, N] = act(alpha * a b + bias).
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
+use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::elementwise::{broadcast_shape, UnaryKind};
-use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::{common_dtype, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 // Links the system OpenBLAS for the bench baseline.
@@ -22,25 +24,41 @@ const SUBGROUP_SHADER: &str = "matmul_sg";
 const SUBGROUP_LANES: u32 = 8;
 const MAX_BATCH_RANK: usize = 8;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch: u32,
-    tiles_n: u32,
-    tiles_m: u32,
-    batch_rank: u32,
-    _pad0: u32,
-    alpha: f32,
-    act_alpha: f32,
-    act_beta: f32,
-    _pad1: u32,
-    out_batch: [u32; 8],
-    a_bstride: [u32; 8],
-    b_bstride: [u32; 8],
+uniform_struct! {
+    struct Params {
+        m: u32,
+        n: u32,
+        k: u32,
+        batch: u32,
+        tiles_n: u32,
+        tiles_m: u32,
+        batch_rank: u32,
+        _pad0: u32,
+        alpha: f32,
+        act_alpha: f32,
+        act_beta: f32,
+        _pad1: u32,
+        out_batch: [u32; 8],
+        a_bstride: [u32; 8],
+        b_bstride: [u32; 8],
+    }
 }
+
+/// a, b, bias (a again without one; HAS_BIAS = false never reads it), c.
+const BINDINGS: &[BindingKind] = &[ReadOnly, ReadOnly, ReadOnly, ReadWrite];
+const MM_SG8: Kernel<Params> = Kernel::new(SUBGROUP_SHADER, "mm_sg8", BINDINGS);
+const MM_V8: Kernel<Params> = Kernel::new(SHADER, "mm_v8", BINDINGS);
+const MM_V8_SCALAR: Kernel<Params> = Kernel::new(SHADER, "mm_v8_scalar", BINDINGS);
+const MM_REG: Kernel<Params> = Kernel::new(SHADER, "mm_reg", BINDINGS);
+const MM_TILED: Kernel<Params> = Kernel::new(SHADER, "mm_tiled", BINDINGS);
+
+pub const KERNELS: &[KernelContract] = &[
+    MM_SG8.contract(),
+    MM_V8.contract(),
+    MM_V8_SCALAR.contract(),
+    MM_REG.contract(),
+    MM_TILED.contract(),
+];
 
 /// Which kernel and blocking a matmul uses (`mm_v8` / `mm_reg` / `mm_tiled` in
 /// shaders/matmul.wgsl, `mm_sg8` in shaders/matmul_sg.wgsl).
@@ -402,15 +420,15 @@ impl Op for Matmul {
         }
         let params = self.params(&g, tiles);
         let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
-        let (shader, entry) = match tiles {
-            Tiles::Subgroup8 { .. } => (SUBGROUP_SHADER, "mm_sg8"),
-            Tiles::Vec8 { .. } if g.n % 4 == 0 => (SHADER, "mm_v8"),
-            Tiles::Vec8 { .. } => (SHADER, "mm_v8_scalar"),
-            Tiles::Register { .. } => (SHADER, "mm_reg"),
-            Tiles::Workgroup => (SHADER, "mm_tiled"),
+        let kernel = match tiles {
+            Tiles::Subgroup8 { .. } => MM_SG8,
+            Tiles::Vec8 { .. } if g.n % 4 == 0 => MM_V8,
+            Tiles::Vec8 { .. } => MM_V8_SCALAR,
+            Tiles::Register { .. } => MM_REG,
+            Tiles::Workgroup => MM_TILED,
         };
-        let mut d = Dispatch::new(shader, entry, outputs[0].dtype)
-            .params(&params)
+        let mut d = kernel
+            .dispatch(outputs[0].dtype, &params)
             .constant("TRANS_A", self.trans_a as u8 as f64)
             .constant("TRANS_B", self.trans_b as u8 as f64)
             .constant("HAS_BIAS", self.bias as u8 as f64)

@@ -24,6 +24,7 @@ use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub mod attention;
 pub mod ccl;
+pub mod contract;
 pub mod conv;
 pub mod elementwise;
 pub mod flow;
@@ -44,13 +45,14 @@ pub enum Slot {
     Scratch(usize),
 }
 
+/// The buffer behind one storage binding. Its access (read-only or read-write) is not chosen
+/// here but declared with the kernel ([`contract::Kernel`]), which the WGSL is checked against.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Bind {
     pub slot: Slot,
     /// Byte range within the slot's tensor, for binding part of a tensor over the binding limit.
     /// The start must be a multiple of `min_storage_buffer_offset_alignment`.
     pub range: Option<(u64, u64)>,
-    pub kind: BindingKind,
 }
 
 impl Bind {
@@ -58,7 +60,6 @@ impl Bind {
         Bind {
             slot: Slot::Input(i),
             range: None,
-            kind: BindingKind::ReadOnly,
         }
     }
 
@@ -66,7 +67,6 @@ impl Bind {
         Bind {
             slot: Slot::Output(i),
             range: None,
-            kind: BindingKind::ReadWrite,
         }
     }
 
@@ -74,7 +74,6 @@ impl Bind {
         Bind {
             slot: Slot::Scratch(i),
             range: None,
-            kind: BindingKind::ReadWrite,
         }
     }
 
@@ -85,7 +84,7 @@ impl Bind {
     }
 }
 
-/// One compute dispatch of a kernel.
+/// One compute dispatch of a kernel, made by [`contract::Kernel::dispatch`].
 #[derive(Debug, Clone)]
 pub struct Dispatch {
     pub shader: &'static str,
@@ -93,6 +92,8 @@ pub struct Dispatch {
     pub dtype: DType,
     pub constants: Vec<(String, f64)>,
     pub params: Vec<u8>,
+    /// Access of storage bindings 1.. as the kernel declares them; the pipeline layout uses these.
+    pub binding_kinds: &'static [BindingKind],
     pub bindings: Vec<Bind>,
     pub workgroups: [u32; 3],
     /// Sub-kernel name for the profiler table ("stats", "apply"); the op name is prefixed.
@@ -100,24 +101,6 @@ pub struct Dispatch {
 }
 
 impl Dispatch {
-    pub fn new(shader: &'static str, entry: &'static str, dtype: DType) -> Dispatch {
-        Dispatch {
-            shader,
-            entry,
-            dtype,
-            constants: Vec::new(),
-            params: Vec::new(),
-            bindings: Vec::new(),
-            workgroups: [1, 1, 1],
-            label: None,
-        }
-    }
-
-    pub fn params<T: bytemuck::Pod>(mut self, params: &T) -> Self {
-        self.params = bytemuck::bytes_of(params).to_vec();
-        self
-    }
-
     pub fn bind(mut self, bind: Bind) -> Self {
         self.bindings.push(bind);
         self
@@ -137,6 +120,49 @@ impl Dispatch {
         self.label = Some(label);
         self
     }
+
+    /// Errors unless the op bound one buffer per declared binding and bound none of its inputs
+    /// read-write (a kernel must not write a tensor another op may still read).
+    pub fn check_bindings(&self) -> std::result::Result<(), String> {
+        let (shader, entry) = (self.shader, self.entry);
+        if self.bindings.len() != self.binding_kinds.len() {
+            return Err(format!(
+                "{shader}.wgsl::{entry} declares {} storage bindings, the op bound {}",
+                self.binding_kinds.len(),
+                self.bindings.len()
+            ));
+        }
+        for (i, (b, kind)) in self.bindings.iter().zip(self.binding_kinds).enumerate() {
+            if let (Slot::Input(input), BindingKind::ReadWrite) = (b.slot, kind) {
+                return Err(format!(
+                    "{shader}.wgsl::{entry} binding {} is read-write, the op bound input {input} there",
+                    i + 1
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Every kernel entry point the ops dispatch, as each op family declares them: what
+/// `tests/contract.rs` checks the WGSL against.
+pub fn kernels() -> impl Iterator<Item = &'static contract::KernelContract> {
+    [
+        attention::KERNELS,
+        ccl::KERNELS,
+        conv::KERNELS,
+        elementwise::KERNELS,
+        flow::KERNELS,
+        keypoints::KERNELS,
+        matmul::KERNELS,
+        norm::KERNELS,
+        random::KERNELS,
+        region_match::KERNELS,
+        sampler::KERNELS,
+        tensor::KERNELS,
+    ]
+    .into_iter()
+    .flatten()
 }
 
 /// What an op needs from the executor: temporaries (bytes each) and its dispatches, in order.

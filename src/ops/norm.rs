@@ -6,11 +6,11 @@
 //! rows are split across workgroups (partial statistics, combine, apply) so that a few large groups
 //! still fill a GPU.
 
-use bytemuck::{Pod, Zeroable};
-
+use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, BindingKind, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{HostTensor, TensorDesc};
 
 const SHADER: &str = "norm";
@@ -19,21 +19,47 @@ const MAX_WG: u32 = 256;
 /// The reduction keeps (count, mean, M2) per invocation in workgroup memory.
 const WG_BYTES_PER_INVOCATION: u32 = 12;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    groups: u32,
-    cpg: u32,
-    spatial: u32,
-    frames: u32,
-    seg: u32,
-    len: u32,
-    splits: u32,
-    chunk: u32,
-    eps: f32,
-    _pad: [u32; 2],
+uniform_struct! {
+    struct Params {
+        rows: u32,
+        groups: u32,
+        cpg: u32,
+        spatial: u32,
+        frames: u32,
+        seg: u32,
+        len: u32,
+        splits: u32,
+        chunk: u32,
+        eps: f32,
+        _pad: [u32; 2],
+    }
 }
+
+/// Bindings x, gamma, beta, y: absent gamma or beta bind x in their place (the override flags
+/// keep the kernel from reading it).
+const AFFINE: &[crate::gpu::BindingKind] = &[ReadOnly, ReadOnly, ReadOnly, ReadWrite];
+const FUSED: Kernel<Params> = Kernel::new(SHADER, "fused", AFFINE);
+const FUSED4: Kernel<Params> = Kernel::new(SHADER, "fused4", AFFINE);
+/// x, per-chunk statistics out.
+const PARTIAL: Kernel<Params> = Kernel::new(SHADER, "partial", &[ReadOnly, ReadWrite]);
+const PARTIAL4: Kernel<Params> = Kernel::new(SHADER, "partial4", &[ReadOnly, ReadWrite]);
+/// Per-chunk statistics in, per-row (mean, rstd) out.
+const COMBINE: Kernel<Params> = Kernel::new(SHADER, "combine", &[ReadOnly, ReadWrite]);
+/// The affine bindings, then the per-row statistics.
+const APPLY_BINDINGS: &[crate::gpu::BindingKind] =
+    &[ReadOnly, ReadOnly, ReadOnly, ReadWrite, ReadOnly];
+const APPLY: Kernel<Params> = Kernel::new(SHADER, "apply", APPLY_BINDINGS);
+const APPLY4: Kernel<Params> = Kernel::new(SHADER, "apply4", APPLY_BINDINGS);
+
+pub const KERNELS: &[KernelContract] = &[
+    FUSED.contract(),
+    FUSED4.contract(),
+    PARTIAL.contract(),
+    PARTIAL4.contract(),
+    COMBINE.contract(),
+    APPLY.contract(),
+    APPLY4.contract(),
+];
 
 /// The row structure of a normalisation, in the terms of the shader header.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -135,14 +161,6 @@ fn split(rows: &Rows, t: &Tuning, override_chunk: Option<usize>) -> (usize, usiz
     (chunk, len.div_ceil(chunk))
 }
 
-/// Scratch a later dispatch only reads, matching its `var<storage, read>` declaration.
-fn read_scratch(i: usize) -> Bind {
-    Bind {
-        kind: BindingKind::ReadOnly,
-        ..Bind::scratch(i)
-    }
-}
-
 fn plan_rows(
     gpu: &Gpu,
     rows: Rows,
@@ -170,16 +188,15 @@ fn plan_rows(
         _pad: [0; 2],
     };
     let vec4 = rows.seg().is_multiple_of(4);
-    let pick = |scalar: &'static str, vector: &'static str| if vec4 { vector } else { scalar };
+    let pick = |scalar, vector| if vec4 { vector } else { scalar };
     let dtype = inputs[0].dtype;
-    let kernel = |entry: &'static str, label: &'static str| {
-        Dispatch::new(SHADER, entry, dtype)
-            .params(&params)
+    let kernel = |kernel: Kernel<Params>, label: &'static str| {
+        kernel
+            .dispatch(dtype, &params)
             .constant("WG", t.wg as f64)
             .constant("RMS", flags.rms as u32 as f64)
             .label(label)
     };
-    // Absent gamma/beta bind x in their place; the override flags keep the kernel from reading it.
     let affine_inputs = |d: Dispatch| {
         d.bind(Bind::input(0))
             .bind(Bind::input(if flags.gamma { 1 } else { 0 }))
@@ -192,19 +209,19 @@ fn plan_rows(
     let chunks = (rows.count() * splits) as u64;
     if splits == 1 {
         return Ok(KernelPlan::single(
-            affine_inputs(kernel(pick("fused", "fused4"), "fused")).workgroups(grid(gpu, chunks)),
+            affine_inputs(kernel(pick(FUSED, FUSED4), "fused")).workgroups(grid(gpu, chunks)),
         ));
     }
-    let partial = kernel(pick("partial", "partial4"), "partial")
+    let partial = kernel(pick(PARTIAL, PARTIAL4), "partial")
         .bind(Bind::input(0))
         .bind(Bind::scratch(0))
         .workgroups(grid(gpu, chunks));
-    let combine = kernel("combine", "combine")
-        .bind(read_scratch(0))
+    let combine = kernel(COMBINE, "combine")
+        .bind(Bind::scratch(0))
         .bind(Bind::scratch(1))
         .workgroups(grid(gpu, rows.count().div_ceil(t.wg as usize) as u64));
-    let apply = affine_inputs(kernel(pick("apply", "apply4"), "apply"))
-        .bind(read_scratch(1))
+    let apply = affine_inputs(kernel(pick(APPLY, APPLY4), "apply"))
+        .bind(Bind::scratch(1))
         .workgroups(grid(gpu, chunks));
     Ok(KernelPlan {
         scratch: vec![chunks * 3 * 4, rows.count() as u64 * 2 * 4],

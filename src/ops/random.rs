@@ -14,10 +14,12 @@
 //! is the counter's upper half), so one offset per sampler step gives independent noise with no
 //! upload. Raw words are exposed by [`RandomBits`], which tests compare bit for bit.
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
+use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::{expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
+use crate::gpu::BindingKind::ReadWrite;
 use crate::gpu::{AdapterClass, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
@@ -101,19 +103,32 @@ pub fn box_muller(w: [u32; 4]) -> [f32; 4] {
     [r0 * t0.cos(), r0 * t0.sin(), r1 * t1.cos(), r1 * t1.sin()]
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    n: u32,
-    out_base: u32,
-    block_lo: u32,
-    block_hi: u32,
-    lane: u32,
-    _pad0: u32,
-    key: [u32; 2],
-    offset: [u32; 2],
-    _pad1: [u32; 2],
+uniform_struct! {
+    struct Params {
+        n: u32,
+        out_base: u32,
+        block_lo: u32,
+        block_hi: u32,
+        lane: u32,
+        _pad0: u32,
+        key: [u32; 2],
+        offset: [u32; 2],
+        _pad1: [u32; 2],
+    }
 }
+
+/// Each kernel writes its run of the output, the only binding.
+const NORMAL4: Kernel<Params> = Kernel::new(SHADER, "normal4", &[ReadWrite]);
+const NORMAL: Kernel<Params> = Kernel::new(SHADER, "normal", &[ReadWrite]);
+const RAW4: Kernel<Params> = Kernel::new(SHADER, "raw4", &[ReadWrite]);
+const RAW: Kernel<Params> = Kernel::new(SHADER, "raw", &[ReadWrite]);
+
+pub const KERNELS: &[KernelContract] = &[
+    NORMAL4.contract(),
+    NORMAL.contract(),
+    RAW4.contract(),
+    RAW.contract(),
+];
 
 /// Workgroup size of the elementwise kernels of this file and `sampler`: one block (or vec4) per
 /// invocation, no shared memory, so the size only trades scheduling overhead against tail waste.
@@ -174,8 +189,10 @@ struct StreamPlan {
     seed: u64,
     offset: u64,
     start: u64,
-    entry4: &'static str,
-    entry1: &'static str,
+    /// Writes whole Philox blocks from a block boundary.
+    kernel4: Kernel<Params>,
+    /// Writes single elements from any stream position.
+    kernel1: Kernel<Params>,
     dtype: DType,
 }
 
@@ -183,7 +200,7 @@ impl StreamPlan {
     fn dispatch(
         &self,
         gpu: &Gpu,
-        entry: &'static str,
+        kernel: Kernel<Params>,
         n: usize,
         out_base: usize,
         pos: u64,
@@ -202,8 +219,8 @@ impl StreamPlan {
             ..Zeroable::zeroed()
         };
         let blocks = (lane as usize + n).div_ceil(4) as u64;
-        Dispatch::new(SHADER, entry, self.dtype)
-            .params(&params)
+        kernel
+            .dispatch(self.dtype, &params)
             .constant("WG", wg as f64)
             .workgroups(grid(gpu, blocks.div_ceil(wg as u64)))
     }
@@ -214,7 +231,7 @@ impl StreamPlan {
         let mut out = Vec::new();
         if !pos.is_multiple_of(4) {
             out.push(
-                self.dispatch(gpu, self.entry1, count, 0, pos)
+                self.dispatch(gpu, self.kernel1, count, 0, pos)
                     .bind(bind.clone()),
             );
             return out;
@@ -222,12 +239,12 @@ impl StreamPlan {
         let whole = count / 4 * 4;
         if whole > 0 {
             out.push(
-                self.dispatch(gpu, self.entry4, whole, 0, pos)
+                self.dispatch(gpu, self.kernel4, whole, 0, pos)
                     .bind(bind.clone()),
             );
         }
         if count > whole {
-            let d = self.dispatch(gpu, self.entry1, count - whole, whole, pos + whole as u64);
+            let d = self.dispatch(gpu, self.kernel1, count - whole, whole, pos + whole as u64);
             out.push(d.bind(bind.clone()).label("tail"));
         }
         out
@@ -301,8 +318,8 @@ impl RandomNormal {
             seed: self.seed,
             offset: self.offset,
             start: self.start,
-            entry4: "normal4",
-            entry1: "normal",
+            kernel4: NORMAL4,
+            kernel1: NORMAL,
             dtype: self.dtype,
         }
     }
@@ -367,8 +384,8 @@ impl Op for RandomBits {
             seed: self.seed,
             offset: self.offset,
             start: self.start,
-            entry4: "raw4",
-            entry1: "raw",
+            kernel4: RAW4,
+            kernel1: RAW,
             dtype: DType::U32,
         };
         Ok(stream.plan(gpu, &outputs[0]))

@@ -8,11 +8,13 @@
 //! frame differencing against x0. A displaced match only counts where the frame changed from x0,
 //! so an identical twin standing still elsewhere never passes for the region having moved.
 
-use bytemuck::{Pod, Zeroable};
+use bytemuck::Zeroable;
 
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "region_match";
@@ -22,21 +24,33 @@ pub const TABLE_COLS: usize = 8;
 /// Largest search radius (in steps): the kernel's tie-break keys stay exact far beyond it.
 pub const MAX_RADIUS: usize = 255;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    frames: u32,
-    regions: u32,
-    h: u32,
-    w: u32,
-    radius: u32,
-    side: u32,
-    step: u32,
-    _pad0: u32,
-    thresh: f32,
-    still_fraction: f32,
-    _pad1: [f32; 2],
+uniform_struct! {
+    struct Params {
+        frames: u32,
+        regions: u32,
+        h: u32,
+        w: u32,
+        radius: u32,
+        side: u32,
+        step: u32,
+        _pad0: u32,
+        thresh: f32,
+        still_fraction: f32,
+        _pad1: [f32; 2],
+    }
 }
+
+/// One layout for the three passes: frames, labels, region table, the result, then the two
+/// scratch buffers (stillness per region and frame, best per row of displacements). Each pass
+/// uses only some of them.
+const PASS_BINDINGS: &[BindingKind] = &[
+    ReadOnly, ReadOnly, ReadOnly, ReadWrite, ReadWrite, ReadWrite,
+];
+const STILL: Kernel<Params> = Kernel::new(SHADER, "region_still", PASS_BINDINGS);
+const ROWS: Kernel<Params> = Kernel::new(SHADER, "region_rows", PASS_BINDINGS);
+const BEST: Kernel<Params> = Kernel::new(SHADER, "region_best", PASS_BINDINGS);
+
+pub const KERNELS: &[KernelContract] = &[STILL.contract(), ROWS.contract(), BEST.contract()];
 
 /// Inputs: frames [T, 3, H, W] in [0, 1]; labels [H, W] (0 = no region, k + 1 = region k);
 /// region table [K, 8] (see [`TABLE_COLS`]). Output: f32 [T, K, 3] per frame and region: the
@@ -160,9 +174,9 @@ impl Op for RegionMatch {
             AdapterClass::Lavapipe => 32,
             _ => 128,
         };
-        let dispatch = |entry: &'static str, n: usize| {
-            Dispatch::new(SHADER, entry, inputs[0].dtype)
-                .params(&params)
+        let dispatch = |kernel: Kernel<Params>, n: usize| {
+            kernel
+                .dispatch(inputs[0].dtype, &params)
                 .constant("WG", wg as f64)
                 .bind(Bind::input(0))
                 .bind(Bind::input(1))
@@ -171,7 +185,7 @@ impl Op for RegionMatch {
                 .bind(Bind::scratch(0))
                 .bind(Bind::scratch(1))
                 .workgroups(grid(gpu, n.max(1).div_ceil(wg as usize) as u64))
-                .label(entry)
+                .label(kernel.entry)
         };
         Ok(KernelPlan {
             scratch: vec![
@@ -179,9 +193,9 @@ impl Op for RegionMatch {
                 (8 * t * k * self.side()).max(4) as u64,
             ],
             dispatches: vec![
-                dispatch("region_still", t * k),
-                dispatch("region_rows", t * k * self.side()),
-                dispatch("region_best", t * k),
+                dispatch(STILL, t * k),
+                dispatch(ROWS, t * k * self.side()),
+                dispatch(BEST, t * k),
             ],
         })
     }

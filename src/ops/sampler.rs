@@ -9,12 +9,12 @@
 //! [noise when the step's standard deviation is > 0]. With guidance, model_out is the conditional
 //! prediction and the model output used is uncond + w (cond - uncond).
 
-use bytemuck::{Pod, Zeroable};
-
+use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::random::{binding_chunks, chunk_range, workgroup_size};
-use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
+use super::{common_dtype, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "sampler";
@@ -37,21 +37,52 @@ pub enum Variance {
     FixedLarge,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable, Default)]
-struct Params {
-    n: u32,
-    base: u32,
-    guidance: f32,
-    clip: f32,
-    a: f32,
-    s: f32,
-    c_x0: f32,
-    c_eps: f32,
-    c_xt: f32,
-    c_z: f32,
-    _pad: [u32; 2],
+uniform_struct! {
+    #[derive(Default)]
+    struct Params {
+        n: u32,
+        base: u32,
+        guidance: f32,
+        clip: f32,
+        a: f32,
+        s: f32,
+        c_x0: f32,
+        c_eps: f32,
+        c_xt: f32,
+        c_z: f32,
+        _pad: [u32; 2],
+    }
 }
+
+/// x_t, model output, uncond model output, noise (absent ones bound to x_t), x_prev.
+const STEP_BINDINGS: &[BindingKind] = &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite];
+/// The step's bindings, then x0.
+const STEP_X0_BINDINGS: &[BindingKind] =
+    &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite, ReadWrite];
+/// cond, uncond, the mix.
+const CFG_BINDINGS: &[BindingKind] = &[ReadOnly, ReadOnly, ReadWrite];
+/// Each kernel pair: whole vec4 groups, then the scalar tail.
+const STEP: (Kernel<Params>, Kernel<Params>) = (
+    Kernel::new(SHADER, "step4", STEP_BINDINGS),
+    Kernel::new(SHADER, "step", STEP_BINDINGS),
+);
+const STEP_X0: (Kernel<Params>, Kernel<Params>) = (
+    Kernel::new(SHADER, "step_x0_4", STEP_X0_BINDINGS),
+    Kernel::new(SHADER, "step_x0", STEP_X0_BINDINGS),
+);
+const CFG: (Kernel<Params>, Kernel<Params>) = (
+    Kernel::new(SHADER, "cfg4", CFG_BINDINGS),
+    Kernel::new(SHADER, "cfg", CFG_BINDINGS),
+);
+
+pub const KERNELS: &[KernelContract] = &[
+    STEP.0.contract(),
+    STEP.1.contract(),
+    STEP_X0.0.contract(),
+    STEP_X0.1.contract(),
+    CFG.0.contract(),
+    CFG.1.contract(),
+];
 
 /// (x0, eps) predicted from x_t and the model output, the CPU reference of `predict` in the
 /// shader, written from the definitions: x_t = sqrt(ab) x0 + sqrt(1 - ab) eps.
@@ -125,7 +156,7 @@ fn check_same(op: &str, inputs: &[TensorDesc], names: &[&str]) -> Result<DType> 
 fn elementwise_plan(
     gpu: &Gpu,
     desc: &TensorDesc,
-    entries: (&'static str, &'static str),
+    kernels: (Kernel<Params>, Kernel<Params>),
     binds: &[Bind],
     params: Params,
     constants: &[(&str, f64)],
@@ -142,14 +173,14 @@ fn elementwise_plan(
     let mut dispatches = Vec::new();
     for &(first, count) in &chunks {
         let range = chunk_range(&chunks, (first, count), n, es);
-        let make = |entry, n: usize, base: usize, threads: usize| {
+        let make = |kernel: Kernel<Params>, n: usize, base: usize, threads: usize| {
             let p = Params {
                 n: n as u32,
                 base: base as u32,
                 ..params
             };
-            let mut d = Dispatch::new(SHADER, entry, desc.dtype)
-                .params(&p)
+            let mut d = kernel
+                .dispatch(desc.dtype, &p)
                 .constant("WG", wg as f64)
                 .workgroups(grid(gpu, threads.div_ceil(wg as usize) as u64));
             for (k, v) in constants {
@@ -165,10 +196,10 @@ fn elementwise_plan(
         };
         let whole = count / 4 * 4;
         if whole > 0 {
-            dispatches.push(make(entries.0, whole, 0, whole / 4));
+            dispatches.push(make(kernels.0, whole, 0, whole / 4));
         }
         if count > whole {
-            dispatches.push(make(entries.1, count - whole, whole, count - whole).label("tail"));
+            dispatches.push(make(kernels.1, count - whole, whole, count - whole).label("tail"));
         }
     }
     KernelPlan {
@@ -209,7 +240,7 @@ impl Op for CfgMix {
         Ok(elementwise_plan(
             gpu,
             &inputs[0],
-            ("cfg4", "cfg"),
+            CFG,
             &binds,
             params,
             &[],
@@ -294,10 +325,10 @@ impl Update {
             Bind::input(noise),
             Bind::output(0),
         ];
-        let mut entries = ("step4", "step");
+        let mut kernels = STEP;
         if self.write_x0 {
             binds.push(Bind::output(1));
-            entries = ("step_x0_4", "step_x0");
+            kernels = STEP_X0;
         }
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let constants = [
@@ -306,7 +337,7 @@ impl Update {
             ("HAS_UNCOND", flag(self.guidance.is_some())),
             ("HAS_NOISE", flag(self.has_noise())),
         ];
-        elementwise_plan(gpu, x, entries, &binds, params, &constants)
+        elementwise_plan(gpu, x, kernels, &binds, params, &constants)
     }
 
     /// Runs `f(x_t, model, noise) -> (x_prev, x0)` per element after the guidance mix.

@@ -5,11 +5,11 @@
 //! patterns with round-to-nearest-even. Element counts must fit in u32 (the kernels index in u32;
 //! the binding limit is far below that on every adapter we target).
 
-use bytemuck::{Pod, Zeroable};
-
+use super::contract::{uniform_struct, Kernel, KernelContract, UniformBlock};
 use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "tensor";
@@ -28,30 +28,30 @@ fn workgroup_size(gpu: &Gpu) -> u32 {
         .max(1)
 }
 
-/// A dispatch of `entry` with one invocation per item, `items` of them.
-fn linear_dispatch(
+/// A dispatch of `kernel` with one invocation per item, `items` of them.
+fn linear_dispatch<P: UniformBlock>(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: Kernel<P>,
     dtype: DType,
     items: usize,
-    params: &impl Pod,
+    params: &P,
 ) -> Dispatch {
     let wg = workgroup_size(gpu);
-    Dispatch::new(SHADER, entry, dtype)
-        .params(params)
+    kernel
+        .dispatch(dtype, params)
         .constant("WG", wg as f64)
         .workgroups(grid(gpu, items.div_ceil(wg as usize) as u64))
 }
 
-/// A dispatch of `entry` on a (chunk of a row, row) grid: x covers `len` items of a row, y and z
+/// A dispatch of `kernel` on a (chunk of a row, row) grid: x covers `len` items of a row, y and z
 /// fold `rows`. None if one row needs more workgroups than a grid dimension allows.
-fn row_dispatch(
+fn row_dispatch<P: UniformBlock>(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: Kernel<P>,
     dtype: DType,
     rows: usize,
     len: usize,
-    params: &impl Pod,
+    params: &P,
 ) -> Option<Dispatch> {
     let wg = workgroup_size(gpu);
     let limit = gpu.limits.max_compute_workgroups_per_dimension.max(1) as usize;
@@ -62,8 +62,8 @@ fn row_dispatch(
         return None;
     }
     Some(
-        Dispatch::new(SHADER, entry, dtype)
-            .params(params)
+        kernel
+            .dispatch(dtype, params)
             .constant("WG", wg as f64)
             .workgroups([chunks as u32, y as u32, z as u32]),
     )
@@ -114,14 +114,62 @@ fn split_at_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Words4 {
-    a: u32,
-    b: u32,
-    c: u32,
-    d: u32,
+uniform_struct! {
+    struct Words4 {
+        a: u32,
+        b: u32,
+        c: u32,
+        d: u32,
+    }
 }
+
+/// Input, output.
+const IN_OUT: &[BindingKind] = &[ReadOnly, ReadWrite];
+/// Two inputs, output.
+const IN2_OUT: &[BindingKind] = &[ReadOnly, ReadOnly, ReadWrite];
+const UPSAMPLE2X: Kernel<Words4> = Kernel::new(SHADER, "upsample2x", IN_OUT);
+const UPSAMPLE2X_VEC4: Kernel<Words4> = Kernel::new(SHADER, "upsample2x_vec4", IN_OUT);
+const CONCAT: Kernel<Words4> = Kernel::new(SHADER, "concat", IN2_OUT);
+const CONCAT_VEC4: Kernel<Words4> = Kernel::new(SHADER, "concat_vec4", IN2_OUT);
+const SLICE: Kernel<Words4> = Kernel::new(SHADER, "slice", IN_OUT);
+const SLICE_VEC4: Kernel<Words4> = Kernel::new(SHADER, "slice_vec4", IN_OUT);
+const PERMUTE: Kernel<PermuteParams> = Kernel::new(SHADER, "permute", IN_OUT);
+const TRANSPOSE4X4: Kernel<Words4> = Kernel::new(SHADER, "transpose4x4", IN_OUT);
+const CAST_F32_F16: Kernel<Words4> = Kernel::new(SHADER, "cast_f32_f16", IN_OUT);
+const CAST_F16_F32: Kernel<Words4> = Kernel::new(SHADER, "cast_f16_f32", IN_OUT);
+const COPY_WORDS: Kernel<Words4> = Kernel::new(SHADER, "copy_words", IN_OUT);
+/// Token ids, table, output.
+const GATHER: Kernel<Words4> = Kernel::new(SHADER, "gather", IN2_OUT);
+const GATHER_VEC4: Kernel<Words4> = Kernel::new(SHADER, "gather_vec4", IN2_OUT);
+const MEAN_TOKENS: Kernel<Words4> = Kernel::new(SHADER, "mean_tokens", IN_OUT);
+/// Tokens, key mask, output.
+const MEAN_TOKENS_MASKED: Kernel<Words4> = Kernel::new(SHADER, "mean_tokens_masked", IN2_OUT);
+const TIMESTEP_EMBEDDING: Kernel<TimestepParams> =
+    Kernel::new(SHADER, "timestep_embedding", IN_OUT);
+/// x, per-row embedding (scale, shift), output.
+const SCALE_SHIFT: Kernel<Words4> = Kernel::new(SHADER, "scale_shift", IN2_OUT);
+const SCALE_SHIFT_VEC4: Kernel<Words4> = Kernel::new(SHADER, "scale_shift_vec4", IN2_OUT);
+
+pub const KERNELS: &[KernelContract] = &[
+    UPSAMPLE2X.contract(),
+    UPSAMPLE2X_VEC4.contract(),
+    CONCAT.contract(),
+    CONCAT_VEC4.contract(),
+    SLICE.contract(),
+    SLICE_VEC4.contract(),
+    PERMUTE.contract(),
+    TRANSPOSE4X4.contract(),
+    CAST_F32_F16.contract(),
+    CAST_F16_F32.contract(),
+    COPY_WORDS.contract(),
+    GATHER.contract(),
+    GATHER_VEC4.contract(),
+    MEAN_TOKENS.contract(),
+    MEAN_TOKENS_MASKED.contract(),
+    TIMESTEP_EMBEDDING.contract(),
+    SCALE_SHIFT.contract(),
+    SCALE_SHIFT_VEC4.contract(),
+];
 
 /// Nearest-neighbour 2x upsample of the last two dims: [.., H, W] -> [.., 2H, 2W] (NCHW images,
 /// or clips [B, F, C, H, W]).
@@ -160,9 +208,9 @@ impl Op for Upsample2x {
             d: 0,
         };
         let (entry, items) = if x.dim(-1).is_multiple_of(4) {
-            ("upsample2x_vec4", n / 4)
+            (UPSAMPLE2X_VEC4, n / 4)
         } else {
-            ("upsample2x", n)
+            (UPSAMPLE2X, n)
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, x.dtype, items, &params)
@@ -245,7 +293,7 @@ impl Op for Concat {
             };
             row_dispatch(
                 gpu,
-                "concat_vec4",
+                CONCAT_VEC4,
                 outputs[0].dtype,
                 outer,
                 (la + lb) / 4,
@@ -264,7 +312,7 @@ impl Op for Concat {
                     c: lb as u32,
                     d: 0,
                 };
-                linear_dispatch(gpu, "concat", outputs[0].dtype, n, &params)
+                linear_dispatch(gpu, CONCAT, outputs[0].dtype, n, &params)
             }
         };
         Ok(KernelPlan::single(
@@ -341,9 +389,9 @@ impl Op for Slice {
             self.start * inner,
         );
         let (entry, width) = if [l_out, l_in, start].iter().all(|l| l.is_multiple_of(4)) {
-            ("slice_vec4", 4)
+            (SLICE_VEC4, 4)
         } else {
-            ("slice", 1)
+            (SLICE, 1)
         };
         let n = outputs[0].numel() / width;
         let params = Words4 {
@@ -375,14 +423,14 @@ impl Op for Slice {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct PermuteParams {
-    n: u32,
-    rank: u32,
-    _pad: [u32; 2],
-    out_shape: [u32; 8],
-    in_strides: [u32; 8],
+uniform_struct! {
+    struct PermuteParams {
+        n: u32,
+        rank: u32,
+        _pad: [u32; 2],
+        out_shape: [u32; 8],
+        in_strides: [u32; 8],
+    }
 }
 
 /// Output dim `i` is input dim `perm[i]` (rank <= 8), materialised for consumers that cannot
@@ -468,7 +516,7 @@ impl Op for Permute {
                 };
                 let blocks = batch * (rows / 4) * (cols / 4);
                 return Ok(KernelPlan::single(
-                    linear_dispatch(gpu, "transpose4x4", dtype, blocks, &params)
+                    linear_dispatch(gpu, TRANSPOSE4X4, dtype, blocks, &params)
                         .bind(Bind::input(0))
                         .bind(Bind::output(0)),
                 ));
@@ -485,7 +533,7 @@ impl Op for Permute {
             in_strides: pack8(&strides),
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "permute", dtype, n, &params)
+            linear_dispatch(gpu, PERMUTE, dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -539,9 +587,9 @@ impl Op for Cast {
         let from = inputs[0].dtype;
         let n = inputs[0].numel();
         let (entry, words) = match (from, self.to) {
-            (DType::F32, DType::F16) => ("cast_f32_f16", n.div_ceil(2)),
-            (DType::F16, DType::F32) => ("cast_f16_f32", n.div_ceil(2)),
-            _ => ("copy_words", inputs[0].bytes().div_ceil(4) as usize),
+            (DType::F32, DType::F16) => (CAST_F32_F16, n.div_ceil(2)),
+            (DType::F16, DType::F32) => (CAST_F16_F32, n.div_ceil(2)),
+            _ => (COPY_WORDS, inputs[0].bytes().div_ceil(4) as usize),
         };
         let params = Words4 {
             a: n as u32,
@@ -601,9 +649,9 @@ impl Op for EmbeddingGather {
         let table = &inputs[1];
         let d = table.shape[1];
         let (entry, width) = if d.is_multiple_of(4) {
-            ("gather_vec4", 4)
+            (GATHER_VEC4, 4)
         } else {
-            ("gather", 1)
+            (GATHER, 1)
         };
         let n = outputs[0].numel() / width;
         let params = Words4 {
@@ -691,9 +739,9 @@ impl Op for MeanTokens {
         };
         let n = outputs[0].numel();
         let entry = if inputs.len() == 2 {
-            "mean_tokens_masked"
+            MEAN_TOKENS_MASKED
         } else {
-            "mean_tokens"
+            MEAN_TOKENS
         };
         let mut d = linear_dispatch(gpu, entry, x.dtype, n, &params).bind(Bind::input(0));
         if inputs.len() == 2 {
@@ -734,16 +782,16 @@ impl Op for MeanTokens {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct TimestepParams {
-    b: u32,
-    dim: u32,
-    half: u32,
-    cos_first: u32,
-    coef: f32,
-    scale: f32,
-    _pad: [u32; 2],
+uniform_struct! {
+    struct TimestepParams {
+        b: u32,
+        dim: u32,
+        half: u32,
+        cos_first: u32,
+        coef: f32,
+        scale: f32,
+        _pad: [u32; 2],
+    }
 }
 
 /// Sinusoidal timestep embedding: timesteps [B] (f32) -> [B, dim] in `dtype` storage.
@@ -856,7 +904,7 @@ impl Op for TimestepEmbedding {
         };
         let n = outputs[0].numel();
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "timestep_embedding", self.dtype, n, &params)
+            linear_dispatch(gpu, TIMESTEP_EMBEDDING, self.dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -933,9 +981,9 @@ impl Op for ScaleShift {
         let x = &inputs[0];
         let (_, frames, c, spatial) = self.layout(&x.shape);
         let (entry, width) = if spatial.is_multiple_of(4) {
-            ("scale_shift_vec4", 4)
+            (SCALE_SHIFT_VEC4, 4)
         } else {
-            ("scale_shift", 1)
+            (SCALE_SHIFT, 1)
         };
         let n = x.numel() / width;
         let params = Words4 {
