@@ -34,12 +34,10 @@ struct TrackParams {
     _pad1: f32,
     _pad2: f32,
     _pad3: f32,
-    level_off: vec4<u32>,
-    level_off_hi: vec4<u32>,
-    level_w: vec4<u32>,
-    level_w_hi: vec4<u32>,
-    level_h: vec4<u32>,
-    level_h_hi: vec4<u32>,
+    // Per level, packed four per vec4 (uniform arrays need 16-byte elements); levels <= 8.
+    level_off: array<vec4<u32>, 2>,
+    level_w: array<vec4<u32>, 2>,
+    level_h: array<vec4<u32>, 2>,
 }
 
 override WG: u32 = 64u;
@@ -112,16 +110,13 @@ fn pyr_down(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
 @group(0) @binding(4) var<storage, read_write> vis: array<elem>;
 
 fn lvl_off(l: u32) -> u32 {
-    if (l < 4u) { return tp.level_off[l]; }
-    return tp.level_off_hi[l - 4u];
+    return tp.level_off[l / 4u][l % 4u];
 }
 fn lvl_w(l: u32) -> u32 {
-    if (l < 4u) { return tp.level_w[l]; }
-    return tp.level_w_hi[l - 4u];
+    return tp.level_w[l / 4u][l % 4u];
 }
 fn lvl_h(l: u32) -> u32 {
-    if (l < 4u) { return tp.level_h[l]; }
-    return tp.level_h_hi[l - 4u];
+    return tp.level_h[l / 4u][l % 4u];
 }
 
 // Pixel of frame f, channel c at level l; coordinates are clamped (border replicate), which is

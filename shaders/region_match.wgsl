@@ -21,8 +21,8 @@ struct Params {
     // Fraction of a region's sampled pixels that must match at zero displacement for the region
     // to count as still in place.
     still_fraction: f32,
+    _pad1: f32,
     _pad2: f32,
-    _pad3: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

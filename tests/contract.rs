@@ -121,63 +121,60 @@ fn compare_struct(
             rust.name, rust.size
         ));
     }
+    let wgsl_member_name = |m: &naga::StructMember| m.name.clone().unwrap_or_default();
     for i in 0..rust.members.len().max(members.len()) {
-        let (rm, wm) = (rust.members.get(i), members.get(i));
-        let wgsl_member_name = |m: &naga::StructMember| m.name.clone().unwrap_or_default();
-        match (rm, wm) {
-            (Some(rm), None) => errors.push(format!(
-                "{path}: Rust field `{}` (offset {}) has no WGSL member: {wgsl_name} ends after {} members",
-                rm.name,
-                rm.offset,
-                members.len()
-            )),
-            (None, Some(wm)) => errors.push(format!(
-                "{path}: WGSL member `{}` (offset {}) has no Rust field: {} ends after {} fields",
-                wgsl_member_name(wm),
-                wm.offset,
-                rust.name,
-                rust.members.len()
-            )),
-            (Some(rm), Some(wm)) => {
-                let name = wgsl_member_name(wm);
-                let member = format!("{path}.{}", rm.name);
-                if rm.name != name {
-                    errors.push(format!(
-                        "{path}: field {i} is `{}` in Rust, `{name}` in WGSL",
-                        rm.name
-                    ));
-                }
-                if rm.offset != wm.offset as usize {
-                    errors.push(format!(
-                        "{member}: Rust offset {}, WGSL `{name}` offset {}",
-                        rm.offset, wm.offset
-                    ));
-                }
-                let wgsl_size = r.layouter[wm.ty].size as usize;
-                if rm.ty.size() != wgsl_size {
-                    errors.push(format!(
-                        "{member}: Rust {} bytes, WGSL `{name}`: {} is {wgsl_size}",
-                        rm.ty.size(),
-                        type_name(&r.module, wm.ty)
-                    ));
-                }
-                match rm.ty {
-                    UniformType::Struct(nested) => {
-                        compare_struct(r, &member, nested, wm.ty, errors);
-                    }
-                    UniformType::Plain { scalar, .. } => {
-                        let found = wgsl_scalar(&r.module, wm.ty);
-                        if found != Some(scalar) {
-                            errors.push(format!(
-                                "{member}: Rust {}, WGSL `{name}`: {}",
-                                scalar_name(scalar),
-                                type_name(&r.module, wm.ty)
-                            ));
-                        }
-                    }
-                }
+        let (rm, wm) = match (rust.members.get(i), members.get(i)) {
+            (Some(rm), Some(wm)) => (rm, wm),
+            (Some(rm), None) => {
+                errors.push(format!(
+                    "{path} field {i}: Rust `{}` (offset {}), WGSL {wgsl_name} ends after {} members",
+                    rm.name,
+                    rm.offset,
+                    members.len()
+                ));
+                return;
+            }
+            (None, Some(wm)) => {
+                errors.push(format!(
+                    "{path} field {i}: WGSL `{}` (offset {}), Rust {} ends after {} fields",
+                    wgsl_member_name(wm),
+                    wm.offset,
+                    rust.name,
+                    rust.members.len()
+                ));
+                return;
             }
             (None, None) => unreachable!("i is below one of the lengths"),
+        };
+        let name = wgsl_member_name(wm);
+        let wgsl_size = r.layouter[wm.ty].size as usize;
+        let rust_scalar = match rm.ty {
+            UniformType::Plain { scalar, .. } => Some(scalar),
+            UniformType::Struct(_) => None,
+        };
+        let wgsl_type = type_name(&r.module, wm.ty);
+        let rust_type = match rm.ty {
+            UniformType::Plain { scalar, size } => {
+                format!("{} x {}", size / 4, scalar_name(scalar))
+            }
+            UniformType::Struct(s) => s.name.to_string(),
+        };
+        let scalar_differs = rust_scalar.is_some() && rust_scalar != wgsl_scalar(&r.module, wm.ty);
+        let kind_differs = matches!(rm.ty, UniformType::Struct(_))
+            != matches!(r.module.types[wm.ty].inner, naga::TypeInner::Struct { .. });
+        let misaligned = rm.name != name || rm.offset != wm.offset as usize;
+        if misaligned || rm.ty.size() != wgsl_size || scalar_differs || kind_differs {
+            errors.push(format!(
+                "{path} field {i}: Rust `{}` at offset {} ({} bytes, {rust_type}), WGSL `{name}` at offset {} ({wgsl_size} bytes, {wgsl_type})",
+                rm.name, rm.offset, rm.ty.size(), wm.offset
+            ));
+        }
+        if misaligned || kind_differs {
+            // The fields after this one no longer pair up; their messages would only repeat it.
+            return;
+        }
+        if let UniformType::Struct(nested) = rm.ty {
+            compare_struct(r, &format!("{path}.{}", rm.name), nested, wm.ty, errors);
         }
     }
 }
@@ -334,56 +331,72 @@ fn check_shader(
     text_for: impl Fn(DType) -> Result<String, String>,
     kernels: &[&KernelContract],
 ) -> Vec<String> {
-    let mut by_message: BTreeMap<String, Vec<&'static str>> = BTreeMap::new();
+    // Message -> (entry points, dtypes) it holds for, in the order first seen: a Params type
+    // shared by several entry points gives one line, not one per entry and dtype.
+    let mut found: Vec<(String, Vec<String>, Vec<&'static str>)> = Vec::new();
+    let mut note = |message: String, entry: &str, dtype: Option<DType>| {
+        let at = match found.iter().position(|(m, ..)| *m == message) {
+            Some(at) => at,
+            None => {
+                found.push((message, Vec::new(), Vec::new()));
+                found.len() - 1
+            }
+        };
+        let (_, entries, dtypes) = &mut found[at];
+        if !entry.is_empty() && !entries.iter().any(|e| e == entry) {
+            entries.push(entry.to_string());
+        }
+        if let Some(d) = dtype.filter(|d| !dtypes.contains(&d.name())) {
+            dtypes.push(d.name());
+        }
+    };
     let mut entries_seen = BTreeSet::new();
     for dtype in DTYPES {
         let reflection = text_for(dtype).and_then(|text| reflect(shader, &text));
         let r = match reflection {
             Ok(r) => r,
             Err(e) => {
-                by_message
-                    .entry(format!("{shader}.wgsl: {e}"))
-                    .or_default()
-                    .push(dtype.name());
+                note(e, "", Some(dtype));
                 continue;
             }
         };
         for (i, ep) in r.module.entry_points.iter().enumerate() {
-            let at = format!("{shader}.wgsl::{}", ep.name);
             entries_seen.insert(ep.name.clone());
             let declared: Vec<_> = kernels.iter().filter(|k| k.entry == ep.name).collect();
             let messages = match declared.as_slice() {
-                [] => vec![format!(
+                [] => vec![
                     "has no Rust declaration (a `Kernel` in its op's file, listed in its KERNELS)"
-                )],
+                        .to_string(),
+                ],
                 [kernel] => compare_entry(&r, i, kernel),
                 several => vec![format!("has {} Rust declarations", several.len())],
             };
             for m in messages {
-                by_message
-                    .entry(format!("{at}: {m}"))
-                    .or_default()
-                    .push(dtype.name());
+                note(m, &ep.name, Some(dtype));
             }
         }
     }
     for k in kernels {
         if !entries_seen.contains(k.entry) {
-            by_message
-                .entry(format!(
-                    "{shader}.wgsl::{}: declared in Rust, but the shader has no such entry point",
-                    k.entry
-                ))
-                .or_default();
+            note(
+                "declared in Rust, but the shader has no such entry point".to_string(),
+                k.entry,
+                None,
+            );
         }
     }
-    by_message
+    found
         .into_iter()
-        .map(|(m, dtypes)| {
-            if dtypes.is_empty() || dtypes.len() == DTYPES.len() {
-                m
+        .map(|(message, entries, dtypes)| {
+            let dtypes = if dtypes.is_empty() || dtypes.len() == DTYPES.len() {
+                String::new()
             } else {
-                format!("{m} [{}]", dtypes.join(", "))
+                format!(" [{}]", dtypes.join(", "))
+            };
+            if entries.is_empty() {
+                format!("{shader}.wgsl: {message}{dtypes}")
+            } else {
+                format!("{shader}.wgsl::{}: {message}{dtypes}", entries.join(", "))
             }
         })
         .collect()
@@ -539,13 +552,29 @@ fn checker_accepts_a_matching_declaration() {
     assert!(errors.is_empty(), "{errors:#?}");
 }
 
-#[test]
-fn checker_reports_reordered_retyped_and_missing_fields() {
+/// The probe's messages with `change` applied to a matching Rust layout.
+fn probe_drift(change: impl FnOnce(&mut Vec<ardup_gpu::ops::contract::UniformMember>)) -> String {
     let mut members = good_members();
-    // Swap `n` and `scale` in Rust only.
-    members[0] = member("scale", 0, plain(ScalarKind::F32, 4));
-    members[1] = member("n", 4, plain(ScalarKind::U32, 4));
-    // Inner.b as u32 in Rust.
+    change(&mut members);
+    probe_check(
+        probe_params(members.leak()),
+        &[ReadOnly, ReadWrite],
+        &[ReadOnly, ReadWrite, ReadWrite],
+    )
+    .join("\n")
+}
+
+#[test]
+fn checker_reports_reordered_retyped_and_added_fields() {
+    let swapped = probe_drift(|m| {
+        m[0] = member("scale", 0, plain(ScalarKind::F32, 4));
+        m[1] = member("n", 4, plain(ScalarKind::U32, 4));
+    });
+    let want =
+        "probe.wgsl::copy, fill: Params field 0: Rust `scale` at offset 0 (4 bytes, 1 x f32), \
+                WGSL `n` at offset 0 (4 bytes, u32)";
+    assert!(swapped.contains(want), "missing {want:?} in:\n{swapped}");
+
     static INNER_U32: UniformStruct = UniformStruct {
         name: "Inner",
         size: 8,
@@ -562,23 +591,18 @@ fn checker_reports_reordered_retyped_and_missing_fields() {
             },
         ],
     };
-    members[4] = member("inner", 16, UniformType::Struct(&INNER_U32));
-    // A field added at the end in Rust only.
-    members.push(member("extra", 64, plain(ScalarKind::U32, 4)));
-    let errors = probe_check(
-        probe_params(members.leak()),
-        &[ReadOnly, ReadWrite],
-        &[ReadOnly, ReadWrite, ReadWrite],
-    )
-    .join("\n");
+    let retyped = probe_drift(|m| m[4] = member("inner", 16, UniformType::Struct(&INNER_U32)));
+    let want =
+        "probe.wgsl::copy, fill: Params.inner field 1: Rust `b` at offset 4 (4 bytes, 1 x u32), \
+                WGSL `b` at offset 4 (4 bytes, f32)";
+    assert!(retyped.contains(want), "missing {want:?} in:\n{retyped}");
+
+    let added = probe_drift(|m| m.push(member("extra", 64, plain(ScalarKind::U32, 4))));
     for want in [
-        "probe.wgsl::copy: Params: field 0 is `scale` in Rust, `n` in WGSL",
-        "probe.wgsl::copy: Params.scale: Rust f32, WGSL `n`: u32",
-        "probe.wgsl::copy: Params.inner.b: Rust u32, WGSL `b`: f32",
-        "probe.wgsl::copy: Params: Rust field `extra` (offset 64) has no WGSL member",
-        "probe.wgsl::copy: Params: Rust Params is 80 bytes, WGSL Params is 64",
+        "probe.wgsl::copy, fill: Params: Rust Params is 80 bytes, WGSL Params is 64",
+        "probe.wgsl::copy, fill: Params field 6: Rust `extra` (offset 64), WGSL Params ends after 6 members",
     ] {
-        assert!(errors.contains(want), "missing {want:?} in:\n{errors}");
+        assert!(added.contains(want), "missing {want:?} in:\n{added}");
     }
 }
 

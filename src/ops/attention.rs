@@ -513,7 +513,8 @@ uniform_struct! {
         head: u32,
         tok: u32,
         dim: u32,
-        pad: [u32; 2],
+        pad0: u32,
+        pad1: u32,
     }
 }
 
@@ -526,7 +527,8 @@ impl From<Strided> for Lay {
             head: s.head as u32,
             tok: s.token as u32,
             dim: s.dim as u32,
-            pad: [0; 2],
+            pad0: 0,
+            pad1: 0,
         }
     }
 }
@@ -542,7 +544,9 @@ uniform_struct! {
         plen: u32,
         scale: f32,
         rows: u32,
-        pad: [u32; 3],
+        pad0: u32,
+        pad1: u32,
+        pad2: u32,
         q: Lay,
         k: Lay,
         v: Lay,
@@ -638,7 +642,9 @@ impl Op for Attention {
             plen: r.plen as u32,
             scale: self.scale_for(r.d),
             rows: rows as u32,
-            pad: [0; 3],
+            pad0: 0,
+            pad1: 0,
+            pad2: 0,
             q: r.q.into(),
             k: r.k.into(),
             v: r.v.into(),

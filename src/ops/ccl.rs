@@ -20,7 +20,8 @@ uniform_struct! {
         w: u32,
         thresh: f32,
         skip_zero: u32,
-        _pad: [u32; 2],
+        _pad0: u32,
+        _pad1: u32,
     }
 }
 
@@ -91,7 +92,8 @@ impl Op for Ccl {
             w: w as u32,
             thresh: self.thresh,
             skip_zero: self.skip_zero as u32,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         };
         let wg: u32 = match gpu.class {
             AdapterClass::Lavapipe => 64,

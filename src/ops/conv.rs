@@ -26,9 +26,8 @@ use crate::tensor::{HostTensor, TensorDesc};
 const SHADER: &str = "conv";
 /// x, second input of a fused concat (x again without one), weight, bias, residual (absent ones
 /// bound to x), y: conv2d's bindings for every entry, and the temporal conv's on the subgroup GEMM.
-const CONV_BINDINGS: &[BindingKind] = &[
-    ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite,
-];
+const CONV_BINDINGS: &[BindingKind] =
+    &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite];
 const CONV_REG: Kernel<Params> = Kernel::new(SHADER, "conv_reg", CONV_BINDINGS);
 const CONV_WG: Kernel<Params> = Kernel::new(SHADER, "conv_wg", CONV_BINDINGS);
 const CONV_SG8: Kernel<Params> = Kernel::new("conv_sg", "conv_sg8", CONV_BINDINGS);
@@ -748,11 +747,7 @@ fn subgroup_grid(
     let tiles = p.m_tiles as u64 * p.co_tiles as u64;
     p.tiles = tiles as u32;
     let per_wg = sg_per_workgroup(tiles);
-    (
-        kernel,
-        grid(gpu, tiles.div_ceil(per_wg as u64)),
-        8 * per_wg,
-    )
+    (kernel, grid(gpu, tiles.div_ceil(per_wg as u64)), 8 * per_wg)
 }
 
 /// Subgroups per workgroup: 8, or 1 on layers with fewer than 32 blocks (deep 4x4 and 8x8

@@ -74,11 +74,8 @@ const PYR_DOWN: Kernel<PyrParams> = Kernel::new(SHADER, "pyr_down", &[ReadWrite]
 const TRACK: Kernel<TrackParams> =
     Kernel::new(SHADER, "track", &[ReadOnly, ReadOnly, ReadWrite, ReadWrite]);
 
-pub const KERNELS: &[KernelContract] = &[
-    PYR_COPY.contract(),
-    PYR_DOWN.contract(),
-    TRACK.contract(),
-];
+pub const KERNELS: &[KernelContract] =
+    &[PYR_COPY.contract(), PYR_DOWN.contract(), TRACK.contract()];
 
 /// [T, C, H, W] frames to a flat pyramid of `levels` levels (see [`pyramid_layout`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -219,7 +216,9 @@ uniform_struct! {
         fb_thresh: f32,
         cost_thresh: f32,
         prior: f32,
-        _pad1: [f32; 3],
+        _pad1: f32,
+        _pad2: f32,
+        _pad3: f32,
         level_off: [u32; 8],
         level_w: [u32; 8],
         level_h: [u32; 8],

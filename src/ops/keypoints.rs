@@ -18,7 +18,7 @@ uniform_struct! {
         rows: u32,
         h: u32,
         w: u32,
-        _pad: u32,
+        _pad0: u32,
     }
 }
 
@@ -82,7 +82,7 @@ impl Op for SpatialSoftArgmax {
             rows: rows as u32,
             h: h as u32,
             w: w as u32,
-            _pad: 0,
+            _pad0: 0,
         };
         let wg = WG.min(gpu.limits.max_compute_invocations_per_workgroup.max(1));
         // The largest power of two the device allows, for the tree reduction.

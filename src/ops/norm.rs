@@ -31,7 +31,8 @@ uniform_struct! {
         splits: u32,
         chunk: u32,
         eps: f32,
-        _pad: [u32; 2],
+        _pad0: u32,
+        _pad1: u32,
     }
 }
 
@@ -185,7 +186,8 @@ fn plan_rows(
         splits: splits as u32,
         chunk: chunk as u32,
         eps,
-        _pad: [0; 2],
+        _pad0: 0,
+        _pad1: 0,
     };
     let vec4 = rows.seg().is_multiple_of(4);
     let pick = |scalar, vector| if vec4 { vector } else { scalar };

@@ -36,7 +36,8 @@ uniform_struct! {
         _pad0: u32,
         thresh: f32,
         still_fraction: f32,
-        _pad1: [f32; 2],
+        _pad1: f32,
+        _pad2: f32,
     }
 }
 

@@ -237,14 +237,7 @@ impl Op for CfgMix {
             ..Default::default()
         };
         let binds = [Bind::input(0), Bind::input(1), Bind::output(0)];
-        Ok(elementwise_plan(
-            gpu,
-            &inputs[0],
-            CFG,
-            &binds,
-            params,
-            &[],
-        ))
+        Ok(elementwise_plan(gpu, &inputs[0], CFG, &binds, params, &[]))
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {

@@ -115,11 +115,87 @@ fn split_at_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) {
 // ---------------------------------------------------------------------------------------------
 
 uniform_struct! {
-    struct Words4 {
-        a: u32,
-        b: u32,
-        c: u32,
+    struct UpsampleParams {
+        /// Input elements (vec4s for the vec4 entry).
+        n: u32,
+        h: u32,
+        w: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    struct ConcatParams {
+        /// Output elements; rows for the vec4 entry, whose lengths are then in vec4s.
+        n: u32,
+        /// Row lengths of a and b.
+        la: u32,
+        lb: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    /// In elements, or vec4s for the vec4 entry.
+    struct SliceParams {
+        /// Output elements.
+        n: u32,
+        /// Output and input row lengths.
+        l_out: u32,
+        l_in: u32,
+        /// Offset of the slice within an input row.
+        start: u32,
+    }
+}
+
+uniform_struct! {
+    struct TransposeParams {
+        batch: u32,
+        rows: u32,
+        cols: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    struct CastParams {
+        n: u32,
+        /// u32 words of the f16 side (or of the copy), ceil(n / 2).
+        words: u32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+uniform_struct! {
+    struct GatherParams {
+        /// Output elements (vec4s for the vec4 entry).
+        n: u32,
+        /// Row length of the table, in the same units.
         d: u32,
+        vocab: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    struct MeanParams {
+        b: u32,
+        t: u32,
+        d: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    /// In elements, or vec4s for the vec4 entry.
+    struct ScaleShiftParams {
+        n: u32,
+        c: u32,
+        /// Spatial elements per channel.
+        s: u32,
+        /// Frames per embedding row.
+        g: u32,
     }
 }
 
@@ -127,28 +203,28 @@ uniform_struct! {
 const IN_OUT: &[BindingKind] = &[ReadOnly, ReadWrite];
 /// Two inputs, output.
 const IN2_OUT: &[BindingKind] = &[ReadOnly, ReadOnly, ReadWrite];
-const UPSAMPLE2X: Kernel<Words4> = Kernel::new(SHADER, "upsample2x", IN_OUT);
-const UPSAMPLE2X_VEC4: Kernel<Words4> = Kernel::new(SHADER, "upsample2x_vec4", IN_OUT);
-const CONCAT: Kernel<Words4> = Kernel::new(SHADER, "concat", IN2_OUT);
-const CONCAT_VEC4: Kernel<Words4> = Kernel::new(SHADER, "concat_vec4", IN2_OUT);
-const SLICE: Kernel<Words4> = Kernel::new(SHADER, "slice", IN_OUT);
-const SLICE_VEC4: Kernel<Words4> = Kernel::new(SHADER, "slice_vec4", IN_OUT);
+const UPSAMPLE2X: Kernel<UpsampleParams> = Kernel::new(SHADER, "upsample2x", IN_OUT);
+const UPSAMPLE2X_VEC4: Kernel<UpsampleParams> = Kernel::new(SHADER, "upsample2x_vec4", IN_OUT);
+const CONCAT: Kernel<ConcatParams> = Kernel::new(SHADER, "concat", IN2_OUT);
+const CONCAT_VEC4: Kernel<ConcatParams> = Kernel::new(SHADER, "concat_vec4", IN2_OUT);
+const SLICE: Kernel<SliceParams> = Kernel::new(SHADER, "slice", IN_OUT);
+const SLICE_VEC4: Kernel<SliceParams> = Kernel::new(SHADER, "slice_vec4", IN_OUT);
 const PERMUTE: Kernel<PermuteParams> = Kernel::new(SHADER, "permute", IN_OUT);
-const TRANSPOSE4X4: Kernel<Words4> = Kernel::new(SHADER, "transpose4x4", IN_OUT);
-const CAST_F32_F16: Kernel<Words4> = Kernel::new(SHADER, "cast_f32_f16", IN_OUT);
-const CAST_F16_F32: Kernel<Words4> = Kernel::new(SHADER, "cast_f16_f32", IN_OUT);
-const COPY_WORDS: Kernel<Words4> = Kernel::new(SHADER, "copy_words", IN_OUT);
+const TRANSPOSE4X4: Kernel<TransposeParams> = Kernel::new(SHADER, "transpose4x4", IN_OUT);
+const CAST_F32_F16: Kernel<CastParams> = Kernel::new(SHADER, "cast_f32_f16", IN_OUT);
+const CAST_F16_F32: Kernel<CastParams> = Kernel::new(SHADER, "cast_f16_f32", IN_OUT);
+const COPY_WORDS: Kernel<CastParams> = Kernel::new(SHADER, "copy_words", IN_OUT);
 /// Token ids, table, output.
-const GATHER: Kernel<Words4> = Kernel::new(SHADER, "gather", IN2_OUT);
-const GATHER_VEC4: Kernel<Words4> = Kernel::new(SHADER, "gather_vec4", IN2_OUT);
-const MEAN_TOKENS: Kernel<Words4> = Kernel::new(SHADER, "mean_tokens", IN_OUT);
+const GATHER: Kernel<GatherParams> = Kernel::new(SHADER, "gather", IN2_OUT);
+const GATHER_VEC4: Kernel<GatherParams> = Kernel::new(SHADER, "gather_vec4", IN2_OUT);
+const MEAN_TOKENS: Kernel<MeanParams> = Kernel::new(SHADER, "mean_tokens", IN_OUT);
 /// Tokens, key mask, output.
-const MEAN_TOKENS_MASKED: Kernel<Words4> = Kernel::new(SHADER, "mean_tokens_masked", IN2_OUT);
+const MEAN_TOKENS_MASKED: Kernel<MeanParams> = Kernel::new(SHADER, "mean_tokens_masked", IN2_OUT);
 const TIMESTEP_EMBEDDING: Kernel<TimestepParams> =
     Kernel::new(SHADER, "timestep_embedding", IN_OUT);
 /// x, per-row embedding (scale, shift), output.
-const SCALE_SHIFT: Kernel<Words4> = Kernel::new(SHADER, "scale_shift", IN2_OUT);
-const SCALE_SHIFT_VEC4: Kernel<Words4> = Kernel::new(SHADER, "scale_shift_vec4", IN2_OUT);
+const SCALE_SHIFT: Kernel<ScaleShiftParams> = Kernel::new(SHADER, "scale_shift", IN2_OUT);
+const SCALE_SHIFT_VEC4: Kernel<ScaleShiftParams> = Kernel::new(SHADER, "scale_shift_vec4", IN2_OUT);
 
 pub const KERNELS: &[KernelContract] = &[
     UPSAMPLE2X.contract(),
@@ -201,11 +277,11 @@ impl Op for Upsample2x {
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
         let x = &inputs[0];
         let n = x.numel();
-        let params = Words4 {
-            a: n as u32,
-            b: x.dim(-2) as u32,
-            c: x.dim(-1) as u32,
-            d: 0,
+        let params = UpsampleParams {
+            n: n as u32,
+            h: x.dim(-2) as u32,
+            w: x.dim(-1) as u32,
+            _pad: 0,
         };
         let (entry, items) = if x.dim(-1).is_multiple_of(4) {
             (UPSAMPLE2X_VEC4, n / 4)
@@ -285,11 +361,11 @@ impl Op for Concat {
         let (la, lb) = (da * inner, db * inner);
         let dispatch = if la.is_multiple_of(4) && lb.is_multiple_of(4) {
             // Rows that split on vec4 boundaries move as vec4s, on a (row chunk, row) grid.
-            let params = Words4 {
-                a: outer as u32,
-                b: (la / 4) as u32,
-                c: (lb / 4) as u32,
-                d: 0,
+            let params = ConcatParams {
+                n: outer as u32,
+                la: (la / 4) as u32,
+                lb: (lb / 4) as u32,
+                _pad: 0,
             };
             row_dispatch(
                 gpu,
@@ -306,11 +382,11 @@ impl Op for Concat {
             Some(d) => d,
             None => {
                 let n = outputs[0].numel();
-                let params = Words4 {
-                    a: n as u32,
-                    b: la as u32,
-                    c: lb as u32,
-                    d: 0,
+                let params = ConcatParams {
+                    n: n as u32,
+                    la: la as u32,
+                    lb: lb as u32,
+                    _pad: 0,
                 };
                 linear_dispatch(gpu, CONCAT, outputs[0].dtype, n, &params)
             }
@@ -394,11 +470,11 @@ impl Op for Slice {
             (SLICE, 1)
         };
         let n = outputs[0].numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: (l_out / width) as u32,
-            c: (l_in / width) as u32,
-            d: (start / width) as u32,
+        let params = SliceParams {
+            n: n as u32,
+            l_out: (l_out / width) as u32,
+            l_in: (l_in / width) as u32,
+            start: (start / width) as u32,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, outputs[0].dtype, n, &params)
@@ -427,7 +503,8 @@ uniform_struct! {
     struct PermuteParams {
         n: u32,
         rank: u32,
-        _pad: [u32; 2],
+        _pad0: u32,
+        _pad1: u32,
         out_shape: [u32; 8],
         in_strides: [u32; 8],
     }
@@ -508,11 +585,11 @@ impl Op for Permute {
         let dtype = outputs[0].dtype;
         if let Some((batch, rows, cols)) = batched_transpose(&dims) {
             if rows.is_multiple_of(4) && cols.is_multiple_of(4) {
-                let params = Words4 {
-                    a: batch as u32,
-                    b: rows as u32,
-                    c: cols as u32,
-                    d: 0,
+                let params = TransposeParams {
+                    batch: batch as u32,
+                    rows: rows as u32,
+                    cols: cols as u32,
+                    _pad: 0,
                 };
                 let blocks = batch * (rows / 4) * (cols / 4);
                 return Ok(KernelPlan::single(
@@ -528,7 +605,8 @@ impl Op for Permute {
         let params = PermuteParams {
             n: n as u32,
             rank: dims.len() as u32,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
             out_shape: pack8(&sizes),
             in_strides: pack8(&strides),
         };
@@ -591,11 +669,11 @@ impl Op for Cast {
             (DType::F16, DType::F32) => (CAST_F16_F32, n.div_ceil(2)),
             _ => (COPY_WORDS, inputs[0].bytes().div_ceil(4) as usize),
         };
-        let params = Words4 {
-            a: n as u32,
-            b: words as u32,
-            c: 0,
-            d: 0,
+        let params = CastParams {
+            n: n as u32,
+            words: words as u32,
+            _pad0: 0,
+            _pad1: 0,
         };
         // The f32 instantiation: these entry points use no `elem`, so no SHADER_F16 is needed.
         Ok(KernelPlan::single(
@@ -654,11 +732,11 @@ impl Op for EmbeddingGather {
             (GATHER, 1)
         };
         let n = outputs[0].numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: (d / width) as u32,
-            c: table.shape[0] as u32,
-            d: 0,
+        let params = GatherParams {
+            n: n as u32,
+            d: (d / width) as u32,
+            vocab: table.shape[0] as u32,
+            _pad: 0,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, table.dtype, n, &params)
@@ -731,11 +809,11 @@ impl Op for MeanTokens {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let x = &inputs[0];
-        let params = Words4 {
-            a: x.shape[0] as u32,
-            b: x.shape[1] as u32,
-            c: x.shape[2] as u32,
-            d: 0,
+        let params = MeanParams {
+            b: x.shape[0] as u32,
+            t: x.shape[1] as u32,
+            d: x.shape[2] as u32,
+            _pad: 0,
         };
         let n = outputs[0].numel();
         let entry = if inputs.len() == 2 {
@@ -790,7 +868,8 @@ uniform_struct! {
         cos_first: u32,
         coef: f32,
         scale: f32,
-        _pad: [u32; 2],
+        _pad0: u32,
+        _pad1: u32,
     }
 }
 
@@ -900,7 +979,8 @@ impl Op for TimestepEmbedding {
             cos_first: self.cos_first as u32,
             coef: self.coef() as f32,
             scale: self.scale,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         };
         let n = outputs[0].numel();
         Ok(KernelPlan::single(
@@ -986,11 +1066,11 @@ impl Op for ScaleShift {
             (SCALE_SHIFT, 1)
         };
         let n = x.numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: c as u32,
-            c: spatial as u32,
-            d: frames as u32,
+        let params = ScaleShiftParams {
+            n: n as u32,
+            c: c as u32,
+            s: spatial as u32,
+            g: frames as u32,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, x.dtype, n, &params)
