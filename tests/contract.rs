@@ -15,7 +15,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use ardup_gpu::gpu::shaders::{self, SHADERS};
-use ardup_gpu::gpu::BindingKind;
+use ardup_gpu::gpu::BindingKind::{self, ReadOnly, ReadWrite};
 use ardup_gpu::ops::contract::{KernelContract, ScalarKind, UniformStruct, UniformType};
 use ardup_gpu::tensor::DType;
 
@@ -538,8 +538,6 @@ fn good_members() -> Vec<ardup_gpu::ops::contract::UniformMember> {
         member("shape", 32, plain(ScalarKind::U32, 32)),
     ]
 }
-
-use BindingKind::{ReadOnly, ReadWrite};
 
 #[test]
 fn checker_accepts_a_matching_declaration() {

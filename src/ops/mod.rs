@@ -6,6 +6,9 @@
 //! - binding 0 is `var<uniform> p: Params` (bound with a dynamic offset into the graph's uniform
 //!   arena); storage bindings follow from 1 in the order of `Dispatch::bindings`, inputs as
 //!   `var<storage, read>`, outputs and scratch as `var<storage, read_write>`;
+//! - each entry point is declared once, next to its op, as a [`contract::Kernel`] (its `Params`
+//!   type, defined with `uniform_struct!`, and the access of each binding), and dispatched through
+//!   that declaration; `tests/contract.rs` checks every declaration against the WGSL with naga;
 //! - shapes travel in the uniform block, never in the shader text; override constants specialise
 //!   (workgroup size, tile sizes, fused activation);
 //! - storage uses the `elem`/`elem4` aliases (f32 or f16) and arithmetic is f32;
