@@ -5,11 +5,11 @@
 //! patterns with round-to-nearest-even. Element counts must fit in u32 (the kernels index in u32;
 //! the binding limit is far below that on every adapter we target).
 
-use bytemuck::{Pod, Zeroable};
-
+use super::contract::{uniform_struct, Kernel, KernelContract, UniformBlock};
 use super::{common_dtype, expect_inputs, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
-use crate::gpu::{AdapterClass, Gpu};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::{AdapterClass, BindingKind, Gpu};
 use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "tensor";
@@ -28,30 +28,30 @@ fn workgroup_size(gpu: &Gpu) -> u32 {
         .max(1)
 }
 
-/// A dispatch of `entry` with one invocation per item, `items` of them.
-fn linear_dispatch(
+/// A dispatch of `kernel` with one invocation per item, `items` of them.
+fn linear_dispatch<P: UniformBlock>(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: Kernel<P>,
     dtype: DType,
     items: usize,
-    params: &impl Pod,
+    params: &P,
 ) -> Dispatch {
     let wg = workgroup_size(gpu);
-    Dispatch::new(SHADER, entry, dtype)
-        .params(params)
+    kernel
+        .dispatch(dtype, params)
         .constant("WG", wg as f64)
         .workgroups(grid(gpu, items.div_ceil(wg as usize) as u64))
 }
 
-/// A dispatch of `entry` on a (chunk of a row, row) grid: x covers `len` items of a row, y and z
+/// A dispatch of `kernel` on a (chunk of a row, row) grid: x covers `len` items of a row, y and z
 /// fold `rows`. None if one row needs more workgroups than a grid dimension allows.
-fn row_dispatch(
+fn row_dispatch<P: UniformBlock>(
     gpu: &Gpu,
-    entry: &'static str,
+    kernel: Kernel<P>,
     dtype: DType,
     rows: usize,
     len: usize,
-    params: &impl Pod,
+    params: &P,
 ) -> Option<Dispatch> {
     let wg = workgroup_size(gpu);
     let limit = gpu.limits.max_compute_workgroups_per_dimension.max(1) as usize;
@@ -62,8 +62,8 @@ fn row_dispatch(
         return None;
     }
     Some(
-        Dispatch::new(SHADER, entry, dtype)
-            .params(params)
+        kernel
+            .dispatch(dtype, params)
             .constant("WG", wg as f64)
             .workgroups([chunks as u32, y as u32, z as u32]),
     )
@@ -114,14 +114,138 @@ fn split_at_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Words4 {
-    a: u32,
-    b: u32,
-    c: u32,
-    d: u32,
+uniform_struct! {
+    struct UpsampleParams {
+        /// Input elements (vec4s for the vec4 entry).
+        n: u32,
+        h: u32,
+        w: u32,
+        _pad: u32,
+    }
 }
+
+uniform_struct! {
+    struct ConcatParams {
+        /// Output elements; rows for the vec4 entry, whose lengths are then in vec4s.
+        n: u32,
+        /// Row lengths of a and b.
+        la: u32,
+        lb: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    /// In elements, or vec4s for the vec4 entry.
+    struct SliceParams {
+        /// Output elements.
+        n: u32,
+        /// Output and input row lengths.
+        l_out: u32,
+        l_in: u32,
+        /// Offset of the slice within an input row.
+        start: u32,
+    }
+}
+
+uniform_struct! {
+    struct TransposeParams {
+        batch: u32,
+        rows: u32,
+        cols: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    struct CastParams {
+        n: u32,
+        /// u32 words of the f16 side (or of the copy), ceil(n / 2).
+        words: u32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+uniform_struct! {
+    struct GatherParams {
+        /// Output elements (vec4s for the vec4 entry).
+        n: u32,
+        /// Row length of the table, in the same units.
+        d: u32,
+        vocab: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    struct MeanParams {
+        b: u32,
+        t: u32,
+        d: u32,
+        _pad: u32,
+    }
+}
+
+uniform_struct! {
+    /// In elements, or vec4s for the vec4 entry.
+    struct ScaleShiftParams {
+        n: u32,
+        c: u32,
+        /// Spatial elements per channel.
+        s: u32,
+        /// Frames per embedding row.
+        g: u32,
+    }
+}
+
+/// Input, output.
+const IN_OUT: &[BindingKind] = &[ReadOnly, ReadWrite];
+/// Two inputs, output.
+const IN2_OUT: &[BindingKind] = &[ReadOnly, ReadOnly, ReadWrite];
+const UPSAMPLE2X: Kernel<UpsampleParams> = Kernel::new(SHADER, "upsample2x", IN_OUT);
+const UPSAMPLE2X_VEC4: Kernel<UpsampleParams> = Kernel::new(SHADER, "upsample2x_vec4", IN_OUT);
+const CONCAT: Kernel<ConcatParams> = Kernel::new(SHADER, "concat", IN2_OUT);
+const CONCAT_VEC4: Kernel<ConcatParams> = Kernel::new(SHADER, "concat_vec4", IN2_OUT);
+const SLICE: Kernel<SliceParams> = Kernel::new(SHADER, "slice", IN_OUT);
+const SLICE_VEC4: Kernel<SliceParams> = Kernel::new(SHADER, "slice_vec4", IN_OUT);
+const PERMUTE: Kernel<PermuteParams> = Kernel::new(SHADER, "permute", IN_OUT);
+const TRANSPOSE4X4: Kernel<TransposeParams> = Kernel::new(SHADER, "transpose4x4", IN_OUT);
+const CAST_F32_F16: Kernel<CastParams> = Kernel::new(SHADER, "cast_f32_f16", IN_OUT);
+const CAST_F16_F32: Kernel<CastParams> = Kernel::new(SHADER, "cast_f16_f32", IN_OUT);
+const COPY_WORDS: Kernel<CastParams> = Kernel::new(SHADER, "copy_words", IN_OUT);
+/// Token ids, table, output.
+const GATHER: Kernel<GatherParams> = Kernel::new(SHADER, "gather", IN2_OUT);
+const GATHER_VEC4: Kernel<GatherParams> = Kernel::new(SHADER, "gather_vec4", IN2_OUT);
+const MEAN_TOKENS: Kernel<MeanParams> = Kernel::new(SHADER, "mean_tokens", IN_OUT);
+/// Tokens, key mask, output.
+const MEAN_TOKENS_MASKED: Kernel<MeanParams> = Kernel::new(SHADER, "mean_tokens_masked", IN2_OUT);
+const TIMESTEP_EMBEDDING: Kernel<TimestepParams> =
+    Kernel::new(SHADER, "timestep_embedding", IN_OUT);
+/// x, per-row embedding (scale, shift), output.
+const SCALE_SHIFT: Kernel<ScaleShiftParams> = Kernel::new(SHADER, "scale_shift", IN2_OUT);
+const SCALE_SHIFT_VEC4: Kernel<ScaleShiftParams> = Kernel::new(SHADER, "scale_shift_vec4", IN2_OUT);
+
+pub const KERNELS: &[KernelContract] = &[
+    UPSAMPLE2X.contract(),
+    UPSAMPLE2X_VEC4.contract(),
+    CONCAT.contract(),
+    CONCAT_VEC4.contract(),
+    SLICE.contract(),
+    SLICE_VEC4.contract(),
+    PERMUTE.contract(),
+    TRANSPOSE4X4.contract(),
+    CAST_F32_F16.contract(),
+    CAST_F16_F32.contract(),
+    COPY_WORDS.contract(),
+    GATHER.contract(),
+    GATHER_VEC4.contract(),
+    MEAN_TOKENS.contract(),
+    MEAN_TOKENS_MASKED.contract(),
+    TIMESTEP_EMBEDDING.contract(),
+    SCALE_SHIFT.contract(),
+    SCALE_SHIFT_VEC4.contract(),
+];
 
 /// Nearest-neighbour 2x upsample of the last two dims: [.., H, W] -> [.., 2H, 2W] (NCHW images,
 /// or clips [B, F, C, H, W]).
@@ -153,16 +277,16 @@ impl Op for Upsample2x {
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
         let x = &inputs[0];
         let n = x.numel();
-        let params = Words4 {
-            a: n as u32,
-            b: x.dim(-2) as u32,
-            c: x.dim(-1) as u32,
-            d: 0,
+        let params = UpsampleParams {
+            n: n as u32,
+            h: x.dim(-2) as u32,
+            w: x.dim(-1) as u32,
+            _pad: 0,
         };
         let (entry, items) = if x.dim(-1).is_multiple_of(4) {
-            ("upsample2x_vec4", n / 4)
+            (UPSAMPLE2X_VEC4, n / 4)
         } else {
-            ("upsample2x", n)
+            (UPSAMPLE2X, n)
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, x.dtype, items, &params)
@@ -237,15 +361,15 @@ impl Op for Concat {
         let (la, lb) = (da * inner, db * inner);
         let dispatch = if la.is_multiple_of(4) && lb.is_multiple_of(4) {
             // Rows that split on vec4 boundaries move as vec4s, on a (row chunk, row) grid.
-            let params = Words4 {
-                a: outer as u32,
-                b: (la / 4) as u32,
-                c: (lb / 4) as u32,
-                d: 0,
+            let params = ConcatParams {
+                n: outer as u32,
+                la: (la / 4) as u32,
+                lb: (lb / 4) as u32,
+                _pad: 0,
             };
             row_dispatch(
                 gpu,
-                "concat_vec4",
+                CONCAT_VEC4,
                 outputs[0].dtype,
                 outer,
                 (la + lb) / 4,
@@ -258,13 +382,13 @@ impl Op for Concat {
             Some(d) => d,
             None => {
                 let n = outputs[0].numel();
-                let params = Words4 {
-                    a: n as u32,
-                    b: la as u32,
-                    c: lb as u32,
-                    d: 0,
+                let params = ConcatParams {
+                    n: n as u32,
+                    la: la as u32,
+                    lb: lb as u32,
+                    _pad: 0,
                 };
-                linear_dispatch(gpu, "concat", outputs[0].dtype, n, &params)
+                linear_dispatch(gpu, CONCAT, outputs[0].dtype, n, &params)
             }
         };
         Ok(KernelPlan::single(
@@ -341,16 +465,16 @@ impl Op for Slice {
             self.start * inner,
         );
         let (entry, width) = if [l_out, l_in, start].iter().all(|l| l.is_multiple_of(4)) {
-            ("slice_vec4", 4)
+            (SLICE_VEC4, 4)
         } else {
-            ("slice", 1)
+            (SLICE, 1)
         };
         let n = outputs[0].numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: (l_out / width) as u32,
-            c: (l_in / width) as u32,
-            d: (start / width) as u32,
+        let params = SliceParams {
+            n: n as u32,
+            l_out: (l_out / width) as u32,
+            l_in: (l_in / width) as u32,
+            start: (start / width) as u32,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, outputs[0].dtype, n, &params)
@@ -375,14 +499,15 @@ impl Op for Slice {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct PermuteParams {
-    n: u32,
-    rank: u32,
-    _pad: [u32; 2],
-    out_shape: [u32; 8],
-    in_strides: [u32; 8],
+uniform_struct! {
+    struct PermuteParams {
+        n: u32,
+        rank: u32,
+        _pad0: u32,
+        _pad1: u32,
+        out_shape: [u32; 8],
+        in_strides: [u32; 8],
+    }
 }
 
 /// Output dim `i` is input dim `perm[i]` (rank <= 8), materialised for consumers that cannot
@@ -460,15 +585,15 @@ impl Op for Permute {
         let dtype = outputs[0].dtype;
         if let Some((batch, rows, cols)) = batched_transpose(&dims) {
             if rows.is_multiple_of(4) && cols.is_multiple_of(4) {
-                let params = Words4 {
-                    a: batch as u32,
-                    b: rows as u32,
-                    c: cols as u32,
-                    d: 0,
+                let params = TransposeParams {
+                    batch: batch as u32,
+                    rows: rows as u32,
+                    cols: cols as u32,
+                    _pad: 0,
                 };
                 let blocks = batch * (rows / 4) * (cols / 4);
                 return Ok(KernelPlan::single(
-                    linear_dispatch(gpu, "transpose4x4", dtype, blocks, &params)
+                    linear_dispatch(gpu, TRANSPOSE4X4, dtype, blocks, &params)
                         .bind(Bind::input(0))
                         .bind(Bind::output(0)),
                 ));
@@ -480,12 +605,13 @@ impl Op for Permute {
         let params = PermuteParams {
             n: n as u32,
             rank: dims.len() as u32,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
             out_shape: pack8(&sizes),
             in_strides: pack8(&strides),
         };
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "permute", dtype, n, &params)
+            linear_dispatch(gpu, PERMUTE, dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -539,15 +665,15 @@ impl Op for Cast {
         let from = inputs[0].dtype;
         let n = inputs[0].numel();
         let (entry, words) = match (from, self.to) {
-            (DType::F32, DType::F16) => ("cast_f32_f16", n.div_ceil(2)),
-            (DType::F16, DType::F32) => ("cast_f16_f32", n.div_ceil(2)),
-            _ => ("copy_words", inputs[0].bytes().div_ceil(4) as usize),
+            (DType::F32, DType::F16) => (CAST_F32_F16, n.div_ceil(2)),
+            (DType::F16, DType::F32) => (CAST_F16_F32, n.div_ceil(2)),
+            _ => (COPY_WORDS, inputs[0].bytes().div_ceil(4) as usize),
         };
-        let params = Words4 {
-            a: n as u32,
-            b: words as u32,
-            c: 0,
-            d: 0,
+        let params = CastParams {
+            n: n as u32,
+            words: words as u32,
+            _pad0: 0,
+            _pad1: 0,
         };
         // The f32 instantiation: these entry points use no `elem`, so no SHADER_F16 is needed.
         Ok(KernelPlan::single(
@@ -601,16 +727,16 @@ impl Op for EmbeddingGather {
         let table = &inputs[1];
         let d = table.shape[1];
         let (entry, width) = if d.is_multiple_of(4) {
-            ("gather_vec4", 4)
+            (GATHER_VEC4, 4)
         } else {
-            ("gather", 1)
+            (GATHER, 1)
         };
         let n = outputs[0].numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: (d / width) as u32,
-            c: table.shape[0] as u32,
-            d: 0,
+        let params = GatherParams {
+            n: n as u32,
+            d: (d / width) as u32,
+            vocab: table.shape[0] as u32,
+            _pad: 0,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, table.dtype, n, &params)
@@ -683,17 +809,17 @@ impl Op for MeanTokens {
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
         let x = &inputs[0];
-        let params = Words4 {
-            a: x.shape[0] as u32,
-            b: x.shape[1] as u32,
-            c: x.shape[2] as u32,
-            d: 0,
+        let params = MeanParams {
+            b: x.shape[0] as u32,
+            t: x.shape[1] as u32,
+            d: x.shape[2] as u32,
+            _pad: 0,
         };
         let n = outputs[0].numel();
         let entry = if inputs.len() == 2 {
-            "mean_tokens_masked"
+            MEAN_TOKENS_MASKED
         } else {
-            "mean_tokens"
+            MEAN_TOKENS
         };
         let mut d = linear_dispatch(gpu, entry, x.dtype, n, &params).bind(Bind::input(0));
         if inputs.len() == 2 {
@@ -734,16 +860,17 @@ impl Op for MeanTokens {
 
 // ---------------------------------------------------------------------------------------------
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct TimestepParams {
-    b: u32,
-    dim: u32,
-    half: u32,
-    cos_first: u32,
-    coef: f32,
-    scale: f32,
-    _pad: [u32; 2],
+uniform_struct! {
+    struct TimestepParams {
+        b: u32,
+        dim: u32,
+        half: u32,
+        cos_first: u32,
+        coef: f32,
+        scale: f32,
+        _pad0: u32,
+        _pad1: u32,
+    }
 }
 
 /// Sinusoidal timestep embedding: timesteps [B] (f32) -> [B, dim] in `dtype` storage.
@@ -852,11 +979,12 @@ impl Op for TimestepEmbedding {
             cos_first: self.cos_first as u32,
             coef: self.coef() as f32,
             scale: self.scale,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         };
         let n = outputs[0].numel();
         Ok(KernelPlan::single(
-            linear_dispatch(gpu, "timestep_embedding", self.dtype, n, &params)
+            linear_dispatch(gpu, TIMESTEP_EMBEDDING, self.dtype, n, &params)
                 .bind(Bind::input(0))
                 .bind(Bind::output(0)),
         ))
@@ -933,16 +1061,16 @@ impl Op for ScaleShift {
         let x = &inputs[0];
         let (_, frames, c, spatial) = self.layout(&x.shape);
         let (entry, width) = if spatial.is_multiple_of(4) {
-            ("scale_shift_vec4", 4)
+            (SCALE_SHIFT_VEC4, 4)
         } else {
-            ("scale_shift", 1)
+            (SCALE_SHIFT, 1)
         };
         let n = x.numel() / width;
-        let params = Words4 {
-            a: n as u32,
-            b: c as u32,
-            c: spatial as u32,
-            d: frames as u32,
+        let params = ScaleShiftParams {
+            n: n as u32,
+            c: c as u32,
+            s: spatial as u32,
+            g: frames as u32,
         };
         Ok(KernelPlan::single(
             linear_dispatch(gpu, entry, x.dtype, n, &params)
