@@ -639,13 +639,8 @@ impl<'m> BatchPlanner<'m> {
         start_pose: ToolPose,
         progress: &mut Progress,
     ) -> Result<Plan> {
+        super::check_plan_x0(self.models, x0)?;
         let s = self.models.image_size;
-        if x0.shape != [1, 3, s, s] {
-            return Err(Error::shape(
-                "plan",
-                format!("x0: expected [1, 3, {s}, {s}], found {:?}", x0.shape),
-            ));
-        }
         if self.decoder.is_none() {
             return Err(Error::Invalid(
                 "a plan's samples need the planner built for plans (BatchPlanner::for_plan)".into(),

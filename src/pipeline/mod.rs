@@ -22,8 +22,6 @@ pub mod models;
 pub mod output;
 pub mod sim;
 
-use std::collections::BTreeMap;
-
 use crate::diffusion::sampler::{Method, SampleTiming, Sampler, SamplerConfig};
 use crate::diffusion::schedule::Schedule;
 use crate::error::{Error, Result};
@@ -200,13 +198,7 @@ pub fn plan(
 ) -> Result<Plan> {
     // Named before the graphs compile (seconds on lavapipe); plan_samples checks it again for
     // planners that are kept.
-    let side = models.image_size;
-    if x0.shape != [1, 3, side, side] {
-        return Err(Error::shape(
-            "plan",
-            format!("x0: expected [1, 3, {side}, {side}], found {:?}", x0.shape),
-        ));
-    }
+    check_plan_x0(models, x0)?;
     batch::BatchPlanner::for_plan(gpu, models, opts)?.plan_samples(
         x0,
         instruction,
@@ -348,9 +340,16 @@ fn concat_channels(a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
     HostTensor::new(shape, data)
 }
 
-/// Stage times by name (for reports).
-pub fn stage_ms(stages: &[StageReport]) -> BTreeMap<String, f64> {
-    stages.iter().map(|s| (s.name.clone(), s.ms)).collect()
+/// A plan's x0 is one image [1, 3, S, S] at the models' size.
+pub(crate) fn check_plan_x0(models: &Models, x0: &HostTensor) -> Result<()> {
+    let side = models.image_size;
+    if x0.shape != [1, 3, side, side] {
+        return Err(Error::shape(
+            "plan",
+            format!("x0: expected [1, 3, {side}, {side}], found {:?}", x0.shape),
+        ));
+    }
+    Ok(())
 }
 
 /// An RGB8 image (row-major HWC) as [1, 3, H, W] in [-1, 1].
