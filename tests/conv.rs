@@ -530,3 +530,137 @@ fn conv2d_subgroup_entry_needs_8_lane_subgroups() {
     let plain = Gpu::new(&options).expect("a wgpu adapter");
     assert_eq!(planned_entry(&plain, forced), "conv_reg");
 }
+
+// Winograd F(4x4, 3x3): the transforms' coefficients (up to 5 on the input side and 8 on the
+// output side) scale the f32 rounding of the 36-term products, measured at about 20x a direct
+// conv's error (src/ops/conv/winograd.rs), hence 20x the direct tolerance's absolute term.
+fn wino_tol(dtype: DType, k: usize) -> (f32, f32) {
+    let (atol, rtol) = tol(dtype, k);
+    (20.0 * atol, rtol)
+}
+
+#[test]
+fn conv2d_winograd_matches_cpu_on_odd_shapes_and_every_epilogue() {
+    let mut rng = Rng::new(23);
+    let silu = UnaryKind::Silu;
+    let affine = UnaryKind::Affine {
+        alpha: -0.5,
+        beta: 0.25,
+    };
+    // (n, c1, c2, cout, h, w, pad, act, bias, residual, packed): ragged tiles (h, w not
+    // multiples of 4, down to 1x1), pad 0 and 1, a concat, Cout off the GEMM's 32-row block.
+    let cases = [
+        (
+            1,
+            4,
+            0,
+            5,
+            7,
+            9,
+            1,
+            UnaryKind::Identity,
+            false,
+            false,
+            false,
+        ),
+        (2, 8, 0, 3, 1, 1, 1, silu, true, false, true),
+        (1, 4, 8, 33, 5, 6, 1, affine, true, true, true),
+        (3, 12, 0, 7, 6, 6, 0, silu, false, true, false),
+        (1, 16, 0, 64, 8, 8, 1, UnaryKind::Identity, true, true, true),
+        (2, 4, 4, 2, 9, 3, 1, silu, true, true, false),
+    ];
+    for dtype in dtypes() {
+        for &(n, c1, c2, cout, h, w, pad, act, bias, residual, packed) in &cases {
+            let mut op = Conv2d::new(1, Padding::Pad(pad));
+            (op.concat, op.bias, op.residual, op.act) = (c2 > 0, bias, residual, act);
+            op.tile = Some(ConvTile::Winograd);
+            if packed {
+                op.weight = WeightLayout::Packed { cout };
+            }
+            let c = Case {
+                n,
+                c1,
+                c2,
+                cout,
+                h,
+                w,
+                k: 3,
+            };
+            let inputs = conv_inputs(&op, &c, &mut rng);
+            let (atol, rtol) = wino_tol(dtype, (c1 + c2) * 9);
+            let ctx = format!("winograd n{n} c{c1}+{c2} -> {cout} {h}x{w} pad {pad} {act:?}");
+            check_op(op, &inputs, dtype, atol, rtol, &ctx);
+        }
+    }
+}
+
+#[test]
+fn conv2d_winograd_chunks_and_per_clip_bias_match_cpu() {
+    let mut rng = Rng::new(29);
+    // 6 images of 10x11 (3 x 3 tiles each, 54 tiles); 8 channels in, 4 out. A binding limit just
+    // over the largest tensor leaves room for 4-20 tiles of V per chunk: several chunks, the
+    // last one short.
+    let (n, cin, cout, h, w) = (6, 8, 4, 10, 11);
+    let x_bytes = (n * cin * h * w * 4) as u64;
+    for limit in [
+        None,
+        Some(x_bytes + 256),
+        Some(x_bytes.max(36 * 4 * 8 * 4 * 3)),
+    ] {
+        let mut op = Conv2d::new(1, Padding::Pad(1));
+        (op.bias, op.bias_frames, op.tile) = (true, 3, Some(ConvTile::Winograd));
+        op.max_binding_bytes = limit;
+        let inputs = vec![
+            HostTensor::random([n, cin, h, w], rng.next_u64(), 1.0),
+            HostTensor::random([cout, cin, 3, 3], rng.next_u64(), 1.0),
+            HostTensor::random([2, cout], rng.next_u64(), 1.0),
+        ];
+        let (atol, rtol) = wino_tol(DType::F32, cin * 9);
+        let ctx = format!("winograd per-clip bias, binding limit {limit:?}");
+        check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
+    }
+}
+
+#[test]
+fn conv2d_winograd_agrees_with_its_cpu_reference_and_falls_back_where_it_cannot_run() {
+    use ardup_gpu::ops::conv::winograd;
+    let g = gpu();
+    // The kernels' error against a direct conv is the algorithm's: within a small factor of the
+    // f32 reference's (they sum the channels in another order), where a wrong coefficient or a
+    // misplaced tile would be off by the outputs' own size.
+    let x = HostTensor::random([2, 32, 9, 13], 5, 1.0);
+    let w = HostTensor::random([40, 32, 3, 3], 6, 1.0);
+    let mut op = Conv2d::new(1, Padding::Pad(1));
+    let direct = op.cpu(&[&x, &w]).unwrap().remove(0);
+    let reference = winograd::reference(&x, &w, 1);
+    op.tile = Some(ConvTile::Winograd);
+    let xs = Tensor::upload(g, &x, DType::F32).unwrap();
+    let ws = Tensor::upload(g, &w, DType::F32).unwrap();
+    let got = ops::run(g, op, &[&xs, &ws]).unwrap()[0]
+        .download(g)
+        .unwrap();
+    let max_diff = |a: &HostTensor| {
+        a.data
+            .iter()
+            .zip(&direct.data)
+            .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()))
+    };
+    let scale = direct.data.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let (gpu_err, ref_err) = (max_diff(&got), max_diff(&reference));
+    assert!(
+        gpu_err <= 3.0 * ref_err + 1e-6 * scale,
+        "kernels {gpu_err:e} vs reference {ref_err:e} off a direct conv (outputs up to {scale})"
+    );
+    // Stride 2, a 1x1 kernel and 3 input channels (no vec4 GEMM) run a direct kernel instead.
+    for (stride, k, cin) in [(2, 3, 8), (1, 1, 8), (1, 3, 3)] {
+        let mut op = Conv2d::new(stride, Padding::Pad(k / 2));
+        op.tile = Some(ConvTile::Winograd);
+        let inputs = vec![
+            HostTensor::random([1, cin, 7, 6], 7, 1.0),
+            HostTensor::random([5, cin, k, k], 8, 1.0),
+        ];
+        let (atol, rtol) = tol(DType::F32, cin * k * k);
+        let ctx = format!("forced winograd falls back: stride {stride} k {k} cin {cin}");
+        check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
+    }
+}

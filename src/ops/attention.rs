@@ -801,9 +801,9 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             let exec = g.compile(gpu)?;
             let outs = op.infer(&descs)?;
             Ok(Prepared {
+                dispatches: exec.dispatch_count(),
                 exec,
                 cost: op.cost(&descs, &outs),
-                dispatches: 1,
             })
         }),
         baseline: None,

@@ -361,9 +361,9 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             let cost =
                 Unary(UnaryKind::Silu).cost(std::slice::from_ref(&d), std::slice::from_ref(&d));
             Ok(Prepared {
+                dispatches: exec.dispatch_count(),
                 exec,
                 cost,
-                dispatches: 1,
             })
         }),
         baseline: None,

@@ -564,9 +564,9 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             let ins = [TensorDesc::f32([op.layout().1]), TensorDesc::f32([3600, 2])];
             let outs = op.infer(&ins)?;
             Ok(Prepared {
+                dispatches: exec.dispatch_count(),
                 exec,
                 cost: op.cost(&ins, &outs),
-                dispatches: 1 + op.levels,
             })
         }),
         baseline: None,

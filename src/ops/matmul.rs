@@ -641,9 +641,9 @@ fn case(
             let exec = g.compile(gpu)?;
             let out = op.infer(&descs)?;
             Ok(Prepared {
+                dispatches: exec.dispatch_count(),
                 exec,
                 cost: op.cost(&descs, &out),
-                dispatches: 1,
             })
         }),
         baseline: Some(Box::new(move || cpu_gflops(m, n, k, op.trans_b))),

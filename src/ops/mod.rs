@@ -154,6 +154,7 @@ pub fn kernels() -> impl Iterator<Item = &'static contract::KernelContract> {
         attention::KERNELS,
         ccl::KERNELS,
         conv::KERNELS,
+        conv::winograd::KERNELS,
         elementwise::KERNELS,
         flow::KERNELS,
         keypoints::KERNELS,

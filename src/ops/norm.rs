@@ -655,7 +655,7 @@ fn bench_case(
             let exec = g.compile(gpu)?;
             let out = op.infer(&descs)?;
             Ok(Prepared {
-                dispatches: 1,
+                dispatches: exec.dispatch_count(),
                 cost: op.cost(&descs, &out),
                 exec,
             })

@@ -1123,10 +1123,11 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
                 let cost = op.cost(&descs, &outs);
                 let y = g.op(kernel, BoxedOp(op), &ids)?;
                 g.output("y", y);
+                let exec = g.compile(gpu)?;
                 Ok(Prepared {
-                    exec: g.compile(gpu)?,
+                    dispatches: exec.dispatch_count(),
+                    exec,
                     cost,
-                    dispatches: 1,
                 })
             }),
             baseline: None,

@@ -13,6 +13,8 @@
 //! Activations over `max_storage_buffer_binding_size` are handled by splitting the batch over
 //! several dispatches, each binding its images' sub-range of every activation tensor.
 
+pub mod winograd;
+
 use bytemuck::Zeroable;
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
@@ -103,6 +105,11 @@ pub enum ConvTile {
     /// exactly 8 lanes, the pixels' inputs loaded once and broadcast to the lanes. Without 8-lane
     /// subgroups (or with `ARDUP_NO_SUBGROUPS`) it runs `Register { tp: 8, tc4: 2 }`.
     Subgroup8,
+    /// Winograd F(4x4, 3x3) ([`winograd`]): input transform, 36 GEMMs on the matmul op's kernel,
+    /// output transform with the epilogue. Stride-1 3x3 convs over a multiple of 4 input
+    /// channels only; other convs, and convs whose tensors are over the binding limit, run the
+    /// adapter's direct kernel.
+    Winograd,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -340,19 +347,23 @@ impl Conv2d {
         })
     }
 
-    fn choose_tile(&self, gpu: &Gpu) -> ConvTile {
-        choose_tile(gpu, self.tile)
+    fn choose_tile(&self, gpu: &Gpu, g: &Geom) -> ConvTile {
+        choose_tile(gpu, self.tile, winograd::fit(self, g))
     }
 }
 
-/// The conv kernel for this adapter, or the forced one where it can run.
-fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>) -> ConvTile {
+/// The conv kernel for this adapter, or the forced one where it can run; `winograd`: how the
+/// conv fits the Winograd path.
+fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>, winograd: winograd::Fit) -> ConvTile {
     const LAVAPIPE_REGISTER: ConvTile = ConvTile::Register { tp: 8, tc4: 2 };
     let subgroups = super::matmul::has_8_lane_subgroups(gpu)
         && gpu.limits.max_compute_invocations_per_workgroup >= SG_WG
         && gpu.limits.max_compute_workgroup_size_x >= SG_WG;
     match forced {
         Some(ConvTile::Subgroup8) if !subgroups => return LAVAPIPE_REGISTER,
+        Some(ConvTile::Winograd) if winograd == winograd::Fit::Cannot => {
+            return choose_tile(gpu, None, winograd)
+        }
         Some(t) => return t,
         None => {}
     }
@@ -361,6 +372,8 @@ fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>) -> ConvTile {
         && l.max_compute_invocations_per_workgroup >= WG_THREADS
         && l.max_compute_workgroup_size_x >= WG_THREADS;
     match gpu.class {
+        // Measured in `bench --kernel conv` against the same layer forced direct (README Speed).
+        AdapterClass::Lavapipe if winograd == winograd::Fit::Pays => ConvTile::Winograd,
         AdapterClass::Lavapipe if subgroups => ConvTile::Subgroup8,
         AdapterClass::Lavapipe => LAVAPIPE_REGISTER,
         _ if wg_fits => ConvTile::Workgroup,
@@ -512,7 +525,13 @@ impl Op for Conv2d {
         let align = gpu.limits.min_storage_buffer_offset_alignment.max(4) as u64;
         let chunks = split_batch(g.n, &split, limit, align)?;
         let whole = chunks.len() == 1;
-        let tile = self.choose_tile(gpu);
+        let mut tile = self.choose_tile(gpu, &g);
+        if tile == ConvTile::Winograd {
+            if let Some(plan) = winograd::plan(self, gpu, &g, inputs, outputs, limit)? {
+                return Ok(plan);
+            }
+            tile = choose_tile(gpu, None, winograd::Fit::Cannot);
+        }
         let mut dispatches = Vec::with_capacity(chunks.len());
         for c in &chunks {
             let bind = |slot: usize, per: u64| {
@@ -707,6 +726,7 @@ impl Conv2d {
                 p.tiles = tiles as u32;
                 (CONV_WG, grid(gpu, tiles), vec![])
             }
+            ConvTile::Winograd => unreachable!("plan turns Winograd into a direct tile first"),
             ConvTile::Subgroup8 => {
                 let ksize = if matches!(g.k, 1 | 3) { g.k as u32 } else { 0 };
                 let (kernel, workgroups, wg) = subgroup_grid(gpu, &mut p, nb * g.ho * g.wo, g.cout);
@@ -1080,7 +1100,7 @@ impl Op for TemporalConv1d {
         }
         let chunks = split_batch(g.b, &split, limit, align)?;
         let whole = chunks.len() == 1;
-        let subgroup = choose_tile(gpu, self.tile) == ConvTile::Subgroup8;
+        let subgroup = choose_tile(gpu, self.tile, winograd::Fit::Cannot) == ConvTile::Subgroup8;
         let mut dispatches = Vec::new();
         for c in &chunks {
             let bind = |b: Bind, per: u64| {
@@ -1201,21 +1221,25 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
                 let exec = g.compile(gpu)?;
                 let outs = op.infer(&descs)?;
                 Ok(Prepared {
+                    dispatches: exec.dispatch_count(),
                     exec,
                     cost: op.cost(&descs, &outs),
-                    dispatches: 1,
                 })
             }),
             baseline: Some(Box::new(move || im2col_gemm_gflops(&base))),
             baseline_name: Some(IM2COL_BASELINE),
         }
     }
-    let conv3 = |n: usize, c: usize, hw: usize| {
+    // Each stride-1 3x3 layer twice: by the adapter's tile table, and forced onto the direct
+    // subgroup kernel, so the table's Winograd choice is measured against it in the same run.
+    let conv3 = |n: usize, c: usize, hw: usize, tile: Option<ConvTile>| {
         let mut op = Conv2d::new(1, Padding::Pad(1));
         op.bias = true;
         op.weight = WeightLayout::Packed { cout: c };
+        op.tile = tile;
+        let how = if tile.is_some() { " direct" } else { "" };
         case(
-            format!("3x3 s1 p1 [{n}, {c}, {hw}, {hw}] -> {c} packed+bias f32"),
+            format!("3x3 s1 p1 [{n}, {c}, {hw}, {hw}] -> {c} packed+bias f32{how}"),
             op,
             vec![
                 TensorDesc::f32([n, c, hw, hw]),
@@ -1269,17 +1293,26 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
         },
     );
     // The default UNets' layers: psi (one 16x16 frame, 64 channels) and phi (six frames).
-    vec![
-        conv3(1, 32, 64),
-        conv3(1, 64, 16),
-        conv3(6, 64, 16),
-        conv3(6, 32, 16),
-        conv3(6, 64, 8),
-        conv3(6, 128, 16),
-        conv3(6, 128, 64),
-        down,
-        temporal,
-    ]
+    let layers = [
+        (1, 32, 64),
+        (1, 64, 16),
+        (6, 64, 16),
+        (6, 32, 16),
+        (6, 64, 8),
+        (6, 128, 16),
+        (6, 128, 64),
+    ];
+    let mut cases: Vec<BenchCase> = layers
+        .iter()
+        .flat_map(|&(n, c, hw)| {
+            [
+                conv3(n, c, hw, None),
+                conv3(n, c, hw, Some(ConvTile::Subgroup8)),
+            ]
+        })
+        .collect();
+    cases.extend([down, temporal]);
+    cases
 }
 
 /// What the conv benchmarks compare with in the same run: im2col into a [pixels, C*kh*kw]
