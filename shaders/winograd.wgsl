@@ -46,6 +46,10 @@ struct Params {
 override WG: u32 = 64u;
 override HAS_X2: u32 = 0u;
 override PACKED: u32 = 0u;
+// U stored [36, Cin, Cout] and M [36, tiles, Cout] (the GEMMs run as V^T U^T) instead of
+// [36, Cout, Cin] and [36, Cout, tiles]: the matmul kernel's 32-row x 64-column blocks then
+// run over tiles x Cout, which wastes less where tiles are few and Cout is a multiple of 64.
+override TILES_AS_ROWS: u32 = 0u;
 
 #include "activation.wgsl"
 
@@ -112,7 +116,8 @@ fn g_row(v: vec3<f32>) -> R6 {
 
 fn store_u(row: u32, co: u32, ci: u32, v: R6) {
     let plane = p.cout * p.cin;
-    let i = (6u * row * p.cout + co) * p.cin + ci;
+    var i = (6u * row * p.cout + co) * p.cin + ci;
+    if (TILES_AS_ROWS != 0u) { i = (6u * row * p.cin + ci) * p.cout + co; }
     u[i] = v.lo.x;
     u[i + plane] = v.lo.y;
     u[i + 2u * plane] = v.lo.z;
@@ -227,7 +232,8 @@ fn wino_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg
 // Row `row` of tile tl's 6x6 M for output channel co, times A (A^T applied to the row).
 fn m_row_times_a(row: u32, co: u32, tl: u32) -> vec4<f32> {
     let plane = p.cout * p.ld;
-    let i = (6u * row * p.cout + co) * p.ld + tl;
+    var i = (6u * row * p.cout + co) * p.ld + tl;
+    if (TILES_AS_ROWS != 0u) { i = (6u * row * p.ld + tl) * p.cout + co; }
     let a = m[i]; let b = m[i + plane]; let c = m[i + 2u * plane];
     let d = m[i + 3u * plane]; let e = m[i + 4u * plane]; let f = m[i + 5u * plane];
     return vec4<f32>(a + b + c + d + e, b - c + 2.0 * (d - e), b + c + 4.0 * (d + e),

@@ -664,3 +664,26 @@ fn conv2d_winograd_agrees_with_its_cpu_reference_and_falls_back_where_it_cannot_
         check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
     }
 }
+
+/// The adapter's table picks a conv's kernel from one image's shape, so an image's output is
+/// bit-identical alone and inside a batch (lavapipe runs these 16x16 layers by Winograd, whose
+/// rounding differs from the direct kernel's).
+#[test]
+fn conv2d_image_result_does_not_depend_on_its_batch() {
+    let g = gpu();
+    let (cin, cout, hw) = (16, 32, 16);
+    let batch = HostTensor::random([3, cin, hw, hw], 41, 1.0);
+    let first = HostTensor::new([1, cin, hw, hw], batch.data[..cin * hw * hw].to_vec()).unwrap();
+    let w = HostTensor::random([cout, cin, 3, 3], 42, 1.0);
+    let ws = Tensor::upload(g, &w, DType::F32).unwrap();
+    let run = |x: &HostTensor| {
+        let xs = Tensor::upload(g, x, DType::F32).unwrap();
+        let op = Conv2d::new(1, Padding::Pad(1));
+        ops::run(g, op, &[&xs, &ws]).unwrap()[0]
+            .download(g)
+            .unwrap()
+    };
+    let alone = run(&first);
+    let in_batch = run(&batch);
+    assert_eq!(alone.data[..], in_batch.data[..alone.data.len()]);
+}

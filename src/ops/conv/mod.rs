@@ -1230,14 +1230,18 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             baseline_name: Some(IM2COL_BASELINE),
         }
     }
-    // Each stride-1 3x3 layer twice: by the adapter's tile table, and forced onto the direct
-    // subgroup kernel, so the table's Winograd choice is measured against it in the same run.
+    // Each stride-1 3x3 layer three times: by the adapter's tile table, and forced onto the
+    // direct subgroup kernel and onto Winograd, so the table's choice is measured in one run.
     let conv3 = |n: usize, c: usize, hw: usize, tile: Option<ConvTile>| {
         let mut op = Conv2d::new(1, Padding::Pad(1));
         op.bias = true;
         op.weight = WeightLayout::Packed { cout: c };
         op.tile = tile;
-        let how = if tile.is_some() { " direct" } else { "" };
+        let how = match tile {
+            None => "",
+            Some(ConvTile::Winograd) => " winograd",
+            Some(_) => " direct",
+        };
         case(
             format!("3x3 s1 p1 [{n}, {c}, {hw}, {hw}] -> {c} packed+bias f32{how}"),
             op,
@@ -1292,7 +1296,7 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             cout: 128,
         },
     );
-    // The default UNets' layers: psi (one 16x16 frame, 64 channels) and phi (six frames).
+    // The default UNets' layers: psi (one 16x16 frame, 64 and 128 channels) and phi (six frames).
     let layers = [
         (1, 32, 64),
         (1, 64, 16),
@@ -1301,6 +1305,8 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
         (6, 64, 8),
         (6, 128, 16),
         (6, 128, 64),
+        (1, 128, 8),
+        (1, 128, 4),
     ];
     let mut cases: Vec<BenchCase> = layers
         .iter()
@@ -1308,6 +1314,7 @@ pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
             [
                 conv3(n, c, hw, None),
                 conv3(n, c, hw, Some(ConvTile::Subgroup8)),
+                conv3(n, c, hw, Some(ConvTile::Winograd)),
             ]
         })
         .collect();

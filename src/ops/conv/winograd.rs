@@ -90,14 +90,17 @@ pub(super) enum Fit {
     Cannot,
     /// It runs, but the direct kernel is as fast or faster.
     Can,
-    /// Faster than the direct kernel on CPU Vulkan: at least [`MIN_TILES`] tiles and
+    /// Faster than the direct kernel on CPU Vulkan: at least [`MIN_TILES`] tiles per image and
     /// [`MIN_CHANNELS`] channels in and out.
     Pays,
 }
 
-/// Fewer tiles leave most of the GEMM kernel's 64-column blocks empty: psi's 4x4 and 8x8 layers
-/// ran 2-3x slower than direct, and 16-24 tiles about even (`bench --kernel conv`).
-const MIN_TILES: usize = 64;
+/// Tiles per image below which the direct kernel runs. Per image, not per batch, so that an
+/// image's result never depends on how many others share its batch (a frame decoded alone and
+/// in a clip must round the same way). Fewer tiles leave most of the GEMM kernel's blocks
+/// empty: psi's 8x8 and 4x4 layers (4 and 1 tiles) ran 1.3-5x slower than direct; psi's 16x16
+/// layers (16 tiles) 1.1-1.2x faster (`bench --kernel conv`).
+const MIN_TILES: usize = 16;
 /// With few channels the transforms, not the GEMMs, take the time.
 const MIN_CHANNELS: usize = 16;
 
@@ -106,7 +109,7 @@ pub(super) fn fit(conv: &Conv2d, g: &Geom) -> Fit {
     if g.k != 3 || conv.stride != 1 || !cin.is_multiple_of(4) {
         return Fit::Cannot;
     }
-    let tiles = g.n * g.ho.div_ceil(TILE) * g.wo.div_ceil(TILE);
+    let tiles = g.ho.div_ceil(TILE) * g.wo.div_ceil(TILE);
     if tiles >= MIN_TILES && cin.min(g.cout) >= MIN_CHANNELS {
         Fit::Pays
     } else {
@@ -167,11 +170,14 @@ pub(super) fn plan(
     };
     let dtype = outputs[0].dtype;
     let packed = matches!(conv.weight, WeightLayout::Packed { .. }) as u8 as f64;
+    // By one image's tiles, like `fit`: the batch never changes how an image is computed.
+    let rows = tiles_as_rows(g.cout, tiles_y * tiles_x);
     let wi = conv.weight_index();
     let mut dispatches = vec![WEIGHT
         .dispatch(dtype, &base)
         .constant("WG", WG as f64)
         .constant("PACKED", packed)
+        .constant("TILES_AS_ROWS", rows as u8 as f64)
         .workgroups(grid(gpu, ((g.cout * cin) as u64).div_ceil(WG as u64)))
         .label("weight")
         .bind(Bind::input(wi))
@@ -199,11 +205,12 @@ pub(super) fn plan(
                 .bind(Bind::input(x2))
                 .bind(Bind::scratch(V)),
         );
-        dispatches.push(gemm(gpu, g, ld)?);
+        dispatches.push(gemm(gpu, g, ld, rows)?);
         dispatches.push(
             OUTPUT
                 .dispatch(dtype, &p)
                 .constant("WG", WG as f64)
+                .constant("TILES_AS_ROWS", rows as u8 as f64)
                 .workgroups(grid(gpu, ((g.cout * nt) as u64).div_ceil(WG as u64)))
                 .label("output")
                 .bind(Bind::scratch(M))
@@ -222,14 +229,34 @@ pub(super) fn plan(
     }))
 }
 
+/// Whether the GEMMs run as V^T U^T, tiles x Cout (TILES_AS_ROWS in the shader), rather than
+/// U V, Cout x tiles: whichever leaves fewer cells of the lavapipe matmul kernel's 32-row x
+/// 64-column blocks empty for `ld` tiles. V^T U^T needs Cout a multiple of 4 (the kernel's vec4
+/// loads of U).
+fn tiles_as_rows(cout: usize, ld: usize) -> bool {
+    let cells = |rows: usize, cols: usize| rows.div_ceil(32) * 32 * cols.div_ceil(64) * 64;
+    cout.is_multiple_of(4) && cells(ld, cout) < cells(cout, ld)
+}
+
 /// The 36 GEMMs of one chunk of `ld` tile columns: the matmul op's own dispatch for
-/// [36, Cout, Cin] x [36, Cin, ld], bound to the scratch buffers.
-fn gemm(gpu: &Gpu, g: &Geom, ld: usize) -> Result<Dispatch> {
+/// [36, Cout, Cin] x [36, Cin, ld] (or, tiles as rows, [36, Cin, ld]^T x [36, Cin, Cout]),
+/// bound to the scratch buffers.
+fn gemm(gpu: &Gpu, g: &Geom, ld: usize, rows: bool) -> Result<Dispatch> {
     let cin = g.c1 + g.c2;
-    let a = TensorDesc::f32([POSITIONS, g.cout, cin]);
-    let b = TensorDesc::f32([POSITIONS, cin, ld]);
-    let c = TensorDesc::f32([POSITIONS, g.cout, ld]);
-    let mm = Matmul::default();
+    let (mm, a, b, c, slots) = if rows {
+        let mm = Matmul {
+            trans_a: true,
+            ..Matmul::default()
+        };
+        let a = TensorDesc::f32([POSITIONS, cin, ld]);
+        let b = TensorDesc::f32([POSITIONS, cin, g.cout]);
+        (mm, a, b, TensorDesc::f32([POSITIONS, ld, g.cout]), [V, U])
+    } else {
+        let a = TensorDesc::f32([POSITIONS, g.cout, cin]);
+        let b = TensorDesc::f32([POSITIONS, cin, ld]);
+        let c = TensorDesc::f32([POSITIONS, g.cout, ld]);
+        (Matmul::default(), a, b, c, [U, V])
+    };
     let mut d = mm
         .plan(gpu, &[a, b], &[c])?
         .dispatches
@@ -237,9 +264,9 @@ fn gemm(gpu: &Gpu, g: &Geom, ld: usize) -> Result<Dispatch> {
         .expect("matmul plans one dispatch");
     for bind in &mut d.bindings {
         bind.slot = match bind.slot {
-            Slot::Input(1) => Slot::Scratch(V),
+            Slot::Input(1) => Slot::Scratch(slots[1]),
             Slot::Output(0) => Slot::Scratch(M),
-            _ => Slot::Scratch(U),
+            _ => Slot::Scratch(slots[0]),
         };
     }
     Ok(d.label("gemm"))
@@ -438,6 +465,18 @@ mod tests {
                 "[{n}, {cin}, {h}, {w}] -> {cout} pad {pad}: max error {err:e} at scale {scale}"
             );
         }
+    }
+
+    #[test]
+    fn gemms_take_the_orientation_that_fills_more_of_the_kernel_blocks() {
+        // Few tiles and a 64-multiple Cout: tiles as rows (psi's and phi's deep layers).
+        assert!(tiles_as_rows(128, 4));
+        assert!(tiles_as_rows(40, 24));
+        // Many tiles over 32 channels: Cout as rows.
+        assert!(!tiles_as_rows(32, 1024));
+        assert!(!tiles_as_rows(32, 96));
+        // Cout not a multiple of 4 cannot be the GEMM's vec4-loaded columns.
+        assert!(!tiles_as_rows(33, 4));
     }
 
     #[test]
