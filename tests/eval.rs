@@ -1053,3 +1053,40 @@ fn token_conditioned_unets_read_the_instruction_in_both_planners() {
     let (pooled, _) = models::load(common::gpu(), &w, &DefaultConfigs::tiny()).unwrap();
     assert!(plan(common::gpu(), &pooled, &x0, &long, &opts, &mut |_, _| {}).is_ok());
 }
+
+/// `bench --plan --profile`: every stage of a plan comes back with its ops' GPU times, the
+/// samplers' convs among them, and the timed plans are not changed by profiling.
+#[test]
+fn plan_profile_times_every_stage_by_op() {
+    use ardup_gpu::pipeline::bench::time_plans;
+    use ardup_gpu::pipeline::models;
+    let root = scratch("profile");
+    let (m, _) = models::load(
+        common::gpu(),
+        &text_only_weights(&root),
+        &DefaultConfigs::tiny(),
+    )
+    .unwrap();
+    let scene = sim_scene(TEST_SUITE[0], 3, m.image_size, 4);
+    let (timing, profiles) = time_plans(common::gpu(), &m, &scene, 2, 1, true).unwrap();
+    let stages: Vec<&str> = profiles.iter().map(|(s, _)| *s).collect();
+    assert_eq!(
+        stages,
+        ["encode", "active_region", "planner", "idm", "decode"]
+    );
+    for (stage, p) in &profiles {
+        assert!(!p.rows.is_empty(), "{stage}: no ops");
+        assert!(
+            p.rows.iter().all(|r| r.total_ns > 0.0 && r.count > 0),
+            "{stage}: {p}"
+        );
+    }
+    let planner = &profiles[2].1;
+    assert!(
+        planner.rows.iter().any(|r| r.op.starts_with("conv2d")),
+        "{planner}"
+    );
+    assert!(timing.total_ms > 0.0 && timing.stage_ms.contains_key("planner"));
+    let (_, none) = time_plans(common::gpu(), &m, &scene, 2, 1, false).unwrap();
+    assert!(none.is_empty());
+}

@@ -20,7 +20,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = super::bounds::real(0.0, 86_400.0))]
     pub budget_s: f64,
     /// After timing, one more run under timestamp queries: a per-op table (count, total, mean,
-    /// GFLOP/s, GB/s) for each case, on stderr with --json so stdout stays one object per line.
+    /// GFLOP/s, GB/s) for each case (with --plan, for each stage's graphs), on stderr with --json
+    /// so stdout stays one object per line.
     #[arg(long)]
     pub profile: bool,
     /// Time whole plans instead of kernels: every graph compiled once, one warm-up plan, then
@@ -72,7 +73,15 @@ fn run_plan(args: &BenchArgs) -> anyhow::Result<()> {
         seed: 0,
         start_pose: ardup_gpu::sim::world::HOME_POSE,
     };
-    let t = time_plans(&gpu, &models, &scene, args.steps, args.runs)?;
+    let (t, profiles) = time_plans(&gpu, &models, &scene, args.steps, args.runs, args.profile)?;
+    for (stage, p) in &profiles {
+        let table = format!("stage {stage}: {p}");
+        if args.json {
+            eprintln!("{table}");
+        } else {
+            println!("{table}");
+        }
+    }
     if args.json {
         println!("{}", serde_json::to_string(&t)?);
         return Ok(());

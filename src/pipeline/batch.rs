@@ -29,7 +29,7 @@ use super::{
 use crate::diffusion::sampler::{Noise, SampleTiming};
 use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
+use crate::gpu::{Gpu, ProfileReport};
 use crate::graph::{Executable, Graph, ValueId};
 use crate::models::idm::{action_inputs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::{UNet, UNetConfig};
@@ -445,6 +445,26 @@ pub struct BatchPlanner<'m> {
 }
 
 impl<'m> BatchPlanner<'m> {
+    /// One more run of each stage's graphs under timestamp queries, on the inputs the last
+    /// plan left: (stage, per-op GPU time) for encode, active_region, planner, the frame IDM's
+    /// decoder ("idm decode"), idm and decode.
+    pub fn profile_stages(&self) -> Result<Vec<(&'static str, ProfileReport)>> {
+        let gpu = self.gpu;
+        let mut stages = vec![("encode", self.encoder.profile(gpu)?)];
+        if let Some(psi) = &self.psi {
+            stages.push(("active_region", psi.exe.profile(gpu)?));
+        }
+        stages.push(("planner", self.phi.exe.profile(gpu)?));
+        if let Some(decoder) = &self.idm.decoder {
+            stages.push(("idm decode", decoder.profile(gpu)?));
+        }
+        stages.push(("idm", self.idm.idm.profile(gpu)?));
+        if let Some(decoder) = &self.decoder {
+            stages.push(("decode", decoder.profile(gpu)?));
+        }
+        Ok(stages)
+    }
+
     /// Compiles every graph for `batch` scenes. `planner` is `models.planner` or another
     /// planner of the same latent space (the no-AR ablation); `what` names it in errors.
     pub fn new(

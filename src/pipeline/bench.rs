@@ -11,7 +11,7 @@ use super::models::Models;
 use super::{image_to_tensor, PlanOptions};
 use crate::bench::median;
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
+use crate::gpu::{Gpu, ProfileReport};
 
 /// Median wall time per stage over the timed plans, and of whole plans.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -26,14 +26,16 @@ pub struct PlanTiming {
     pub total_ms: f64,
 }
 
-/// Times `runs` plans of one scene after one warm-up plan.
+/// Times `runs` plans of one scene after one warm-up plan; with `profile`, then runs each
+/// stage's graphs once more under timestamp queries ([`BatchPlanner::profile_stages`]).
 pub fn time_plans(
     gpu: &Gpu,
     models: &Models,
     scene: &SceneInput,
     steps: usize,
     runs: usize,
-) -> Result<PlanTiming> {
+    profile: bool,
+) -> Result<(PlanTiming, Vec<(&'static str, ProfileReport)>)> {
     if runs == 0 {
         return Err(Error::Invalid("--runs must be at least 1".into()));
     }
@@ -71,7 +73,12 @@ pub fn time_plans(
                 .push(stage.ms);
         }
     }
-    Ok(PlanTiming {
+    let profiles = if profile {
+        bp.profile_stages()?
+    } else {
+        Vec::new()
+    };
+    let timing = PlanTiming {
         adapter: gpu.adapter_name(),
         steps,
         runs,
@@ -81,5 +88,6 @@ pub fn time_plans(
             .map(|(k, mut v)| (k, median(&mut v)))
             .collect(),
         total_ms: median(&mut totals),
-    })
+    };
+    Ok((timing, profiles))
 }
