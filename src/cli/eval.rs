@@ -28,10 +28,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 100, allow_negative_numbers = true,
           value_parser = super::bounds::count(1, super::bounds::MAX_EPISODES))]
     pub episodes: usize,
-    /// `ardup`, `no-ar`, `gt-ar`, or `oracle-video` (the demonstration's own frames through
-    /// the VAE and IDM: the action-decoding ceiling); repeat the flag or give a comma list
-    /// (default: the first three).
-    #[arg(long = "variant", value_name = "NAME")]
+    /// The variants to run (`eval::variant::VARIANTS`; help written from that table).
+    #[arg(long = "variant", value_name = "NAME", help = variant::help())]
     pub variants: Vec<String>,
     /// DDIM steps per sampler.
     #[arg(long, default_value_t = 20, allow_negative_numbers = true,

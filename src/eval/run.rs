@@ -15,15 +15,12 @@ use super::episodes::{run_episodes, EpisodeResult, EpisodeSpec, Example, ScenePl
 use super::examples::{write_gif, ExampleImages};
 use super::journal::{file_fingerprint, JournalSet, JournalSettings};
 use super::report::{short_task, Row, ALL};
-use super::variant::Variant;
+use super::variant::{PlannerChoice, Variant};
 use crate::error::{Error, Result};
 use crate::gpu::{AdapterClass, Gpu};
 use crate::models::unet::UNet;
-use crate::pipeline::batch::{decode_latents, BatchPlanner, SceneInput};
-use crate::pipeline::models::{
-    self, DefaultConfigs, Models, ACTIVE_REGION_FILE, IDM_FILE, PLANNER_FILE, PLANNER_NO_AR_FILE,
-    VAE_FILE,
-};
+use crate::pipeline::batch::{decode_latents, BatchPlanner, RegionSource, SceneInput};
+use crate::pipeline::models::{self, DefaultConfigs, Models, PLANNER_FILE, PLANNER_NO_AR_FILE};
 use crate::pipeline::output::OutDir;
 use crate::pipeline::{tensor_to_rgb, validate_samplers, PlanOptions};
 use crate::sim::env::Env;
@@ -99,22 +96,12 @@ pub fn default_batch(gpu: &Gpu) -> usize {
     }
 }
 
-/// Weight files each variant reads.
-fn files_for(v: Variant) -> &'static [&'static str] {
-    match v {
-        Variant::Ardup => &[VAE_FILE, ACTIVE_REGION_FILE, PLANNER_FILE, IDM_FILE],
-        Variant::NoAr => &[VAE_FILE, PLANNER_NO_AR_FILE, IDM_FILE],
-        Variant::GtAr => &[VAE_FILE, PLANNER_FILE, IDM_FILE],
-        Variant::OracleVideo => &[VAE_FILE, IDM_FILE],
-    }
-}
-
 /// With an explicit folder, a missing file is an error (a table mixing trained and random
 /// components would be meaningless); every missing file is named at once.
 fn check_weight_files(dir: &Path, variants: &[Variant]) -> Result<()> {
     let mut missing: Vec<String> = Vec::new();
     for &v in variants {
-        for f in files_for(v) {
+        for f in v.spec().files {
             let entry = format!("{f} (needed by {})", v.name());
             if !dir.join(f).exists() && !missing.iter().any(|m| m.starts_with(f)) {
                 missing.push(entry);
@@ -144,9 +131,9 @@ fn journal_settings(
     // Variants share files (the VAE, the IDM, the planner): each is read once.
     let mut prints = std::collections::BTreeMap::new();
     let mut out = std::collections::BTreeMap::new();
-    for v in super::variant::KNOWN_VARIANTS {
+    for v in super::variant::VARIANTS.iter().map(|s| s.variant) {
         let mut weights = std::collections::BTreeMap::new();
-        for &f in files_for(v) {
+        for &f in v.spec().files {
             if !prints.contains_key(f) {
                 let path = req.weights.join(f);
                 let print = if path.exists() {
@@ -275,7 +262,8 @@ pub fn run(
         decode: false,
         ..req.opts.clone()
     };
-    let no_ar = if req.variants.contains(&Variant::NoAr) {
+    let uses = |planner: PlannerChoice| req.variants.iter().any(|v| v.spec().planner == planner);
+    let no_ar = if uses(PlannerChoice::PlannerNoAr) {
         let (unet, warning) = models.load_planner_no_ar(gpu, &req.weights, &req.defaults)?;
         if let Some(w) = warning {
             log(&w);
@@ -285,14 +273,14 @@ pub fn run(
         None
     };
     let mut samplers: Vec<(&str, &UNet)> = Vec::new();
-    if req.variants.contains(&Variant::Ardup) {
-        samplers.push(("active-region", &models.active_region));
-    }
     if req
         .variants
         .iter()
-        .any(|v| matches!(v, Variant::Ardup | Variant::GtAr))
+        .any(|v| v.region_source() == RegionSource::Predict)
     {
+        samplers.push(("active-region", &models.active_region));
+    }
+    if uses(PlannerChoice::Planner) {
         samplers.push(("planner", &models.planner));
     }
     if let Some(u) = &no_ar {
@@ -321,26 +309,26 @@ pub fn run(
     let mut timing = Vec::new();
     let mut finished = 0usize;
     for &variant in &req.variants {
-        let (planner, what) = match variant {
-            Variant::NoAr => (
-                no_ar
-                    .as_ref()
-                    .ok_or_else(|| Error::Invalid("no-AR planner not loaded".into()))?,
-                req.weights.join(PLANNER_NO_AR_FILE),
-            ),
-            _ => (&models.planner, req.weights.join(PLANNER_FILE)),
-        };
+        let spec = variant.spec();
         let t = Instant::now();
-        let mut bp = match variant {
-            Variant::OracleVideo => VariantPlanner::DemoVideo(Box::new(DemoVideoPlanner::new(
-                gpu,
-                &models,
-                req.batch,
-                req.opts.actions,
-            )?)),
-            _ => VariantPlanner::Engine(Box::new(build_planner(
-                gpu, &models, planner, &what, variant, &opts, req.batch,
-            )?)),
+        let mut bp = match spec.planner {
+            PlannerChoice::DemonstrationVideo => VariantPlanner::DemoVideo(Box::new(
+                DemoVideoPlanner::new(gpu, &models, req.batch, req.opts.actions)?,
+            )),
+            PlannerChoice::Planner | PlannerChoice::PlannerNoAr => {
+                let (planner, file) = if spec.planner == PlannerChoice::PlannerNoAr {
+                    let unet = no_ar
+                        .as_ref()
+                        .ok_or_else(|| Error::Invalid("no-AR planner not loaded".into()))?;
+                    (unet, PLANNER_NO_AR_FILE)
+                } else {
+                    (&models.planner, PLANNER_FILE)
+                };
+                let what = req.weights.join(file);
+                VariantPlanner::Engine(Box::new(build_planner(
+                    gpu, &models, planner, &what, variant, &opts, req.batch,
+                )?))
+            }
         };
         let compile_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
@@ -363,7 +351,7 @@ pub fn run(
                 shard: req.shard,
                 noise_seed: opts.seed,
                 image_size: models.image_size,
-                give_region: variant == Variant::GtAr,
+                give_region: spec.region == RegionSource::Given,
                 examples,
                 finished: earlier,
             };
