@@ -212,3 +212,47 @@ fn cpu_oracle_keeps_index_dtypes() {
     assert_eq!(got, want[0].1);
     assert_eq!(&got.data[10..15], &table.data[50..55], "id 10 picks row 10");
 }
+
+/// An op's setup dispatches (here the Winograd weight transform) run once when the executable
+/// is built where the inputs they read are constants, and on every run where they are graph
+/// inputs; either way every run computes with the current inputs.
+#[test]
+fn setup_dispatches_run_once_on_constants_and_every_run_on_inputs() {
+    use ardup_gpu::ops::conv::{Conv2d, ConvTile, Padding};
+    use ardup_gpu::ops::Op;
+    let g = gpu();
+    let mut conv = Conv2d::new(1, Padding::Pad(1));
+    conv.tile = Some(ConvTile::Winograd);
+    let w = HostTensor::random([8, 8, 3, 3], 7, 1.0);
+    let xs = [
+        HostTensor::random([1, 8, 9, 9], 8, 1.0),
+        HostTensor::random([1, 8, 9, 9], 9, 1.0),
+    ];
+    let build = |weight_is_constant: bool| {
+        let mut gr = Graph::new();
+        let x = gr.input("x", TensorDesc::f32([1, 8, 9, 9]));
+        let wv = if weight_is_constant {
+            gr.constant("w", Tensor::upload(g, &w, DType::F32).unwrap())
+        } else {
+            gr.input("w", TensorDesc::f32([8, 8, 3, 3]))
+        };
+        let y = gr.op("conv", conv, &[x, wv]).unwrap();
+        gr.output("y", y);
+        gr.compile(g).unwrap()
+    };
+    let (fixed, fed) = (build(true), build(false));
+    // Input transform, GEMM, output transform per run; the weight transform only when fed.
+    assert_eq!(fixed.dispatch_count(), 3);
+    assert_eq!(fed.dispatch_count(), 4);
+    assert!(fixed.memory().persistent_bytes >= 36 * 8 * 8 * 4);
+    fed.set_input(g, "w", &w).unwrap();
+    for x in &xs {
+        let want = conv.cpu(&[x, &w]).unwrap().remove(0);
+        for exec in [&fixed, &fed] {
+            exec.set_input(g, "x", x).unwrap();
+            exec.run(g).unwrap();
+            let got = exec.output("y").unwrap().download(g).unwrap();
+            assert_close(&got, &want, 2e-3, 1e-5, "winograd conv in a graph");
+        }
+    }
+}

@@ -20,14 +20,21 @@ pub struct MemoryReport {
     pub peak_live_bytes: u64,
     pub input_bytes: u64,
     pub constant_bytes: u64,
+    /// Buffers ops keep across runs (`KernelPlan::persistent`).
+    pub persistent_bytes: u64,
     pub uniform_bytes: u64,
     pub buffers: usize,
 }
 
 impl MemoryReport {
-    /// Peak device memory of a run: planned intermediates + inputs + constants + uniforms.
+    /// Peak device memory of a run: planned intermediates + inputs + constants + persistent
+    /// buffers + uniforms.
     pub fn peak_bytes(&self) -> u64 {
-        self.planned_bytes + self.input_bytes + self.constant_bytes + self.uniform_bytes
+        self.planned_bytes
+            + self.input_bytes
+            + self.constant_bytes
+            + self.persistent_bytes
+            + self.uniform_bytes
     }
 }
 
@@ -58,6 +65,14 @@ pub struct Executable {
     memory: MemoryReport,
     adapter: String,
     _uniforms: wgpu::Buffer,
+}
+
+fn record_steps(steps: &[Step], pass: &mut wgpu::ComputePass<'_>) {
+    for s in steps {
+        pass.set_pipeline(&s.pipeline.pipeline);
+        pass.set_bind_group(0, &s.bind_group, &[s.uniform_offset]);
+        pass.dispatch_workgroups(s.workgroups[0], s.workgroups[1], s.workgroups[2]);
+    }
 }
 
 fn align(x: u64, a: u64) -> u64 {
@@ -104,6 +119,48 @@ impl Executable {
             plans.push(p);
         }
 
+        // Setup dispatches that read only constants run once, here; others on every run.
+        let is_constant = |v: &super::ValueId| {
+            matches!(graph.values[graph.root(*v).0].source, Source::Constant(_))
+        };
+        for (node, p) in graph.nodes.iter().zip(plans.iter_mut()) {
+            let reads_constants_only =
+                p.setup
+                    .iter()
+                    .flat_map(|d| &d.bindings)
+                    .all(|b| match b.slot {
+                        Slot::Input(i) => node.inputs.get(i).is_some_and(is_constant),
+                        _ => true,
+                    });
+            if !reads_constants_only {
+                let mut every_run = std::mem::take(&mut p.setup);
+                every_run.append(&mut p.dispatches);
+                p.dispatches = every_run;
+            }
+        }
+        let mut persistent_bytes = 0u64;
+        let persistent: Vec<Vec<(Arc<wgpu::Buffer>, u64)>> = plans
+            .iter()
+            .zip(&graph.nodes)
+            .map(|(p, node)| {
+                p.persistent
+                    .iter()
+                    .map(|&b| {
+                        let bytes = align(b.max(16), 16);
+                        gpu.check_buffer_size(
+                            &format!("node `{}` persistent buffer", node.name),
+                            bytes,
+                        )?;
+                        persistent_bytes += bytes;
+                        Ok((
+                            Arc::new(gpu.create_storage_buffer(bytes, "persistent")),
+                            bytes,
+                        ))
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<_>>()?;
+
         // Memory requests: node outputs (root values) and per-node scratch.
         let mut requests: Vec<Interval> = Vec::new();
         let mut request_of_value: Vec<Option<usize>> = vec![None; graph.values.len()];
@@ -147,6 +204,7 @@ impl Executable {
             unplanned_bytes: requests.iter().map(|r| r.bytes).sum(),
             peak_live_bytes: plan::peak_live_bytes(&requests),
             buffers: objects.len(),
+            persistent_bytes,
             ..Default::default()
         };
         for (vi, v) in graph.values.iter().enumerate() {
@@ -177,7 +235,12 @@ impl Executable {
         // Uniform arena: one slot per dispatch, bound with a dynamic offset.
         let max_params = plans
             .iter()
-            .flat_map(|p| p.dispatches.iter().map(|d| d.params.len() as u64))
+            .flat_map(|p| {
+                p.setup
+                    .iter()
+                    .chain(&p.dispatches)
+                    .map(|d| d.params.len() as u64)
+            })
             .max()
             .unwrap_or(0);
         let slot = align(max_params.max(16), 16);
@@ -187,12 +250,15 @@ impl Executable {
             )));
         }
         let stride = align(slot, gpu.limits.min_uniform_buffer_offset_alignment as u64);
-        let n_dispatches: usize = plans.iter().map(|p| p.dispatches.len()).sum();
+        let n_dispatches: usize = plans
+            .iter()
+            .map(|p| p.setup.len() + p.dispatches.len())
+            .sum();
         let mut arena = vec![0u8; (stride * n_dispatches.max(1) as u64) as usize];
         let uniforms = {
             let mut k = 0usize;
             for p in &plans {
-                for d in &p.dispatches {
+                for d in p.setup.iter().chain(&p.dispatches) {
                     let at = k * stride as usize;
                     arena[at..at + d.params.len()].copy_from_slice(&d.params);
                     k += 1;
@@ -212,6 +278,8 @@ impl Executable {
         let max_bindings = gpu.limits.max_storage_buffers_per_shader_stage as usize;
         let storage_align = gpu.limits.min_storage_buffer_offset_alignment as u64;
         let mut steps = Vec::with_capacity(n_dispatches);
+        let mut setup_steps = Vec::new();
+        let mut arena_slot = 0u64;
         let mut nodes = Vec::with_capacity(n_nodes);
         for (ni, (node, p)) in graph.nodes.iter().zip(plans).enumerate() {
             let ins: Vec<TensorDesc> = node
@@ -227,7 +295,8 @@ impl Executable {
             let node_cost = node.op.cost(&ins, &outs);
             let share = 1.0 / p.dispatches.len().max(1) as f64;
             let first_step = steps.len();
-            for d in &p.dispatches {
+            let once = p.setup.iter().map(|d| (d, true));
+            for (d, is_setup) in once.chain(p.dispatches.iter().map(|d| (d, false))) {
                 let ctx = |what: &str| format!("node `{}` ({}) {what}", node.name, node.op.name());
                 if d.workgroups.iter().any(|&w| w > max_wg) {
                     return Err(Error::DispatchLimit {
@@ -263,6 +332,16 @@ impl Executable {
                                 )
                             }),
                             format!("scratch {i}"),
+                        ),
+                        Slot::Persistent(i) => (
+                            persistent[ni].get(i).map(|(b, bytes)| {
+                                Tensor::from_buffer(
+                                    b.clone(),
+                                    0,
+                                    TensorDesc::f32([*bytes as usize / 4]),
+                                )
+                            }),
+                            format!("persistent {i}"),
                         ),
                     };
                     let t = t.ok_or_else(|| Error::Graph(ctx(&format!("binds missing {what}"))))?;
@@ -326,10 +405,10 @@ impl Executable {
                     Some(l) => format!("{}.{l}", node.op.name()),
                     None => node.op.name().to_string(),
                 };
-                steps.push(Step {
+                let step = Step {
                     pipeline,
                     bind_group,
-                    uniform_offset: (steps.len() as u64 * stride) as u32,
+                    uniform_offset: (arena_slot * stride) as u32,
                     workgroups: d.workgroups,
                     node: ni,
                     label,
@@ -337,7 +416,13 @@ impl Executable {
                         flops: node_cost.flops * share,
                         bytes: node_cost.bytes * share,
                     },
-                });
+                };
+                arena_slot += 1;
+                if is_setup {
+                    setup_steps.push(step);
+                } else {
+                    steps.push(step);
+                }
             }
             nodes.push(NodeInfo {
                 name: node.name.clone(),
@@ -351,6 +436,19 @@ impl Executable {
             .iter()
             .map(|(n, v)| (n.clone(), tensor(*v)))
             .collect();
+        if !setup_steps.is_empty() {
+            // Queued before any run's submit, so every run sees the derived buffers.
+            let mut encoder = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("setup"),
+                });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                record_steps(&setup_steps, &mut pass);
+            }
+            gpu.queue.submit([encoder.finish()]);
+        }
         let exec = Executable {
             steps,
             nodes,
@@ -451,11 +549,7 @@ impl Executable {
     /// Records every dispatch into `pass`. Call it several times into one pass to replay the
     /// graph with no CPU round trip in between.
     pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
-        for s in &self.steps {
-            pass.set_pipeline(&s.pipeline.pipeline);
-            pass.set_bind_group(0, &s.bind_group, &[s.uniform_offset]);
-            pass.dispatch_workgroups(s.workgroups[0], s.workgroups[1], s.workgroups[2]);
-        }
+        record_steps(&self.steps, pass);
     }
 
     /// Records the whole graph as one compute pass of `encoder`.

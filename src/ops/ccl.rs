@@ -112,6 +112,7 @@ impl Op for Ccl {
         Ok(KernelPlan {
             scratch: vec![4 * n as u64],
             dispatches: vec![dispatch(INIT), dispatch(MERGE), dispatch(FLATTEN)],
+            ..KernelPlan::default()
         })
     }
 

@@ -46,6 +46,8 @@ pub enum Slot {
     Output(usize),
     /// A temporary the op asked for in `KernelPlan::scratch`, live only during the op.
     Scratch(usize),
+    /// A buffer the op asked for in `KernelPlan::persistent`, kept as long as the executable.
+    Persistent(usize),
 }
 
 /// The buffer behind one storage binding. Its access (read-only or read-write) is not chosen
@@ -76,6 +78,13 @@ impl Bind {
     pub fn scratch(i: usize) -> Bind {
         Bind {
             slot: Slot::Scratch(i),
+            range: None,
+        }
+    }
+
+    pub fn persistent(i: usize) -> Bind {
+        Bind {
+            slot: Slot::Persistent(i),
             range: None,
         }
     }
@@ -169,18 +178,25 @@ pub fn kernels() -> impl Iterator<Item = &'static contract::KernelContract> {
     .flatten()
 }
 
-/// What an op needs from the executor: temporaries (bytes each) and its dispatches, in order.
+/// What an op needs from the executor: temporaries (bytes each), buffers it keeps, and its
+/// dispatches, in order.
 #[derive(Debug, Clone, Default)]
 pub struct KernelPlan {
     pub scratch: Vec<u64>,
+    /// Buffers (bytes each) the executable keeps for the op across runs ([`Slot::Persistent`]).
+    pub persistent: Vec<u64>,
+    /// Dispatches that derive persistent buffers from the op's inputs (a weight transform):
+    /// run once when the executable is built where every input they bind is a graph constant,
+    /// else before `dispatches` on every run.
+    pub setup: Vec<Dispatch>,
     pub dispatches: Vec<Dispatch>,
 }
 
 impl KernelPlan {
     pub fn single(dispatch: Dispatch) -> Self {
         KernelPlan {
-            scratch: Vec::new(),
             dispatches: vec![dispatch],
+            ..KernelPlan::default()
         }
     }
 }

@@ -228,6 +228,7 @@ fn plan_rows(
     Ok(KernelPlan {
         scratch: vec![chunks * 3 * 4, rows.count() as u64 * 2 * 4],
         dispatches: vec![partial, combine, apply],
+        ..KernelPlan::default()
     })
 }
 

@@ -268,8 +268,8 @@ impl StreamPlan {
             dispatches.extend(self.run(gpu, c.0, c.1, &bind));
         }
         KernelPlan {
-            scratch: Vec::new(),
             dispatches,
+            ..KernelPlan::default()
         }
     }
 }

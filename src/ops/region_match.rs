@@ -198,6 +198,7 @@ impl Op for RegionMatch {
                 dispatch(ROWS, t * k * self.side()),
                 dispatch(BEST, t * k),
             ],
+            ..KernelPlan::default()
         })
     }
 

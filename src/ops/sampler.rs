@@ -203,8 +203,8 @@ fn elementwise_plan(
         }
     }
     KernelPlan {
-        scratch: Vec::new(),
         dispatches,
+        ..KernelPlan::default()
     }
 }
 

@@ -572,8 +572,8 @@ impl Op for Conv2d {
             );
         }
         Ok(KernelPlan {
-            scratch: Vec::new(),
             dispatches,
+            ..KernelPlan::default()
         })
     }
 
@@ -1137,8 +1137,8 @@ impl Op for TemporalConv1d {
             dispatches.push(d);
         }
         Ok(KernelPlan {
-            scratch: Vec::new(),
             dispatches,
+            ..KernelPlan::default()
         })
     }
 

@@ -1,10 +1,11 @@
 //! Winograd F(4x4, 3x3) for stride-1 3x3 [`Conv2d`]s (shaders/winograd.wgsl).
 //!
 //! Each 4x4 output tile is `A^T [sum_c (G g_c G^T) * (B^T d_c B)] A` with `d_c` the 6x6 input
-//! window of channel c and `g_c` its 3x3 kernel: the weight transform U = G g G^T, the input
-//! transform V = B^T d B, 36 GEMMs M[xi] = U[xi] V[xi] ([Cout, Cin] x [Cin, tiles], the matmul
-//! op's kernel) and the output transform with the conv's epilogue. 36 multiplies per 16 outputs
-//! and input channel instead of 144.
+//! window of channel c and `g_c` its 3x3 kernel: the weight transform U = G g G^T (a setup
+//! dispatch into a persistent buffer, so it runs once where the weight is a graph constant),
+//! the input transform V = B^T d B, 36 GEMMs M[xi] = U[xi] V[xi] ([Cout, Cin] x [Cin, tiles],
+//! the matmul op's kernel) and the output transform with the conv's epilogue. 36 multiplies
+//! per 16 outputs and input channel instead of 144.
 //!
 //! Error: f32 throughout (scratch included). On 128 channels of unit inputs and 0.05 weights a
 //! tile's outputs differ from a f64 direct conv by about 8e-6 at outputs of up to 2, against
@@ -49,10 +50,15 @@ const POSITIONS: usize = WINDOW * WINDOW;
 pub const CHUNK_BYTES: u64 = 32 << 20;
 const WG: u32 = 64;
 
-/// Scratch slots of the plan.
-const U: usize = 0;
-const V: usize = 1;
-const M: usize = 2;
+/// Where the plan keeps U (persistent: the weight transform runs once where the weight is a
+/// graph constant), V and M (scratch).
+const U: Slot = Slot::Persistent(0);
+const V: Slot = Slot::Scratch(0);
+const M: Slot = Slot::Scratch(1);
+
+fn bind(slot: Slot) -> Bind {
+    Bind { slot, range: None }
+}
 
 uniform_struct! {
     struct Params {
@@ -173,7 +179,7 @@ pub(super) fn plan(
     // By one image's tiles, like `fit`: the batch never changes how an image is computed.
     let rows = tiles_as_rows(g.cout, tiles_y * tiles_x);
     let wi = conv.weight_index();
-    let mut dispatches = vec![WEIGHT
+    let setup = vec![WEIGHT
         .dispatch(dtype, &base)
         .constant("WG", WG as f64)
         .constant("PACKED", packed)
@@ -181,10 +187,11 @@ pub(super) fn plan(
         .workgroups(grid(gpu, ((g.cout * cin) as u64).div_ceil(WG as u64)))
         .label("weight")
         .bind(Bind::input(wi))
-        .bind(Bind::scratch(U))];
+        .bind(bind(U))];
+    let mut dispatches = Vec::new();
     let x2 = if conv.concat { 1 } else { 0 };
-    let bias = conv.bias_index().map_or(Bind::scratch(M), Bind::input);
-    let res = conv.residual_index().map_or(Bind::scratch(M), Bind::input);
+    let bias = conv.bias_index().map_or(bind(M), Bind::input);
+    let res = conv.residual_index().map_or(bind(M), Bind::input);
     for t0 in (0..tiles).step_by(per_chunk) {
         let nt = per_chunk.min(tiles - t0);
         let ld = nt.div_ceil(4) * 4;
@@ -203,7 +210,7 @@ pub(super) fn plan(
                 .label("input")
                 .bind(Bind::input(0))
                 .bind(Bind::input(x2))
-                .bind(Bind::scratch(V)),
+                .bind(bind(V)),
         );
         dispatches.push(gemm(gpu, g, ld, rows)?);
         dispatches.push(
@@ -213,7 +220,7 @@ pub(super) fn plan(
                 .constant("TILES_AS_ROWS", rows as u8 as f64)
                 .workgroups(grid(gpu, ((g.cout * nt) as u64).div_ceil(WG as u64)))
                 .label("output")
-                .bind(Bind::scratch(M))
+                .bind(bind(M))
                 .bind(bias.clone())
                 .bind(res.clone())
                 .bind(Bind::output(0)),
@@ -221,10 +228,11 @@ pub(super) fn plan(
     }
     Ok(Some(KernelPlan {
         scratch: vec![
-            u_bytes,
             (POSITIONS * cin * ld_max * 4) as u64,
             (POSITIONS * g.cout * ld_max * 4) as u64,
         ],
+        persistent: vec![u_bytes],
+        setup,
         dispatches,
     }))
 }
@@ -262,11 +270,11 @@ fn gemm(gpu: &Gpu, g: &Geom, ld: usize, rows: bool) -> Result<Dispatch> {
         .dispatches
         .pop()
         .expect("matmul plans one dispatch");
-    for bind in &mut d.bindings {
-        bind.slot = match bind.slot {
-            Slot::Input(1) => Slot::Scratch(slots[1]),
-            Slot::Output(0) => Slot::Scratch(M),
-            _ => Slot::Scratch(slots[0]),
+    for b in &mut d.bindings {
+        b.slot = match b.slot {
+            Slot::Input(1) => slots[1],
+            Slot::Output(0) => M,
+            _ => slots[0],
         };
     }
     Ok(d.label("gemm"))
