@@ -1090,3 +1090,40 @@ fn plan_profile_times_every_stage_by_op() {
     let (_, none) = time_plans(common::gpu(), &m, &scene, 2, 1, false).unwrap();
     assert!(none.is_empty());
 }
+
+/// With a frame IDM, a plan's pictures reuse the frames the IDM stage decoded instead of
+/// decoding them again; they are what a separate decode of the planned latents gives, bit for
+/// bit (the VAE computes an image the same way whatever its batch).
+#[test]
+fn a_frame_idm_plan_reuses_its_decoded_frames_for_the_pictures() {
+    use ardup_gpu::pipeline::batch::{decode_latents, BatchPlanner};
+    use ardup_gpu::pipeline::models;
+    let g = common::gpu();
+    let root = scratch("frame-idm-reuse");
+    let w = text_only_weights(&root);
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/idm_frames");
+    std::fs::copy(
+        fixture.join("weights.safetensors"),
+        w.join("idm.safetensors"),
+    )
+    .unwrap();
+    let (m, _) = models::load(g, &w, &DefaultConfigs::tiny()).unwrap();
+    let opts = PlanOptions {
+        steps: 2,
+        decode: true,
+        ..PlanOptions::default()
+    };
+    let mut bp = BatchPlanner::for_plan(g, &m, &opts).unwrap();
+    let scene = sim_scene(TEST_SUITE[1], 5, m.image_size, 6);
+    let x0 = ardup_gpu::pipeline::image_to_tensor(m.image_size, m.image_size, &scene.x0).unwrap();
+    let plan = bp
+        .plan_samples(&x0, &scene.instruction, 7, scene.start_pose, &mut |_, _| {})
+        .unwrap();
+    let frames = plan.frames.expect("decode asked for the frames");
+    let [k, h, l, zh, zw] = plan.latents.shape[..] else {
+        panic!("latents {:?}", plan.latents.shape)
+    };
+    let flat = plan.latents.clone().reshape([k * h, l, zh, zw]).unwrap();
+    let again = decode_latents(g, &m, &flat).unwrap();
+    assert_eq!(frames.data, again.data);
+}

@@ -568,7 +568,9 @@ impl<'m> BatchPlanner<'m> {
             opts.samples,
         )?;
         let side = models.image_size / models.vae.cfg.factor();
-        let per_sample = if opts.decode { 1 + HORIZON } else { 1 };
+        // A frame IDM has decoded the six frames already (`IdmStage::actions_and_frames`).
+        let frames = opts.decode && !planner.idm.reads_frames();
+        let per_sample = if frames { 1 + HORIZON } else { 1 };
         planner.decoder = Some(
             models
                 .vae
@@ -735,7 +737,7 @@ impl<'m> BatchPlanner<'m> {
         latents.ensure_finite(|| "plan, planner stage: phi's planned latents".into())?;
         laps.done("planner", 0, Some(timing));
         let starts: Vec<ToolPose> = rows.iter().map(|r| r.start_pose).collect();
-        let actions = self.idm.actions(
+        let (actions, idm_frames) = self.idm.actions_and_frames(
             self.gpu,
             self.models,
             Some(x0),
@@ -753,7 +755,8 @@ impl<'m> BatchPlanner<'m> {
                     )
                 })?;
                 let mut to_decode = region.data.clone();
-                if self.decode_frames {
+                let reuse = self.decode_frames && idm_frames.is_some();
+                if self.decode_frames && !reuse {
                     to_decode.extend_from_slice(&latents.data);
                 }
                 let [_, l, h, w] = region.shape[..] else {
@@ -765,7 +768,15 @@ impl<'m> BatchPlanner<'m> {
                 let n = to_decode.len() / (l * h * w);
                 decoder.set_input(self.gpu, LATENT, &HostTensor::new([n, l, h, w], to_decode)?)?;
                 decoder.run(self.gpu)?;
-                let images = decoder.output(IMAGE)?.download(self.gpu)?;
+                let mut images = decoder.output(IMAGE)?.download(self.gpu)?;
+                if let (true, Some(frames)) = (reuse, &idm_frames) {
+                    let [_, c, s, r] = images.shape[..] else {
+                        return Err(Error::shape("decode stage", format!("{:?}", images.shape)));
+                    };
+                    let mut all = images.data;
+                    all.extend_from_slice(&frames.data);
+                    images = HostTensor::new([all.len() / (c * s * r), c, s, r], all)?;
+                }
                 images.ensure_finite(|| "plan, decode stage: images".into())?;
                 laps.done("decode", decoder.memory().peak_bytes(), None);
                 Some(images)
@@ -941,6 +952,23 @@ impl IdmStage {
         starts: &[ToolPose],
         decoding: ActionDecoding,
     ) -> Result<HostTensor> {
+        Ok(self
+            .actions_and_frames(gpu, models, x0, clips, starts, decoding)?
+            .0)
+    }
+
+    /// [`IdmStage::actions`], and for a frame IDM the planned frames [B * HORIZON, 3, S, S] as
+    /// the VAE decoded them (before the rounding), so a plan's pictures need not decode them
+    /// again: the decoder computes an image the same way whatever its batch.
+    pub fn actions_and_frames(
+        &self,
+        gpu: &Gpu,
+        models: &Models,
+        x0: Option<&HostTensor>,
+        clips: &HostTensor,
+        starts: &[ToolPose],
+        decoding: ActionDecoding,
+    ) -> Result<(HostTensor, Option<HostTensor>)> {
         let [b, t, l, h, w] = super::five(&clips.shape)?;
         if b != self.clips || t != 1 + HORIZON {
             return Err(Error::shape(
@@ -954,7 +982,8 @@ impl IdmStage {
             ));
         }
         let Some(decoder) = &self.decoder else {
-            return idm_actions(gpu, &self.idm, &models.idm.config, clips, starts, decoding);
+            let actions = idm_actions(gpu, &self.idm, &models.idm.config, clips, starts, decoding)?;
+            return Ok((actions, None));
         };
         let x0 = x0.ok_or_else(|| {
             Error::Invalid("idm stage: an IDM that reads frames needs x0's image".into())
@@ -971,7 +1000,8 @@ impl IdmStage {
             &HostTensor::new([b * HORIZON, l, h, w], planned)?,
         )?;
         decoder.run(gpu)?;
-        let mut frames = decoder.output(IMAGE)?.download(gpu)?;
+        let decoded = decoder.output(IMAGE)?.download(gpu)?;
+        let mut frames = decoded.clone();
         round_to_image_levels(&mut frames.data);
         let [_, c, s, r] = frames.shape[..] else {
             return Err(Error::shape(
@@ -980,14 +1010,15 @@ impl IdmStage {
             ));
         };
         let image_clips = clips_from(x0, &frames.reshape([b, HORIZON, c, s, r])?)?;
-        idm_actions(
+        let actions = idm_actions(
             gpu,
             &self.idm,
             &models.idm.config,
             &image_clips,
             starts,
             decoding,
-        )
+        )?;
+        Ok((actions, Some(decoded)))
     }
 }
 
