@@ -687,3 +687,33 @@ fn conv2d_image_result_does_not_depend_on_its_batch() {
     let in_batch = run(&batch);
     assert_eq!(alone.data[..], in_batch.data[..alone.data.len()]);
 }
+
+/// `--no-winograd` / ARDUP_NO_WINOGRAD keeps the table's convs direct (one dispatch, nothing
+/// persistent), where lavapipe's table would otherwise take Winograd for this layer.
+#[test]
+fn no_winograd_keeps_convs_on_the_direct_kernel() {
+    use ardup_gpu::gpu::{AdapterClass, Gpu, GpuOptions};
+    use ardup_gpu::graph::Graph;
+    let build = |g: &Gpu| {
+        let mut gr = Graph::new();
+        let x = gr.input("x", TensorDesc::f32([1, 16, 16, 16]));
+        let w = HostTensor::random([32, 16, 3, 3], 3, 1.0);
+        let w = gr.constant("w", Tensor::upload(g, &w, DType::F32).unwrap());
+        let y = gr
+            .op("conv", Conv2d::new(1, Padding::Pad(1)), &[x, w])
+            .unwrap();
+        gr.output("y", y);
+        gr.compile(g).unwrap()
+    };
+    let off = Gpu::new(&GpuOptions {
+        no_winograd: true,
+        ..GpuOptions::from_env()
+    })
+    .expect("a wgpu adapter");
+    let exec = build(&off);
+    assert_eq!(exec.dispatch_count(), 1);
+    assert_eq!(exec.memory().persistent_bytes, 0);
+    if gpu().class == AdapterClass::Lavapipe && !gpu().no_winograd {
+        assert_eq!(build(gpu()).dispatch_count(), 3, "input, GEMM, output");
+    }
+}

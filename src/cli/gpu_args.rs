@@ -13,6 +13,10 @@ pub struct GpuArgs {
     /// Do not use subgroup operations even where the adapter supports them.
     #[arg(long, env = "ARDUP_NO_SUBGROUPS", value_parser = clap::builder::BoolishValueParser::new())]
     pub no_subgroups: bool,
+    /// Keep convs off the Winograd path (less memory: it keeps each conv's transformed weight,
+    /// 4x its f32 size, for as long as the models are loaded).
+    #[arg(long, env = "ARDUP_NO_WINOGRAD", value_parser = clap::builder::BoolishValueParser::new())]
+    pub no_winograd: bool,
 }
 
 impl GpuArgs {
@@ -21,6 +25,7 @@ impl GpuArgs {
             adapter: self.adapter.clone().filter(|s| !s.is_empty()),
             force_f32: self.force_f32,
             no_subgroups: self.no_subgroups,
+            no_winograd: self.no_winograd,
         }
     }
 

@@ -44,10 +44,14 @@ pub struct GpuOptions {
     pub force_f32: bool,
     /// Do not enable SUBGROUP even if present; kernels use their workgroup-memory fallbacks.
     pub no_subgroups: bool,
+    /// Keep convs off the Winograd path where the tile table would take it: it keeps each conv's
+    /// transformed weight (4x its f32 size) for the graph's life.
+    pub no_winograd: bool,
 }
 
 impl GpuOptions {
-    /// Options from the environment: ARDUP_ADAPTER, ARDUP_FORCE_F32, ARDUP_NO_SUBGROUPS.
+    /// Options from the environment: ARDUP_ADAPTER, ARDUP_FORCE_F32, ARDUP_NO_SUBGROUPS,
+    /// ARDUP_NO_WINOGRAD.
     pub fn from_env() -> Self {
         let flag = |k: &str| std::env::var(k).is_ok_and(|v| !v.is_empty() && v != "0");
         GpuOptions {
@@ -56,6 +60,7 @@ impl GpuOptions {
                 .filter(|s| !s.is_empty()),
             force_f32: flag("ARDUP_FORCE_F32"),
             no_subgroups: flag("ARDUP_NO_SUBGROUPS"),
+            no_winograd: flag("ARDUP_NO_WINOGRAD"),
         }
     }
 }
@@ -88,6 +93,8 @@ pub struct Gpu {
     pub(crate) pipelines: PipelineCache,
     pub(crate) pool: Mutex<BufferPool>,
     shader_checks: bool,
+    /// [`GpuOptions::no_winograd`].
+    pub no_winograd: bool,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -216,6 +223,7 @@ impl Gpu {
             pipelines: PipelineCache::from_env(),
             pool: Mutex::new(BufferPool::default()),
             shader_checks,
+            no_winograd: options.no_winograd,
         })
     }
 

@@ -373,7 +373,9 @@ fn choose_tile(gpu: &Gpu, forced: Option<ConvTile>, winograd: winograd::Fit) -> 
         && l.max_compute_workgroup_size_x >= WG_THREADS;
     match gpu.class {
         // Measured in `bench --kernel conv` against the same layer forced direct (README Speed).
-        AdapterClass::Lavapipe if winograd == winograd::Fit::Pays => ConvTile::Winograd,
+        AdapterClass::Lavapipe if winograd == winograd::Fit::Pays && !gpu.no_winograd => {
+            ConvTile::Winograd
+        }
         AdapterClass::Lavapipe if subgroups => ConvTile::Subgroup8,
         AdapterClass::Lavapipe => LAVAPIPE_REGISTER,
         _ if wg_fits => ConvTile::Workgroup,
