@@ -513,6 +513,20 @@ fn six_actions(actions: &[Action]) -> ardup_gpu::tensor::HostTensor {
     ardup_gpu::tensor::HostTensor::new([6, 7], flat).unwrap()
 }
 
+/// The text-only weights folder of `scratch(name)` with the frame-IDM fixture as its IDM (and
+/// the scratch guard that keeps the folder alive).
+fn frame_idm_weights(name: &str) -> (common::Scratch, PathBuf) {
+    let root = scratch(name);
+    let w = text_only_weights(&root);
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/idm_frames");
+    std::fs::copy(
+        fixture.join("weights.safetensors"),
+        w.join("idm.safetensors"),
+    )
+    .unwrap();
+    (root, w)
+}
+
 /// An IDM that reads frames (config `input` "frames") sees x0 as observed and each future
 /// latent as the VAE decodes it, rounded to 8-bit levels, in every planner: oracle-video's
 /// actions are the IDM's on exactly that clip, and the batch planner plans with it too.
@@ -526,14 +540,7 @@ fn a_frame_idm_reads_x0_and_the_decoded_future_frames() {
     use ardup_gpu::tensor::HostTensor;
 
     let g = common::gpu();
-    let root = scratch("frame-idm");
-    let w = text_only_weights(&root);
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/idm_frames");
-    std::fs::copy(
-        fixture.join("weights.safetensors"),
-        w.join("idm.safetensors"),
-    )
-    .unwrap();
+    let (_root, w) = frame_idm_weights("frame-idm");
     let (models, _) = models::load(g, &w, &DefaultConfigs::tiny()).unwrap();
     assert_eq!(models.idm.config.input, IdmInput::Frames);
     let s = models.image_size;
@@ -1099,14 +1106,7 @@ fn a_frame_idm_plan_reuses_its_decoded_frames_for_the_pictures() {
     use ardup_gpu::pipeline::batch::{decode_latents, BatchPlanner};
     use ardup_gpu::pipeline::models;
     let g = common::gpu();
-    let root = scratch("frame-idm-reuse");
-    let w = text_only_weights(&root);
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/idm_frames");
-    std::fs::copy(
-        fixture.join("weights.safetensors"),
-        w.join("idm.safetensors"),
-    )
-    .unwrap();
+    let (_root, w) = frame_idm_weights("frame-idm-reuse");
     let (m, _) = models::load(g, &w, &DefaultConfigs::tiny()).unwrap();
     let opts = PlanOptions {
         steps: 2,
