@@ -39,11 +39,14 @@ def decoded_white(vae, size: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def sample_regions(psi, vae, x0_u8: np.ndarray, text: torch.Tensor, steps: int, seed: int, tokens=None):
-    """psi's DDIM sample (eta 0, no guidance, as `plan` runs it) of o for each first frame and
-    sentence embedding -> (latents [N, C, h, w], decoded images [N, S, S, 3] in [0, 1]). The
-    starting noise comes from one generator seeded with `seed`: the same for the same N.
-    `tokens` (states [N, S, E], key mask [N, S]) for a psi with token conditioning."""
+def sample_regions(psi, vae, x0_u8: np.ndarray, text: torch.Tensor, steps: int, seed: int, tokens=None,
+                   guidance: float = 0.0):
+    """psi's DDIM sample (eta 0; no guidance by default, as `plan` runs it) of o for each first
+    frame and sentence embedding -> (latents [N, C, h, w], decoded images [N, S, S, 3] in [0, 1]).
+    The starting noise comes from one generator seeded with `seed`: the same for the same N.
+    `tokens` (states [N, S, E], key mask [N, S]) for a psi with token conditioning. `guidance` w
+    mixes in the text-dropped prediction as training drops it (sentence vector and token states
+    zeroed, key mask kept): eps = (1 + w) eps_text - w eps_dropped."""
     cfg = psi.cfg
     z0 = vae.encode(D.to_unit_range(x0_u8)).float()
     g = torch.Generator().manual_seed(seed)
@@ -52,8 +55,11 @@ def sample_regions(psi, vae, x0_u8: np.ndarray, text: torch.Tensor, steps: int, 
     if cfg.text_ctx_dim and tokens is None:
         raise ValueError(f"psi has text_ctx_dim {cfg.text_ctx_dim}: it needs the instructions' token states")
     states, mask = tokens if cfg.text_ctx_dim else (None, None)
+    dropped = (torch.zeros_like(text), None if states is None else torch.zeros_like(states))
     o_lat = ddim_sample(lambda x, t: psi(build_input(x, z0), t, text_emb=text, text_tokens=states, text_mask=mask),
-                        sched, cfg.objective, x_T, steps)
+                        sched, cfg.objective, x_T, steps, guidance=guidance,
+                        uncond_fn=lambda x, t: psi(build_input(x, z0), t, text_emb=dropped[0],
+                                                   text_tokens=dropped[1], text_mask=mask))
     return o_lat[:, 0], decode(vae, o_lat[:, 0])
 
 

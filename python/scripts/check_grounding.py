@@ -98,6 +98,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--thresh", type=float, default=0.1)
     ap.add_argument("--png", type=Path, default=None)
+    ap.add_argument("--guidance", type=float, default=0.0,
+                    help="classifier-free guidance w on the text (0: none, as plan runs psi today)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     try:
@@ -115,8 +117,8 @@ def main() -> int:
         emb_t = text_embeddings([task.instructions[i] for i in ti]).float()
         emb_a = text_embeddings([alt.instructions[j] for j in ai]).float()
         tok_t, tok_a = instruction_tokens([task.instructions[i] for i in ti]), instruction_tokens([alt.instructions[j] for j in ai])
-        lat_t, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed, tok_t)
-        lat_a, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed, tok_a)
+        lat_t, o_t = sample_regions(psi, vae, x0, emb_t, args.steps, args.seed, tok_t, args.guidance)
+        lat_a, o_a = sample_regions(psi, vae, x0, emb_a, args.steps, args.seed, tok_a, args.guidance)
         z_t = vae.encode(D.to_unit_range(D.active_images(x0, task.gt_masks[ti]))).float()
         z_a = vae.encode(D.to_unit_range(D.active_images(x0, alt.gt_masks[ai]))).float()
     fl = latent_follows(lat_t, lat_a, z_t, z_a)
@@ -127,7 +129,7 @@ def main() -> int:
     kinds = np.array([alt.meta[j].get("probe", "?") for j in ai])
     # The ceiling this mask extraction allows: the true o through the VAE, read back the same way.
     ceiling = iou(region_mask(roundtrip(vae, D.active_images(x0, mask_t)), white, args.thresh), mask_t)
-    out = {"psi": args.psi.name, "steps": args.steps, "seed": args.seed,
+    out = {"psi": args.psi.name, "steps": args.steps, "seed": args.seed, "guidance": args.guidance,
            "vae_roundtrip_ceiling_iou_mean": float(ceiling.mean()),
            "all": scores(pred_t, pred_a, mask_t, mask_a, emb_t, emb_a, fl)}
     for k in sorted(set(kinds)):
