@@ -340,17 +340,21 @@ fn vec4_kernel_epilogue_and_batches() {
     check_with(vec8, Matmul::default(), &[2, 1], &[1, 2], 9, 8, 4);
 }
 
-const SG_TABLE: Tiles = Tiles::Subgroup8 { sg_x: 4, sg_y: 2 };
+const SG_TABLE: Tiles = Tiles::Subgroup8 {
+    sg_x: 4,
+    sg_y: 2,
+    rows: 64,
+};
 
-/// The subgroup kernel as the lavapipe table has it, and with one subgroup per workgroup (more
-/// workgroups, each block edge inside the matrix).
+/// The subgroup kernels (64- and 32-row blocks) as the lavapipe table has them, and with one
+/// subgroup per workgroup (more workgroups, each block edge inside the matrix).
 fn subgroup(op: Matmul) -> Vec<(String, Matmul)> {
+    let sg = |sg_x, sg_y, rows| Tiles::Subgroup8 { sg_x, sg_y, rows };
     vec![
-        ("sg 4x2".into(), op.with_tiles(SG_TABLE)),
-        (
-            "sg 1x1".into(),
-            op.with_tiles(Tiles::Subgroup8 { sg_x: 1, sg_y: 1 }),
-        ),
+        ("sg 4x2 r64".into(), op.with_tiles(SG_TABLE)),
+        ("sg 4x2 r32".into(), op.with_tiles(sg(4, 2, 32))),
+        ("sg 1x1 r64".into(), op.with_tiles(sg(1, 1, 64))),
+        ("sg 1x1 r32".into(), op.with_tiles(sg(1, 1, 32))),
     ]
 }
 
@@ -361,8 +365,15 @@ fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
 #[test]
 fn subgroup_kernel_edges_and_transposes() {
     // Whole blocks, ragged row and column blocks (M, N not multiples of 32 / 64, N % 8 == 4),
-    // single rows, and K one quad deep.
-    let sizes = [(64, 128, 8), (61, 36, 20), (1, 4, 4), (33, 68, 12)];
+    // single rows, K one quad deep, and a second 64-row block that ends inside its fifth group
+    // of eight stored rows (97 = 64 + 33).
+    let sizes = [
+        (64, 128, 8),
+        (61, 36, 20),
+        (1, 4, 4),
+        (33, 68, 12),
+        (97, 20, 8),
+    ];
     for (m, n, k) in sizes {
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
             check_with(subgroup, transposed(ta, tb), &[], &[], m, n, k);
@@ -400,7 +411,13 @@ fn table_subgroup_tiles_shrink_to_small_outputs() {
     };
     let g = common::gpu();
     let table = g.class == ardup_gpu::gpu::AdapterClass::Lavapipe && has_8_lane_subgroups(g);
-    for (m, n, k, subgroups) in [(16, 192, 64, 3), (64, 192, 64, 6), (12, 20, 8, 1)] {
+    // (M, N, K, subgroups, entry): 64 tokens fill one 64-row block, so three subgroups.
+    let cases = [
+        (16, 192, 64, 3, "mm_sg8"),
+        (64, 192, 64, 3, "mm_sg8_r64"),
+        (12, 20, 8, 1, "mm_sg8"),
+    ];
+    for (m, n, k, subgroups, entry) in cases {
         let descs = [
             TensorDesc::f32([6, k, m]),
             TensorDesc::f32([k, n]),
@@ -411,7 +428,7 @@ fn table_subgroup_tiles_shrink_to_small_outputs() {
         let d = &plan.dispatches[0];
         if table && m % 4 == 0 {
             let wg = d.constants.iter().find(|(c, _)| c == "WG").map(|c| c.1);
-            assert_eq!(d.entry, "mm_sg8", "M={m} N={n}");
+            assert_eq!(d.entry, entry, "M={m} N={n}");
             assert_eq!(
                 wg,
                 Some(8.0 * subgroups as f64),
@@ -426,19 +443,25 @@ fn table_subgroup_tiles_shrink_to_small_outputs() {
 fn subgroup_kernel_only_with_8_lane_subgroups_and_aligned_quads() {
     let sg = Matmul::default().with_tiles(SG_TABLE);
     let g = common::gpu();
-    let aligned = if has_8_lane_subgroups(g) {
-        "mm_sg8"
-    } else {
-        "mm_v8"
-    };
-    assert_eq!(planned_entry(sg, &[16, 8], &[8, 16]), aligned);
-    assert_eq!(planned_entry(Matmul::default(), &[16, 8], &[8, 16]), {
+    let subgroups = has_8_lane_subgroups(g);
+    let aligned = |entry| if subgroups { entry } else { "mm_v8" };
+    assert_eq!(planned_entry(sg, &[16, 8], &[8, 16]), aligned("mm_sg8_r64"));
+    // The table's own pick: 32-row blocks for 16 rows, 64-row blocks for 128.
+    let table = |m| {
         if g.class == ardup_gpu::gpu::AdapterClass::Lavapipe {
-            aligned
+            aligned(if m > 32 { "mm_sg8_r64" } else { "mm_sg8" })
         } else {
             "mm_tiled"
         }
-    });
+    };
+    assert_eq!(
+        planned_entry(Matmul::default(), &[16, 8], &[8, 16]),
+        table(16)
+    );
+    assert_eq!(
+        planned_entry(Matmul::default(), &[128, 8], &[8, 16]),
+        table(128)
+    );
     // No aligned vec4 path: mm_v8's guarded fallback.
     assert_eq!(planned_entry(sg, &[16, 6], &[6, 16]), "mm_reg");
     assert_eq!(planned_entry(sg, &[16, 8], &[8, 18]), "mm_reg");

@@ -47,6 +47,7 @@ uniform_struct! {
 /// a, b, bias (a again without one; HAS_BIAS = false never reads it), c.
 const BINDINGS: &[BindingKind] = &[ReadOnly, ReadOnly, ReadOnly, ReadWrite];
 const MM_SG8: Kernel<Params> = Kernel::new(SUBGROUP_SHADER, "mm_sg8", BINDINGS);
+const MM_SG8_R64: Kernel<Params> = Kernel::new(SUBGROUP_SHADER, "mm_sg8_r64", BINDINGS);
 const MM_V8: Kernel<Params> = Kernel::new(SHADER, "mm_v8", BINDINGS);
 const MM_V8_SCALAR: Kernel<Params> = Kernel::new(SHADER, "mm_v8_scalar", BINDINGS);
 const MM_REG: Kernel<Params> = Kernel::new(SHADER, "mm_reg", BINDINGS);
@@ -54,6 +55,7 @@ const MM_TILED: Kernel<Params> = Kernel::new(SHADER, "mm_tiled", BINDINGS);
 
 pub const KERNELS: &[KernelContract] = &[
     MM_SG8.contract(),
+    MM_SG8_R64.contract(),
     MM_V8.contract(),
     MM_V8_SCALAR.contract(),
     MM_REG.contract(),
@@ -64,11 +66,12 @@ pub const KERNELS: &[KernelContract] = &[
 /// shaders/matmul.wgsl, `mm_sg8` in shaders/matmul_sg.wgsl).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tiles {
-    /// Subgroups of exactly 8 lanes each compute a 32x64 block, a's rows loaded once per subgroup
-    /// and broadcast to the lanes; `sg_x` x `sg_y` subgroups per workgroup. Needs the same vec4
+    /// Subgroups of exactly 8 lanes each compute a `rows` x 64 block (`rows` 32: `mm_sg8`, 64:
+    /// `mm_sg8_r64`, the same arithmetic per element), a's rows loaded once per subgroup and
+    /// broadcast to the lanes; `sg_x` x `sg_y` subgroups per workgroup. Needs the same vec4
     /// alignment as `Vec8`; without 8-lane subgroups (or with `ARDUP_NO_SUBGROUPS=1`) it runs
     /// `Vec8 { wg: 64, wg_x: 8 }`, and on shapes without the vec4 path that kernel's fallback.
-    Subgroup8 { sg_x: u32, sg_y: u32 },
+    Subgroup8 { sg_x: u32, sg_y: u32, rows: u32 },
     /// No workgroup memory, a fixed 8x8 block per invocation with every operand read as vec4;
     /// `wg` invocations per workgroup, `wg_x` of them across column blocks. Needs K and both
     /// operands' contiguous axes to be multiples of 4; other shapes run `Register` with the same
@@ -98,7 +101,11 @@ impl Tiles {
     /// GPUs want shared tiles.
     pub fn for_class(class: AdapterClass) -> Tiles {
         match class {
-            AdapterClass::Lavapipe => Tiles::Subgroup8 { sg_x: 4, sg_y: 2 },
+            AdapterClass::Lavapipe => Tiles::Subgroup8 {
+                sg_x: 4,
+                sg_y: 2,
+                rows: 64,
+            },
             _ => Tiles::Workgroup,
         }
     }
@@ -138,10 +145,11 @@ impl Tiles {
                 let (wg, wg_x) = fit_workgroup(wg, wg_x, invocations);
                 Tiles::Vec8 { wg, wg_x }
             }
-            Tiles::Subgroup8 { sg_x, sg_y } => {
+            Tiles::Subgroup8 { sg_x, sg_y, rows } => {
                 let (sg_x, sg_y) = (sg_x.max(1), sg_y.max(1));
+                let rows = if rows > 32 { 64 } else { 32 };
                 if has_8_lane_subgroups(gpu) && SUBGROUP_LANES * sg_x * sg_y <= invocations {
-                    Tiles::Subgroup8 { sg_x, sg_y }
+                    Tiles::Subgroup8 { sg_x, sg_y, rows }
                 } else {
                     Tiles::VEC8_DEFAULT.fit(gpu)
                 }
@@ -153,7 +161,7 @@ impl Tiles {
     fn workgroup_size(self) -> Option<u32> {
         match self {
             Tiles::Register { wg, .. } | Tiles::Vec8 { wg, .. } => Some(wg),
-            Tiles::Subgroup8 { sg_x, sg_y } => Some(SUBGROUP_LANES * sg_x * sg_y),
+            Tiles::Subgroup8 { sg_x, sg_y, .. } => Some(SUBGROUP_LANES * sg_x * sg_y),
             Tiles::Workgroup => None,
         }
     }
@@ -175,13 +183,19 @@ impl Tiles {
 
     /// No more subgroups per workgroup than an m x n output needs: on a small matrix the others
     /// would only compute clamped copies of its last rows and columns (the phi UNet's qkv of 16
-    /// tokens x 192 channels: 3 of `for_class`'s 8 subgroups, 2.5x faster on lavapipe).
+    /// tokens x 192 channels: 3 of `for_class`'s 8 subgroups, 2.5x faster on lavapipe). The
+    /// 64-row block only where it computes few more rows than 32-row blocks would
+    /// ([`subgroup_rows`]).
     fn within(self, m: usize, n: usize) -> Tiles {
         match self {
-            Tiles::Subgroup8 { sg_x, sg_y } => Tiles::Subgroup8 {
-                sg_x: sg_x.min(n.div_ceil(64).max(1) as u32),
-                sg_y: sg_y.min(m.div_ceil(32).max(1) as u32),
-            },
+            Tiles::Subgroup8 { sg_x, sg_y, rows } => {
+                let rows = rows.min(subgroup_rows(m) as u32);
+                Tiles::Subgroup8 {
+                    sg_x: sg_x.min(n.div_ceil(64).max(1) as u32),
+                    sg_y: sg_y.min(m.div_ceil(rows as usize).max(1) as u32),
+                    rows,
+                }
+            }
             _ => self,
         }
     }
@@ -193,7 +207,7 @@ impl Tiles {
                 (((wg / wg_x) * rq * 4) as usize, (wg_x * cq * 4) as usize)
             }
             Tiles::Vec8 { wg, wg_x } => (((wg / wg_x) * 8) as usize, (wg_x * 8) as usize),
-            Tiles::Subgroup8 { sg_x, sg_y } => ((sg_y * 32) as usize, (sg_x * 64) as usize),
+            Tiles::Subgroup8 { sg_x, sg_y, rows } => ((sg_y * rows) as usize, (sg_x * 64) as usize),
             Tiles::Workgroup => (TILED_EDGE, TILED_EDGE),
         }
     }
@@ -204,6 +218,17 @@ pub(crate) fn has_8_lane_subgroups(gpu: &Gpu) -> bool {
     gpu.supports_subgroups()
         && gpu.info.subgroup_min_size == SUBGROUP_LANES
         && gpu.info.subgroup_max_size == SUBGROUP_LANES
+}
+
+/// Rows of the subgroup kernel's block for an m-row matrix: 64 (1.36-1.4x the 32-row block's
+/// rate on lavapipe) unless that computes over a third more rows than 32-row blocks would (m <=
+/// 32, or just over a multiple of 64 such as 96).
+pub(crate) fn subgroup_rows(m: usize) -> usize {
+    if 3 * m.div_ceil(64) * 64 <= 4 * m.div_ceil(32) * 32 {
+        64
+    } else {
+        32
+    }
 }
 
 /// Workgroup size within the device's invocation limit, a multiple of the column count.
@@ -421,6 +446,7 @@ impl Op for Matmul {
         let params = self.params(&g, tiles);
         let workgroups = params.tiles_n as u64 * params.tiles_m as u64 * params.batch as u64;
         let kernel = match tiles {
+            Tiles::Subgroup8 { rows: 64, .. } => MM_SG8_R64,
             Tiles::Subgroup8 { .. } => MM_SG8,
             Tiles::Vec8 { .. } if g.n % 4 == 0 => MM_V8,
             Tiles::Vec8 { .. } => MM_V8_SCALAR,

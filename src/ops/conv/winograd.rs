@@ -23,7 +23,7 @@ use crate::error::Result;
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::Gpu;
 use crate::ops::contract::{uniform_struct, Kernel, KernelContract};
-use crate::ops::matmul::Matmul;
+use crate::ops::matmul::{subgroup_rows, Matmul};
 use crate::ops::{grid, Bind, Dispatch, KernelPlan, Op, Slot};
 use crate::tensor::{HostTensor, TensorDesc};
 
@@ -238,11 +238,14 @@ pub(super) fn plan(
 }
 
 /// Whether the GEMMs run as V^T U^T, tiles x Cout (TILES_AS_ROWS in the shader), rather than
-/// U V, Cout x tiles: whichever leaves fewer cells of the lavapipe matmul kernel's 32-row x
-/// 64-column blocks empty for `ld` tiles. V^T U^T needs Cout a multiple of 4 (the kernel's vec4
-/// loads of U).
+/// U V, Cout x tiles: whichever leaves fewer cells of the lavapipe matmul kernel's blocks (32 or
+/// 64 rows, as `subgroup_rows` picks, x 64 columns) empty for `ld` tiles. V^T U^T needs Cout a
+/// multiple of 4 (the kernel's vec4 loads of U).
 fn tiles_as_rows(cout: usize, ld: usize) -> bool {
-    let cells = |rows: usize, cols: usize| rows.div_ceil(32) * 32 * cols.div_ceil(64) * 64;
+    let cells = |rows: usize, cols: usize| {
+        let block = subgroup_rows(rows);
+        rows.div_ceil(block) * block * cols.div_ceil(64) * 64
+    };
     cout.is_multiple_of(4) && cells(ld, cout) < cells(cout, ld)
 }
 
