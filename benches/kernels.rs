@@ -1,4 +1,4 @@
-//! Criterion view of the same cases `ardup-gpu bench` runs (src/bench.rs registry), so a kernel
+//! Criterion view of the same cases `ardup-gpu bench` runs (src/bench registry), so a kernel
 //! change can be compared across commits with criterion's statistics.
 
 use ardup_gpu::bench;

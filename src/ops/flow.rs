@@ -543,34 +543,3 @@ fn parabola(cm: f32, c0: f32, cp: f32) -> f32 {
     }
     (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
 }
-
-/// Benchmarks: tracking a 60x60 grid through 7-frame clips at 64 and 256 px.
-pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
-    use crate::bench::{BenchCase, Prepared};
-    use crate::graph::Graph;
-    let case = |size: usize| BenchCase {
-        kernel: "patch_track",
-        shape: format!("7x3x{size}x{size}, 3600 points, f32"),
-        prepare: Box::new(move |gpu| {
-            let op = PatchTrack::new(7, 3, size, size);
-            let mut g = Graph::new();
-            let frames = g.input("frames", TensorDesc::f32([7, 3, size, size]));
-            let points = g.input("points", TensorDesc::f32([3600, 2]));
-            let pyr = g.op("pyramid", Pyramid { levels: op.levels }, &[frames])?;
-            let outs = g.op_multi("track", op, &[pyr, points])?;
-            g.output("tracks", outs[0]);
-            g.output("vis", outs[1]);
-            let exec = g.compile(gpu)?;
-            let ins = [TensorDesc::f32([op.layout().1]), TensorDesc::f32([3600, 2])];
-            let outs = op.infer(&ins)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&ins, &outs),
-            })
-        }),
-        baseline: None,
-        baseline_name: None,
-    };
-    vec![case(64), case(256)]
-}

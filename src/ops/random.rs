@@ -398,35 +398,3 @@ impl Op for RandomBits {
         Ok(vec![HostTensor::new(self.shape.clone(), data)?])
     }
 }
-
-/// Benchmark cases of this family (see `crate::bench`).
-pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
-    use crate::bench::{BenchCase, Prepared};
-    use crate::graph::Graph;
-    let case = |shape: Vec<usize>, dtype: DType| BenchCase {
-        kernel: "random_normal",
-        shape: format!("{shape:?} {}", dtype.name()),
-        prepare: Box::new(move |gpu| {
-            let op = RandomNormal::new(shape.clone(), dtype, 42, 7);
-            let out = op.infer(&[])?;
-            let cost = op.cost(&[], &out);
-            let mut g = Graph::new();
-            let y = g.op("noise", op, &[])?;
-            g.output("noise", y);
-            let exec = g.compile(gpu)?;
-            let dispatches = exec.dispatch_count();
-            Ok(Prepared {
-                exec,
-                cost,
-                dispatches,
-            })
-        }),
-        baseline: None,
-        baseline_name: None,
-    };
-    vec![
-        case(vec![6, 4, 32, 32], DType::F32),
-        case(vec![1 << 24], DType::F32),
-        case(vec![1 << 24], DType::F16),
-    ]
-}

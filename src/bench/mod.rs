@@ -1,6 +1,6 @@
 //! Kernel microbenchmarks shared by `ardup-gpu bench` and the criterion benches: each op family
-//! registers cases (a graph to run and its work), and a case may carry a CPU baseline measured
-//! in the same run.
+//! registers cases (a graph to run and its work) in its own file here, built on the ops' public
+//! API, and a case may carry a CPU baseline measured in the same run.
 
 use std::time::Instant;
 
@@ -8,6 +8,15 @@ use crate::error::Result;
 use crate::gpu::{Gpu, ProfileReport};
 use crate::graph::Executable;
 use crate::ops::Cost;
+
+mod attention;
+mod ccl;
+mod elementwise;
+mod flow;
+mod norm;
+mod random;
+mod sampler;
+mod tensor;
 
 /// A compiled benchmark graph and the work one run of it does.
 pub struct Prepared {
@@ -52,19 +61,20 @@ pub struct BenchResult {
     pub ratio: Option<f64>,
 }
 
-/// Every registered case. Families add theirs here.
+/// Every registered case. Families add theirs here (matmul and conv still keep theirs in their op
+/// files).
 pub fn cases() -> Vec<BenchCase> {
     let mut all = Vec::new();
     all.extend(crate::ops::matmul::bench_cases());
     all.extend(crate::ops::conv::bench_cases());
-    all.extend(crate::ops::norm::bench_cases());
-    all.extend(crate::ops::attention::bench_cases());
-    all.extend(crate::ops::elementwise::bench_cases());
-    all.extend(crate::ops::tensor::bench_cases());
-    all.extend(crate::ops::random::bench_cases());
-    all.extend(crate::ops::sampler::bench_cases());
-    all.extend(crate::ops::flow::bench_cases());
-    all.extend(crate::ops::ccl::bench_cases());
+    all.extend(norm::cases());
+    all.extend(attention::cases());
+    all.extend(elementwise::cases());
+    all.extend(tensor::cases());
+    all.extend(random::cases());
+    all.extend(sampler::cases());
+    all.extend(flow::cases());
+    all.extend(ccl::cases());
     all.extend(crate::models::unet::bench_cases());
     all
 }
