@@ -10,13 +10,17 @@ use crate::graph::Executable;
 use crate::ops::Cost;
 
 mod attention;
+mod baseline;
 mod ccl;
+mod conv;
 mod elementwise;
 mod flow;
+mod matmul;
 mod norm;
 mod random;
 mod sampler;
 mod tensor;
+mod unet;
 
 /// A compiled benchmark graph and the work one run of it does.
 pub struct Prepared {
@@ -61,12 +65,11 @@ pub struct BenchResult {
     pub ratio: Option<f64>,
 }
 
-/// Every registered case. Families add theirs here (matmul and conv still keep theirs in their op
-/// files).
+/// Every registered case. Families add theirs here.
 pub fn cases() -> Vec<BenchCase> {
     let mut all = Vec::new();
-    all.extend(crate::ops::matmul::bench_cases());
-    all.extend(crate::ops::conv::bench_cases());
+    all.extend(matmul::cases());
+    all.extend(conv::cases());
     all.extend(norm::cases());
     all.extend(attention::cases());
     all.extend(elementwise::cases());
@@ -75,7 +78,7 @@ pub fn cases() -> Vec<BenchCase> {
     all.extend(sampler::cases());
     all.extend(flow::cases());
     all.extend(ccl::cases());
-    all.extend(crate::models::unet::bench_cases());
+    all.extend(unet::cases());
     all
 }
 

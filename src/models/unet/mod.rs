@@ -13,11 +13,8 @@
 //! embedding uses `t_scale * t`, so a sampler can pass ones and put the step in the node
 //! params), `text_emb` [B, text_emb_dim], and a [`TextContext`] from [`UNet::text_context`].
 
-mod bench;
 mod config;
 mod layers;
-
-pub use bench::bench_cases;
 
 pub use config::UNetConfig;
 

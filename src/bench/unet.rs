@@ -2,9 +2,9 @@
 //! 6 frames of 16x16 latents) and AVDC's Bridge UNet (models.md 2.2: 160 channels, mult
 //! (1, 2, 4), 3 res blocks, attention at ds 4, 6 frames of 48x64 pixels), one evaluation each.
 
-use super::{UNet, UNetConfig, UNetInputs};
-use crate::bench::{BenchCase, Prepared};
+use super::{BenchCase, Prepared};
 use crate::graph::Graph;
+use crate::models::unet::{UNet, UNetConfig, UNetInputs};
 use crate::ops::Cost;
 use crate::tensor::{DType, TensorDesc};
 
@@ -83,7 +83,7 @@ fn case(kernel: &'static str, cfg: UNetConfig, h: usize, w: usize) -> BenchCase 
     }
 }
 
-pub fn bench_cases() -> Vec<BenchCase> {
+pub fn cases() -> Vec<BenchCase> {
     let phi = UNetConfig {
         text_emb_dim: 384,
         ..UNetConfig::default()
