@@ -14,6 +14,7 @@ pub mod graph;
 pub mod interrupt;
 pub mod labels;
 pub mod models;
+pub(crate) mod nn;
 pub mod ops;
 pub mod pipeline;
 pub mod shard;

@@ -17,21 +17,19 @@
 //! what that is ([`IdmTarget`]): the action itself, or the tool pose at the pair's second frame,
 //! from which [`IdmConfig::actions_from_outputs`] forms the actions.
 //!
-//! GPU layout choices: 3x3 conv weights are packed at load ([`pack_conv_weight`]); the head is a
-//! 1x1 conv over the `[B, C*h*w, 1, 1]` view of the features, which is exactly the C-major
+//! GPU layout choices: 3x3 conv weights are packed at load ([`crate::ops::conv::pack_conv_weight`]);
+//! the head is a 1x1 conv over the `[B, C*h*w, 1, 1]` view of the features, which is exactly the C-major
 //! flatten followed by `Linear` (its `[out, in]` weight is the `[out, in, 1, 1]` conv weight).
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::models::weights::{WeightFile, WeightSpec};
-use crate::ops::conv::{pack_conv_weight, Conv2d, Padding, WeightLayout};
+use crate::nn::{Conv2d, ConvCfg, Ctx, Fused, GroupNorm, Linear, Loader, Source};
 use crate::ops::elementwise::{Binary, BinaryKind};
 use crate::ops::keypoints::SpatialSoftArgmax;
-use crate::ops::norm::GroupNorm;
 use crate::ops::tensor::Concat;
 use crate::sim::oracle::PHASES;
 use crate::sim::primitive::PickPlace;
@@ -405,6 +403,8 @@ impl IdmConfig {
         }
     }
 
+    /// The keys and shapes [`LatentIdm::load`] reads (for files made from a config, such as
+    /// random initialisations; loading reports any key this and the layers disagree on).
     pub fn spec(&self) -> WeightSpec {
         let mut spec = WeightSpec::new();
         let ch = &self.channels;
@@ -446,12 +446,94 @@ impl IdmConfig {
     }
 }
 
+/// The conv layout the IDM's kernels read: 3x3 packed for vec4 output-channel loads, 1x1 as
+/// PyTorch stores it.
+fn conv_cfg(k: usize, stride: usize) -> ConvCfg {
+    if k == 1 {
+        ConvCfg::torch(stride)
+    } else {
+        ConvCfg::packed(stride)
+    }
+}
+
+fn conv(l: &Loader, prefix: &str, cin: usize, cout: usize, k: usize) -> Result<Conv2d> {
+    Conv2d::load(l, prefix, cin, cout, k, conv_cfg(k, 1))
+}
+
+/// `stages.s.blocks.j`: GN+SiLU, conv, GN+SiLU, conv, + skip (a 1x1 conv when the width
+/// changes).
+struct ResBlock {
+    norm1: GroupNorm,
+    conv1: Conv2d,
+    norm2: GroupNorm,
+    conv2: Conv2d,
+    skip: Option<Conv2d>,
+}
+
+impl ResBlock {
+    fn load(l: &Loader, p: &str, cin: usize, c: usize, cfg: &IdmConfig) -> Result<Self> {
+        let norm = |key: &str, c| GroupNorm::load(l, key, cfg.norm_groups, c, cfg.norm_eps);
+        Ok(ResBlock {
+            norm1: norm(&format!("{p}.norm1"), cin)?,
+            conv1: conv(l, &format!("{p}.conv1"), cin, c, 3)?,
+            norm2: norm(&format!("{p}.norm2"), c)?,
+            conv2: conv(l, &format!("{p}.conv2"), c, c, 3)?,
+            skip: if cin != c {
+                Some(conv(l, &format!("{p}.skip"), cin, c, 1)?)
+            } else {
+                None
+            },
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: ValueId) -> Result<ValueId> {
+        let h = self.norm1.forward(ctx, x, true)?;
+        let h = self.conv1.forward(ctx, h)?;
+        let h = self.norm2.forward(ctx, h, true)?;
+        let skip = match &self.skip {
+            Some(s) => s.forward(ctx, x)?,
+            None => x,
+        };
+        let fused = Fused {
+            residual: Some(skip),
+            ..Fused::default()
+        };
+        self.conv2.forward_fused(ctx, h, fused)
+    }
+}
+
+/// `stages.s`: residual blocks, then `down` (3x3 stride 2) except after the last stage.
+struct Stage {
+    blocks: Vec<ResBlock>,
+    down: Option<Conv2d>,
+}
+
+/// `kp_norm` (GN + SiLU), `kp_conv` (1x1 to K maps), spatial soft-argmax: [B, 2K].
+struct Keypoints {
+    norm: GroupNorm,
+    conv: Conv2d,
+}
+
+impl Keypoints {
+    fn forward(&self, ctx: &mut Ctx, x: ValueId) -> Result<ValueId> {
+        let h = self.norm.forward(ctx, x, true)?;
+        let maps = self.conv.forward(ctx, h)?;
+        ctx.g.op("kp_soft_argmax", SpatialSoftArgmax, &[maps])
+    }
+}
+
 /// The IDM with its weights on the GPU.
 pub struct LatentIdm {
     pub config: IdmConfig,
     /// Storage dtype of weights and activations.
     pub dtype: DType,
-    params: HashMap<String, Tensor>,
+    stem: Conv2d,
+    stages: Vec<Stage>,
+    keypoints: Option<Keypoints>,
+    norm_out: GroupNorm,
+    head: Linear,
+    action_std: Tensor,
+    action_mean: Tensor,
 }
 
 impl std::fmt::Debug for LatentIdm {
@@ -470,32 +552,59 @@ impl LatentIdm {
         Self::load(gpu, &WeightFile::open(path)?, dtype)
     }
 
-    /// Checks every key, packs conv weights for the kernels and uploads in `dtype`.
+    /// Checks every key (one error lists all missing, misshapen and unused ones), packs conv
+    /// weights for the kernels and uploads in `dtype`.
     pub fn load(gpu: &Gpu, w: &WeightFile, dtype: DType) -> Result<Self> {
         let config = IdmConfig::from_weights(w)?;
-        let spec = config.spec();
-        w.check(&spec)?;
-        let mut params = HashMap::new();
-        for key in spec.keys() {
-            let host = w.tensor(key)?;
-            let host = match host.shape.as_slice() {
-                [_, _, 3, 3] => pack_conv_weight(&host)?,
-                [o, i] => host.clone().reshape([*o, *i, 1, 1])?,
-                _ => host,
+        let l = Loader::new(gpu, dtype, Source::File(w));
+        let c = &config;
+        let ch = &c.channels;
+        let norm = |key: &str, n| GroupNorm::load(&l, key, c.norm_groups, n, c.norm_eps);
+        let stem = conv(&l, "stem", c.frames_in() * c.latent_channels, ch[0], 3)?;
+        let mut stages = Vec::with_capacity(ch.len());
+        for (s, &width) in ch.iter().enumerate() {
+            let blocks = (0..c.blocks_per_stage)
+                .map(|j| {
+                    let p = format!("stages.{s}.blocks.{j}");
+                    ResBlock::load(&l, &p, c.block_in(s, j), width, c)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let down = if s + 1 < ch.len() {
+                let key = format!("stages.{s}.down");
+                Some(Conv2d::load(&l, &key, width, width, 3, conv_cfg(3, 2))?)
+            } else {
+                None
             };
-            params.insert(key.to_string(), w.upload_host(gpu, key, &host, dtype)?);
+            stages.push(Stage { blocks, down });
         }
-        let stats = |v: &[f32]| HostTensor::new([v.len()], v.to_vec());
-        for (name, v) in [
-            ("action_std", &config.action_std),
-            ("action_mean", &config.action_mean),
-        ] {
-            params.insert(name.into(), w.upload_host(gpu, name, &stats(v)?, dtype)?);
-        }
+        let keypoints = if c.keypoints > 0 {
+            Some(Keypoints {
+                norm: norm("kp_norm", ch[0])?,
+                conv: conv(&l, "kp_conv", ch[0], c.keypoints, 1)?,
+            })
+        } else {
+            None
+        };
+        let last = ch[ch.len() - 1];
+        let [h, w_] = c.out_size();
+        let head_in = last * h * w_ + 2 * c.keypoints;
+        let norm_out = norm("norm_out", last)?;
+        let head = Linear::load_with(&l, "head", head_in, c.action_dim, conv_cfg(1, 1), None)?;
+        let stats =
+            |name: &str, v: &[f32]| l.upload(name, &HostTensor::new([v.len()], v.to_vec())?);
+        let action_std = stats("action_std", &c.action_std)?;
+        let action_mean = stats("action_mean", &c.action_mean)?;
+        l.finish(ARCH)?;
         Ok(LatentIdm {
             config,
             dtype,
-            params,
+            stem,
+            stages,
+            keypoints,
+            norm_out,
+            head,
+            action_std,
+            action_mean,
         })
     }
 
@@ -505,42 +614,47 @@ impl LatentIdm {
     pub fn build(&self, batch: usize) -> Result<Graph> {
         let c = &self.config;
         let [h, w] = c.latent_size;
-        let mut b = Builder {
-            g: Graph::new(),
-            model: self,
-        };
+        let mut g = Graph::new();
         let f = c.frames_in();
-        let z = b.g.input(
+        let z = g.input(
             "z_pair",
             TensorDesc::new([batch, f, c.latent_channels, h, w], self.dtype),
         );
-        let x = b.g.reshape(z, [batch, f * c.latent_channels, h, w])?;
-        let mut x = b.conv("stem", x, 1, None)?;
+        let x = g.reshape(z, [batch, f * c.latent_channels, h, w])?;
+        let ctx = &mut Ctx::new(&mut g, None, self.dtype);
+        let mut x = self.stem.forward(ctx, x)?;
         let mut keypoints = None;
-        for s in 0..c.channels.len() {
-            x = b.stage_blocks(s, x)?;
-            if s == 0 && c.keypoints > 0 {
-                keypoints = Some(b.keypoints(x)?);
+        for (s, stage) in self.stages.iter().enumerate() {
+            for block in &stage.blocks {
+                x = block.forward(ctx, x)?;
             }
-            x = b.stage_down(s, x)?;
+            if let (0, Some(kp)) = (s, &self.keypoints) {
+                keypoints = Some(kp.forward(ctx, x)?);
+            }
+            if let Some(down) = &stage.down {
+                x = down.forward(ctx, x)?;
+            }
         }
-        let x = b.group_norm("norm_out", x)?;
-        let feat = b.g.desc(x).numel() / batch;
-        let mut flat = b.g.reshape(x, [batch, feat, 1, 1])?;
+        let x = self.norm_out.forward(ctx, x, true)?;
+        let feat = ctx.g.desc(x).numel() / batch;
+        let mut flat = ctx.g.reshape(x, [batch, feat, 1, 1])?;
         if let Some(kp) = keypoints {
-            let kp = b.g.reshape(kp, [batch, 2 * c.keypoints, 1, 1])?;
-            flat = b.g.op("head.concat", Concat { axis: 1 }, &[flat, kp])?;
+            let kp = ctx.g.reshape(kp, [batch, 2 * c.keypoints, 1, 1])?;
+            flat = ctx.g.op("head.concat", Concat { axis: 1 }, &[flat, kp])?;
         }
-        let y = b.conv("head", flat, 1, None)?;
-        let y = b.g.reshape(y, [batch, c.action_dim])?;
-        let std = b.param("action_std");
-        let mean = b.param("action_mean");
-        let scaled = b.g.op("denorm.scale", Binary(BinaryKind::Mul), &[y, std])?;
-        let action =
-            b.g.op("denorm.shift", Binary(BinaryKind::Add), &[scaled, mean])?;
-        b.g.output("action_norm", y);
-        b.g.output("action", action);
-        Ok(b.g)
+        let y = self.head.conv.forward(ctx, flat)?;
+        let y = ctx.g.reshape(y, [batch, c.action_dim])?;
+        let std = ctx.constant("action_std", &self.action_std);
+        let mean = ctx.constant("action_mean", &self.action_mean);
+        let scaled = ctx
+            .g
+            .op("denorm.scale", Binary(BinaryKind::Mul), &[y, std])?;
+        let action = ctx
+            .g
+            .op("denorm.shift", Binary(BinaryKind::Add), &[scaled, mean])?;
+        g.output("action_norm", y);
+        g.output("action", action);
+        Ok(g)
     }
 
     /// Runs `z_pair` [B, F, C, H, W] (see [`LatentIdm::build`]); returns (normalised,
@@ -609,87 +723,6 @@ pub fn action_inputs(latents: &HostTensor, first_frame: bool) -> Result<HostTens
         data.extend_from_slice(&latents.data[i * frame..(i + 2) * frame]);
     }
     HostTensor::new([t - 1, per_action, s[1], s[2], s[3]], data)
-}
-
-/// Appends the IDM's nodes to a graph, one method per PyTorch module.
-struct Builder<'a> {
-    g: Graph,
-    model: &'a LatentIdm,
-}
-
-impl Builder<'_> {
-    fn param(&mut self, key: &str) -> ValueId {
-        let t = self.model.params[key].clone();
-        self.g.constant(key, t)
-    }
-
-    /// Conv `prefix` (3x3 pad 1 packed, or 1x1) with bias and an optional fused residual.
-    fn conv(
-        &mut self,
-        prefix: &str,
-        x: ValueId,
-        stride: usize,
-        residual: Option<ValueId>,
-    ) -> Result<ValueId> {
-        let wkey = format!("{prefix}.weight");
-        let shape = self.model.params[&wkey].desc.shape.clone();
-        let cout = self.model.params[&format!("{prefix}.bias")].desc.shape[0];
-        let mut op = if shape == [shape[0], shape[1], 1, 1] {
-            Conv2d::new(stride, Padding::Pad(0))
-        } else {
-            let mut op = Conv2d::new(stride, Padding::Pad(1));
-            op.weight = WeightLayout::Packed { cout };
-            op
-        };
-        op.bias = true;
-        op.residual = residual.is_some();
-        let mut inputs = vec![x, self.param(&wkey), self.param(&format!("{prefix}.bias"))];
-        inputs.extend(residual);
-        self.g.op(prefix, op, &inputs)
-    }
-
-    /// GroupNorm + SiLU (every norm in this network is followed by SiLU).
-    fn group_norm(&mut self, prefix: &str, x: ValueId) -> Result<ValueId> {
-        let c = &self.model.config;
-        let op = GroupNorm::new(c.norm_groups, c.norm_eps).with_silu(true);
-        let gamma = self.param(&format!("{prefix}.weight"));
-        let beta = self.param(&format!("{prefix}.bias"));
-        self.g.op(prefix, op, &[x, gamma, beta])
-    }
-
-    fn res_block(&mut self, prefix: &str, x: ValueId) -> Result<ValueId> {
-        let h = self.group_norm(&format!("{prefix}.norm1"), x)?;
-        let h = self.conv(&format!("{prefix}.conv1"), h, 1, None)?;
-        let h = self.group_norm(&format!("{prefix}.norm2"), h)?;
-        let skip_key = format!("{prefix}.skip.weight");
-        let skip = if self.model.params.contains_key(&skip_key) {
-            self.conv(&format!("{prefix}.skip"), x, 1, None)?
-        } else {
-            x
-        };
-        self.conv(&format!("{prefix}.conv2"), h, 1, Some(skip))
-    }
-
-    fn stage_blocks(&mut self, s: usize, mut x: ValueId) -> Result<ValueId> {
-        for j in 0..self.model.config.blocks_per_stage {
-            x = self.res_block(&format!("stages.{s}.blocks.{j}"), x)?;
-        }
-        Ok(x)
-    }
-
-    fn stage_down(&mut self, s: usize, x: ValueId) -> Result<ValueId> {
-        if s + 1 < self.model.config.channels.len() {
-            return self.conv(&format!("stages.{s}.down"), x, 2, None);
-        }
-        Ok(x)
-    }
-
-    /// `kp_norm` + SiLU, `kp_conv`, spatial soft-argmax: [B, 2K].
-    fn keypoints(&mut self, x: ValueId) -> Result<ValueId> {
-        let h = self.group_norm("kp_norm", x)?;
-        let maps = self.conv("kp_conv", h, 1, None)?;
-        self.g.op("kp_soft_argmax", SpatialSoftArgmax, &[maps])
-    }
 }
 
 #[cfg(test)]

@@ -25,10 +25,11 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::models::weights::WeightFile;
+use crate::nn::{Ctx, GroupNorm, Linear, Loader, Source, VideoConv};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
 use crate::ops::tensor::{Permute, TimestepEmbedding};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
-use layers::{AttnBlock, Conv, Fwd, Layer, Loader, Norm, ResBlock, TemporalAttnBlock, VideoConv};
+use layers::{load_norm, norm, AttnBlock, Fwd, Layer, ResBlock, TemporalAttnBlock};
 
 /// Text token states prepared once per graph for every attention block's encoder_kv.
 #[derive(Debug, Clone, Copy)]
@@ -59,12 +60,12 @@ struct Seq {
 pub struct UNet {
     pub cfg: UNetConfig,
     pub dtype: DType,
-    time_embed: [Conv; 2],
-    text_proj: Option<Conv>,
+    time_embed: [Linear; 2],
+    text_proj: Option<Linear>,
     input_blocks: Vec<Seq>,
     middle_block: Seq,
     output_blocks: Vec<Seq>,
-    out_norm: Norm,
+    out_norm: GroupNorm,
     out_conv: VideoConv,
 }
 
@@ -105,14 +106,13 @@ impl UNet {
         dtype: DType,
         get: &dyn Fn(&str) -> Result<HostTensor>,
     ) -> Result<UNet> {
-        Self::build(gpu, cfg, dtype, get, None, None)
+        Self::build(gpu, cfg, dtype, Source::Fn(get))
     }
 
     /// A network of `cfg` with random weights (seeded), for timing configurations that have no
     /// checkpoint here (e.g. AVDC Bridge).
     pub fn random(gpu: &Gpu, cfg: UNetConfig, dtype: DType, seed: u64) -> Result<UNet> {
-        let none = |k: &str| Err(Error::Invalid(format!("random weights: `{k}` not read")));
-        Self::build(gpu, cfg, dtype, &none, None, Some(seed))
+        Self::build(gpu, cfg, dtype, Source::Random(seed))
     }
 
     /// Loads an `adm_unet` weight file: config from its metadata, every tensor checked (all
@@ -120,43 +120,14 @@ impl UNet {
     pub fn load(gpu: &Gpu, file: &WeightFile, dtype: DType) -> Result<UNet> {
         file.require_arch(&["adm_unet"])?;
         let cfg = UNetConfig::from_json(file.config()?.value())?;
-        let keys: Vec<String> = file.keys().map(str::to_string).collect();
-        Self::build(gpu, cfg, dtype, &|k| file.tensor(k), Some(&keys), None)
-            .map_err(|e| Error::file(file.path(), e.to_string()))
+        Self::build(gpu, cfg, dtype, Source::File(file))
     }
 
-    fn build(
-        gpu: &Gpu,
-        cfg: UNetConfig,
-        dtype: DType,
-        get: &dyn Fn(&str) -> Result<HostTensor>,
-        all_keys: Option<&[String]>,
-        random: Option<u64>,
-    ) -> Result<UNet> {
+    fn build(gpu: &Gpu, cfg: UNetConfig, dtype: DType, source: Source) -> Result<UNet> {
         cfg.validate()?;
-        let l = Loader {
-            gpu,
-            dtype,
-            get,
-            problems: Default::default(),
-            used: Default::default(),
-            random,
-        };
+        let l = Loader::new(gpu, dtype, source);
         let unet = Self::build_layers(&l, cfg, dtype)?;
-        let mut problems = l.problems.into_inner();
-        let used = l.used.into_inner();
-        for k in all_keys.unwrap_or(&[]) {
-            if !used.contains(k) {
-                problems.push(format!("  unexpected `{k}`"));
-            }
-        }
-        if !problems.is_empty() {
-            return Err(Error::Invalid(format!(
-                "unet weights do not match the config ({} problems):\n{}",
-                problems.len(),
-                problems.join("\n")
-            )));
-        }
+        l.finish("unet")?;
         Ok(unet)
     }
 
@@ -165,16 +136,16 @@ impl UNet {
         let emb_ch = cfg.emb_channels();
         let tc = cfg.temporal_conv;
         let time_embed = [
-            l.linear("time_embed.0", mc, emb_ch)?,
-            l.linear("time_embed.2", emb_ch, emb_ch)?,
+            Linear::load(l, "time_embed.0", mc, emb_ch)?,
+            Linear::load(l, "time_embed.2", emb_ch, emb_ch)?,
         ];
         let text_proj = match cfg.text_emb_dim {
             0 => None,
-            d => Some(l.linear("text_proj", d, emb_ch)?),
+            d => Some(Linear::load(l, "text_proj", d, emb_ch)?),
         };
 
         let mut ch = mc * cfg.channel_mult[0];
-        let conv_in = l.video_conv("input_blocks.0.0", cfg.in_channels, ch, 3, 1, tc)?;
+        let conv_in = VideoConv::load(l, "input_blocks.0.0", cfg.in_channels, ch, 3, 1, tc)?;
         let mut input_blocks = vec![Seq {
             name: "input_blocks.0".into(),
             layers: vec![Layer::Conv(conv_in)],
@@ -201,7 +172,7 @@ impl UNet {
             }
             if level != cfg.channel_mult.len() - 1 {
                 let p = format!("input_blocks.{}", input_blocks.len());
-                let down = l.video_conv(&format!("{p}.0.op"), ch, ch, 3, 2, tc)?;
+                let down = VideoConv::load(l, &format!("{p}.0.op"), ch, ch, 3, 2, tc)?;
                 input_blocks.push(Seq {
                     name: p,
                     layers: vec![Layer::Down(down)],
@@ -256,14 +227,14 @@ impl UNet {
                 }
                 if level > 0 && i == cfg.num_res_blocks {
                     let q = format!("{p}.{}.conv", layers.len());
-                    layers.push(Layer::Up(l.video_conv(&q, ch, ch, 3, 1, tc)?));
+                    layers.push(Layer::Up(VideoConv::load(l, &q, ch, ch, 3, 1, tc)?));
                     ds /= 2;
                 }
                 output_blocks.push(Seq { name: p, layers });
             }
         }
-        let out_norm = l.norm("out.0", ch)?;
-        let out_conv = l.video_conv("out.2", ch, cfg.out_channels, 3, 1, tc)?;
+        let out_norm = load_norm(l, "out.0", ch, &cfg)?;
+        let out_conv = VideoConv::load(l, "out.2", ch, cfg.out_channels, 3, 1, tc)?;
         Ok(UNet {
             cfg,
             dtype,
@@ -388,24 +359,12 @@ impl UNet {
             ..TimestepEmbedding::adm(self.cfg.model_channels)
         };
         let temb = f.g.op("timestep_embedding", te, &[i.t])?;
-        let h = f.linear(
-            "time_embed.0",
-            &self.time_embed[0],
-            temb,
-            UnaryKind::Silu,
-            None,
-        )?;
-        let time = f.linear(
-            "time_embed.2",
-            &self.time_embed[1],
-            h,
-            UnaryKind::Identity,
-            None,
-        )?;
+        let h = self.time_embed[0].forward(f, temb, UnaryKind::Silu, None)?;
+        let time = self.time_embed[1].forward(f, h, UnaryKind::Identity, None)?;
         f.tap("time_embed", time);
         let emb = match (&self.text_proj, i.text_emb) {
             (Some(tp), Some(text)) => {
-                let te = f.linear("text_proj", tp, text, UnaryKind::Identity, None)?;
+                let te = tp.forward(f, text, UnaryKind::Identity, None)?;
                 f.add("emb", time, te)?
             }
             _ => time,
@@ -426,14 +385,12 @@ impl UNet {
         self.check_inputs(g, &inputs)?;
         let emb_silu_placeholder = inputs.x;
         let mut f = Fwd {
-            g,
-            gpu,
-            dtype: self.dtype,
-            groups: self.cfg.norm_groups,
-            eps: self.cfg.norm_eps,
+            ctx: Ctx {
+                taps,
+                ..Ctx::new(g, Some(gpu), self.dtype)
+            },
             emb_silu: emb_silu_placeholder,
             text: inputs.text.map(|t| (t.tokens, t.mask)),
-            taps,
         };
         let emb = self.embed(&mut f, &inputs)?;
         f.emb_silu = f.silu("emb.silu", emb)?;
@@ -452,8 +409,8 @@ impl UNet {
                 .ok_or_else(|| Error::Graph("unet: skip stack underflow".into()))?;
             h = run_seq(&mut f, seq, h, Some(skip))?;
         }
-        let h = f.group_norm("out.0", &self.out_norm, h, true, true)?;
-        f.video_conv("out.2", &self.out_conv, h, None, None, None)
+        let h = norm(&mut f, &self.out_norm, h, true, true)?;
+        self.out_conv.forward(&mut f, h)
     }
 }
 

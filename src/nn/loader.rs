@@ -1,0 +1,183 @@
+//! The one weight loader: reads PyTorch tensors by state_dict key, checks each against the shape
+//! the layer expects, and uploads them (re-tiled by the layer) in the model's storage dtype.
+//!
+//! Problems are collected, not returned at once: a missing or misshapen tensor gets a zero
+//! stand-in so loading goes on, and [`Loader::finish`] turns every missing, misshapen and (for
+//! a weight file) unused key into one error, so a user fixing a converted checkpoint sees the
+//! whole list at once.
+
+use std::cell::RefCell;
+use std::collections::BTreeSet;
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::models::weights::WeightFile;
+use crate::tensor::{DType, HostTensor, Tensor};
+
+/// Where the tensors come from.
+#[derive(Clone, Copy)]
+pub(crate) enum Source<'a> {
+    /// A weight file: keys it holds that no layer reads are reported as unexpected.
+    File(&'a WeightFile),
+    /// A tensor source keyed by state_dict name (fixtures, tests); unused keys are not known.
+    Fn(&'a dyn Fn(&str) -> Result<HostTensor>),
+    /// Random weights of the expected shapes from this seed (benchmarks of configs that have no
+    /// checkpoint).
+    Random(u64),
+}
+
+#[derive(Default)]
+struct Problems {
+    missing: Vec<String>,
+    mismatched: Vec<String>,
+    /// Present with the right shape but not readable (say an unsupported dtype).
+    unreadable: Vec<String>,
+}
+
+pub(crate) struct Loader<'a> {
+    pub gpu: &'a Gpu,
+    pub dtype: DType,
+    source: Source<'a>,
+    problems: RefCell<Problems>,
+    used: RefCell<BTreeSet<String>>,
+}
+
+/// Uniform weights with the variance of N(0, 1/fan_in) (rank-1 tensors: 1 + U(+-0.1) gains
+/// would be nicer, but GroupNorm renormalises, so U(+-1) gains and biases only scale outputs).
+fn random_tensor(seed: u64, key: &str, shape: &[usize]) -> HostTensor {
+    let mut h = seed ^ 0xcbf2_9ce4_8422_2325;
+    for b in key.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+    let scale = (3.0 / fan_in as f32).sqrt();
+    HostTensor::random(shape.to_vec(), h, scale)
+}
+
+impl<'a> Loader<'a> {
+    pub fn new(gpu: &'a Gpu, dtype: DType, source: Source<'a>) -> Self {
+        Loader {
+            gpu,
+            dtype,
+            source,
+            problems: Default::default(),
+            used: Default::default(),
+        }
+    }
+
+    /// Tensor `key` as stored (f32), which must have `shape`; a zero stand-in (and a recorded
+    /// problem) when it is missing, unreadable or misshapen.
+    pub fn tensor(&self, key: &str, shape: &[usize]) -> Result<HostTensor> {
+        self.used.borrow_mut().insert(key.to_string());
+        let found = match self.source {
+            Source::Random(seed) => return Ok(random_tensor(seed, key, shape)),
+            Source::File(f) => match f.shape(key) {
+                None => {
+                    self.problems
+                        .borrow_mut()
+                        .missing
+                        .push(format!("  missing `{key}`: expected {shape:?}"));
+                    None
+                }
+                Some(s) if s != shape => {
+                    self.mismatch(key, shape, s);
+                    None
+                }
+                Some(_) => match f.tensor(key) {
+                    Ok(t) => Some(t),
+                    Err(e) => {
+                        self.problems
+                            .borrow_mut()
+                            .unreadable
+                            .push(format!("  unreadable `{key}`: {e}"));
+                        None
+                    }
+                },
+            },
+            // A tensor source says why it has no `key` in its error.
+            Source::Fn(get) => match get(key) {
+                Ok(t) => Some(t),
+                Err(e) => {
+                    self.problems
+                        .borrow_mut()
+                        .missing
+                        .push(format!("  `{key}` (expected {shape:?}): {e}"));
+                    None
+                }
+            },
+        };
+        match found {
+            Some(t) if t.shape == shape => return Ok(t),
+            Some(t) => self.mismatch(key, shape, &t.shape),
+            None => {}
+        }
+        // A stand-in lets loading continue and find the remaining problems.
+        Ok(HostTensor::zeros(shape.to_vec()))
+    }
+
+    fn mismatch(&self, key: &str, want: &[usize], found: &[usize]) {
+        self.problems.borrow_mut().mismatched.push(format!(
+            "  shape mismatch `{key}`: expected {want:?}, found {found:?}"
+        ));
+    }
+
+    /// Uploads a host tensor derived from `key` (perhaps re-tiled) in the storage dtype, naming
+    /// the file and the key if the device cannot hold it.
+    pub fn upload(&self, key: &str, host: &HostTensor) -> Result<Tensor> {
+        match self.source {
+            Source::File(f) => f.upload_host(self.gpu, key, host, self.dtype),
+            _ => Tensor::upload(self.gpu, host, self.dtype),
+        }
+    }
+
+    /// `tensor(key, shape)` uploaded as it is.
+    pub fn param(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        let host = self.tensor(key, shape)?;
+        self.upload(key, &host)
+    }
+
+    /// Ends loading: one error listing every missing, misshapen and unused key of `what`.
+    pub fn finish(self, what: &str) -> Result<()> {
+        let Problems {
+            missing,
+            mismatched,
+            unreadable,
+        } = self.problems.into_inner();
+        let used = self.used.into_inner();
+        let unexpected: Vec<String> = match self.source {
+            Source::File(f) => f
+                .keys()
+                .filter(|k| !used.contains(*k))
+                .map(|k| {
+                    let shape = f.shape(k).unwrap_or(&[]);
+                    match f.stored_dtype(k) {
+                        Some(d) => format!("  unexpected `{k}`: found {shape:?} {d:?}"),
+                        None => format!("  unexpected `{k}`: found {shape:?}"),
+                    }
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        let total = missing.len() + unexpected.len() + mismatched.len() + unreadable.len();
+        if total == 0 {
+            return Ok(());
+        }
+        let mut msg = format!(
+            "{what} weights do not match the config ({total} problems): {} missing, {} \
+             unexpected, {} shape mismatches, {} unreadable",
+            missing.len(),
+            unexpected.len(),
+            mismatched.len(),
+            unreadable.len()
+        );
+        let lines = missing.iter().chain(&unexpected).chain(&mismatched);
+        for line in lines.chain(&unreadable) {
+            msg.push('\n');
+            msg.push_str(line);
+        }
+        Err(match self.source {
+            Source::File(f) => Error::file(f.path(), msg),
+            _ => Error::Invalid(msg),
+        })
+    }
+}
