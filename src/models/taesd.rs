@@ -9,7 +9,7 @@
 use serde_json::Value;
 
 use super::net::{Act, ConvSpec, Net, Tensors, UploadCache, WeightMode};
-use super::vae::{check_keys, nchw, read_spec, IMAGE, LATENT};
+use super::vae::{check_spec, nchw, read_spec, IMAGE, LATENT};
 use super::weights::{Mapped, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
@@ -158,7 +158,7 @@ impl Taesd {
                 )
             })
             .collect();
-        check_keys("taesd", &cfg.spec(), &weights)?;
+        check_spec("taesd", &cfg.spec(), &weights)?;
         Ok(Taesd {
             cfg,
             dtype,
@@ -186,7 +186,7 @@ impl Taesd {
             _ => Mapped::Keep,
         };
         let wf = wf.remap(&bare)?;
-        let weights = read_spec(&wf, &cfg.spec())?;
+        let weights = read_spec(&wf, &cfg.spec(), "taesd")?;
         Taesd::new(cfg, weights, dtype)
     }
 

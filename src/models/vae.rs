@@ -13,15 +13,14 @@
 //! (see [`canonical_key`]). Activations too large for one storage binding are held as channel
 //! chunks ([`super::net`]), so a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
 
-use std::collections::BTreeMap;
-
 use serde_json::Value;
 
 use super::net::{Act, ConvSpec, ConvW, Net, Tensors, UploadCache, WeightMode};
-use super::weights::{vae_canonical, Mapped, WeightFile, WeightSpec};
+use super::weights::{vae_canonical, Mapped, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
+use crate::nn::{Loader, Source};
 use crate::ops::conv::Padding;
 use crate::ops::elementwise::{BinaryKind, UnaryKind};
 use crate::tensor::{DType, HostTensor};
@@ -263,33 +262,18 @@ impl Spec {
     }
 }
 
-/// Compares `tensors` with `spec`, listing every missing, unexpected and mis-shaped key at once.
-pub fn check_keys(what: &str, spec: &[(String, Vec<usize>)], tensors: &Tensors) -> Result<()> {
-    let want: BTreeMap<&str, &Vec<usize>> = spec.iter().map(|(k, s)| (k.as_str(), s)).collect();
-    let mut problems = Vec::new();
-    for (k, s) in &want {
-        match tensors.get(*k) {
-            None => problems.push(format!("  missing `{k}`: expected {s:?}")),
-            Some(t) if &&t.shape != s => problems.push(format!(
-                "  shape mismatch `{k}`: expected {s:?}, found {:?}",
-                t.shape
-            )),
-            Some(_) => {}
-        }
+/// Checks `tensors` against `spec` with the [`Loader`]: one error lists every missing,
+/// unexpected and misshapen key.
+pub(crate) fn check_spec(
+    what: &str,
+    spec: &[(String, Vec<usize>)],
+    tensors: &Tensors,
+) -> Result<()> {
+    let l = Loader::host(Source::Map(tensors));
+    for (k, s) in spec {
+        l.check(k, s)?;
     }
-    for (k, t) in tensors {
-        if !want.contains_key(k.as_str()) {
-            problems.push(format!("  unexpected `{k}`: found {:?}", t.shape));
-        }
-    }
-    if problems.is_empty() {
-        return Ok(());
-    }
-    Err(Error::Invalid(format!(
-        "{what}: {} weight problems:\n{}",
-        problems.len(),
-        problems.join("\n")
-    )))
+    l.finish(what)
 }
 
 /// Storage and limits for a loaded VAE.
@@ -354,7 +338,7 @@ impl Vae {
     pub fn new(cfg: VaeConfig, weights: Tensors, opts: VaeOptions) -> Result<Self> {
         cfg.validate()?;
         let weights = canonical_weights(weights, cfg.block_out_channels.len())?;
-        check_keys("vae", &cfg.spec(), &weights)?;
+        check_spec("vae", &cfg.spec(), &weights)?;
         Ok(Vae {
             cfg,
             opts,
@@ -376,7 +360,7 @@ impl Vae {
         };
         let levels = cfg.block_out_channels.len();
         let wf = wf.remap(&super::weights::vae_key_map(levels))?;
-        let weights = read_spec(&wf, &cfg.spec())?;
+        let weights = read_spec(&wf, &cfg.spec(), "vae")?;
         Vae::new(cfg, weights, opts)
     }
 
@@ -778,13 +762,16 @@ pub fn canonical_weights(weights: Tensors, levels: usize) -> Result<Tensors> {
 }
 
 /// Every tensor of `spec` from a checked weight file, as f32 host tensors.
-pub(crate) fn read_spec(wf: &WeightFile, spec: &[(String, Vec<usize>)]) -> Result<Tensors> {
-    let mut ws = WeightSpec::new();
-    for (k, s) in spec {
-        ws.add(k.clone(), s.clone());
-    }
-    wf.check(&ws)?;
-    spec.iter()
-        .map(|(k, _)| Ok((k.clone(), wf.tensor(k)?)))
-        .collect()
+pub(crate) fn read_spec(
+    wf: &WeightFile,
+    spec: &[(String, Vec<usize>)],
+    what: &str,
+) -> Result<Tensors> {
+    let l = Loader::host(Source::File(wf));
+    let tensors = spec
+        .iter()
+        .map(|(k, s)| Ok((k.clone(), l.tensor(k, s)?)))
+        .collect::<Result<Tensors>>()?;
+    l.finish(what)?;
+    Ok(tensors)
 }

@@ -388,6 +388,14 @@ impl WeightFile {
         })
     }
 
+    /// `key` in backquotes, with the name it is stored under when a remap renamed it.
+    pub(crate) fn describe_key(&self, key: &str) -> String {
+        match self.entries.get(key) {
+            Some(e) => self.describe(key, e),
+            None => format!("`{key}`"),
+        }
+    }
+
     fn describe(&self, key: &str, entry: &Entry) -> String {
         if entry.stored == key {
             format!("`{key}`")

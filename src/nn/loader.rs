@@ -11,6 +11,7 @@ use std::collections::BTreeSet;
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
+use crate::models::net::Tensors;
 use crate::models::weights::WeightFile;
 use crate::tensor::{DType, HostTensor, Tensor};
 
@@ -19,6 +20,8 @@ use crate::tensor::{DType, HostTensor, Tensor};
 pub(crate) enum Source<'a> {
     /// A weight file: keys it holds that no layer reads are reported as unexpected.
     File(&'a WeightFile),
+    /// Host tensors by state_dict name: keys no layer reads are reported as unexpected.
+    Map(&'a Tensors),
     /// A tensor source keyed by state_dict name (fixtures, tests); unused keys are not known.
     Fn(&'a dyn Fn(&str) -> Result<HostTensor>),
     /// Random weights of the expected shapes from this seed (benchmarks of configs that have no
@@ -35,7 +38,8 @@ struct Problems {
 }
 
 pub(crate) struct Loader<'a> {
-    pub gpu: &'a Gpu,
+    /// None for a loader that only reads and checks host tensors.
+    gpu: Option<&'a Gpu>,
     pub dtype: DType,
     source: Source<'a>,
     problems: RefCell<Problems>,
@@ -57,8 +61,20 @@ fn random_tensor(seed: u64, key: &str, shape: &[usize]) -> HostTensor {
 impl<'a> Loader<'a> {
     pub fn new(gpu: &'a Gpu, dtype: DType, source: Source<'a>) -> Self {
         Loader {
-            gpu,
+            gpu: Some(gpu),
             dtype,
+            source,
+            problems: Default::default(),
+            used: Default::default(),
+        }
+    }
+
+    /// A loader that reads and checks host tensors only (models that upload later, sliced to
+    /// the activation chunking of each graph).
+    pub fn host(source: Source<'a>) -> Self {
+        Loader {
+            gpu: None,
+            dtype: DType::F32,
             source,
             problems: Default::default(),
             used: Default::default(),
@@ -73,10 +89,7 @@ impl<'a> Loader<'a> {
             Source::Random(seed) => return Ok(random_tensor(seed, key, shape)),
             Source::File(f) => match f.shape(key) {
                 None => {
-                    self.problems
-                        .borrow_mut()
-                        .missing
-                        .push(format!("  missing `{key}`: expected {shape:?}"));
+                    self.missing(key, shape);
                     None
                 }
                 Some(s) if s != shape => {
@@ -95,6 +108,13 @@ impl<'a> Loader<'a> {
                 },
             },
             // A tensor source says why it has no `key` in its error.
+            Source::Map(m) => match m.get(key) {
+                None => {
+                    self.missing(key, shape);
+                    None
+                }
+                Some(t) => Some(t.clone()),
+            },
             Source::Fn(get) => match get(key) {
                 Ok(t) => Some(t),
                 Err(e) => {
@@ -115,18 +135,54 @@ impl<'a> Loader<'a> {
         Ok(HostTensor::zeros(shape.to_vec()))
     }
 
+    /// Checks that `key` is there with `shape` without reading it; false (and a recorded
+    /// problem) if not.
+    pub fn check(&self, key: &str, shape: &[usize]) -> Result<bool> {
+        let found = match self.source {
+            Source::File(f) => f.shape(key).map(<[usize]>::to_vec),
+            Source::Map(m) => m.get(key).map(|t| t.shape.clone()),
+            Source::Fn(_) | Source::Random(_) => return Ok(self.tensor(key, shape)?.shape == shape),
+        };
+        self.used.borrow_mut().insert(key.to_string());
+        match found {
+            None => self.missing(key, shape),
+            Some(s) if s != shape => self.mismatch(key, shape, &s),
+            Some(_) => return Ok(true),
+        }
+        Ok(false)
+    }
+
+    fn missing(&self, key: &str, shape: &[usize]) {
+        self.problems
+            .borrow_mut()
+            .missing
+            .push(format!("  missing `{key}`: expected {shape:?}"));
+    }
+
     fn mismatch(&self, key: &str, want: &[usize], found: &[usize]) {
+        let key = self.describe(key);
         self.problems.borrow_mut().mismatched.push(format!(
-            "  shape mismatch `{key}`: expected {want:?}, found {found:?}"
+            "  shape mismatch {key}: expected {want:?}, found {found:?}"
         ));
+    }
+
+    /// `key` as errors show it (with its stored name, when a file's remap renamed it).
+    fn describe(&self, key: &str) -> String {
+        match self.source {
+            Source::File(f) => f.describe_key(key),
+            _ => format!("`{key}`"),
+        }
     }
 
     /// Uploads a host tensor derived from `key` (perhaps re-tiled) in the storage dtype, naming
     /// the file and the key if the device cannot hold it.
     pub fn upload(&self, key: &str, host: &HostTensor) -> Result<Tensor> {
+        let gpu = self.gpu.ok_or_else(|| {
+            Error::Invalid(format!("`{key}`: a host-only weight loader cannot upload"))
+        })?;
         match self.source {
-            Source::File(f) => f.upload_host(self.gpu, key, host, self.dtype),
-            _ => Tensor::upload(self.gpu, host, self.dtype),
+            Source::File(f) => f.upload_host(gpu, key, host, self.dtype),
+            _ => Tensor::upload(gpu, host, self.dtype),
         }
     }
 
@@ -150,13 +206,19 @@ impl<'a> Loader<'a> {
                 .filter(|k| !used.contains(*k))
                 .map(|k| {
                     let shape = f.shape(k).unwrap_or(&[]);
+                    let key = f.describe_key(k);
                     match f.stored_dtype(k) {
-                        Some(d) => format!("  unexpected `{k}`: found {shape:?} {d:?}"),
-                        None => format!("  unexpected `{k}`: found {shape:?}"),
+                        Some(d) => format!("  unexpected {key}: found {shape:?} {d:?}"),
+                        None => format!("  unexpected {key}: found {shape:?}"),
                     }
                 })
                 .collect(),
-            _ => Vec::new(),
+            Source::Map(m) => m
+                .iter()
+                .filter(|(k, _)| !used.contains(*k))
+                .map(|(k, t)| format!("  unexpected `{k}`: found {:?}", t.shape))
+                .collect(),
+            Source::Fn(_) | Source::Random(_) => Vec::new(),
         };
         let total = missing.len() + unexpected.len() + mismatched.len() + unreadable.len();
         if total == 0 {
