@@ -1,11 +1,10 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::device::Gpu;
-
 /// Recycles storage buffers by exact (rounded) size, so repeated graph compiles and eager op
 /// calls do not pay buffer creation each time. Bounded: beyond `max_retained_bytes` buffers are
-/// dropped instead of kept.
+/// dropped instead of kept. The pool only keeps and hands back buffers; the device that owns it
+/// creates them (`Gpu::pooled_buffer`).
 #[derive(Debug)]
 pub struct BufferPool {
     free: HashMap<u64, Vec<Arc<wgpu::Buffer>>>,
@@ -38,23 +37,22 @@ impl BufferPool {
     pub fn retained_bytes(&self) -> u64 {
         self.retained_bytes
     }
-}
 
-impl Gpu {
-    /// A storage buffer of at least `bytes`, from the pool when one is free.
-    pub fn pooled_buffer(&self, bytes: u64) -> Arc<wgpu::Buffer> {
+    /// A free buffer of the size class of `bytes`; when none is free, the class to create one of.
+    pub(crate) fn take(&mut self, bytes: u64) -> Result<Arc<wgpu::Buffer>, u64> {
         let class = size_class(bytes);
-        let mut pool = self.pool.lock().expect("buffer pool poisoned");
-        if let Some(buf) = pool.free.get_mut(&class).and_then(|v| v.pop()) {
-            pool.retained_bytes -= class;
-            return buf;
+        match self.free.get_mut(&class).and_then(|v| v.pop()) {
+            Some(buf) => {
+                self.retained_bytes -= class;
+                Ok(buf)
+            }
+            None => Err(class),
         }
-        drop(pool);
-        Arc::new(self.create_storage_buffer(class, "pooled"))
     }
 
-    /// Returns a buffer to the pool once nothing else holds it.
-    pub fn recycle(&self, buffer: Arc<wgpu::Buffer>) {
+    /// Keeps `buffer` for reuse, unless something else still holds it, its size is no class, or
+    /// the pool is full.
+    pub(crate) fn keep(&mut self, buffer: Arc<wgpu::Buffer>) {
         if Arc::strong_count(&buffer) != 1 {
             return;
         }
@@ -62,12 +60,11 @@ impl Gpu {
         if class != size_class(class) {
             return;
         }
-        let mut pool = self.pool.lock().expect("buffer pool poisoned");
-        if pool.retained_bytes + class > pool.max_retained_bytes {
+        if self.retained_bytes + class > self.max_retained_bytes {
             return;
         }
-        pool.retained_bytes += class;
-        pool.free.entry(class).or_default().push(buffer);
+        self.retained_bytes += class;
+        self.free.entry(class).or_default().push(buffer);
     }
 }
 

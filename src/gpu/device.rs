@@ -1,10 +1,11 @@
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use wgpu::util::DeviceExt;
 
 use super::buffers::BufferPool;
-use super::pipelines::PipelineCache;
+use super::pipelines::{CompiledPipeline, PipelineCache, PipelineKey};
 use crate::error::{Error, Result};
+use crate::tensor::DType;
 
 /// What kind of adapter we run on; the kernels' tile tables are keyed by this.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
@@ -305,6 +306,32 @@ impl Gpu {
                 contents,
                 usage: Self::storage_usage(),
             })
+    }
+
+    /// A storage buffer of at least `bytes`, from the pool when one is free.
+    pub fn pooled_buffer(&self, bytes: u64) -> Arc<wgpu::Buffer> {
+        let taken = self.pool.lock().expect("buffer pool poisoned").take(bytes);
+        taken.unwrap_or_else(|class| Arc::new(self.create_storage_buffer(class, "pooled")))
+    }
+
+    /// Returns a buffer to the pool once nothing else holds it.
+    pub fn recycle(&self, buffer: Arc<wgpu::Buffer>) {
+        self.pool.lock().expect("buffer pool poisoned").keep(buffer);
+    }
+
+    /// The pipeline for `key`, compiled on first use.
+    pub(crate) fn pipeline(&self, key: &PipelineKey) -> Result<Arc<CompiledPipeline>> {
+        if key.dtype == DType::F16 && !self.supports_f16() {
+            return Err(Error::Shader {
+                file: key.shader.into(),
+                entry: key.entry.into(),
+                message: format!(
+                    "f16 storage needs SHADER_F16, which {} does not offer (use f32)",
+                    self.adapter_name()
+                ),
+            });
+        }
+        self.pipelines.get(&self.device, key, self.shader_checks)
     }
 
     /// Reads `bytes` bytes at `offset` of `buffer` (submits outstanding work and waits).

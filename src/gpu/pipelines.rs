@@ -1,7 +1,6 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use super::device::Gpu;
 use super::shaders;
 use crate::error::{Error, Result};
 use crate::tensor::DType;
@@ -97,30 +96,21 @@ fn layout_entries(bindings: &[BindingKind]) -> Vec<wgpu::BindGroupLayoutEntry> {
     entries
 }
 
-impl Gpu {
+impl PipelineCache {
+    /// The shader module of `shader` at `dtype` on `device`, built on first use; `checked` applies
+    /// wgpu's bounds-checking transform (see `Gpu::shader_checks`). The device checks that it can
+    /// store `dtype` before asking.
     fn module(
         &self,
+        device: &wgpu::Device,
         shader: &'static str,
         dtype: DType,
         entry: &str,
+        checked: bool,
     ) -> Result<Arc<wgpu::ShaderModule>> {
-        let mut modules = self
-            .pipelines
-            .modules
-            .lock()
-            .expect("pipeline cache poisoned");
+        let mut modules = self.modules.lock().expect("pipeline cache poisoned");
         if let Some(m) = modules.get(&(shader, dtype)) {
             return Ok(m.clone());
-        }
-        if dtype == DType::F16 && !self.supports_f16() {
-            return Err(Error::Shader {
-                file: shader.into(),
-                entry: entry.into(),
-                message: format!(
-                    "f16 storage needs SHADER_F16, which {} does not offer (use f32)",
-                    self.adapter_name()
-                ),
-            });
         }
         // naga first: its messages name the line; wgpu's validation then checks device capabilities.
         shaders::validate(shader, dtype, "")?;
@@ -129,15 +119,14 @@ impl Gpu {
             label: Some(shader),
             source: wgpu::ShaderSource::Wgsl(text.into()),
         };
-        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = if self.shader_checks() {
-            self.device.create_shader_module(desc)
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = if checked {
+            device.create_shader_module(desc)
         } else {
             // SAFETY: every kernel guards its own buffer accesses against the shapes in its uniform
             // block; the tests run each kernel on odd shapes against a CPU reference.
             unsafe {
-                self.device
-                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+                device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
             }
         };
         if let Some(err) = pollster::block_on(scope.pop()) {
@@ -152,45 +141,44 @@ impl Gpu {
         Ok(module)
     }
 
-    /// The pipeline for `key`, compiled on first use.
-    pub(crate) fn pipeline(&self, key: &PipelineKey) -> Result<Arc<CompiledPipeline>> {
-        if let Some(p) = self.pipelines.pipelines.lock().expect("poisoned").get(key) {
+    /// The pipeline for `key` on `device`, compiled on first use (`checked` as for the module).
+    pub(crate) fn get(
+        &self,
+        device: &wgpu::Device,
+        key: &PipelineKey,
+        checked: bool,
+    ) -> Result<Arc<CompiledPipeline>> {
+        if let Some(p) = self.pipelines.lock().expect("poisoned").get(key) {
             return Ok(p.clone());
         }
         let started = std::time::Instant::now();
-        let module = self.module(key.shader, key.dtype, key.entry)?;
-        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let layout = self
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(key.entry),
-                entries: &layout_entries(&key.bindings),
-            });
-        let pipeline_layout = self
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(key.entry),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
+        let module = self.module(device, key.shader, key.dtype, key.entry, checked)?;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(key.entry),
+            entries: &layout_entries(&key.bindings),
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(key.entry),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
         let constants: Vec<(&str, f64)> = key
             .constants
             .iter()
             .map(|(k, v)| (k.as_str(), f64::from_bits(*v)))
             .collect();
-        let pipeline = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(&format!("{}::{}", key.shader, key.entry)),
-                layout: Some(&pipeline_layout),
-                module: &module,
-                entry_point: Some(key.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &constants,
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&format!("{}::{}", key.shader, key.entry)),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some(key.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &constants,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
         if let Some(err) = pollster::block_on(scope.pop()) {
             return Err(Error::Shader {
                 file: key.shader.into(),
@@ -210,7 +198,7 @@ impl Gpu {
             key.dtype,
             constants.join(",")
         );
-        if self.pipelines.log_creation {
+        if self.log_creation {
             eprintln!(
                 "pipeline {name} created in {:.1} ms",
                 started.elapsed().as_secs_f64() * 1e3
@@ -222,7 +210,6 @@ impl Gpu {
             name,
         });
         self.pipelines
-            .pipelines
             .lock()
             .expect("poisoned")
             .insert(key.clone(), compiled.clone());
