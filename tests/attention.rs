@@ -1,6 +1,7 @@
 mod common;
 
 use ardup_gpu::gpu::{AdapterClass, Gpu, GpuOptions};
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::attention::{Attention, AttnKernel, PrefixLayout, QkvOrder, SelfLayout};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
@@ -116,7 +117,7 @@ fn run_gpu(op: Attention, inputs: &[HostTensor], dtype: DType) -> HostTensor {
         .map(|h| Tensor::upload(g, h, dtype).expect("upload"))
         .collect();
     let refs: Vec<&Tensor> = tensors.iter().collect();
-    let outs = ops::run(g, op, &refs).unwrap_or_else(|e| panic!("{op:?}: {e}"));
+    let outs = run_op(g, op, &refs).unwrap_or_else(|e| panic!("{op:?}: {e}"));
     outs[0].download(g).expect("download")
 }
 
@@ -489,7 +490,7 @@ fn without_subgroups_the_subgroup_kernel_runs_rows() {
         "rows"
     );
     let t = Tensor::upload(&g, &qkv, DType::F32).expect("upload");
-    let got = ops::run(&g, op, &[&t]).expect("run")[0]
+    let got = run_op(&g, op, &[&t]).expect("run")[0]
         .download(&g)
         .expect("download");
     let want = ops::run_cpu(&op, &[&qkv]).expect("cpu")[0].clone();
@@ -673,7 +674,7 @@ fn shape_errors_are_reported_not_panics() {
     // Through the GPU path too: the error comes back from graph building, no panic.
     let g = gpu();
     let t = |s: &[usize]| Tensor::upload(g, &HostTensor::zeros(s.to_vec()), DType::F32).unwrap();
-    let err = ops::run(
+    let err = run_op(
         g,
         Attention::tokens(2),
         &[&t(&[1, 4, 16]), &t(&[1, 5, 8]), &t(&[1, 5, 8])],

@@ -1,6 +1,7 @@
 mod common;
 
 use ardup_gpu::error::Error;
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::conv::{
     pack_conv_weight, Conv2d, ConvTile, Padding, TemporalConv1d, WeightLayout,
 };
@@ -348,7 +349,7 @@ fn conv2d_rejects_bad_shapes() {
     let g = gpu();
     let x = Tensor::upload(g, &HostTensor::zeros([1, 3, 4, 4]), DType::F32).unwrap();
     let w = Tensor::upload(g, &HostTensor::zeros([2, 5, 3, 3]), DType::F32).unwrap();
-    assert!(ops::run(g, Conv2d::new(1, Padding::Pad(1)), &[&x, &w]).is_err());
+    assert!(run_op(g, Conv2d::new(1, Padding::Pad(1)), &[&x, &w]).is_err());
 }
 
 #[test]
@@ -636,9 +637,7 @@ fn conv2d_winograd_agrees_with_its_cpu_reference_and_falls_back_where_it_cannot_
     op.tile = Some(ConvTile::Winograd);
     let xs = Tensor::upload(g, &x, DType::F32).unwrap();
     let ws = Tensor::upload(g, &w, DType::F32).unwrap();
-    let got = ops::run(g, op, &[&xs, &ws]).unwrap()[0]
-        .download(g)
-        .unwrap();
+    let got = run_op(g, op, &[&xs, &ws]).unwrap()[0].download(g).unwrap();
     let max_diff = |a: &HostTensor| {
         a.data
             .iter()
@@ -679,9 +678,7 @@ fn conv2d_image_result_does_not_depend_on_its_batch() {
     let run = |x: &HostTensor| {
         let xs = Tensor::upload(g, x, DType::F32).unwrap();
         let op = Conv2d::new(1, Padding::Pad(1));
-        ops::run(g, op, &[&xs, &ws]).unwrap()[0]
-            .download(g)
-            .unwrap()
+        run_op(g, op, &[&xs, &ws]).unwrap()[0].download(g).unwrap()
     };
     let alone = run(&first);
     let in_batch = run(&batch);

@@ -1,5 +1,6 @@
 mod common;
 
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::{check_op, dtypes, Rng};
@@ -96,7 +97,7 @@ fn binary_rejects_incompatible_shapes() {
     let g = common::gpu();
     let a = ardup_gpu::tensor::Tensor::upload(g, &HostTensor::zeros([3, 4]), DType::F32).unwrap();
     let b = ardup_gpu::tensor::Tensor::upload(g, &HostTensor::zeros([5]), DType::F32).unwrap();
-    let err = ardup_gpu::ops::run(g, Binary(BinaryKind::Add), &[&a, &b]).unwrap_err();
+    let err = run_op(g, Binary(BinaryKind::Add), &[&a, &b]).unwrap_err();
     assert!(
         err.to_string().contains("cannot broadcast [3, 4] with [5]"),
         "{err}"

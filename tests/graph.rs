@@ -2,9 +2,8 @@ mod common;
 
 use ardup_gpu::error::Error;
 use ardup_gpu::gpu::{Gpu, GpuOptions};
-use ardup_gpu::graph::Graph;
+use ardup_gpu::graph::{run_op, Graph};
 use ardup_gpu::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
-use ardup_gpu::ops::{self};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{assert_close, gpu};
 
@@ -40,10 +39,10 @@ fn recorded_graph_matches_op_by_op_and_cpu() {
 
     // Op by op through the eager path.
     let x = Tensor::upload(g0, &xh, DType::F32).unwrap();
-    let s = &ops::run(g0, Unary(UnaryKind::Silu), &[&x]).unwrap()[0];
-    let a = &ops::run(g0, Binary(BinaryKind::Add), &[s, &b]).unwrap()[0];
-    let m = &ops::run(g0, Binary(BinaryKind::Mul), &[a, &x]).unwrap()[0];
-    let y = ops::run(g0, Unary(UnaryKind::GeluErf), &[m]).unwrap()[0]
+    let s = &run_op(g0, Unary(UnaryKind::Silu), &[&x]).unwrap()[0];
+    let a = &run_op(g0, Binary(BinaryKind::Add), &[s, &b]).unwrap()[0];
+    let m = &run_op(g0, Binary(BinaryKind::Mul), &[a, &x]).unwrap()[0];
+    let y = run_op(g0, Unary(UnaryKind::GeluErf), &[m]).unwrap()[0]
         .download(g0)
         .unwrap();
 

@@ -1,5 +1,6 @@
 mod common;
 
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::ccl::Ccl;
 use ardup_gpu::ops::flow::{PatchTrack, Pyramid};
 use ardup_gpu::ops::region_match::{RegionMatch, TABLE_COLS};
@@ -117,7 +118,7 @@ fn track(frames: &HostTensor, points: &[[f32; 2]]) -> (HostTensor, HostTensor) {
     ];
     let op = PatchTrack::new(t, c, h, w);
     let f = Tensor::upload(g, frames, DType::F32).unwrap();
-    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+    let pyr = run_op(g, Pyramid { levels: op.levels }, &[&f])
         .unwrap()
         .remove(0);
     let pts: Vec<f32> = points.iter().flatten().copied().collect();
@@ -127,7 +128,7 @@ fn track(frames: &HostTensor, points: &[[f32; 2]]) -> (HostTensor, HostTensor) {
         DType::F32,
     )
     .unwrap();
-    let outs = ops::run(g, op, &[&pyr, &p]).unwrap();
+    let outs = run_op(g, op, &[&pyr, &p]).unwrap();
     (outs[0].download(g).unwrap(), outs[1].download(g).unwrap())
 }
 
@@ -231,7 +232,7 @@ fn tracker_matches_cpu_reference() {
     let op = PatchTrack::new(t, 3, h, w);
     let g = gpu();
     let f = Tensor::upload(g, &fr, DType::F32).unwrap();
-    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+    let pyr = run_op(g, Pyramid { levels: op.levels }, &[&f])
         .unwrap()
         .remove(0);
     let pyr_host = pyr.download(g).unwrap();
@@ -278,7 +279,7 @@ fn tracker_keeps_still_points_and_padding() {
     let op = PatchTrack::new(t, 3, h, w);
     let g = gpu();
     let f = Tensor::upload(g, &fr, DType::F32).unwrap();
-    let pyr = ops::run(g, Pyramid { levels: op.levels }, &[&f])
+    let pyr = run_op(g, Pyramid { levels: op.levels }, &[&f])
         .unwrap()
         .remove(0);
     let pts = HostTensor::new([4, 2], points.iter().flatten().copied().collect()).unwrap();
@@ -409,7 +410,7 @@ fn region_match_finds_a_known_move() {
     let t = Tensor::upload(gpu(), &frames, DType::F32).unwrap();
     let l = Tensor::upload(gpu(), &labels, DType::F32).unwrap();
     let tb = Tensor::upload(gpu(), &table, DType::F32).unwrap();
-    let got = ops::run(gpu(), op, &[&t, &l, &tb]).unwrap()[0]
+    let got = run_op(gpu(), op, &[&t, &l, &tb]).unwrap()[0]
         .download(gpu())
         .unwrap();
     assert_eq!(got.shape, [2, 1, 3]);

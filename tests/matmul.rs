@@ -1,6 +1,7 @@
 mod common;
 
 use ardup_gpu::gpu::{Gpu, GpuOptions};
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::elementwise::UnaryKind;
 use ardup_gpu::ops::matmul::{Matmul, Tiles};
 use ardup_gpu::ops::{self, Op};
@@ -199,7 +200,7 @@ fn linear_is_x_times_w_transposed_plus_b() {
         .iter()
         .map(|h| Tensor::upload(g, h, DType::F32).unwrap())
         .collect();
-    let y = ops::run(g, Matmul::linear(), &[&t[0], &t[1], &t[2]]).unwrap();
+    let y = run_op(g, Matmul::linear(), &[&t[0], &t[1], &t[2]]).unwrap();
     let y = y[0].download(g).unwrap();
     assert_eq!(y.shape, vec![1, 3]);
     assert_eq!(y.data, vec![11.0, 22.0, 33.0]);
@@ -229,7 +230,7 @@ fn bad_shapes_are_errors() {
     let g = common::gpu();
     let a = Tensor::upload(g, &HostTensor::zeros([3, 4]), DType::F32).unwrap();
     let b = Tensor::upload(g, &HostTensor::zeros([5, 6]), DType::F32).unwrap();
-    let err = ops::run(g, Matmul::default(), &[&a, &b]).unwrap_err();
+    let err = run_op(g, Matmul::default(), &[&a, &b]).unwrap_err();
     assert!(err.to_string().contains("inner dims differ"), "{err}");
 }
 
@@ -489,7 +490,7 @@ fn without_subgroups_the_subgroup_entry_runs_the_vec4_kernel() {
         .iter()
         .map(|h| Tensor::upload(&g, h, DType::F32).unwrap())
         .collect();
-    let y = ops::run(&g, op, &[&t[0], &t[1], &t[2]]).unwrap();
+    let y = run_op(&g, op, &[&t[0], &t[1], &t[2]]).unwrap();
     let got = y[0].download(&g).unwrap();
     let refs: Vec<&HostTensor> = inputs.iter().collect();
     let want = ops::run_cpu(&op, &refs).unwrap();

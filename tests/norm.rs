@@ -1,5 +1,6 @@
 mod common;
 
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::norm::{GroupNorm, GroupNormMode, LayerNorm, RmsNorm};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
@@ -250,7 +251,7 @@ fn group_norm_large_offset_uses_centred_statistics() {
         op.max_chunk = max_chunk;
         let g = gpu();
         let t = Tensor::upload(g, &x, DType::F32).unwrap();
-        let got = ops::run(g, op, &[&t]).unwrap()[0].download(g).unwrap();
+        let got = run_op(g, op, &[&t]).unwrap()[0].download(g).unwrap();
         assert_close(
             &got,
             &want,
@@ -330,7 +331,7 @@ fn expect_error(op: impl Op + 'static, shapes: &[Vec<usize>], needle: &str) {
         .map(|s| Tensor::upload(g, &HostTensor::zeros(s.clone()), DType::F32).unwrap())
         .collect();
     let refs: Vec<&Tensor> = tensors.iter().collect();
-    let err = ops::run(g, op, &refs).expect_err(needle).to_string();
+    let err = run_op(g, op, &refs).expect_err(needle).to_string();
     assert!(
         err.contains(name) && err.contains(needle),
         "{shapes:?}: {err}"

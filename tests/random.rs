@@ -1,10 +1,11 @@
 mod common;
 
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::random::{
     binding_chunks, box_muller, philox4x32_10, stream_block, stream_normals, stream_words,
     RandomBits, RandomNormal,
 };
-use ardup_gpu::ops::{self, Op};
+use ardup_gpu::ops::Op;
 use ardup_gpu::tensor::{DType, Tensor};
 use common::{check_op, dtypes, gpu, Rng};
 
@@ -23,12 +24,12 @@ fn gpu_bits(seed: u64, offset: u64, start: u64, n: usize) -> Vec<u32> {
         offset,
         start,
     };
-    let out = ops::run(gpu(), op, &[]).expect("random_bits");
+    let out = run_op(gpu(), op, &[]).expect("random_bits");
     raw_words(&out[0])
 }
 
 fn gpu_normals(op: RandomNormal) -> Vec<u32> {
-    let out = ops::run(gpu(), op, &[]).expect("random_normal");
+    let out = run_op(gpu(), op, &[]).expect("random_normal");
     raw_words(&out[0])
 }
 
@@ -245,7 +246,7 @@ fn box_muller_cpu_is_finite_at_the_extremes() {
 fn bad_random_ops_give_errors() {
     let g = gpu();
     let x = Tensor::upload(g, &ardup_gpu::tensor::HostTensor::zeros([4]), DType::F32).unwrap();
-    let err = ops::run(g, RandomNormal::new([4], DType::F32, 0, 0), &[&x]).unwrap_err();
+    let err = run_op(g, RandomNormal::new([4], DType::F32, 0, 0), &[&x]).unwrap_err();
     assert!(err.to_string().contains("random_normal"), "{err}");
     assert!(err.to_string().contains("expects 0 inputs, got 1"), "{err}");
     let err = RandomNormal::new([4], DType::U32, 0, 0)

@@ -1,6 +1,6 @@
 mod common;
 
-use ardup_gpu::graph::Graph;
+use ardup_gpu::graph::{run_op, Graph};
 use ardup_gpu::ops::random::{stream_normals, RandomNormal};
 use ardup_gpu::ops::sampler::{CfgMix, DdimStep, DdpmStep, Objective, Variance};
 use ardup_gpu::ops::{self, Op};
@@ -38,7 +38,7 @@ fn run1(op: impl Op + 'static, inputs: &[&HostTensor]) -> Vec<HostTensor> {
         .map(|h| Tensor::upload(g, h, DType::F32).unwrap())
         .collect();
     let refs: Vec<&Tensor> = t.iter().collect();
-    ops::run(g, op, &refs)
+    run_op(g, op, &refs)
         .unwrap()
         .iter()
         .map(|o| o.download(g).unwrap())
@@ -358,7 +358,7 @@ fn expect_err(op: impl Op + 'static, shapes: &[&[usize]], dtypes: &[DType], need
         .map(|(s, &d)| Tensor::upload(g, &HostTensor::zeros(s.to_vec()), d).unwrap())
         .collect();
     let refs: Vec<&Tensor> = t.iter().collect();
-    let err = ops::run(g, op, &refs).unwrap_err().to_string();
+    let err = run_op(g, op, &refs).unwrap_err().to_string();
     assert!(err.contains(needle), "expected `{needle}` in: {err}");
 }
 

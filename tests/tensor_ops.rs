@@ -1,11 +1,12 @@
 mod common;
 
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::elementwise::{Binary, BinaryKind};
 use ardup_gpu::ops::tensor::{
     Cast, Concat, EmbeddingGather, MeanTokens, Permute, ScaleShift, Slice, TimestepEmbedding,
     Upsample2x,
 };
-use ardup_gpu::ops::{self, Op};
+use ardup_gpu::ops::Op;
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{assert_close, check_op, dtypes, gpu, Rng};
 
@@ -32,7 +33,7 @@ fn check_mixed(
         .map(|(h, d)| Tensor::upload(g, h, *d).expect("upload"))
         .collect();
     let refs: Vec<&Tensor> = tensors.iter().collect();
-    let got = ops::run(g, op.clone(), &refs).unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    let got = run_op(g, op.clone(), &refs).unwrap_or_else(|e| panic!("{ctx}: {e}"));
     let rounded: Vec<HostTensor> = inputs.iter().map(|(h, d)| h.rounded(*d)).collect();
     let host: Vec<&HostTensor> = rounded.iter().collect();
     // Not `ops::run_cpu`: it infers with every input as f32, which the ids check rejects.
@@ -293,7 +294,7 @@ fn cast_round_trips_match_the_cpu_on_odd_counts() {
         let small = HostTensor::random([n], rng.next_u64(), 100.0);
         let g = gpu();
         let t = Tensor::upload(g, &small, DType::F16).unwrap();
-        let got = ops::run(g, Cast { to: DType::F32 }, &[&t]).unwrap()[0]
+        let got = run_op(g, Cast { to: DType::F32 }, &[&t]).unwrap()[0]
             .download(g)
             .unwrap();
         assert_close(&got, &small.rounded(DType::F16), 0.0, 0.0, "f16->f32");
@@ -335,9 +336,7 @@ fn cast_rounds_specials_like_ieee() {
     let x = HostTensor::new([n], values.clone()).unwrap();
     let g = gpu();
     let t = Tensor::upload(g, &x, DType::F32).unwrap();
-    let half_t = ops::run(g, Cast { to: DType::F16 }, &[&t])
-        .unwrap()
-        .remove(0);
+    let half_t = run_op(g, Cast { to: DType::F16 }, &[&t]).unwrap().remove(0);
     let got = half_t.download(g).unwrap();
     for (i, &v) in values.iter().enumerate() {
         let want = half::f16::from_f32(v).to_f32();
@@ -348,7 +347,7 @@ fn cast_rounds_specials_like_ieee() {
         );
     }
     // And back: every f16 (subnormals, inf, NaN, -0 included) widens exactly.
-    let back = ops::run(g, Cast { to: DType::F32 }, &[&half_t]).unwrap()[0]
+    let back = run_op(g, Cast { to: DType::F32 }, &[&half_t]).unwrap()[0]
         .download(g)
         .unwrap();
     for (i, (&b, &h)) in back.data.iter().zip(&got.data).enumerate() {
@@ -367,7 +366,7 @@ fn cast_widens_every_f16_bit_pattern() {
     let x = HostTensor::new([all.len()], all.clone()).unwrap();
     let g = gpu();
     let t = Tensor::upload(g, &x, DType::F16).unwrap();
-    let got = ops::run(g, Cast { to: DType::F32 }, &[&t]).unwrap()[0]
+    let got = run_op(g, Cast { to: DType::F32 }, &[&t]).unwrap()[0]
         .download(g)
         .unwrap();
     for (i, (&a, &b)) in got.data.iter().zip(&all).enumerate() {
@@ -407,7 +406,7 @@ fn embedding_gather_is_exact_and_zeroes_out_of_range_ids() {
                     Tensor::upload(g, &ids, DType::U32).unwrap(),
                     Tensor::upload(g, &table, dtype).unwrap(),
                 ];
-                let out = ops::run(g, EmbeddingGather, &[&t[0], &t[1]]).unwrap()[0]
+                let out = run_op(g, EmbeddingGather, &[&t[0], &t[1]]).unwrap()[0]
                     .download(g)
                     .unwrap();
                 assert!(out.data[2 * d..3 * d].iter().all(|&x| x == 0.0), "{ctx}");
@@ -550,7 +549,7 @@ fn binary_add_broadcasts_a_bc_embedding_over_clips() {
             .unwrap()
             .reshape([b, 1, c, 1, 1])
             .unwrap();
-        let got = ops::run(g, Binary(BinaryKind::Add), &[&xt, &et]).unwrap()[0]
+        let got = run_op(g, Binary(BinaryKind::Add), &[&xt, &et]).unwrap()[0]
             .download(g)
             .unwrap();
         let want = HostTensor::from_fn([b, f, c, h, w], |i| {
@@ -656,9 +655,9 @@ fn bad_shapes_through_the_graph_are_errors_not_panics() {
     let g = gpu();
     let a = Tensor::upload(g, &HostTensor::zeros([2, 3]), DType::F32).unwrap();
     let b = Tensor::upload(g, &HostTensor::zeros([3, 3]), DType::F32).unwrap();
-    let err = ops::run(g, Concat { axis: 1 }, &[&a, &b]).unwrap_err();
+    let err = run_op(g, Concat { axis: 1 }, &[&a, &b]).unwrap_err();
     has(&err.to_string(), &["concat", "[3, 3]", "[2, 3]"]);
-    let err = ops::run(
+    let err = run_op(
         g,
         Slice {
             axis: 0,
@@ -708,7 +707,7 @@ fn spatial_soft_argmax_matches_its_reference_and_finds_peaks() {
     let x = HostTensor::new([1, 2, h, w], data).unwrap();
     let g = gpu();
     let t = Tensor::upload(g, &x, DType::F32).unwrap();
-    let got = ops::run(g, SpatialSoftArgmax, &[&t]).unwrap()[0]
+    let got = run_op(g, SpatialSoftArgmax, &[&t]).unwrap()[0]
         .download(g)
         .unwrap();
     let want = [9.0 / 7.0 - 1.0, 5.0 / 5.0 - 1.0, 0.0, 0.0];

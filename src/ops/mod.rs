@@ -1,6 +1,7 @@
 //! Op families. Each file holds one family: its shape rule (`Op::infer`), its kernel launch
 //! (`Op::plan`, naming WGSL entry points in `shaders/<family>.wgsl`) and a plain Rust CPU reference
-//! (`Op::cpu`). The graph executor schedules ops; `run` and `run_cpu` execute one op eagerly.
+//! (`Op::cpu`). The graph executor schedules ops (`graph::run_op` runs one on the GPU eagerly);
+//! `run_cpu` runs one op's CPU reference.
 //!
 //! Conventions every kernel follows:
 //! - binding 0 is `var<uniform> p: Params` (bound with a dynamic offset into the graph's uniform
@@ -23,7 +24,7 @@ use std::fmt::Debug;
 
 use crate::error::{Error, Result};
 use crate::gpu::{BindingKind, Gpu};
-use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use crate::tensor::{DType, HostTensor, TensorDesc};
 
 pub mod attention;
 pub mod ccl;
@@ -280,23 +281,6 @@ pub fn grid(gpu: &Gpu, workgroups: u64) -> [u32; 3] {
     let per_z = n.div_ceil(z);
     let yy = per_z.div_ceil(limit);
     [per_z.div_ceil(yy) as u32, yy as u32, z as u32]
-}
-
-/// Runs one op on the GPU (inputs are bound in place; outputs are fresh tensors).
-pub fn run(gpu: &Gpu, op: impl Op + 'static, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
-    let mut g = crate::graph::Graph::new();
-    let ids: Vec<_> = inputs
-        .iter()
-        .enumerate()
-        .map(|(i, t)| g.constant(&format!("in{i}"), (*t).clone()))
-        .collect();
-    let outs = g.op_multi(op.name(), op, &ids)?;
-    for (i, o) in outs.iter().enumerate() {
-        g.output(&format!("out{i}"), *o);
-    }
-    let exec = g.compile(gpu)?;
-    exec.run(gpu)?;
-    Ok(exec.outputs().into_iter().map(|(_, t)| t).collect())
 }
 
 /// Runs one op's CPU reference after checking its shape rule, all inputs taken as f32.

@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 
 use ardup_gpu::eval::episodes::{ScenePlanner, StepPlan};
 use ardup_gpu::gpu::{Gpu, GpuOptions};
+use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::pipeline::batch::SceneInput;
 use ardup_gpu::sim::env::{Action, Env};
@@ -73,7 +74,7 @@ pub fn check_op(
         .map(|h| Tensor::upload(g, h, dtype).expect("upload"))
         .collect();
     let refs: Vec<&Tensor> = tensors.iter().collect();
-    let outs = ops::run(g, op.clone(), &refs).unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    let outs = run_op(g, op.clone(), &refs).unwrap_or_else(|e| panic!("{ctx}: {e}"));
     let host_refs: Vec<&HostTensor> = rounded.iter().collect();
     let want = ops::run_cpu(&op, &host_refs).unwrap_or_else(|e| panic!("{ctx}: cpu: {e}"));
     assert_eq!(outs.len(), want.len(), "{ctx}: output count");
