@@ -2,7 +2,7 @@
 //! paths for external trackers (.npy / safetensors) and segmenters (PNG masks).
 
 use super::clip::Clip;
-use super::track::{tracks_from_tn, Tracks};
+use super::trajectories::{tracks_from_tn, Tracks};
 use crate::error::{Error, Result};
 use crate::sim::dataset::{write_atomic, EpisodeMeta};
 use safetensors::tensor::{Dtype, SafeTensors};

@@ -28,12 +28,14 @@ pub mod motion;
 pub mod region;
 pub mod score;
 pub mod track;
+pub mod trajectories;
 pub mod viz;
 
 use crate::error::Result;
 use crate::ops::region_match::RegionMatch;
 use clip::{grid_points, Clip};
-use track::{GpuLabeller, Motion, MotionJob, Tracks};
+use track::{GpuLabeller, Motion, MotionJob};
+use trajectories::Tracks;
 
 /// Reference resolution (longer side, px) at which tau is stated.
 pub const TAU_REFERENCE: usize = 256;

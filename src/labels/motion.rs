@@ -6,7 +6,7 @@
 //! reappears elsewhere with the same colour and shape (colour-consistent motion).
 
 use super::clip::Clip;
-use super::track::Tracks;
+use super::trajectories::Tracks;
 use crate::ops::region_match::{RegionMatch, TABLE_COLS};
 
 /// Most regions matched per clip; the table is padded to this so one compiled graph serves every
