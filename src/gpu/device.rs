@@ -5,7 +5,6 @@ use wgpu::util::DeviceExt;
 use super::buffers::BufferPool;
 use super::pipelines::{CompiledPipeline, PipelineCache, PipelineKey};
 use crate::error::{Error, Result};
-use crate::tensor::DType;
 
 /// What kind of adapter we run on; the kernels' tile tables are keyed by this.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
@@ -321,7 +320,7 @@ impl Gpu {
 
     /// The pipeline for `key`, compiled on first use.
     pub(crate) fn pipeline(&self, key: &PipelineKey) -> Result<Arc<CompiledPipeline>> {
-        if key.dtype == DType::F16 && !self.supports_f16() {
+        if key.needs_f16() && !self.supports_f16() {
             return Err(Error::Shader {
                 file: key.shader.into(),
                 entry: key.entry.into(),

@@ -26,6 +26,13 @@ pub struct PipelineKey {
     pub bindings: Vec<BindingKind>,
 }
 
+impl PipelineKey {
+    /// Whether the key stores f16, which needs the device's SHADER_F16.
+    pub fn needs_f16(&self) -> bool {
+        self.dtype == DType::F16
+    }
+}
+
 pub(crate) struct CompiledPipeline {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
