@@ -11,9 +11,9 @@ const TAPS: Build = Build {
 
 use std::path::Path;
 
-use ardup_gpu::models::net::Tensors;
 use ardup_gpu::models::taesd::{Taesd, TaesdConfig};
 use ardup_gpu::models::vae::{Build, Half, Vae, VaeConfig, VaeOptions};
+use ardup_gpu::models::weights::Tensors;
 use ardup_gpu::models::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::{gpu, Rng};

@@ -11,9 +11,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use ardup_gpu::models::net::write_safetensors;
 use ardup_gpu::models::taesd::Taesd;
 use ardup_gpu::models::vae::{Vae, VaeOptions, LATENT, LOGVAR, MEAN};
+use ardup_gpu::models::weights::write_safetensors;
 use ardup_gpu::models::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
 

@@ -6,7 +6,6 @@
 //! comes from the file's `__metadata__` (`python/ardup_ref/export.py` writes both).
 
 pub mod idm;
-pub mod net;
 pub mod taesd;
 pub mod text;
 pub mod tokenizer;

@@ -8,12 +8,12 @@
 
 use serde_json::Value;
 
-use super::net::{Act, ConvSpec, Net, Tensors, UploadCache, WeightMode};
 use super::vae::{check_spec, nchw, read_spec, IMAGE, LATENT};
-use super::weights::{Mapped, WeightFile};
+use super::weights::{Mapped, Tensors, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
+use crate::nn::{Act, ChunkedConv2d, Chunking, Ctx, Loader, Source, UploadCache, WeightMode};
 use crate::ops::elementwise::UnaryKind;
 use crate::tensor::{DType, HostTensor};
 
@@ -123,6 +123,116 @@ enum Layer {
     ConvOut,
 }
 
+/// TAESD's `Block`: conv -> ReLU -> conv -> ReLU -> conv, + x, then ReLU.
+struct Block {
+    prefix: String,
+    conv: [ChunkedConv2d; 3],
+}
+
+impl Block {
+    fn load(l: &Loader, p: &str, c: usize) -> Result<Self> {
+        let conv = |j: usize, act: UnaryKind| {
+            ChunkedConv2d::load(l, &format!("{p}.conv.{j}"), c, c, 3, true)
+                .map(|cv| cv.with_act(act))
+        };
+        Ok(Block {
+            prefix: p.to_string(),
+            conv: [
+                conv(0, UnaryKind::Relu)?,
+                conv(2, UnaryKind::Relu)?,
+                conv(4, UnaryKind::Identity)?,
+            ],
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        let h = self.conv[0].forward(ctx, x)?;
+        let h = self.conv[1].forward(ctx, &h)?;
+        let h = self.conv[2].forward_residual(ctx, &h, Some(x))?;
+        ctx.unary_act(&format!("{}.fuse", self.prefix), &h, UnaryKind::Relu)
+    }
+}
+
+/// One entry of `decoder.layers` (an `nn.Sequential`).
+enum Module {
+    /// tanh(x/3)*3.
+    Clamp,
+    Conv(ChunkedConv2d),
+    /// Fused into the conv before it.
+    Relu,
+    Block(Box<Block>),
+    Upsample,
+}
+
+/// `AutoencoderTiny.decoder.layers` as loaded.
+struct TaesdDecoder {
+    layers: Vec<(String, Module)>,
+}
+
+impl TaesdDecoder {
+    fn load(l: &Loader, cfg: &TaesdConfig) -> Result<Self> {
+        let c = cfg.channels;
+        let layers = cfg
+            .layers()
+            .into_iter()
+            .map(|(i, layer)| {
+                let p = format!("decoder.layers.{i}");
+                let conv = |cin, cout, bias| ChunkedConv2d::load(l, &p, cin, cout, 3, bias);
+                let m = match layer {
+                    Layer::Clamp => Module::Clamp,
+                    // Layer 2's ReLU is fused here; the tap of layer 1 alone is not needed.
+                    Layer::ConvIn => {
+                        Module::Conv(conv(cfg.latent_channels, c, true)?.with_act(UnaryKind::Relu))
+                    }
+                    Layer::Relu => Module::Relu,
+                    Layer::Block => Module::Block(Box::new(Block::load(l, &p, c)?)),
+                    Layer::Upsample => Module::Upsample,
+                    Layer::ConvNoBias => Module::Conv(conv(c, c, false)?),
+                    Layer::ConvOut => Module::Conv(conv(c, cfg.out_channels, true)?),
+                };
+                Ok((p, m))
+            })
+            .collect::<Result<_>>()?;
+        Ok(TaesdDecoder { layers })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        let mut x = x.clone();
+        for (i, (p, m)) in self.layers.iter().enumerate() {
+            x = match m {
+                // tanh(x/3)*3 = 6 sigmoid(2x/3) - 3 (the elementwise family has sigmoid, not tanh).
+                Module::Clamp => {
+                    let t = ctx.unary_act(
+                        &format!("{p}.in"),
+                        &x,
+                        UnaryKind::Affine {
+                            alpha: 2.0 / 3.0,
+                            beta: 0.0,
+                        },
+                    )?;
+                    let t = ctx.unary_act(&format!("{p}.sigmoid"), &t, UnaryKind::Sigmoid)?;
+                    ctx.unary_act(
+                        p,
+                        &t,
+                        UnaryKind::Affine {
+                            alpha: 6.0,
+                            beta: -3.0,
+                        },
+                    )?
+                }
+                Module::Conv(conv) => conv.forward(ctx, &x)?,
+                Module::Relu => x,
+                Module::Block(b) => b.forward(ctx, &x)?,
+                Module::Upsample => ctx.upsample2x(p, &x)?,
+            };
+            if [0, 2, 3].contains(&i) {
+                ctx.tap_act(p, &x)?;
+            }
+        }
+        Ok(x)
+    }
+}
+
 pub struct Taesd {
     pub cfg: TaesdConfig,
     pub dtype: DType,
@@ -192,75 +302,18 @@ impl Taesd {
 
     /// The decoder graph for `n` latents of `h` x `w`; `taps` adds `inner.decoder.layers.{0,2,3}`.
     pub fn graph(&self, gpu: &Gpu, n: usize, h: usize, w: usize, taps: bool) -> Result<Graph> {
-        let mut net = Net::new(
-            gpu,
-            self.dtype,
-            &self.weights,
-            WeightMode::Upload(&self.cache),
-            SPLIT_DIVISOR,
-            None,
-        );
-        let mut x = net.input(LATENT, n, self.cfg.latent_channels, h, w)?;
-        for (i, layer) in self.cfg.layers() {
-            let p = format!("decoder.layers.{i}");
-            x = self.layer(&mut net, &p, layer, &x)?;
-            if taps && [0, 2, 3].contains(&i) {
-                net.output(&format!("inner.{p}"), &x)?;
-            }
+        let chunk = Chunking::new(gpu, SPLIT_DIVISOR, None, WeightMode::Upload(&self.cache));
+        let decoder = TaesdDecoder::load(&Loader::host(Source::Map(&self.weights)), &self.cfg)?;
+        let mut g = Graph::new();
+        let mut tapped = Vec::new();
+        let mut ctx = Ctx::chunked(&mut g, gpu, self.dtype, chunk);
+        if taps {
+            ctx.taps = Some(&mut tapped);
         }
-        net.output(IMAGE, &x)?;
-        Ok(net.g)
-    }
-
-    fn layer(&self, net: &mut Net, p: &str, layer: Layer, x: &Act) -> Result<Act> {
-        let relu = UnaryKind::Relu;
-        match layer {
-            // tanh(x/3)*3 = 6 sigmoid(2x/3) - 3 (the elementwise family has sigmoid, not tanh).
-            Layer::Clamp => {
-                let t = net.unary(
-                    &format!("{p}.in"),
-                    x,
-                    UnaryKind::Affine {
-                        alpha: 2.0 / 3.0,
-                        beta: 0.0,
-                    },
-                )?;
-                let t = net.unary(&format!("{p}.sigmoid"), &t, UnaryKind::Sigmoid)?;
-                net.unary(
-                    p,
-                    &t,
-                    UnaryKind::Affine {
-                        alpha: 6.0,
-                        beta: -3.0,
-                    },
-                )
-            }
-            Layer::ConvIn => {
-                let cw = net.conv_w(p, true)?;
-                // Layer 2's ReLU is fused here; the tap of layer 1 alone is not needed.
-                net.conv(p, x, &cw, ConvSpec::same(3).act(relu), None)
-            }
-            Layer::Relu => Ok(x.clone()),
-            Layer::Block => {
-                let mut h = x.clone();
-                for (j, act) in [(0, relu), (2, relu), (4, UnaryKind::Identity)] {
-                    let q = format!("{p}.conv.{j}");
-                    let cw = net.conv_w(&q, true)?;
-                    let res = (j == 4).then_some(x);
-                    h = net.conv(&q, &h, &cw, ConvSpec::same(3).act(act), res)?;
-                }
-                net.unary(&format!("{p}.fuse"), &h, relu)
-            }
-            Layer::Upsample => net.upsample(p, x),
-            Layer::ConvNoBias => {
-                let cw = net.conv_w(p, false)?;
-                net.conv(p, x, &cw, ConvSpec::same(3), None)
-            }
-            Layer::ConvOut => {
-                let cw = net.conv_w(p, true)?;
-                net.conv(p, x, &cw, ConvSpec::same(3), None)
-            }
-        }
+        let x = ctx.input_act(LATENT, n, self.cfg.latent_channels, h, w)?;
+        let x = decoder.forward(&mut ctx, &x)?;
+        ctx.output_act(IMAGE, &x)?;
+        Ok(g)
     }
 
     pub fn decoder(&self, gpu: &Gpu, n: usize, h: usize, w: usize) -> Result<Executable> {

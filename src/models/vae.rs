@@ -10,17 +10,20 @@
 //!   `image`, not clamped.
 //!
 //! Keys are diffusers names; CompVis and pre-0.14 diffusers files are mapped onto them at load
-//! (see [`canonical_key`]). Activations too large for one storage binding are held as channel
-//! chunks ([`super::net`]), so a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
+//! (see [`canonical_key`]). The graph is built from `nn`'s chunked layers, one struct per
+//! diffusers module, which hold activations too large for one storage binding as channel chunks
+//! ([`crate::nn::Chunking`]), so a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
 
 use serde_json::Value;
 
-use super::net::{Act, ConvSpec, ConvW, Net, Tensors, UploadCache, WeightMode};
-use super::weights::{vae_canonical, Mapped, WeightFile};
+use super::weights::{vae_canonical, Mapped, Tensors, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::nn::{Loader, Source};
+use crate::nn::{
+    slice_rows, Act, ChunkedConv2d, ChunkedGroupNorm, Chunking, Ctx, Loader, Source,
+    SpatialAttention, UploadCache, WeightMode,
+};
 use crate::ops::conv::Padding;
 use crate::ops::elementwise::{BinaryKind, UnaryKind};
 use crate::tensor::{DType, HostTensor};
@@ -404,22 +407,6 @@ impl Vae {
         Vae::new(cfg, weights, opts)
     }
 
-    fn net<'a>(&'a self, gpu: &'a Gpu, dry: bool) -> Net<'a> {
-        let mode = if dry {
-            WeightMode::Dry
-        } else {
-            WeightMode::Upload(&self.cache)
-        };
-        Net::new(
-            gpu,
-            self.opts.dtype,
-            &self.weights,
-            mode,
-            self.cfg.norm_num_groups,
-            self.opts.max_binding_bytes,
-        )
-    }
-
     /// The graph of one half for `n` images of `h` x `w` pixels (the decoder's latent is
     /// `h/f` x `w/f`), with the extras of `build`.
     pub fn graph(
@@ -432,23 +419,35 @@ impl Vae {
         build: Build,
     ) -> Result<Graph> {
         let Build { taps, dry } = build;
-        let mut net = self.net(gpu, dry);
+        let weights = if dry {
+            WeightMode::Dry
+        } else {
+            WeightMode::Upload(&self.cache)
+        };
+        let chunk = Chunking::new(
+            gpu,
+            self.cfg.norm_num_groups,
+            self.opts.max_binding_bytes,
+            weights,
+        );
         let max_head_dim = self.opts.max_head_dim.unwrap_or(usize::MAX);
-        match half {
-            Half::Encoder => Encoder {
-                cfg: &self.cfg,
-                taps,
-                max_head_dim,
-            }
-            .build(&mut net, n, h, w)?,
-            Half::Decoder => Decoder {
-                cfg: &self.cfg,
-                taps,
-                max_head_dim,
-            }
-            .build(&mut net, n, h, w)?,
+        // Host weights, read per graph: the slices each graph uploads depend on its chunking.
+        let l = Loader::host(Source::Map(&self.weights));
+        let mut g = Graph::new();
+        let mut tapped = Vec::new();
+        let mut ctx = Ctx::chunked(&mut g, gpu, self.opts.dtype, chunk);
+        if taps {
+            ctx.taps = Some(&mut tapped);
         }
-        Ok(net.g)
+        match half {
+            Half::Encoder => {
+                Encoder::load(&l, &self.cfg, max_head_dim)?.forward(&mut ctx, n, h, w)?
+            }
+            Half::Decoder => {
+                Decoder::load(&l, &self.cfg, max_head_dim)?.forward(&mut ctx, n, h, w)?
+            }
+        }
+        Ok(g)
     }
 
     /// Encoder graph for `n` images of `h` x `w`, compiled.
@@ -492,164 +491,245 @@ pub(crate) fn nchw(what: &str, s: &[usize]) -> Result<[usize; 4]> {
     }
 }
 
-/// Blocks shared by encoder and decoder.
-struct Blocks<'c> {
-    cfg: &'c VaeConfig,
-    taps: bool,
-    max_head_dim: usize,
+/// diffusers `ResnetBlock2D` without a time embedding: norm1 -> SiLU -> conv1 -> norm2 -> SiLU
+/// -> conv2, + shortcut (a 1x1 `conv_shortcut` when the widths differ).
+struct ResnetBlock2D {
+    norm1: ChunkedGroupNorm,
+    conv1: ChunkedConv2d,
+    norm2: ChunkedGroupNorm,
+    conv2: ChunkedConv2d,
+    conv_shortcut: Option<ChunkedConv2d>,
 }
 
-impl Blocks<'_> {
-    fn gn(&self, net: &mut Net, x: &Act, prefix: &str, silu: bool) -> Result<Act> {
-        net.group_norm(
-            prefix,
-            x,
-            prefix,
-            self.cfg.norm_num_groups,
-            self.cfg.norm_eps,
-            silu,
-        )
-    }
-
-    fn conv(
-        &self,
-        net: &mut Net,
-        x: &Act,
-        prefix: &str,
-        spec: ConvSpec,
-        residual: Option<&Act>,
-    ) -> Result<Act> {
-        let cw: ConvW = net.conv_w(prefix, true)?;
-        net.conv(prefix, x, &cw, spec, residual)
-    }
-
-    fn tap(&self, net: &mut Net, name: &str, x: &Act) -> Result<()> {
-        if self.taps {
-            net.output(&format!("inner.{name}"), x)?;
-        }
-        Ok(())
-    }
-
-    /// norm1 -> SiLU -> conv1 -> norm2 -> SiLU -> conv2, + shortcut (1x1 when widths differ).
-    fn resnet(&self, net: &mut Net, x: &Act, p: &str) -> Result<Act> {
-        let h = self.gn(net, x, &format!("{p}.norm1"), true)?;
-        let h = self.conv(net, &h, &format!("{p}.conv1"), ConvSpec::same(3), None)?;
-        let h = self.gn(net, &h, &format!("{p}.norm2"), true)?;
-        let skip_key = format!("{p}.conv_shortcut");
-        let skip = if net.host(&format!("{skip_key}.weight")).is_ok() {
-            self.conv(net, x, &skip_key, ConvSpec::same(1), None)?
-        } else {
-            x.clone()
+impl ResnetBlock2D {
+    fn load(l: &Loader, p: &str, cfg: &VaeConfig, cin: usize, cout: usize) -> Result<Self> {
+        let gn = |name: &str, c: usize| {
+            ChunkedGroupNorm::load(
+                l,
+                &format!("{p}.{name}"),
+                cfg.norm_num_groups,
+                c,
+                cfg.norm_eps,
+            )
         };
-        self.conv(
-            net,
-            &h,
-            &format!("{p}.conv2"),
-            ConvSpec::same(3),
-            Some(&skip),
-        )
+        let conv = |name: &str, cin: usize, k: usize| {
+            ChunkedConv2d::load(l, &format!("{p}.{name}"), cin, cout, k, true)
+        };
+        Ok(ResnetBlock2D {
+            norm1: gn("norm1", cin)?,
+            conv1: conv("conv1", cin, 3)?,
+            norm2: gn("norm2", cout)?,
+            conv2: conv("conv2", cout, 3)?,
+            conv_shortcut: (cin != cout)
+                .then(|| conv("conv_shortcut", cin, 1))
+                .transpose()?,
+        })
     }
 
-    fn mid(&self, net: &mut Net, x: &Act, p: &str) -> Result<Act> {
-        let mut x = self.resnet(net, x, &format!("{p}.resnets.0"))?;
-        if self.cfg.mid_block_add_attention {
-            let a = format!("{p}.attentions.0");
-            let norm = self.gn(net, &x, &format!("{a}.group_norm"), false)?;
-            x = net.spatial_attention(&a, &x, &norm, &a, self.max_head_dim)?;
-            self.tap(net, &a, &x)?;
+    fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        let h = self.norm1.forward(ctx, x, true)?;
+        let h = self.conv1.forward(ctx, &h)?;
+        let h = self.norm2.forward(ctx, &h, true)?;
+        let skip = match &self.conv_shortcut {
+            Some(c) => c.forward(ctx, x)?,
+            None => x.clone(),
+        };
+        self.conv2.forward_residual(ctx, &h, Some(&skip))
+    }
+}
+
+/// diffusers `Attention` with its own `group_norm` and the residual added (the mid block's).
+struct AttentionBlock {
+    prefix: String,
+    group_norm: ChunkedGroupNorm,
+    attn: SpatialAttention,
+}
+
+impl AttentionBlock {
+    fn load(l: &Loader, p: &str, cfg: &VaeConfig, c: usize, max_head_dim: usize) -> Result<Self> {
+        Ok(AttentionBlock {
+            prefix: p.to_string(),
+            group_norm: ChunkedGroupNorm::load(
+                l,
+                &format!("{p}.group_norm"),
+                cfg.norm_num_groups,
+                c,
+                cfg.norm_eps,
+            )?,
+            attn: SpatialAttention::load(l, p, c, max_head_dim)?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        let norm = self.group_norm.forward(ctx, x, false)?;
+        self.attn.forward(ctx, &self.prefix, x, &norm)
+    }
+}
+
+/// diffusers `UNetMidBlock2D` (no time embedding): resnet, attention (if the config adds it),
+/// resnet.
+struct UNetMidBlock2D {
+    prefix: String,
+    resnets: [ResnetBlock2D; 2],
+    attention: Option<AttentionBlock>,
+}
+
+impl UNetMidBlock2D {
+    fn load(l: &Loader, p: &str, cfg: &VaeConfig, max_head_dim: usize) -> Result<Self> {
+        let c = *cfg.block_out_channels.last().expect("validated");
+        let resnet = |j: usize| ResnetBlock2D::load(l, &format!("{p}.resnets.{j}"), cfg, c, c);
+        Ok(UNetMidBlock2D {
+            prefix: p.to_string(),
+            resnets: [resnet(0)?, resnet(1)?],
+            attention: cfg
+                .mid_block_add_attention
+                .then(|| {
+                    AttentionBlock::load(l, &format!("{p}.attentions.0"), cfg, c, max_head_dim)
+                })
+                .transpose()?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        let mut x = self.resnets[0].forward(ctx, x)?;
+        if let Some(a) = &self.attention {
+            x = a.forward(ctx, &x)?;
+            ctx.tap_act(&a.prefix, &x)?;
         }
-        let x = self.resnet(net, &x, &format!("{p}.resnets.1"))?;
-        self.tap(net, p, &x)?;
+        let x = self.resnets[1].forward(ctx, &x)?;
+        ctx.tap_act(&self.prefix, &x)?;
         Ok(x)
     }
 }
 
-struct Encoder<'c> {
-    cfg: &'c VaeConfig,
-    taps: bool,
-    max_head_dim: usize,
+/// diffusers `DownEncoderBlock2D`: resnets, then a stride-2 conv (padding (0, 1, 0, 1)) except
+/// at the last level.
+struct DownEncoderBlock2D {
+    prefix: String,
+    resnets: Vec<ResnetBlock2D>,
+    downsampler: Option<ChunkedConv2d>,
 }
 
-impl Encoder<'_> {
-    fn build(&self, net: &mut Net, n: usize, h: usize, w: usize) -> Result<()> {
-        let b = Blocks {
-            cfg: self.cfg,
-            taps: self.taps,
-            max_head_dim: self.max_head_dim,
-        };
-        let x = net.input(IMAGE, n, self.cfg.in_channels, h, w)?;
-        let mut x = b.conv(net, &x, "encoder.conv_in", ConvSpec::same(3), None)?;
-        b.tap(net, "encoder.conv_in", &x)?;
-        let levels = self.cfg.block_out_channels.len();
-        for i in 0..levels {
+/// diffusers `UpDecoderBlock2D`: resnets, then nearest x2 and a conv except at the last level.
+struct UpDecoderBlock2D {
+    prefix: String,
+    resnets: Vec<ResnetBlock2D>,
+    upsampler: Option<ChunkedConv2d>,
+}
+
+/// `AutoencoderKL.encoder` plus `quant_conv`.
+struct Encoder {
+    in_channels: usize,
+    latent_channels: usize,
+    scaling_factor: f32,
+    conv_in: ChunkedConv2d,
+    down_blocks: Vec<DownEncoderBlock2D>,
+    mid_block: UNetMidBlock2D,
+    conv_norm_out: ChunkedGroupNorm,
+    conv_out: ChunkedConv2d,
+    quant_conv: ChunkedConv2d,
+}
+
+impl Encoder {
+    fn load(l: &Loader, cfg: &VaeConfig, max_head_dim: usize) -> Result<Self> {
+        let boc = &cfg.block_out_channels;
+        let top = *boc.last().expect("validated");
+        let lat = cfg.latent_channels;
+        let conv_in = ChunkedConv2d::load(l, "encoder.conv_in", cfg.in_channels, boc[0], 3, true)?;
+        let mut down_blocks = Vec::with_capacity(boc.len());
+        let mut prev = boc[0];
+        for (i, &c) in boc.iter().enumerate() {
             let p = format!("encoder.down_blocks.{i}");
-            for j in 0..self.cfg.layers_per_block {
-                x = b.resnet(net, &x, &format!("{p}.resnets.{j}"))?;
-            }
-            if i + 1 < levels {
-                let down = ConvSpec {
-                    stride: 2,
-                    padding: Padding::DownAsym,
-                    act: UnaryKind::Identity,
-                };
-                x = b.conv(net, &x, &format!("{p}.downsamplers.0.conv"), down, None)?;
-            }
-            b.tap(net, &p, &x)?;
+            let resnets = (0..cfg.layers_per_block)
+                .map(|j| {
+                    let cin = if j == 0 { prev } else { c };
+                    ResnetBlock2D::load(l, &format!("{p}.resnets.{j}"), cfg, cin, c)
+                })
+                .collect::<Result<_>>()?;
+            let downsampler = (i + 1 < boc.len())
+                .then(|| {
+                    let conv =
+                        ChunkedConv2d::load(l, &format!("{p}.downsamplers.0.conv"), c, c, 3, true);
+                    conv.map(|d| d.strided(2, Padding::DownAsym))
+                })
+                .transpose()?;
+            down_blocks.push(DownEncoderBlock2D {
+                prefix: p,
+                resnets,
+                downsampler,
+            });
+            prev = c;
         }
-        let x = b.mid(net, &x, "encoder.mid_block")?;
-        let x = b.gn(net, &x, "encoder.conv_norm_out", true)?;
-        let moments = b.conv(net, &x, "encoder.conv_out", ConvSpec::same(3), None)?;
-        self.quant(net, &b, &moments)
+        Ok(Encoder {
+            in_channels: cfg.in_channels,
+            latent_channels: lat,
+            scaling_factor: cfg.scaling_factor,
+            conv_in,
+            down_blocks,
+            mid_block: UNetMidBlock2D::load(l, "encoder.mid_block", cfg, max_head_dim)?,
+            conv_norm_out: ChunkedGroupNorm::load(
+                l,
+                "encoder.conv_norm_out",
+                cfg.norm_num_groups,
+                top,
+                cfg.norm_eps,
+            )?,
+            conv_out: ChunkedConv2d::load(l, "encoder.conv_out", top, 2 * lat, 3, true)?,
+            quant_conv: ChunkedConv2d::load(l, "quant_conv", 2 * lat, 2 * lat, 1, true)?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, n: usize, h: usize, w: usize) -> Result<()> {
+        let x = ctx.input_act(IMAGE, n, self.in_channels, h, w)?;
+        let mut x = self.conv_in.forward(ctx, &x)?;
+        ctx.tap_act("encoder.conv_in", &x)?;
+        for block in &self.down_blocks {
+            for r in &block.resnets {
+                x = r.forward(ctx, &x)?;
+            }
+            if let Some(d) = &block.downsampler {
+                x = d.forward(ctx, &x)?;
+            }
+            ctx.tap_act(&block.prefix, &x)?;
+        }
+        let x = self.mid_block.forward(ctx, &x)?;
+        let x = self.conv_norm_out.forward(ctx, &x, true)?;
+        let moments = self.conv_out.forward(ctx, &x)?;
+        self.quant(ctx, &moments)
     }
 
     /// quant_conv split into its mean and logvar halves (no slice op), the latent as a third
     /// 1x1 conv with `scaling_factor` folded into the mean rows, and the logvar clamp.
-    fn quant(&self, net: &mut Net, b: &Blocks, moments: &Act) -> Result<()> {
-        let lat = self.cfg.latent_channels;
-        let q = net.conv_w("quant_conv", true)?;
-        if b.taps {
-            let full = net.conv("quant_conv", moments, &q, ConvSpec::same(1), None)?;
-            b.tap(net, "quant_conv", &full)?;
+    fn quant(&self, ctx: &mut Ctx, moments: &Act) -> Result<()> {
+        let lat = self.latent_channels;
+        let q = &self.quant_conv;
+        if ctx.taps.is_some() {
+            let full = q.forward(ctx, moments)?;
+            ctx.tap_act("quant_conv", &full)?;
         }
-        let half = |r0: usize, scale: f32, key: &str| -> Result<ConvW> {
-            let mut w = super::net::slice_rows(&q.w, r0, r0 + lat)?;
-            let mut bias = super::net::slice_rows(q.b.as_ref().expect("bias"), r0, r0 + lat)?;
+        let half = |r0: usize, scale: f32, key: &str| -> Result<ChunkedConv2d> {
+            let mut w = slice_rows(&q.w, r0, r0 + lat)?;
+            let mut bias = slice_rows(q.b.as_ref().expect("bias"), r0, r0 + lat)?;
             w.data
                 .iter_mut()
                 .chain(bias.data.iter_mut())
                 .for_each(|v| *v *= scale);
-            Ok(ConvW {
-                key: key.into(),
-                w,
-                b: Some(bias),
-            })
+            Ok(ChunkedConv2d::from_host(key, w, Some(bias)))
         };
-        let sf = self.cfg.scaling_factor;
-        let mean = net.conv(
-            MEAN,
-            moments,
-            &half(0, 1.0, "quant_conv.mean")?,
-            ConvSpec::same(1),
-            None,
-        )?;
-        let latent = net.conv(
-            LATENT,
-            moments,
-            &half(0, sf, "quant_conv.latent")?,
-            ConvSpec::same(1),
-            None,
-        )?;
+        let sf = self.scaling_factor;
+        let mean = half(0, 1.0, "quant_conv.mean")?
+            .named(MEAN)
+            .forward(ctx, moments)?;
+        let latent = half(0, sf, "quant_conv.latent")?
+            .named(LATENT)
+            .forward(ctx, moments)?;
         // clamp(v, -30, 20) = v - relu(v - 20) + relu(-30 - v): both corrections are exactly 0
         // unless the clamp bites, so f16 storage loses nothing (a shifted form would round
         // v + 30 to 11 bits). The shifts ride on the 1x1 convs' biases, the ReLUs on their
         // epilogues.
-        let v = net.conv(
-            "logvar.raw",
-            moments,
-            &half(lat, 1.0, "quant_conv.logvar")?,
-            ConvSpec::same(1),
-            None,
-        )?;
+        let v = half(lat, 1.0, "quant_conv.logvar")?
+            .named("logvar.raw")
+            .forward(ctx, moments)?;
         let mut above = half(lat, 1.0, "quant_conv.logvar_above")?;
         above
             .b
@@ -666,67 +746,115 @@ impl Encoder<'_> {
             .data
             .iter_mut()
             .for_each(|b| *b -= 30.0);
-        let relu = ConvSpec::same(1).act(UnaryKind::Relu);
-        let above = net.conv("logvar.above", moments, &above, relu, None)?;
-        let below = net.conv("logvar.below", moments, &below, relu, None)?;
-        let t = net.binary("logvar.hi", &v, &above, BinaryKind::Sub)?;
-        let logvar = net.binary(LOGVAR, &t, &below, BinaryKind::Add)?;
-        net.output(LATENT, &latent)?;
-        net.output(MEAN, &mean)?;
-        net.output(LOGVAR, &logvar)
+        let relu = UnaryKind::Relu;
+        let above = above
+            .named("logvar.above")
+            .with_act(relu)
+            .forward(ctx, moments)?;
+        let below = below
+            .named("logvar.below")
+            .with_act(relu)
+            .forward(ctx, moments)?;
+        let t = ctx.binary_act("logvar.hi", &v, &above, BinaryKind::Sub)?;
+        let logvar = ctx.binary_act(LOGVAR, &t, &below, BinaryKind::Add)?;
+        ctx.output_act(LATENT, &latent)?;
+        ctx.output_act(MEAN, &mean)?;
+        ctx.output_act(LOGVAR, &logvar)
     }
 }
 
-struct Decoder<'c> {
-    cfg: &'c VaeConfig,
-    taps: bool,
-    max_head_dim: usize,
+/// `post_quant_conv` plus `AutoencoderKL.decoder`.
+struct Decoder {
+    latent_channels: usize,
+    factor: usize,
+    post_quant_conv: ChunkedConv2d,
+    conv_in: ChunkedConv2d,
+    mid_block: UNetMidBlock2D,
+    up_blocks: Vec<UpDecoderBlock2D>,
+    conv_norm_out: ChunkedGroupNorm,
+    conv_out: ChunkedConv2d,
 }
 
-impl Decoder<'_> {
-    fn build(&self, net: &mut Net, n: usize, h: usize, w: usize) -> Result<()> {
-        let b = Blocks {
-            cfg: self.cfg,
-            taps: self.taps,
-            max_head_dim: self.max_head_dim,
-        };
-        let f = self.cfg.factor();
+impl Decoder {
+    fn load(l: &Loader, cfg: &VaeConfig, max_head_dim: usize) -> Result<Self> {
+        let boc = &cfg.block_out_channels;
+        let top = *boc.last().expect("validated");
+        let lat = cfg.latent_channels;
+        let mut post_quant_conv = ChunkedConv2d::load(l, "post_quant_conv", lat, lat, 1, true)?;
+        // decode(z) = post_quant_conv(z / scaling_factor): the division folds into the weights.
+        let inv = 1.0 / cfg.scaling_factor;
+        post_quant_conv.w.data.iter_mut().for_each(|v| *v *= inv);
+        let mut up_blocks = Vec::with_capacity(boc.len());
+        let mut prev = top;
+        for (i, &c) in boc.iter().rev().enumerate() {
+            let p = format!("decoder.up_blocks.{i}");
+            let resnets = (0..=cfg.layers_per_block)
+                .map(|j| {
+                    let cin = if j == 0 { prev } else { c };
+                    ResnetBlock2D::load(l, &format!("{p}.resnets.{j}"), cfg, cin, c)
+                })
+                .collect::<Result<_>>()?;
+            let upsampler = (i + 1 < boc.len())
+                .then(|| ChunkedConv2d::load(l, &format!("{p}.upsamplers.0.conv"), c, c, 3, true))
+                .transpose()?;
+            up_blocks.push(UpDecoderBlock2D {
+                prefix: p,
+                resnets,
+                upsampler,
+            });
+            prev = c;
+        }
+        Ok(Decoder {
+            latent_channels: lat,
+            factor: cfg.factor(),
+            post_quant_conv,
+            conv_in: ChunkedConv2d::load(l, "decoder.conv_in", lat, top, 3, true)?,
+            mid_block: UNetMidBlock2D::load(l, "decoder.mid_block", cfg, max_head_dim)?,
+            up_blocks,
+            conv_norm_out: ChunkedGroupNorm::load(
+                l,
+                "decoder.conv_norm_out",
+                cfg.norm_num_groups,
+                boc[0],
+                cfg.norm_eps,
+            )?,
+            conv_out: ChunkedConv2d::load(
+                l,
+                "decoder.conv_out",
+                boc[0],
+                cfg.out_channels,
+                3,
+                true,
+            )?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, n: usize, h: usize, w: usize) -> Result<()> {
+        let f = self.factor;
         if !h.is_multiple_of(f) || !w.is_multiple_of(f) || h == 0 || w == 0 {
             return Err(Error::Invalid(format!(
                 "vae decoder: image size {h}x{w} must be a positive multiple of f = {f}"
             )));
         }
-        let z = net.input(LATENT, n, self.cfg.latent_channels, h / f, w / f)?;
-        let mut pq = net.conv_w("post_quant_conv", true)?;
-        // decode(z) = post_quant_conv(z / scaling_factor): the division folds into the weights.
-        let inv = 1.0 / self.cfg.scaling_factor;
-        pq.w.data.iter_mut().for_each(|v| *v *= inv);
-        let x = net.conv("post_quant_conv", &z, &pq, ConvSpec::same(1), None)?;
-        b.tap(net, "post_quant_conv", &x)?;
-        let x = b.conv(net, &x, "decoder.conv_in", ConvSpec::same(3), None)?;
-        b.tap(net, "decoder.conv_in", &x)?;
-        let mut x = b.mid(net, &x, "decoder.mid_block")?;
-        let levels = self.cfg.block_out_channels.len();
-        for i in 0..levels {
-            let p = format!("decoder.up_blocks.{i}");
-            for j in 0..=self.cfg.layers_per_block {
-                x = b.resnet(net, &x, &format!("{p}.resnets.{j}"))?;
+        let z = ctx.input_act(LATENT, n, self.latent_channels, h / f, w / f)?;
+        let x = self.post_quant_conv.forward(ctx, &z)?;
+        ctx.tap_act("post_quant_conv", &x)?;
+        let x = self.conv_in.forward(ctx, &x)?;
+        ctx.tap_act("decoder.conv_in", &x)?;
+        let mut x = self.mid_block.forward(ctx, &x)?;
+        for block in &self.up_blocks {
+            for r in &block.resnets {
+                x = r.forward(ctx, &x)?;
             }
-            if i + 1 < levels {
-                let up = net.upsample(&format!("{p}.upsample"), &x)?;
-                x = b.conv(
-                    net,
-                    &up,
-                    &format!("{p}.upsamplers.0.conv"),
-                    ConvSpec::same(3),
-                    None,
-                )?;
+            if let Some(conv) = &block.upsampler {
+                let up = ctx.upsample2x(&format!("{}.upsample", block.prefix), &x)?;
+                x = conv.forward(ctx, &up)?;
             }
-            b.tap(net, &p, &x)?;
+            ctx.tap_act(&block.prefix, &x)?;
         }
-        let x = b.gn(net, &x, "decoder.conv_norm_out", true)?;
-        let img = b.conv(net, &x, "decoder.conv_out", ConvSpec::same(3), None)?;
-        net.output(IMAGE, &img)
+        let x = self.conv_norm_out.forward(ctx, &x, true)?;
+        let img = self.conv_out.forward(ctx, &x)?;
+        ctx.output_act(IMAGE, &img)
     }
 }
 

@@ -76,6 +76,9 @@ pub enum Mapped {
 /// Maps a stored key name onto the name a model's [`WeightSpec`] uses.
 pub type KeyMap = dyn Fn(&str) -> Mapped;
 
+/// Host weights by (canonical) key, f32.
+pub type Tensors = BTreeMap<String, HostTensor>;
+
 #[derive(Debug, Clone)]
 struct Entry {
     /// Name in the file (differs from the map key after a remap).
@@ -890,12 +893,100 @@ impl TextEmbeddings {
         meta.insert("component".into(), "text_embeddings".into());
         meta.insert("dtype".into(), "f32".into());
         meta.insert("layout".into(), "BLD".into());
-        let bytes = crate::models::net::safetensors_bytes(views, &meta)
-            .map_err(|e| Error::file(path, e))?;
+        let bytes = safetensors_bytes(views, &meta).map_err(|e| Error::file(path, e))?;
         std::fs::write(path, bytes).map_err(|e| Error::file(path, format!("cannot write: {e}")))
     }
 }
 
 fn f32_le_bytes(data: &[f32]) -> Vec<u8> {
     data.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// Writes f32 tensors with string metadata.
+pub fn write_safetensors(
+    path: &std::path::Path,
+    tensors: &[(&str, &HostTensor)],
+    meta: &BTreeMap<String, String>,
+) -> Result<()> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, t)| t.data.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, t), b)| {
+            safetensors::tensor::TensorView::new(
+                safetensors::tensor::Dtype::F32,
+                t.shape.clone(),
+                b,
+            )
+            .map(|v| (name.to_string(), v))
+            .map_err(|e| Error::file(path, format!("tensor `{name}`: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bytes = safetensors_bytes(views, meta).map_err(|e| Error::file(path, e))?;
+    std::fs::write(path, bytes).map_err(|e| Error::file(path, format!("cannot write: {e}")))
+}
+
+/// A safetensors file whose header lists every key sorted, so that the same tensors and
+/// metadata are the same bytes in every process: the crate writes the metadata map in
+/// `HashMap` order, which differs from run to run.
+pub fn safetensors_bytes<'a>(
+    views: Vec<(String, safetensors::tensor::TensorView<'a>)>,
+    meta: &BTreeMap<String, String>,
+) -> std::result::Result<Vec<u8>, String> {
+    let meta: HashMap<String, String> = meta.clone().into_iter().collect();
+    let bytes =
+        safetensors::serialize(views, Some(meta)).map_err(|e| format!("cannot serialize: {e}"))?;
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    // serde_json's map is a BTreeMap here (no preserve_order), so a round trip sorts the keys.
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len])
+        .map_err(|e| format!("header the crate wrote does not parse: {e}"))?;
+    let mut text = header.to_string();
+    // The data section stays 8-byte aligned, padded with spaces as the crate does.
+    text.push_str(&" ".repeat((8 - text.len() % 8) % 8));
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - header_len);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&bytes[8 + header_len..]);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod safetensors_tests {
+    use super::*;
+
+    #[test]
+    fn metadata_keys_are_written_sorted_and_read_back() {
+        let data = [1.0f32, 2.0, 3.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<u8>>();
+        let view = || {
+            safetensors::tensor::TensorView::new(safetensors::tensor::Dtype::F32, vec![3], &data)
+                .unwrap()
+        };
+        let meta: BTreeMap<String, String> = (0..40)
+            .map(|i| (format!("key{i:02}"), format!("{i}")))
+            .collect();
+        let a = safetensors_bytes(vec![("w".into(), view())], &meta).unwrap();
+        let b = safetensors_bytes(vec![("w".into(), view())], &meta).unwrap();
+        assert_eq!(a, b);
+        let n = u64::from_le_bytes(a[..8].try_into().unwrap()) as usize;
+        assert_eq!((8 + n) % 8, 0, "data section aligned");
+        let header = std::str::from_utf8(&a[8..8 + n]).unwrap();
+        let positions: Vec<usize> = meta
+            .keys()
+            .map(|k| header.find(&format!("\"{k}\"")).unwrap())
+            .collect();
+        assert!(
+            positions.windows(2).all(|w| w[0] < w[1]),
+            "keys out of order: {header}"
+        );
+        let st = safetensors::SafeTensors::deserialize(&a).unwrap();
+        assert_eq!(st.tensor("w").unwrap().data(), &data[..]);
+        let (_, parsed) = safetensors::SafeTensors::read_metadata(&a).unwrap();
+        assert_eq!(parsed.metadata().as_ref().unwrap().len(), 40);
+    }
 }

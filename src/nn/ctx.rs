@@ -1,11 +1,14 @@
 //! Per-forward graph state shared by every layer: the graph under construction, the device,
-//! the storage dtype, and where to record inner activations for parity checks.
+//! the storage dtype, where to record inner activations for parity checks, and the channel
+//! chunk policy of the layers whose activations may outgrow one binding ([`super::chunk`]).
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
 use crate::tensor::{DType, Tensor, TensorDesc};
+
+use super::Chunking;
 
 pub(crate) struct Ctx<'a> {
     pub g: &'a mut Graph,
@@ -14,6 +17,8 @@ pub(crate) struct Ctx<'a> {
     pub dtype: DType,
     /// Inner activations by module path (parity fixtures), when asked for.
     pub taps: Option<&'a mut Vec<(String, ValueId)>>,
+    /// Channel chunking of [`super::Act`] activations (the chunked layers need one).
+    pub chunk: Option<Chunking<'a>>,
 }
 
 impl<'a> Ctx<'a> {
@@ -23,6 +28,15 @@ impl<'a> Ctx<'a> {
             gpu,
             dtype,
             taps: None,
+            chunk: None,
+        }
+    }
+
+    /// A context for chunked layers: activations split on channels under `chunk`.
+    pub fn chunked(g: &'a mut Graph, gpu: &'a Gpu, dtype: DType, chunk: Chunking<'a>) -> Self {
+        Ctx {
+            chunk: Some(chunk),
+            ..Ctx::new(g, Some(gpu), dtype)
         }
     }
 

@@ -11,7 +11,7 @@ use std::collections::BTreeSet;
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::models::net::Tensors;
+use crate::models::weights::Tensors;
 use crate::models::weights::WeightFile;
 use crate::tensor::{DType, HostTensor, Tensor};
 

@@ -8,12 +8,20 @@
 //! - [`Ctx`] is the per-forward state: the graph, the device, the storage dtype and the parity
 //!   taps.
 //! - Layers: [`Conv2d`], [`Linear`], [`VideoConv`], [`GroupNorm`].
+//! - Chunked layers, for a [`Ctx`] with a [`Chunking`] policy: activations as channel chunks
+//!   ([`Act`]) so none outgrows one binding, weights sliced and uploaded to match
+//!   ([`ChunkedConv2d`], [`ChunkedGroupNorm`], [`SpatialAttention`], [`Ctx::upsample2x`]).
 
+mod chunk;
 mod conv;
 mod ctx;
 mod loader;
 mod norm;
 
+pub(crate) use chunk::{
+    slice_rows, Act, ChunkedConv2d, ChunkedGroupNorm, Chunking, SpatialAttention, UploadCache,
+    WeightMode,
+};
 pub(crate) use conv::{Conv2d, ConvCfg, Fused, Linear, VideoConv};
 pub(crate) use ctx::Ctx;
 pub(crate) use loader::{Loader, Source};
