@@ -44,6 +44,8 @@ pub(crate) struct Loader<'a> {
     source: Source<'a>,
     problems: RefCell<Problems>,
     used: RefCell<BTreeSet<String>>,
+    /// Stored keys under these prefixes that no layer reads are not reported as unexpected.
+    ignored: Vec<String>,
 }
 
 /// Uniform weights with the variance of N(0, 1/fan_in) (rank-1 tensors: 1 + U(+-0.1) gains
@@ -66,6 +68,7 @@ impl<'a> Loader<'a> {
             source,
             problems: Default::default(),
             used: Default::default(),
+            ignored: Vec::new(),
         }
     }
 
@@ -78,7 +81,15 @@ impl<'a> Loader<'a> {
             source,
             problems: Default::default(),
             used: Default::default(),
+            ignored: Vec::new(),
         }
+    }
+
+    /// Stored keys starting with `prefix` that no layer reads are not reported as unexpected
+    /// (say `pooler.` in a HF BertModel file); a whole key works as its own prefix.
+    pub fn ignore_prefix(mut self, prefix: impl Into<String>) -> Self {
+        self.ignored.push(prefix.into());
+        self
     }
 
     /// Tensor `key` as stored (f32), which must have `shape`; a zero stand-in (and a recorded
@@ -200,10 +211,12 @@ impl<'a> Loader<'a> {
             unreadable,
         } = self.problems.into_inner();
         let used = self.used.into_inner();
+        let ignored = &self.ignored;
+        let unused = |k: &str| !used.contains(k) && !ignored.iter().any(|p| k.starts_with(p));
         let unexpected: Vec<String> = match self.source {
             Source::File(f) => f
                 .keys()
-                .filter(|k| !used.contains(*k))
+                .filter(|k| unused(k))
                 .map(|k| {
                     let shape = f.shape(k).unwrap_or(&[]);
                     let key = f.describe_key(k);
@@ -215,7 +228,7 @@ impl<'a> Loader<'a> {
                 .collect(),
             Source::Map(m) => m
                 .iter()
-                .filter(|(k, _)| !used.contains(*k))
+                .filter(|(k, _)| unused(k))
                 .map(|(k, t)| format!("  unexpected `{k}`: found {:?}", t.shape))
                 .collect(),
             Source::Fn(_) | Source::Random(_) => Vec::new(),
@@ -241,5 +254,34 @@ impl<'a> Loader<'a> {
             Source::File(f) => Error::file(f.path(), msg),
             _ => Error::Invalid(msg),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ignored_prefixes_are_not_unexpected_but_missing_keys_still_are() {
+        let mut m = Tensors::new();
+        for k in ["a.weight", "pooler.dense.weight", "embeddings.position_ids"] {
+            m.insert(k.to_string(), HostTensor::zeros([2]));
+        }
+        let l = Loader::host(Source::Map(&m))
+            .ignore_prefix("pooler.")
+            .ignore_prefix("embeddings.position_ids");
+        l.tensor("a.weight", &[2]).unwrap();
+        l.finish("test").expect("ignored keys are not reported");
+
+        let l = Loader::host(Source::Map(&m)).ignore_prefix("pooler.");
+        l.tensor("a.weight", &[2]).unwrap();
+        l.tensor("b.weight", &[3]).unwrap();
+        let e = l.finish("test").unwrap_err().to_string();
+        assert!(
+            e.contains("1 missing, 1 unexpected")
+                && e.contains("unexpected `embeddings.position_ids`")
+                && !e.contains("pooler."),
+            "{e}"
+        );
     }
 }

@@ -18,3 +18,6 @@ pub(crate) use conv::{Conv2d, ConvCfg, Fused, Linear, VideoConv};
 pub(crate) use ctx::Ctx;
 pub(crate) use loader::{Loader, Source};
 pub(crate) use norm::GroupNorm;
+
+mod transformer;
+pub(crate) use transformer::{Embedding, LayerNorm, MatmulLinear, RmsNorm, SelfAttention};

@@ -11,17 +11,16 @@
 //! Token type ids are always 0 (single-sentence inputs), so position and token-type rows are
 //! summed once at load into one table.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use super::{check_batch, is_padded, Builder, TextOutput, MASK_LOGIT};
+use super::{check_batch, is_padded, TextOutput, MASK_LOGIT};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::{WeightFile, WeightSpec};
+use crate::models::weights::WeightFile;
+use crate::nn::{Ctx, Embedding, LayerNorm, Loader, MatmulLinear, RmsNorm, SelfAttention, Source};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
-use crate::ops::norm::{LayerNorm, RmsNorm};
-use crate::ops::tensor::{EmbeddingGather, MeanTokens, Slice};
+use crate::ops::tensor::{MeanTokens, Slice};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 pub const ARCH: &str = "bert";
@@ -67,35 +66,6 @@ impl BertConfig {
         }
         Ok(cfg)
     }
-
-    pub fn spec(&self) -> WeightSpec {
-        let (d, f) = (self.hidden_size, self.intermediate_size);
-        let mut s = WeightSpec::new();
-        s.add("embeddings.word_embeddings.weight", [self.vocab_size, d])
-            .add(
-                "embeddings.position_embeddings.weight",
-                [self.max_position_embeddings, d],
-            )
-            .add(
-                "embeddings.token_type_embeddings.weight",
-                [self.type_vocab_size, d],
-            )
-            .norm("embeddings.LayerNorm", d)
-            .ignore_prefix("pooler.")
-            .ignore_prefix("embeddings.position_ids");
-        for i in 0..self.num_hidden_layers {
-            let p = format!("encoder.layer.{i}");
-            for m in ["query", "key", "value"] {
-                s.linear(&format!("{p}.attention.self.{m}"), d, d, true);
-            }
-            s.linear(&format!("{p}.attention.output.dense"), d, d, true)
-                .norm(&format!("{p}.attention.output.LayerNorm"), d)
-                .linear(&format!("{p}.intermediate.dense"), f, d, true)
-                .linear(&format!("{p}.output.dense"), d, f, true)
-                .norm(&format!("{p}.output.LayerNorm"), d);
-        }
-        s
-    }
 }
 
 /// MiniLM / BERT with weights on the GPU.
@@ -103,12 +73,94 @@ pub struct MiniLm {
     pub config: BertConfig,
     /// Storage dtype of weights and activations (arithmetic is f32).
     pub dtype: DType,
-    params: HashMap<String, Tensor>,
+    embeddings: BertEmbeddings,
+    layers: Vec<BertLayer>,
+    /// F.normalize as an RMS norm: x / sqrt(D * mean(x^2)) = rms_norm(x) * (1 / sqrt(D)).
+    l2: RmsNorm,
 }
 
 impl std::fmt::Debug for MiniLm {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "MiniLm({:?}, {})", self.config, self.dtype.name())
+    }
+}
+
+/// BertEmbeddings: word rows plus the load-time sum of position and token-type-0 rows, then
+/// LayerNorm.
+struct BertEmbeddings {
+    word: Embedding,
+    /// [max_position_embeddings, D].
+    pos_type: Tensor,
+    norm: LayerNorm,
+}
+
+/// `dense` + residual, then LayerNorm (BertSelfOutput / BertOutput).
+struct DenseLn {
+    name: String,
+    dense: MatmulLinear,
+    norm: LayerNorm,
+}
+
+impl DenseLn {
+    fn load(l: &Loader, prefix: &str, cin: usize, d: usize, eps: f32) -> Result<Self> {
+        Ok(DenseLn {
+            name: prefix.to_string(),
+            dense: MatmulLinear::load(l, &format!("{prefix}.dense"), cin, d, true)?,
+            norm: LayerNorm::load(l, &format!("{prefix}.LayerNorm"), d, eps)?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, x: ValueId, residual: ValueId) -> Result<ValueId> {
+        let y = self.dense.forward(ctx, x, UnaryKind::Identity)?;
+        let sum = ctx.g.op(
+            &format!("{}.residual", self.name),
+            Binary(BinaryKind::Add),
+            &[y, residual],
+        )?;
+        self.norm.forward(ctx, sum)
+    }
+}
+
+/// BertLayer (post-LN).
+struct BertLayer {
+    attention: SelfAttention,
+    attention_output: DenseLn,
+    intermediate: MatmulLinear,
+    output: DenseLn,
+}
+
+impl BertLayer {
+    fn load(l: &Loader, c: &BertConfig, i: usize) -> Result<Self> {
+        let (d, f, eps) = (c.hidden_size, c.intermediate_size, c.layer_norm_eps);
+        let p = format!("encoder.layer.{i}");
+        Ok(BertLayer {
+            attention: SelfAttention::load(
+                l,
+                &format!("{p}.attention.self"),
+                ["query", "key", "value"],
+                d,
+                d,
+                c.num_attention_heads,
+                true,
+                None,
+            )?,
+            attention_output: DenseLn::load(l, &format!("{p}.attention.output"), d, d, eps)?,
+            intermediate: MatmulLinear::load(l, &format!("{p}.intermediate.dense"), d, f, true)?,
+            output: DenseLn::load(l, &format!("{p}.output"), f, d, eps)?,
+        })
+    }
+
+    fn forward(
+        &self,
+        ctx: &mut Ctx,
+        x: ValueId,
+        bias: Option<ValueId>,
+        dims: [usize; 2],
+    ) -> Result<ValueId> {
+        let a = self.attention.forward(ctx, x, dims, bias, bias.is_some())?;
+        let a = self.attention_output.forward(ctx, a, x)?;
+        let h = self.intermediate.forward(ctx, a, UnaryKind::GeluErf)?;
+        self.output.forward(ctx, h, a)
     }
 }
 
@@ -119,24 +171,43 @@ impl MiniLm {
 
     pub fn load(gpu: &Gpu, w: &WeightFile, dtype: DType) -> Result<Self> {
         let config = BertConfig::from_weights(w)?;
-        let spec = config.spec();
-        w.check(&spec)?;
-        let mut params = HashMap::new();
-        for key in spec.keys().filter(|k| !k.contains("position_embeddings")) {
-            params.insert(key.to_string(), w.upload(gpu, key, dtype)?);
-        }
-        let pos = w.tensor("embeddings.position_embeddings.weight")?;
-        let tt = w.tensor("embeddings.token_type_embeddings.weight")?;
-        let d = config.hidden_size;
+        let c = &config;
+        let d = c.hidden_size;
+        let l = Loader::new(gpu, dtype, Source::File(w))
+            .ignore_prefix("pooler.")
+            .ignore_prefix("embeddings.position_ids");
+        let word = Embedding::load(&l, "embeddings.word_embeddings.weight", c.vocab_size, d)?;
+        let pos = l.tensor(
+            "embeddings.position_embeddings.weight",
+            &[c.max_position_embeddings, d],
+        )?;
+        let tt = l.tensor(
+            "embeddings.token_type_embeddings.weight",
+            &[c.type_vocab_size, d],
+        )?;
         let sum = HostTensor::from_fn(pos.shape.clone(), |i| pos.data[i] + tt.data[i % d]);
-        params.insert(POS_TYPE.into(), w.upload_host(gpu, POS_TYPE, &sum, dtype)?);
-        // F.normalize as an RMS norm: x / sqrt(D * mean(x^2)) = rms_norm(x) * (1 / sqrt(D)).
+        let embeddings = BertEmbeddings {
+            word,
+            pos_type: l.upload(POS_TYPE, &sum)?,
+            norm: LayerNorm::load(&l, "embeddings.LayerNorm", d, c.layer_norm_eps)?,
+        };
+        let layers = (0..c.num_hidden_layers)
+            .map(|i| BertLayer::load(&l, c, i))
+            .collect::<Result<Vec<_>>>()?;
         let gain = HostTensor::from_fn([d], |_| 1.0 / (d as f32).sqrt());
-        params.insert(L2_GAIN.into(), w.upload_host(gpu, L2_GAIN, &gain, dtype)?);
+        let l2 = RmsNorm::new(
+            "pooling.normalize",
+            L2_GAIN,
+            l.upload(L2_GAIN, &gain)?,
+            1e-30,
+        );
+        l.finish(ARCH)?;
         Ok(MiniLm {
             config,
             dtype,
-            params,
+            embeddings,
+            layers,
+            l2,
         })
     }
 
@@ -154,46 +225,46 @@ impl MiniLm {
                 ),
             ));
         }
-        let mut b = Builder {
-            g: Graph::new(),
-            params: &self.params,
-        };
-        let ids = b.g.input("ids", TensorDesc::new([batch, len], DType::U32));
-        let mask = b.g.input("mask", TensorDesc::new([batch, len], self.dtype));
+        let mut g = Graph::new();
+        let mut ctx = Ctx::new(&mut g, None, self.dtype);
+        let ids = ctx
+            .g
+            .input("ids", TensorDesc::new([batch, len], DType::U32));
+        let mask = ctx
+            .g
+            .input("mask", TensorDesc::new([batch, len], self.dtype));
         let bias = padded.then(|| {
             let h = c.num_attention_heads;
-            b.g.input(
+            ctx.g.input(
                 "attn_bias",
                 TensorDesc::new([batch * h, len, len], self.dtype),
             )
         });
-        let mut x = self.embeddings(&mut b, ids, [batch, len])?;
-        b.g.output("embeddings", x);
-        for i in 0..c.num_hidden_layers {
-            x = self.layer(&mut b, i, x, bias, [batch, len])?;
+        let mut x = self.embeddings(&mut ctx, ids, [batch, len])?;
+        ctx.g.output("embeddings", x);
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&mut ctx, x, bias, [batch, len])?;
             if i == 0 {
-                b.g.output("layer.0", x);
+                ctx.g.output("layer.0", x);
             }
         }
-        let hidden = b.g.reshape(x, [batch, len, c.hidden_size])?;
-        let pooled = b.g.op("pooling.mean", MeanTokens, &[hidden, mask])?;
-        let gain = b.param(L2_GAIN)?;
-        let embedding =
-            b.g.op("pooling.normalize", RmsNorm::new(1e-30), &[pooled, gain])?;
-        b.g.output("hidden", hidden);
-        b.g.output("pooled", pooled);
-        b.g.output("embedding", embedding);
-        Ok(b.g)
+        let hidden = ctx.g.reshape(x, [batch, len, c.hidden_size])?;
+        let pooled = ctx.g.op("pooling.mean", MeanTokens, &[hidden, mask])?;
+        let embedding = self.l2.forward(&mut ctx, pooled)?;
+        ctx.g.output("hidden", hidden);
+        ctx.g.output("pooled", pooled);
+        ctx.g.output("embedding", embedding);
+        Ok(g)
     }
 
     /// Rows [B*L, D] after the embedding LayerNorm.
-    fn embeddings(&self, b: &mut Builder, ids: ValueId, dims: [usize; 2]) -> Result<ValueId> {
+    fn embeddings(&self, ctx: &mut Ctx, ids: ValueId, dims: [usize; 2]) -> Result<ValueId> {
         let [batch, len] = dims;
         let d = self.config.hidden_size;
-        let words = b.param("embeddings.word_embeddings.weight")?;
-        let tok = b.g.op("embeddings.word", EmbeddingGather, &[ids, words])?;
-        let table = b.param(POS_TYPE)?;
-        let pos = b.g.op(
+        let e = &self.embeddings;
+        let tok = e.word.forward(ctx, "embeddings.word", ids)?;
+        let table = ctx.constant(POS_TYPE, &e.pos_type);
+        let pos = ctx.g.op(
             "embeddings.position",
             Slice {
                 axis: 0,
@@ -202,64 +273,11 @@ impl MiniLm {
             },
             &[table],
         )?;
-        let sum =
-            b.g.op("embeddings.sum", Binary(BinaryKind::Add), &[tok, pos])?;
-        let rows = b.g.reshape(sum, [batch * len, d])?;
-        self.layer_norm(b, "embeddings.LayerNorm", rows)
-    }
-
-    fn layer_norm(&self, b: &mut Builder, prefix: &str, x: ValueId) -> Result<ValueId> {
-        let gamma = b.param(&format!("{prefix}.weight"))?;
-        let beta = b.param(&format!("{prefix}.bias"))?;
-        b.g.op(
-            prefix,
-            LayerNorm::new(self.config.layer_norm_eps),
-            &[x, gamma, beta],
-        )
-    }
-
-    /// `dense` on x, + residual, then LayerNorm (BertSelfOutput / BertOutput).
-    fn dense_ln(
-        &self,
-        b: &mut Builder,
-        prefix: &str,
-        x: ValueId,
-        residual: ValueId,
-    ) -> Result<ValueId> {
-        let y = b.linear(&format!("{prefix}.dense"), x, true, UnaryKind::Identity)?;
-        let sum = b.g.op(
-            &format!("{prefix}.residual"),
-            Binary(BinaryKind::Add),
-            &[y, residual],
-        )?;
-        self.layer_norm(b, &format!("{prefix}.LayerNorm"), sum)
-    }
-
-    fn layer(
-        &self,
-        b: &mut Builder,
-        i: usize,
-        x: ValueId,
-        bias: Option<ValueId>,
-        dims: [usize; 2],
-    ) -> Result<ValueId> {
-        let c = &self.config;
-        let p = format!("encoder.layer.{i}");
-        let sa = format!("{p}.attention.self");
-        let mut qkv = [x; 3];
-        for (slot, m) in qkv.iter_mut().zip(["query", "key", "value"]) {
-            *slot = b.linear(&format!("{sa}.{m}"), x, true, UnaryKind::Identity)?;
-        }
-        let dims4 = [dims[0], dims[1], c.num_attention_heads, c.hidden_size];
-        let a = b.attention(&sa, qkv, dims4, None, bias, bias.is_some())?;
-        let a = self.dense_ln(b, &format!("{p}.attention.output"), a, x)?;
-        let h = b.linear(
-            &format!("{p}.intermediate.dense"),
-            a,
-            true,
-            UnaryKind::GeluErf,
-        )?;
-        self.dense_ln(b, &format!("{p}.output"), h, a)
+        let sum = ctx
+            .g
+            .op("embeddings.sum", Binary(BinaryKind::Add), &[tok, pos])?;
+        let rows = ctx.g.reshape(sum, [batch * len, d])?;
+        e.norm.forward(ctx, rows)
     }
 
     /// Encodes a tokenised batch (ids as integer-valued f32 [B, L], mask 0/1 [B, L]).

@@ -20,18 +20,11 @@
 pub mod minilm;
 pub mod t5;
 
-use std::collections::HashMap;
-
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::graph::{Graph, ValueId};
 use crate::models::tokenizer::TokenBatch;
 use crate::models::weights::{TextEmbeddings, WeightFile};
-use crate::ops::attention::Attention;
-use crate::ops::elementwise::UnaryKind;
-use crate::ops::matmul::Matmul;
-use crate::ops::tensor::Permute;
-use crate::tensor::{DType, HostTensor, Tensor};
+use crate::tensor::{DType, HostTensor};
 
 pub use minilm::{BertConfig, MiniLm};
 pub use t5::{T5Config, T5Encoder};
@@ -208,101 +201,4 @@ pub fn key_bias(mask: &HostTensor) -> HostTensor {
             0.0
         }
     })
-}
-
-/// Weights on the GPU by state_dict key, and the graph-building helpers shared by both encoders.
-pub(crate) struct Builder<'a> {
-    pub g: Graph,
-    pub params: &'a HashMap<String, Tensor>,
-}
-
-impl Builder<'_> {
-    pub fn param(&mut self, key: &str) -> Result<ValueId> {
-        let t = self
-            .params
-            .get(key)
-            .ok_or_else(|| Error::Graph(format!("text encoder: no weight `{key}` loaded")))?;
-        Ok(self.g.constant(key, t.clone()))
-    }
-
-    /// PyTorch Linear `prefix` on rows x [M, K] -> [M, N], optional bias and fused activation.
-    pub fn linear(
-        &mut self,
-        prefix: &str,
-        x: ValueId,
-        bias: bool,
-        act: UnaryKind,
-    ) -> Result<ValueId> {
-        let w = self.param(&format!("{prefix}.weight"))?;
-        let mut op = Matmul {
-            trans_b: true,
-            bias,
-            ..Matmul::default()
-        };
-        op = op.with_act(act);
-        let mut inputs = vec![x, w];
-        if bias {
-            inputs.push(self.param(&format!("{prefix}.bias"))?);
-        }
-        self.g.op(prefix, op, &inputs)
-    }
-
-    /// Multi-head self-attention of rows q, k, v [B*L, C] -> [B*L, C]. `bias` is [H, L, L]
-    /// (shared by the batch) or, with `per_sample`, [B*H, L, L] (see the module docs).
-    #[allow(clippy::too_many_arguments)]
-    pub fn attention(
-        &mut self,
-        name: &str,
-        qkv: [ValueId; 3],
-        dims: [usize; 4],
-        scale: Option<f32>,
-        bias: Option<ValueId>,
-        per_sample: bool,
-    ) -> Result<ValueId> {
-        let [b, l, heads, c] = dims;
-        let mut op = Attention::tokens(if per_sample { b * heads } else { heads });
-        if let Some(s) = scale {
-            op = op.scale(s);
-        }
-        if bias.is_some() {
-            op = op.with_bias();
-        }
-        let mut inputs = Vec::with_capacity(4);
-        for (v, part) in qkv.iter().zip(["q", "k", "v"]) {
-            let x = self.g.reshape(*v, [b, l, c])?;
-            inputs.push(if per_sample && b > 1 {
-                self.sample_major_heads(&format!("{name}.{part}"), x, [b, l, c])?
-            } else {
-                x
-            });
-        }
-        inputs.extend(bias);
-        let out = self.g.op(name, op, &inputs)?;
-        let out = if per_sample && b > 1 {
-            let lbc = self.g.reshape(out, [l, b, c])?;
-            self.g.op(
-                &format!("{name}.unpermute"),
-                Permute {
-                    perm: vec![1, 0, 2],
-                },
-                &[lbc],
-            )?
-        } else {
-            out
-        };
-        self.g.reshape(out, [b * l, c])
-    }
-
-    /// [B, L, C] -> [1, L, B*C]: one sequence whose heads are the batch's heads, sample-major.
-    fn sample_major_heads(&mut self, name: &str, x: ValueId, dims: [usize; 3]) -> Result<ValueId> {
-        let [b, l, c] = dims;
-        let p = self.g.op(
-            &format!("{name}.permute"),
-            Permute {
-                perm: vec![1, 0, 2],
-            },
-            &[x],
-        )?;
-        self.g.reshape(p, [1, l, b * c])
-    }
 }

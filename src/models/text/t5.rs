@@ -17,18 +17,17 @@
 //! Bucket indices depend only on L and are computed on the host; the gather of the learned
 //! table, the permute to [H, L, L] and the mask add run on the GPU.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use super::{check_batch, is_padded, key_bias, Builder};
+use super::{check_batch, is_padded, key_bias};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::{WeightFile, WeightSpec};
+use crate::models::weights::WeightFile;
+use crate::nn::{Ctx, Embedding, Loader, MatmulLinear, RmsNorm, SelfAttention, Source};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
-use crate::ops::norm::RmsNorm;
-use crate::ops::tensor::{EmbeddingGather, Permute};
-use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use crate::ops::tensor::Permute;
+use crate::tensor::{DType, HostTensor, TensorDesc};
 
 pub const ARCH: &str = "t5_encoder";
 const REL_BIAS: &str = "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight";
@@ -82,41 +81,6 @@ impl T5Config {
         })
     }
 
-    pub fn spec(&self) -> WeightSpec {
-        let (d, inner, ff) = (self.d_model, self.num_heads * self.d_kv, self.d_ff);
-        let mut s = WeightSpec::new();
-        s.add("shared.weight", [self.vocab_size, d])
-            .add(
-                REL_BIAS,
-                [self.relative_attention_num_buckets, self.num_heads],
-            )
-            .add("encoder.final_layer_norm.weight", [d])
-            // HF T5EncoderModel files also carry `encoder.embed_tokens.weight`, tied to `shared`.
-            .ignore_prefix("encoder.embed_tokens.");
-        for i in 0..self.num_layers {
-            let p = format!("encoder.block.{i}.layer");
-            for m in ["q", "k", "v"] {
-                s.linear(&format!("{p}.0.SelfAttention.{m}"), inner, d, false);
-            }
-            s.linear(&format!("{p}.0.SelfAttention.o"), d, inner, false)
-                .add(format!("{p}.0.layer_norm.weight"), [d])
-                .add(format!("{p}.1.layer_norm.weight"), [d]);
-            let ffn = format!("{p}.1.DenseReluDense");
-            if self.gated {
-                s.linear(&format!("{ffn}.wi_0"), ff, d, false).linear(
-                    &format!("{ffn}.wi_1"),
-                    ff,
-                    d,
-                    false,
-                );
-            } else {
-                s.linear(&format!("{ffn}.wi"), ff, d, false);
-            }
-            s.linear(&format!("{ffn}.wo"), d, ff, false);
-        }
-        s
-    }
-
     /// Bucket of every (query i, key j) pair, row-major [L * L].
     pub fn buckets(&self, len: usize) -> HostTensor {
         HostTensor::from_fn([len * len], |k| {
@@ -150,12 +114,111 @@ pub fn relative_bucket(rel: i64, num_buckets: usize, max_distance: usize) -> usi
 /// T5 encoder with weights on the GPU (f32).
 pub struct T5Encoder {
     pub config: T5Config,
-    params: HashMap<String, Tensor>,
+    shared: Embedding,
+    /// Block 0's relative_attention_bias [buckets, H], shared by every block.
+    rel_bias: Embedding,
+    blocks: Vec<T5Block>,
+    final_layer_norm: RmsNorm,
 }
 
 impl std::fmt::Debug for T5Encoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "T5Encoder({:?})", self.config)
+    }
+}
+
+/// T5DenseActDense (v1.0: relu(wi x)) or T5DenseGatedActDense (v1.1: gelu_tanh(wi_0 x) *
+/// wi_1 x), then wo.
+struct T5Ffn {
+    name: String,
+    /// wi, or wi_0 and wi_1.
+    wi: Vec<MatmulLinear>,
+    wo: MatmulLinear,
+}
+
+impl T5Ffn {
+    fn load(l: &Loader, p: &str, c: &T5Config) -> Result<Self> {
+        let (d, ff) = (c.d_model, c.d_ff);
+        let names: &[&str] = if c.gated { &["wi_0", "wi_1"] } else { &["wi"] };
+        let wi = names
+            .iter()
+            .map(|m| MatmulLinear::load(l, &format!("{p}.{m}"), d, ff, false))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(T5Ffn {
+            name: p.to_string(),
+            wi,
+            wo: MatmulLinear::load(l, &format!("{p}.wo"), ff, d, false)?,
+        })
+    }
+
+    fn forward(&self, ctx: &mut Ctx, h: ValueId) -> Result<ValueId> {
+        let up = match self.wi.as_slice() {
+            [gate, lin] => {
+                let gate = gate.forward(ctx, h, UnaryKind::GeluTanh)?;
+                let lin = lin.forward(ctx, h, UnaryKind::Identity)?;
+                let name = format!("{}.gate", self.name);
+                ctx.g.op(&name, Binary(BinaryKind::Mul), &[gate, lin])?
+            }
+            _ => self.wi[0].forward(ctx, h, UnaryKind::Relu)?,
+        };
+        self.wo.forward(ctx, up, UnaryKind::Identity)
+    }
+}
+
+/// T5Block of the encoder: x += o(attn(rms_norm(x))); x += ffn(rms_norm(x)).
+struct T5Block {
+    /// `encoder.block.{i}.layer`.
+    name: String,
+    norm0: RmsNorm,
+    attention: SelfAttention,
+    o: MatmulLinear,
+    norm1: RmsNorm,
+    ffn: T5Ffn,
+}
+
+impl T5Block {
+    fn load(l: &Loader, c: &T5Config, i: usize) -> Result<Self> {
+        let (d, inner, eps) = (c.d_model, c.num_heads * c.d_kv, c.layer_norm_epsilon);
+        let p = format!("encoder.block.{i}.layer");
+        let sa = format!("{p}.0.SelfAttention");
+        Ok(T5Block {
+            norm0: RmsNorm::load(l, &format!("{p}.0.layer_norm"), d, eps)?,
+            // No 1/sqrt(d) scaling.
+            attention: SelfAttention::load(
+                l,
+                &sa,
+                ["q", "k", "v"],
+                d,
+                inner,
+                c.num_heads,
+                false,
+                Some(1.0),
+            )?,
+            o: MatmulLinear::load(l, &format!("{sa}.o"), inner, d, false)?,
+            norm1: RmsNorm::load(l, &format!("{p}.1.layer_norm"), d, eps)?,
+            ffn: T5Ffn::load(l, &format!("{p}.1.DenseReluDense"), c)?,
+            name: p,
+        })
+    }
+
+    fn forward(
+        &self,
+        ctx: &mut Ctx,
+        x: ValueId,
+        bias: ValueId,
+        dims: [usize; 2],
+        per_sample: bool,
+    ) -> Result<ValueId> {
+        let p = &self.name;
+        let h = self.norm0.forward(ctx, x)?;
+        let a = self
+            .attention
+            .forward(ctx, h, dims, Some(bias), per_sample)?;
+        let o = self.o.forward(ctx, a, UnaryKind::Identity)?;
+        let x = ctx.add(&format!("{p}.0.residual"), x, o)?;
+        let h = self.norm1.forward(ctx, x)?;
+        let f = self.ffn.forward(ctx, h)?;
+        ctx.add(&format!("{p}.1.residual"), x, f)
     }
 }
 
@@ -166,13 +229,27 @@ impl T5Encoder {
 
     pub fn load(gpu: &Gpu, w: &WeightFile) -> Result<Self> {
         let config = T5Config::from_weights(w)?;
-        let spec = config.spec();
-        w.check(&spec)?;
-        let mut params = HashMap::new();
-        for key in spec.keys() {
-            params.insert(key.to_string(), w.upload(gpu, key, DType::F32)?);
-        }
-        Ok(T5Encoder { config, params })
+        let c = &config;
+        let d = c.d_model;
+        // HF T5EncoderModel files also carry `encoder.embed_tokens.weight`, tied to `shared`.
+        let l =
+            Loader::new(gpu, DType::F32, Source::File(w)).ignore_prefix("encoder.embed_tokens.");
+        let shared = Embedding::load(&l, "shared.weight", c.vocab_size, d)?;
+        let rel_bias =
+            Embedding::load(&l, REL_BIAS, c.relative_attention_num_buckets, c.num_heads)?;
+        let final_layer_norm =
+            RmsNorm::load(&l, "encoder.final_layer_norm", d, c.layer_norm_epsilon)?;
+        let blocks = (0..c.num_layers)
+            .map(|i| T5Block::load(&l, c, i))
+            .collect::<Result<Vec<_>>>()?;
+        l.finish(ARCH)?;
+        Ok(T5Encoder {
+            config,
+            shared,
+            rel_bias,
+            blocks,
+            final_layer_norm,
+        })
     }
 
     /// Graph for a [B, L] batch. Inputs: `ids` [B, L] u32, `rel_buckets` [L*L] u32 (from
@@ -180,101 +257,50 @@ impl T5Encoder {
     /// [`super::key_bias`]). Outputs: `hidden` [B, L, d_model], `position_bias` [H, L, L].
     pub fn build(&self, batch: usize, len: usize, padded: bool) -> Result<Graph> {
         let c = &self.config;
-        let mut b = Builder {
-            g: Graph::new(),
-            params: &self.params,
-        };
-        let ids = b.g.input("ids", TensorDesc::new([batch, len], DType::U32));
-        let buckets =
-            b.g.input("rel_buckets", TensorDesc::new([len * len], DType::U32));
-        let key_bias = padded.then(|| b.g.input("key_bias", TensorDesc::f32([batch, 1, 1, len])));
-        let pos = self.position_bias(&mut b, buckets, len)?;
-        b.g.output("position_bias", pos);
+        let mut g = Graph::new();
+        let mut ctx = Ctx::new(&mut g, None, DType::F32);
+        let ids = ctx
+            .g
+            .input("ids", TensorDesc::new([batch, len], DType::U32));
+        let buckets = ctx
+            .g
+            .input("rel_buckets", TensorDesc::new([len * len], DType::U32));
+        let key_bias = padded.then(|| ctx.g.input("key_bias", TensorDesc::f32([batch, 1, 1, len])));
+        let pos = self.position_bias(&mut ctx, buckets, len)?;
+        ctx.g.output("position_bias", pos);
         let bias = match key_bias {
             Some(kb) => {
                 let h = c.num_heads;
-                let pos4 = b.g.reshape(pos, [1, h, len, len])?;
-                let sum =
-                    b.g.op("attention_bias.mask", Binary(BinaryKind::Add), &[pos4, kb])?;
-                b.g.reshape(sum, [batch * h, len, len])?
+                let pos4 = ctx.g.reshape(pos, [1, h, len, len])?;
+                let sum = ctx.add("attention_bias.mask", pos4, kb)?;
+                ctx.g.reshape(sum, [batch * h, len, len])?
             }
             None => pos,
         };
-        let shared = b.param("shared.weight")?;
-        let x = b.g.op("shared", EmbeddingGather, &[ids, shared])?;
-        let mut x = b.g.reshape(x, [batch * len, c.d_model])?;
-        for i in 0..c.num_layers {
-            x = self.block(&mut b, i, x, bias, [batch, len], padded)?;
+        let x = self.shared.forward(&mut ctx, "shared", ids)?;
+        let mut x = ctx.g.reshape(x, [batch * len, c.d_model])?;
+        for block in &self.blocks {
+            x = block.forward(&mut ctx, x, bias, [batch, len], padded)?;
         }
-        let x = self.rms_norm(&mut b, "encoder.final_layer_norm", x)?;
-        let hidden = b.g.reshape(x, [batch, len, c.d_model])?;
-        b.g.output("hidden", hidden);
-        Ok(b.g)
+        let x = self.final_layer_norm.forward(&mut ctx, x)?;
+        let hidden = ctx.g.reshape(x, [batch, len, c.d_model])?;
+        ctx.g.output("hidden", hidden);
+        Ok(g)
     }
 
     /// Block 0's learned bias of every bucket, as [H, L, L].
-    fn position_bias(&self, b: &mut Builder, buckets: ValueId, len: usize) -> Result<ValueId> {
-        let table = b.param(REL_BIAS)?;
-        let g =
-            b.g.op("position_bias.gather", EmbeddingGather, &[buckets, table])?;
-        let g = b.g.reshape(g, [len, len, self.config.num_heads])?;
-        b.g.op(
+    fn position_bias(&self, ctx: &mut Ctx, buckets: ValueId, len: usize) -> Result<ValueId> {
+        let g = self
+            .rel_bias
+            .forward(ctx, "position_bias.gather", buckets)?;
+        let g = ctx.g.reshape(g, [len, len, self.config.num_heads])?;
+        ctx.g.op(
             "position_bias",
             Permute {
                 perm: vec![2, 0, 1],
             },
             &[g],
         )
-    }
-
-    fn rms_norm(&self, b: &mut Builder, prefix: &str, x: ValueId) -> Result<ValueId> {
-        let w = b.param(&format!("{prefix}.weight"))?;
-        b.g.op(
-            prefix,
-            RmsNorm::new(self.config.layer_norm_epsilon),
-            &[x, w],
-        )
-    }
-
-    fn add(b: &mut Builder, name: &str, x: ValueId, y: ValueId) -> Result<ValueId> {
-        b.g.op(name, Binary(BinaryKind::Add), &[x, y])
-    }
-
-    fn block(
-        &self,
-        b: &mut Builder,
-        i: usize,
-        x: ValueId,
-        bias: ValueId,
-        dims: [usize; 2],
-        per_sample: bool,
-    ) -> Result<ValueId> {
-        let c = &self.config;
-        let p = format!("encoder.block.{i}.layer");
-        let h = self.rms_norm(b, &format!("{p}.0.layer_norm"), x)?;
-        let sa = format!("{p}.0.SelfAttention");
-        let mut qkv = [h; 3];
-        for (slot, m) in qkv.iter_mut().zip(["q", "k", "v"]) {
-            *slot = b.linear(&format!("{sa}.{m}"), h, false, UnaryKind::Identity)?;
-        }
-        let dims4 = [dims[0], dims[1], c.num_heads, c.num_heads * c.d_kv];
-        let a = b.attention(&sa, qkv, dims4, Some(1.0), Some(bias), per_sample)?;
-        let o = b.linear(&format!("{sa}.o"), a, false, UnaryKind::Identity)?;
-        let x = Self::add(b, &format!("{p}.0.residual"), x, o)?;
-        let h = self.rms_norm(b, &format!("{p}.1.layer_norm"), x)?;
-        let f = self.ffn(b, &format!("{p}.1.DenseReluDense"), h)?;
-        Self::add(b, &format!("{p}.1.residual"), x, f)
-    }
-
-    fn ffn(&self, b: &mut Builder, p: &str, h: ValueId) -> Result<ValueId> {
-        let up = if self.config.gated {
-            let gate = b.linear(&format!("{p}.wi_0"), h, false, UnaryKind::GeluTanh)?;
-            let lin = b.linear(&format!("{p}.wi_1"), h, false, UnaryKind::Identity)?;
-            b.g.op(&format!("{p}.gate"), Binary(BinaryKind::Mul), &[gate, lin])?
-        } else {
-            b.linear(&format!("{p}.wi"), h, false, UnaryKind::Relu)?
-        };
-        b.linear(&format!("{p}.wo"), up, false, UnaryKind::Identity)
     }
 
     /// Encodes a tokenised batch (ids as integer-valued f32 [B, L], mask 0/1 [B, L]); returns
