@@ -14,8 +14,9 @@
 //! third-party file (say diffusers' sd-vae-ft-mse, whose metadata is only `format: pt`) still
 //! opens; a model that needs them asks through [`WeightFile::config`] and gets a named error.
 //!
-//! Key checking ([`WeightSpec`], [`WeightFile::check`]) reports every missing key, unexpected key,
-//! shape mismatch and unsupported dtype in one error, so a user fixing a converted checkpoint sees
+//! Key checking (`nn::Loader` as models load; [`WeightSpec`] + [`WeightFile::check`], a thin
+//! wrapper over it, for a declared key list) reports every missing key, unexpected key, shape
+//! mismatch and unsupported dtype in one error, so a user fixing a converted checkpoint sees
 //! the whole list at once. Alternative naming schemes are folded onto the canonical names by a
 //! [`KeyMap`] ([`WeightFile::remap`]); [`vae_key_map`] maps CompVis and pre-0.14 diffusers VAE
 //! names onto diffusers `AutoencoderKL` names (models.md §4.3).
@@ -34,6 +35,7 @@ use serde_json::Value;
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
+use crate::nn::{Loader, Source};
 use crate::tensor::{DType, HostTensor, Tensor};
 
 /// The `ardup_format` this loader reads.
@@ -245,66 +247,18 @@ impl WeightFile {
         Ok(self)
     }
 
-    /// Compares the file against what a model expects; one error lists every problem.
+    /// Compares the file against what a model expects through `nn::Loader`: one error
+    /// lists every missing key, unexpected key (outside the spec's ignored prefixes), shape
+    /// mismatch and unsupported dtype.
     pub fn check(&self, spec: &WeightSpec) -> Result<()> {
-        let mut missing = Vec::new();
-        let mut mismatched = Vec::new();
-        let mut bad_dtype = Vec::new();
-        for (key, want) in &spec.expected {
-            let Some(entry) = self.entries.get(key) else {
-                missing.push(format!("  missing `{key}`: expected {want:?}"));
-                continue;
-            };
-            if &entry.shape != want {
-                mismatched.push(format!(
-                    "  shape mismatch {}: expected {want:?}, found {:?}",
-                    self.describe(key, entry),
-                    entry.shape
-                ));
-            }
-            if !convertible(entry.dtype) {
-                bad_dtype.push(format!(
-                    "  unsupported dtype {}: {:?}",
-                    self.describe(key, entry),
-                    entry.dtype
-                ));
-            }
+        let mut l = Loader::host(Source::File(self));
+        for p in &spec.ignored_prefixes {
+            l = l.ignore_prefix(p.as_str());
         }
-        let unexpected: Vec<String> = self
-            .entries
-            .iter()
-            .filter(|(k, _)| !spec.expected.contains_key(*k) && !spec.is_ignored(k))
-            .map(|(k, e)| {
-                format!(
-                    "  unexpected {}: found {:?} {:?}",
-                    self.describe(k, e),
-                    e.shape,
-                    e.dtype
-                )
-            })
-            .collect();
-        let total = missing.len() + unexpected.len() + mismatched.len() + bad_dtype.len();
-        if total == 0 {
-            return Ok(());
+        for (key, shape) in &spec.expected {
+            l.check(key, shape)?;
         }
-        let what = self.meta.arch.as_deref().unwrap_or("the model");
-        let mut msg = format!(
-            "weights do not match {what}: {} missing, {} unexpected, {} shape mismatches, {} unsupported dtypes",
-            missing.len(),
-            unexpected.len(),
-            mismatched.len(),
-            bad_dtype.len()
-        );
-        for line in missing
-            .iter()
-            .chain(&unexpected)
-            .chain(&mismatched)
-            .chain(&bad_dtype)
-        {
-            msg.push('\n');
-            msg.push_str(line);
-        }
-        Err(self.err(msg))
+        l.finish(self.meta.arch.as_deref().unwrap_or("the model"))
     }
 
     /// `key` as an f32 host tensor. Weights and latents are floats: a tensor stored as an
@@ -446,7 +400,7 @@ fn parse_meta(path: &Path, raw: Option<&HashMap<String, String>>) -> Result<Weig
     })
 }
 
-fn convertible(dtype: Dtype) -> bool {
+pub(crate) fn convertible(dtype: Dtype) -> bool {
     use Dtype::*;
     matches!(
         dtype,
@@ -668,12 +622,6 @@ impl WeightSpec {
 
     pub fn shape(&self, key: &str) -> Option<&[usize]> {
         self.expected.get(key).map(Vec::as_slice)
-    }
-
-    fn is_ignored(&self, key: &str) -> bool {
-        self.ignored_prefixes
-            .iter()
-            .any(|p| key.starts_with(p.as_str()))
     }
 }
 

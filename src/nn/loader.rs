@@ -12,7 +12,7 @@ use std::collections::BTreeSet;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::net::Tensors;
-use crate::models::weights::WeightFile;
+use crate::models::weights::{convertible, WeightFile};
 use crate::tensor::{DType, HostTensor, Tensor};
 
 /// Where the tensors come from.
@@ -146,8 +146,8 @@ impl<'a> Loader<'a> {
         Ok(HostTensor::zeros(shape.to_vec()))
     }
 
-    /// Checks that `key` is there with `shape` without reading it; false (and a recorded
-    /// problem) if not.
+    /// Checks that `key` is there with `shape` (and, in a file, a dtype the loader converts)
+    /// without reading it; false (and a recorded problem) if not.
     pub fn check(&self, key: &str, shape: &[usize]) -> Result<bool> {
         let found = match self.source {
             Source::File(f) => f.shape(key).map(<[usize]>::to_vec),
@@ -158,7 +158,16 @@ impl<'a> Loader<'a> {
         match found {
             None => self.missing(key, shape),
             Some(s) if s != shape => self.mismatch(key, shape, &s),
-            Some(_) => return Ok(true),
+            Some(_) => match self.source {
+                // A dtype no read could convert (F64, F8, ...).
+                Source::File(f) => match f.stored_dtype(key) {
+                    Some(d) if !convertible(d) => self.problems.borrow_mut().unreadable.push(
+                        format!("  unsupported dtype {}: {d:?}", f.describe_key(key)),
+                    ),
+                    _ => return Ok(true),
+                },
+                _ => return Ok(true),
+            },
         }
         Ok(false)
     }
