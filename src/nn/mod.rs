@@ -7,7 +7,8 @@
 //!   and unused key in one error.
 //! - [`Ctx`] is the per-forward state: the graph, the device, the storage dtype and the parity
 //!   taps.
-//! - Layers: [`Conv2d`], [`Linear`], [`VideoConv`], [`GroupNorm`].
+//! - Layers: [`Conv2d`], [`Linear`], [`VideoConv`], [`GroupNorm`]; for the text encoders
+//!   [`MatmulLinear`], [`LayerNorm`], [`RmsNorm`], [`Embedding`], [`SelfAttention`].
 //! - Chunked layers, for a [`Ctx`] with a [`Chunking`] policy: activations as channel chunks
 //!   ([`Act`]) so none outgrows one binding, weights sliced and uploaded to match
 //!   ([`ChunkedConv2d`], [`ChunkedGroupNorm`], [`SpatialAttention`], [`Ctx::upsample2x`]).
@@ -17,6 +18,7 @@ mod conv;
 mod ctx;
 mod loader;
 mod norm;
+mod transformer;
 
 pub(crate) use chunk::{
     slice_rows, Act, ChunkedConv2d, ChunkedGroupNorm, Chunking, SpatialAttention, UploadCache,
@@ -26,6 +28,4 @@ pub(crate) use conv::{Conv2d, ConvCfg, Fused, Linear, VideoConv};
 pub(crate) use ctx::Ctx;
 pub(crate) use loader::{Loader, Source};
 pub(crate) use norm::GroupNorm;
-
-mod transformer;
 pub(crate) use transformer::{Embedding, LayerNorm, MatmulLinear, RmsNorm, SelfAttention};
