@@ -13,7 +13,8 @@ use ardup_gpu::eval::episodes::{
 use ardup_gpu::eval::stats::{clustered_rate_ci, task_loss, wilson, Z95};
 use ardup_gpu::eval::{self, variant, EvalRequest, Row, Variant};
 use ardup_gpu::models::idm::ActionDecoding;
-use ardup_gpu::pipeline::batch::{cond_channels, SceneInput};
+use ardup_gpu::pipeline::batch::SceneInput;
+use ardup_gpu::pipeline::cond::cond_channels;
 use ardup_gpu::pipeline::{DefaultConfigs, PlanOptions};
 use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy};

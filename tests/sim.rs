@@ -4,7 +4,7 @@ mod common;
 
 use ardup_gpu::sim::dataset::{self, CollectSpec, Episode};
 use ardup_gpu::sim::env::Env;
-use ardup_gpu::sim::oracle;
+use ardup_gpu::sim::phases;
 use ardup_gpu::sim::policy::{evaluate, OraclePolicy, Policy, RandomPolicy};
 use ardup_gpu::sim::render::ARM_ID;
 use ardup_gpu::sim::rules::{Rules, ALL_RULES};
@@ -136,7 +136,7 @@ fn replaying_coarse_actions_reproduces_each_step() {
         let mut env = Env::reset(task, Split::Train, 7, Rules::Cliport).unwrap();
         for ep in &eps {
             assert_eq!(ep.actions.len(), 6);
-            assert_eq!(ep.dense.len(), oracle::DENSE_STEPS);
+            assert_eq!(ep.dense.len(), phases::DENSE_STEPS);
             assert_eq!(
                 ep.actions[1][6], 1.0,
                 "suction on at the end of the descent"

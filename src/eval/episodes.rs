@@ -110,7 +110,7 @@ impl StepError {
     /// `actions` (six coarse actions from `start`) against the oracle's `step` in `env`; None
     /// unless there are exactly six actions and the oracle's object is still in the scene.
     pub fn of(env: &Env, step: &oracle::Step, actions: &[Action]) -> Option<StepError> {
-        let actions: &[Action; oracle::PHASES] = actions.try_into().ok()?;
+        let actions: &[Action; crate::sim::phases::PHASES] = actions.try_into().ok()?;
         let start = env.world.effector.pose();
         let read = PickPlace::from_actions(&start, actions);
         let object = env.world.index_of(step.object)?;

@@ -31,7 +31,7 @@ use crate::nn::{Conv2d, ConvCfg, Ctx, Fused, GroupNorm, Linear, Loader, Source};
 use crate::ops::elementwise::{Binary, BinaryKind};
 use crate::ops::keypoints::SpatialSoftArgmax;
 use crate::ops::tensor::Concat;
-use crate::sim::oracle::PHASES;
+use crate::sim::phases::PHASES;
 use crate::sim::primitive::PickPlace;
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 

@@ -18,6 +18,7 @@
 
 pub mod batch;
 pub mod bench;
+pub mod cond;
 pub mod models;
 pub mod output;
 pub mod sim;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 
-use super::batch::{cond_channels, CondInput};
+use super::cond::{cond_channels, CondInput};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::idm::{

@@ -14,7 +14,8 @@
 //! `json.loads(safe_open(p, "np").metadata()["episode"])` for the metadata.
 
 use super::env::{Action, Env};
-use super::oracle::{self, PHASE_STEPS};
+use super::oracle;
+use super::phases::{PHASES, PHASE_STEPS};
 use super::render::{Frame, ARM_ID};
 use super::rules::Rules;
 use super::tasks::{alternative, sample, Probe, Split, TaskId};
@@ -27,7 +28,7 @@ use std::path::{Path, PathBuf};
 
 pub const FORMAT: &str = "ardup-sim-episode";
 pub const VERSION: u32 = 1;
-pub const FRAMES: usize = oracle::PHASES + 1;
+pub const FRAMES: usize = PHASES + 1;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMeta {
@@ -231,7 +232,7 @@ impl Episode {
         }
         let s = meta.size;
         let frames = tensor(&st, "frames", Dtype::U8, &[FRAMES, s, s, 3])?;
-        let actions = actions(&tensor(&st, "actions", Dtype::F32, &[oracle::PHASES, 7])?);
+        let actions = actions(&tensor(&st, "actions", Dtype::F32, &[PHASES, 7])?);
         let dense = actions_any(&st, "dense_actions")?;
         let active_mask = tensor(&st, "active_mask", Dtype::U8, &[s, s])?;
         let object_ids = tensor(&st, "object_ids", Dtype::U8, &[s, s])?;

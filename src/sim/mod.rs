@@ -17,6 +17,7 @@
 pub mod dataset;
 pub mod env;
 pub mod oracle;
+pub mod phases;
 pub mod policy;
 pub mod primitive;
 pub mod render;

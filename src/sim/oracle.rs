@@ -1,19 +1,11 @@
-//! Scripted demonstrations. One pick-and-place ([`PickPlace`]) is six phases of equal length
-//! (approach, descend + suction on, lift, transfer + rotate, descend + release, retract), each a
-//! smooth (smoothstep) interpolation between key poses. Because phases have equal length,
-//! sampling the dense trajectory evenly every `PHASE_STEPS` lands exactly on the key poses, so
-//! the 6 coarse actions (sums of dense deltas per phase) grasp and release exactly where the
-//! dense motion did.
+//! Scripted demonstrations: the next pick-and-place ([`PickPlace`]) from the true state, as
+//! dense motion through the key poses of [`super::phases`].
 
 use super::env::{Action, Env};
+use super::phases::{coarsen, PHASE_STEPS};
 use super::primitive::PickPlace;
 use super::world::{rotate, wrap_sym};
 
-pub const PHASES: usize = 6;
-pub const PHASE_STEPS: usize = 8;
-pub const DENSE_STEPS: usize = PHASES * PHASE_STEPS;
-/// Travel height between pick and place; clears the tallest stack (pyramid top 0.122 m).
-pub const HOVER: f32 = 0.16;
 /// Released this far above the resting height, so the drop settles it.
 const RELEASE_GAP: f32 = 0.003;
 
@@ -33,25 +25,6 @@ impl Plan {
         coarsen(&self.dense, PHASE_STEPS)
     }
 }
-
-pub fn coarsen(dense: &[Action], every: usize) -> Vec<Action> {
-    dense
-        .chunks(every)
-        .map(|seg| {
-            let mut a = [0.0f32; 7];
-            for d in seg {
-                for k in 0..6 {
-                    a[k] += d[k];
-                }
-            }
-            a[6] = seg.last().map_or(0.0, |d| d[6]);
-            a
-        })
-        .collect()
-}
-
-/// Key pose: tool tip x, y, z, yaw and suction at the end of the phase.
-pub type Key = ([f32; 3], f32, bool);
 
 /// Plans the next pick-and-place from the true state (first open goal), or None when done.
 pub fn plan(env: &Env) -> Option<Plan> {
@@ -102,35 +75,4 @@ pub fn plan_step(env: &Env) -> Option<Step> {
             turn: dyaw,
         },
     })
-}
-
-fn smooth(t: f32) -> f32 {
-    t * t * (3.0 - 2.0 * t)
-}
-
-pub fn densify(start: Key, keys: &[Key]) -> Vec<Action> {
-    let mut out = Vec::with_capacity(keys.len() * PHASE_STEPS);
-    let mut from = start;
-    for &to in keys {
-        let mut prev = (from.0, from.1);
-        for s in 1..=PHASE_STEPS {
-            let t = smooth(s as f32 / PHASE_STEPS as f32);
-            let pos: [f32; 3] = std::array::from_fn(|k| from.0[k] + (to.0[k] - from.0[k]) * t);
-            let yaw = from.1 + (to.1 - from.1) * t;
-            // Suction changes only on the phase's last step, after its move.
-            let suction = if s == PHASE_STEPS { to.2 } else { from.2 };
-            out.push([
-                pos[0] - prev.0[0],
-                pos[1] - prev.0[1],
-                pos[2] - prev.0[2],
-                0.0,
-                0.0,
-                yaw - prev.1,
-                if suction { 1.0 } else { 0.0 },
-            ]);
-            prev = (pos, yaw);
-        }
-        from = to;
-    }
-    out
 }

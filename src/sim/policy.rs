@@ -87,7 +87,7 @@ impl RandomPolicy {
 
 impl Policy for RandomPolicy {
     fn act(&mut self, _frame: &Image, _instruction: &str) -> Vec<Action> {
-        (0..oracle::PHASES)
+        (0..super::phases::PHASES)
             .map(|_| {
                 let r = &mut self.rng;
                 [

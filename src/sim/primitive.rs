@@ -6,7 +6,7 @@
 //! (two) is a reading of the same point, so their mean is steadier than any one frame.
 
 use super::env::Action;
-use super::oracle::{coarsen, densify, Key, HOVER, PHASES, PHASE_STEPS};
+use super::phases::{coarsen, densify, Key, HOVER, PHASES, PHASE_STEPS};
 use super::world::HOME;
 
 /// `[x, y, z, roll, pitch, yaw]` of the tool tip, metres and radians.
