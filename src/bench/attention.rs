@@ -69,11 +69,7 @@ fn case(name: String, op: Attention, shapes: Vec<Vec<usize>>) -> BenchCase {
             g.output("y", y);
             let exec = g.compile(gpu)?;
             let outs = op.infer(&descs)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&descs, &outs),
-            })
+            Ok(Prepared::new(exec, op.cost(&descs, &outs)))
         }),
         baseline: None,
         baseline_name: None,

@@ -22,11 +22,7 @@ pub fn cases() -> Vec<BenchCase> {
             let exec = g.compile(gpu)?;
             let d = TensorDesc::f32([1, 3, 256, 256]);
             let o = op.infer(std::slice::from_ref(&d))?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&[d], &o),
-            })
+            Ok(Prepared::new(exec, op.cost(&[d], &o)))
         }),
         baseline: None,
         baseline_name: None,

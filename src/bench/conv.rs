@@ -122,11 +122,7 @@ fn case(
             g.output("y", y);
             let exec = g.compile(gpu)?;
             let outs = op.infer(&descs)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&descs, &outs),
-            })
+            Ok(Prepared::new(exec, op.cost(&descs, &outs)))
         }),
         baseline: Some(Box::new(move || im2col_gemm_gflops(&base))),
         baseline_name: Some(IM2COL_BASELINE),

@@ -24,11 +24,7 @@ fn silu(n: usize) -> BenchCase {
             let d = TensorDesc::f32([n]);
             let cost =
                 Unary(UnaryKind::Silu).cost(std::slice::from_ref(&d), std::slice::from_ref(&d));
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost,
-            })
+            Ok(Prepared::new(exec, cost))
         }),
         baseline: None,
         baseline_name: None,
@@ -48,11 +44,7 @@ fn overhead(ops: usize) -> BenchCase {
             }
             g.output("y", x);
             let exec = g.compile(gpu)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: Cost::default(),
-            })
+            Ok(Prepared::new(exec, Cost::default()))
         }),
         baseline: None,
         baseline_name: None,

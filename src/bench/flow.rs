@@ -27,11 +27,7 @@ fn case(size: usize) -> BenchCase {
             let (_, pyramid_len) = pyramid_layout(op.frames * op.channels, op.h, op.w, op.levels);
             let ins = [TensorDesc::f32([pyramid_len]), TensorDesc::f32([3600, 2])];
             let outs = op.infer(&ins)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&ins, &outs),
-            })
+            Ok(Prepared::new(exec, op.cost(&ins, &outs)))
         }),
         baseline: None,
         baseline_name: None,

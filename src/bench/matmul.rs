@@ -45,11 +45,7 @@ fn case(op: Matmul, m: usize, n: usize, k: usize, dtype: DType) -> BenchCase {
             g.output("y", y);
             let exec = g.compile(gpu)?;
             let out = op.infer(&descs)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost: op.cost(&descs, &out),
-            })
+            Ok(Prepared::new(exec, op.cost(&descs, &out)))
         }),
         baseline: Some(Box::new(move || cpu_gflops(m, n, k, op.trans_b))),
         baseline_name: Some(BASELINE),

@@ -30,6 +30,17 @@ pub struct Prepared {
     pub dispatches: usize,
 }
 
+impl Prepared {
+    /// A compiled case; its dispatch count is the executable's own, so no case states it.
+    pub fn new(exec: Executable, cost: Cost) -> Self {
+        Prepared {
+            dispatches: exec.dispatch_count(),
+            exec,
+            cost,
+        }
+    }
+}
+
 /// Builds a case's graph on a device.
 pub type PrepareFn = Box<dyn Fn(&Gpu) -> Result<Prepared>>;
 /// Measures a CPU baseline, returning GFLOP/s.

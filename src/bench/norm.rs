@@ -55,11 +55,7 @@ fn case(
             g.output("y", y);
             let exec = g.compile(gpu)?;
             let out = op.infer(&descs)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                cost: op.cost(&descs, &out),
-                exec,
-            })
+            Ok(Prepared::new(exec, op.cost(&descs, &out)))
         }),
         baseline: None,
         baseline_name: None,

@@ -26,11 +26,7 @@ fn case(shape: Vec<usize>, dtype: DType) -> BenchCase {
             let y = g.op("noise", op, &[])?;
             g.output("noise", y);
             let exec = g.compile(gpu)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost,
-            })
+            Ok(Prepared::new(exec, cost))
         }),
         baseline: None,
         baseline_name: None,

@@ -45,11 +45,7 @@ fn case(with_rng: bool) -> BenchCase {
             let exec = g.compile(gpu)?;
             let ins = vec![d.clone(); 4];
             let cost = op.cost(&ins, std::slice::from_ref(&d));
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost,
-            })
+            Ok(Prepared::new(exec, cost))
         }),
         baseline: None,
         baseline_name: None,

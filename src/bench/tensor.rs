@@ -48,11 +48,7 @@ fn case(kernel: &'static str, label: String, build: fn() -> (Box<dyn Op>, usize)
             let y = g.op(kernel, BoxedOp(op), &ids)?;
             g.output("y", y);
             let exec = g.compile(gpu)?;
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost,
-            })
+            Ok(Prepared::new(exec, cost))
         }),
         baseline: None,
         baseline_name: None,

@@ -72,11 +72,7 @@ fn case(kernel: &'static str, cfg: UNetConfig, h: usize, w: usize) -> BenchCase 
                 m.planned_bytes as f64 / 1048576.0,
                 m.unplanned_bytes as f64 / 1048576.0
             );
-            Ok(Prepared {
-                dispatches: exec.dispatch_count(),
-                exec,
-                cost,
-            })
+            Ok(Prepared::new(exec, cost))
         }),
         baseline: None,
         baseline_name: None,
