@@ -847,6 +847,40 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let got = six_actions(&plans[0].actions);
     let want = six_actions(&primitive);
     common::assert_close(&got, &want, 1e-5, 1e-4, "oracle-video pick-place actions");
+    // The turn match changes the turn only: the same pick and place, then the primitive.
+    let mut matching =
+        DemoVideoPlanner::new(g, &models, 2, ActionDecoding::PickPlaceMatch).unwrap();
+    let matched = matching
+        .plan_scenes(&[sim_scene(task, seed, s, 0)], &[&env])
+        .unwrap();
+    let rows_m: [[f32; 7]; 6] = matched[0].actions.clone().try_into().unwrap();
+    let (read, with_turn) = (
+        PickPlace::from_actions(&start, &rows),
+        PickPlace::from_actions(&start, &rows_m),
+    );
+    for (a, b) in read
+        .pick
+        .iter()
+        .chain(&read.place)
+        .zip(with_turn.pick.iter().chain(&with_turn.place))
+    {
+        assert!(
+            (a - b).abs() < 1e-5,
+            "pick/place moved: {read:?} -> {with_turn:?}"
+        );
+    }
+    assert!(
+        with_turn.turn.abs() <= std::f32::consts::PI + 1e-5,
+        "{with_turn:?}"
+    );
+    let again: Vec<f32> = with_turn.actions(&start).into_iter().flatten().collect();
+    common::assert_close(
+        &six_actions(&rows_m),
+        &HostTensor::new([6, 7], again).unwrap(),
+        1e-5,
+        1e-4,
+        "matched actions are the primitive's",
+    );
     // A step that changed nothing shows the same video again: the same plan, bit for bit,
     // without encoding it a second time.
     let encoded = planner.stage_ms["encode"];

@@ -4,6 +4,7 @@ use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::ccl::Ccl;
 use ardup_gpu::ops::flow::{PatchTrack, Pyramid};
 use ardup_gpu::ops::region_match::{RegionMatch, TABLE_COLS};
+use ardup_gpu::ops::turn_match::{TurnMatch, MAX_SIDE};
 use ardup_gpu::ops::{self, Op};
 use ardup_gpu::tensor::{DType, HostTensor, Tensor, TensorDesc};
 use common::{check_op, dtypes, gpu, Rng};
@@ -514,4 +515,169 @@ fn region_match_rejects_bad_shapes() {
     assert!(zero
         .infer(&[f, TensorDesc::f32([8, 8]), TensorDesc::f32([4, 8])])
         .is_err());
+}
+
+/// An L-shaped piece (no rotational symmetry, grasped off its centre like the suite's letters)
+/// of half-size `r` pixels, centred at `c` and turned by `yaw`: coverage of pixel (x, y) by 4x4
+/// supersampling.
+fn l_piece(x: usize, y: usize, c: [f32; 2], r: f32, yaw: f32) -> f32 {
+    let (s, co) = yaw.sin_cos();
+    let mut n = 0;
+    for k in 0..16 {
+        let px = x as f32 + (k % 4) as f32 * 0.25 + 0.125 - c[0];
+        let py = y as f32 + (k / 4) as f32 * 0.25 + 0.125 - c[1];
+        // Into the piece's frame (rotate by -yaw).
+        let (u, v) = ((co * px + s * py) / r, (-s * px + co * py) / r);
+        let inside = (-1.0..=1.0).contains(&u) && (-1.0..=1.0).contains(&v);
+        n += (inside && (u < -0.2 || v > 0.4)) as usize;
+    }
+    n as f32 / 16.0
+}
+
+/// Two images [B, 3, H, W] in [-1, 1]: a grey table with a red L piece at `a` in the first and
+/// at `b`, turned by `turn`, in the last, plus a blue distractor of the same shape near each.
+fn turn_scene(h: usize, w: usize, a: [f32; 2], b: [f32; 2], r: f32, turn: f32) -> [HostTensor; 2] {
+    let table = [-0.6f32, -0.6, -0.55];
+    let (red, blue) = ([0.8f32, -0.7, -0.6], [-0.7f32, -0.5, 0.8]);
+    let paint = |c: [f32; 2], yaw: f32| {
+        HostTensor::from_fn([1, 3, h, w], |i| {
+            let (ch, y, x) = (i / (h * w), (i / w) % h, i % w);
+            let obj = l_piece(x, y, c, r, yaw);
+            let other = l_piece(x, y, [c[0] + 2.6 * r, c[1] - 2.4 * r], r, 0.3);
+            table[ch] * (1.0 - obj - other).max(0.0) + red[ch] * obj + blue[ch] * other
+        })
+    };
+    [paint(a, 0.4), paint(b, 0.4 + turn)]
+}
+
+/// The pixel (x, y) of a point of the L piece at `c` turned by `yaw`, off its centre like a
+/// suction cup on a letter.
+fn grasp_point(c: [f32; 2], r: f32, yaw: f32) -> [f32; 2] {
+    let (s, co) = yaw.sin_cos();
+    let (u, v) = (-0.6 * r, -0.3 * r);
+    [c[0] + co * u - s * v, c[1] + s * u + co * v]
+}
+
+// Scores are sums of a few hundred exp products: the kernel adds in the CPU reference's order,
+// so only exp/sin/cos rounding separates them. Sizes include odd ones, a window clipped by the
+// image border, a point outside the image and the widest window the kernel holds.
+#[test]
+fn turn_match_matches_cpu() {
+    let widest = (MAX_SIDE / 2 - 1) as f32 - 0.01;
+    let cases: [(usize, usize, [f32; 4], f32, usize); 5] = [
+        (64, 64, [20.3, 30.7, 40.2, 18.9], 8.0, 360),
+        (17, 23, [3.2, 2.1, 14.9, 11.6], 4.5, 37),
+        (31, 19, [0.4, 30.6, 18.8, 0.2], 6.0, 90),
+        (40, 40, [-50.0, -50.0, 20.0, 20.0], 5.0, 24),
+        (48, 45, [22.0, 24.5, 25.0, 20.0], widest, 64),
+    ];
+    for dtype in dtypes() {
+        for (h, w, pts, radius, angles) in cases {
+            let mut rng = Rng::new(5 + h as u64);
+            let noisy = |t: HostTensor, rng: &mut Rng| {
+                let data = t
+                    .data
+                    .iter()
+                    .map(|v| v + (rng.next_u64() % 1000) as f32 / 5000.0 - 0.1)
+                    .collect();
+                HostTensor::new(t.shape.clone(), data).unwrap()
+            };
+            let [first, last] = turn_scene(h, w, [pts[0], pts[1]], [pts[2], pts[3]], 3.5, 0.9);
+            let ins = [
+                noisy(first, &mut rng),
+                noisy(last, &mut rng),
+                HostTensor::new([1, 4], pts.to_vec()).unwrap(),
+            ];
+            let op = TurnMatch {
+                radius,
+                sigma: 0.35,
+                angles,
+                keep: 0.05,
+            };
+            check_op(
+                op,
+                &ins,
+                dtype,
+                1e-3,
+                1e-4,
+                &format!("turn match {h}x{w} r{radius} a{angles}"),
+            );
+        }
+    }
+}
+
+// A piece turned by a known angle, grasped off its centre and placed elsewhere beside a
+// distractor of the same shape: the best turn is within 3 degrees of the truth for turns of
+// both signs, on the GPU and the CPU reference alike, and a clip with nothing under either
+// window reads no turn.
+#[test]
+fn turn_match_reads_a_known_turn() {
+    let g = gpu();
+    let op = TurnMatch::for_size(64);
+    for turn in [0.0f32, 0.35, -1.2, 2.6] {
+        let (a, b, r) = ([22.4, 35.1], [41.3, 20.6], 4.0);
+        let [first, last] = turn_scene(64, 64, a, b, r, turn);
+        let (p, q) = (grasp_point(a, r, 0.4), grasp_point(b, r, 0.4 + turn));
+        let points = HostTensor::new([1, 4], vec![p[0], p[1], q[0], q[1]]).unwrap();
+        let cpu = ops::run_cpu(&op, &[&first, &last, &points]).unwrap();
+        let tensors: Vec<Tensor> = [&first, &last, &points]
+            .iter()
+            .map(|t| Tensor::upload(g, t, DType::F32).unwrap())
+            .collect();
+        let gpu_out = run_op(g, op, &tensors.iter().collect::<Vec<_>>()).unwrap();
+        let gpu_scores = gpu_out[0].download(g).unwrap();
+        for (name, scores) in [("cpu", &cpu[0]), ("gpu", &gpu_scores)] {
+            let got = op.best(&scores.data).expect("a match");
+            let err = (got - turn + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+                - std::f32::consts::PI;
+            assert!(
+                err.abs() < 3f32.to_radians(),
+                "{name}: turn {turn} read as {got}"
+            );
+        }
+    }
+    let [first, last] = turn_scene(32, 32, [10.0, 10.0], [20.0, 20.0], 3.0, 0.5);
+    let nowhere = HostTensor::new([1, 4], vec![-40.0, -40.0, 90.0, 90.0]).unwrap();
+    let scores = ops::run_cpu(&op, &[&first, &last, &nowhere]).unwrap();
+    assert!(scores[0].data.iter().all(|&s| s == 0.0));
+    assert_eq!(op.best(&scores[0].data), None);
+}
+
+#[test]
+fn turn_match_rejects_bad_shapes() {
+    let op = TurnMatch::for_size(64);
+    let img = TensorDesc::new([2, 3, 16, 16], DType::F32);
+    let pts = TensorDesc::new([2, 4], DType::F32);
+    assert!(op.infer(&[img.clone(), img.clone(), pts.clone()]).is_ok());
+    let bad = [
+        vec![
+            img.clone(),
+            TensorDesc::new([2, 3, 16, 15], DType::F32),
+            pts.clone(),
+        ],
+        vec![
+            img.clone(),
+            img.clone(),
+            TensorDesc::new([2, 2], DType::F32),
+        ],
+        vec![
+            TensorDesc::new([2, 1, 16, 16], DType::F32),
+            img.clone(),
+            pts.clone(),
+        ],
+        vec![img.clone(), img.clone()],
+    ];
+    for ins in bad {
+        let err = op.infer(&ins).unwrap_err().to_string();
+        assert!(err.contains("turn_match"), "{err}");
+    }
+    let wide = TurnMatch {
+        radius: MAX_SIDE as f32,
+        ..op
+    };
+    let err = wide
+        .infer(&[img.clone(), img, pts])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("radius"), "{err}");
 }

@@ -13,6 +13,7 @@ use ardup_gpu::models::idm::{IdmConfig, IdmInput, LatentIdm, SuctionOutput};
 use ardup_gpu::models::unet::UNet;
 use ardup_gpu::models::vae::{Vae, VaeOptions};
 use ardup_gpu::models::WeightFile;
+use ardup_gpu::ops::{self, turn_match::TurnMatch};
 use ardup_gpu::pipeline::batch::round_to_image_levels;
 use ardup_gpu::pipeline::models::DefaultConfigs;
 use ardup_gpu::pipeline::models::{
@@ -24,7 +25,7 @@ use ardup_gpu::sim::env::{Action, Env};
 use ardup_gpu::sim::primitive::PickPlace;
 use ardup_gpu::sim::rules::Rules;
 use ardup_gpu::sim::tasks::{Split, TEST_SUITE};
-use ardup_gpu::sim::world::HOME_POSE;
+use ardup_gpu::sim::world::{HOME_POSE, TABLE};
 use ardup_gpu::tensor::{DType, HostTensor};
 use common::gpu;
 use fixture::{errors, Fixture};
@@ -223,6 +224,71 @@ fn shipped_idm_recovers_oracle_actions_on_held_out_demonstrations() {
     assert_eq!(
         suction_wrong, 0,
         "suction wrong at {suction_wrong} of {events} grasp/release events"
+    );
+}
+
+/// The turn match of `--actions pick-place-match` on held-out demonstrations: x0 as rendered,
+/// the last frame through the shipped VAE (encoded, decoded, 8-bit levels) as a plan's decoded
+/// frames are, the demonstration's own pick and place (the IDM reads them to about 3 mm).
+#[test]
+fn turn_match_reads_the_turn_of_held_out_demonstrations() {
+    let vae = Vae::open(shipped(VAE_FILE), VaeOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    let op = TurnMatch::for_size(SIZE);
+    let wrap = |d: f32, k: u32| {
+        let p = std::f32::consts::TAU / k as f32;
+        ((d + p / 2.0).rem_euclid(p) - p / 2.0).abs().to_degrees()
+    };
+    let (mut matched, mut none) = (Vec::new(), Vec::new());
+    for seed in 0..24u64 {
+        let task = TEST_SUITE[1];
+        let (episodes, _) =
+            demonstrate(task, Split::Test, 30_000 + seed, SIZE, Rules::Cliport).expect("demo");
+        for ep in &episodes {
+            let k = match ep.meta.moved_symmetry.first() {
+                Some(&k) if k > 0 => k,
+                _ => continue,
+            };
+            let image = |f: usize| {
+                let img = ep.frame(f);
+                image_to_tensor(img.width, img.height, &img.data).unwrap()
+            };
+            let mut last = vae
+                .decode(gpu(), &vae.encode(gpu(), &image(6)).unwrap())
+                .unwrap();
+            round_to_image_levels(&mut last.data);
+            let rows: [[f32; 7]; 6] = ep.actions.clone().try_into().expect("six actions");
+            let truth = PickPlace::from_actions(&HOME_POSE, &rows);
+            let px = |v: f32| v / TABLE * SIZE as f32;
+            let points = HostTensor::new(
+                [1, 4],
+                [truth.pick[0], truth.pick[1], truth.place[0], truth.place[1]]
+                    .map(px)
+                    .to_vec(),
+            )
+            .unwrap();
+            let scores = ops::run_cpu(&op, &[&image(0), &last, &points]).unwrap();
+            let read = op.best(&scores[0].data).unwrap_or(0.0);
+            matched.push(wrap(read - truth.turn, k));
+            none.push(wrap(truth.turn, k));
+        }
+    }
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let n = matched.len();
+    let (matched, none) = (median(matched), median(none));
+    eprintln!(
+        "Pack Object turn: matched {matched:.1} deg median over {n} clips, no turn {none:.1}"
+    );
+    // Measured: 19.8 degrees median over 48 clips against 70.4 for reading no turn (most of
+    // these objects have no symmetry); the IDM's own turn is no better than none (weights/README,
+    // "Reading the turn"). A sign or axis slip in the match reads worse than none.
+    assert!(n >= 40, "only {n} clips with a turn that shows");
+    assert!(matched < 30.0, "median turn error {matched:.1} deg");
+    assert!(
+        matched < 0.5 * none,
+        "{matched:.1} deg against {none:.1} for no turn"
     );
 }
 

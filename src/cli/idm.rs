@@ -62,6 +62,13 @@ pub struct IdmArgs {
 }
 
 pub fn run(args: IdmArgs) -> anyhow::Result<()> {
+    if args.actions.matches_turn() {
+        anyhow::bail!(
+            "--actions {}: the turn match runs inside `plan` and `eval`; here use `pick-place` \
+             (the IDM's turn) or `frames`",
+            args.actions
+        );
+    }
     let gpu = args.gpu.open()?;
     let weights = WeightFile::open(&args.weights)
         .with_context(|| format!("loading IDM weights {}", args.weights.display()))?;

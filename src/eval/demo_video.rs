@@ -52,7 +52,7 @@ impl<'m> DemoVideoPlanner<'m> {
             models,
             batch,
             encoder: models.vae.encoder(gpu, batch * FRAMES, s, s)?,
-            idm: IdmStage::new(gpu, models, batch)?,
+            idm: IdmStage::new(gpu, models, batch, decoding)?,
             decoding,
             memo: HashMap::new(),
             stage_ms: BTreeMap::new(),

@@ -141,16 +141,27 @@ pub enum ActionDecoding {
     /// show the pick and two the place, so their mean halves much of one frame's error.
     #[default]
     PickPlace,
+    /// [`ActionDecoding::PickPlace`] with the turn read from the frames instead of the IDM: the
+    /// carried object's silhouette around the pick in x0 matched against the one around the
+    /// place in the last frame over all turns ([`crate::ops::turn_match`]). No IDM reads the
+    /// turn (29 degrees median error, as predicting none); the match reads it to 12.5 on the
+    /// training tasks' validation clips and 21 on Pack Object's test clips, with the last frame
+    /// through the VAE as a plan decodes it (`python/scripts/turn_match_probe.py`).
+    PickPlaceMatch,
 }
 
-pub const ALL_ACTION_DECODINGS: [ActionDecoding; 2] =
-    [ActionDecoding::Frames, ActionDecoding::PickPlace];
+pub const ALL_ACTION_DECODINGS: [ActionDecoding; 3] = [
+    ActionDecoding::Frames,
+    ActionDecoding::PickPlace,
+    ActionDecoding::PickPlaceMatch,
+];
 
 impl ActionDecoding {
     pub fn name(self) -> &'static str {
         match self {
             ActionDecoding::Frames => "frames",
             ActionDecoding::PickPlace => "pick-place",
+            ActionDecoding::PickPlaceMatch => "pick-place-match",
         }
     }
 
@@ -164,6 +175,11 @@ impl ActionDecoding {
                     ALL_ACTION_DECODINGS.map(ActionDecoding::name).join(", ")
                 ))
             })
+    }
+
+    /// Whether the turn is read by matching x0 against the last planned frame.
+    pub fn matches_turn(self) -> bool {
+        self == ActionDecoding::PickPlaceMatch
     }
 
     /// Journal lines written before the decoding was recorded executed the frames' actions.

@@ -39,6 +39,7 @@ pub mod random;
 pub mod region_match;
 pub mod sampler;
 pub mod tensor;
+pub mod turn_match;
 
 /// Where a storage binding's buffer comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -174,6 +175,7 @@ pub fn kernels() -> impl Iterator<Item = &'static contract::KernelContract> {
         region_match::KERNELS,
         sampler::KERNELS,
         tensor::KERNELS,
+        turn_match::KERNELS,
     ]
     .into_iter()
     .flatten()

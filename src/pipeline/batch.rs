@@ -31,12 +31,16 @@ use crate::diffusion::sampler::{Noise, SampleTiming};
 use crate::diffusion::unet::{UNetCond, UNetDenoiser, Uncond};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ProfileReport};
+use crate::graph::run_op;
 use crate::graph::{Executable, Graph, ValueId};
 use crate::models::idm::{action_inputs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::UNet;
 use crate::models::vae::{IMAGE, LATENT};
 use crate::ops::random::stream_normals;
-use crate::tensor::{HostTensor, TensorDesc};
+use crate::ops::turn_match::TurnMatch;
+use crate::sim::primitive::PickPlace;
+use crate::sim::world::TABLE;
+use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
 
 /// Where the planner's active region comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -451,7 +455,7 @@ impl<'m> BatchPlanner<'m> {
             lat * planner_cond.len(),
         )?;
         let encoder = models.vae.encoder(gpu, batch, s, s)?;
-        let idm = IdmStage::new(gpu, models, batch)?;
+        let idm = IdmStage::new(gpu, models, batch, opts.actions)?;
         Ok(BatchPlanner {
             gpu,
             models,
@@ -824,7 +828,9 @@ pub fn idm_actions(
 
 /// The IDM stage of every planner, compiled once for `clips` clips of `HORIZON` planned frames:
 /// the IDM (on `clips * HORIZON` pairs) and, for an IDM that reads frames
-/// ([`IdmInput::Frames`]), the VAE decoder that turns the planned latents into frames first.
+/// ([`IdmInput::Frames`]) or a decoding that matches the turn on them
+/// ([`ActionDecoding::matches_turn`]), the VAE decoder that turns the planned latents into
+/// frames first.
 pub struct IdmStage {
     clips: usize,
     idm: Executable,
@@ -832,14 +838,14 @@ pub struct IdmStage {
 }
 
 impl IdmStage {
-    pub fn new(gpu: &Gpu, models: &Models, clips: usize) -> Result<Self> {
+    pub fn new(gpu: &Gpu, models: &Models, clips: usize, decoding: ActionDecoding) -> Result<Self> {
         let idm = models.idm.build(clips * HORIZON)?.compile(gpu)?;
-        let decoder = match models.idm.config.input {
-            IdmInput::Latents => None,
-            IdmInput::Frames => {
-                let side = models.image_size / models.vae.cfg.factor();
-                Some(models.vae.decoder(gpu, clips * HORIZON, side, side)?)
-            }
+        let needs_frames = models.idm.config.input == IdmInput::Frames || decoding.matches_turn();
+        let decoder = if needs_frames {
+            let side = models.image_size / models.vae.cfg.factor();
+            Some(models.vae.decoder(gpu, clips * HORIZON, side, side)?)
+        } else {
+            None
         };
         Ok(IdmStage {
             clips,
@@ -848,7 +854,7 @@ impl IdmStage {
         })
     }
 
-    /// Whether the IDM reads frames (and so needs x0's image in [`IdmStage::actions`]).
+    /// Whether the stage reads frames (and so needs x0's image in [`IdmStage::actions`]).
     pub fn reads_frames(&self) -> bool {
         self.decoder.is_some()
     }
@@ -878,9 +884,10 @@ impl IdmStage {
             .0)
     }
 
-    /// [`IdmStage::actions`], and for a frame IDM the planned frames [B * HORIZON, 3, S, S] as
-    /// the VAE decoded them (before the rounding), so a plan's pictures need not decode them
-    /// again: the decoder computes an image the same way whatever its batch.
+    /// [`IdmStage::actions`], and when the stage decodes them the planned frames
+    /// [B * HORIZON, 3, S, S] as the VAE decoded them (before the rounding), so a plan's
+    /// pictures need not decode them again: the decoder computes an image the same way whatever
+    /// its batch.
     pub fn actions_and_frames(
         &self,
         gpu: &Gpu,
@@ -902,12 +909,18 @@ impl IdmStage {
                 ),
             ));
         }
+        if decoding.matches_turn() && self.decoder.is_none() {
+            return Err(Error::Invalid(format!(
+                "idm stage: --actions {decoding} reads the planned frames; this stage was \
+                 built without their decoder"
+            )));
+        }
         let Some(decoder) = &self.decoder else {
             let actions = idm_actions(gpu, &self.idm, &models.idm.config, clips, starts, decoding)?;
             return Ok((actions, None));
         };
         let x0 = x0.ok_or_else(|| {
-            Error::Invalid("idm stage: an IDM that reads frames needs x0's image".into())
+            Error::Invalid("idm stage: reading the planned frames needs x0's image".into())
         })?;
         let frame = l * h * w;
         let planned: Vec<f32> = clips
@@ -931,16 +944,88 @@ impl IdmStage {
             ));
         };
         let image_clips = clips_from(x0, &frames.reshape([b, HORIZON, c, s, r])?)?;
-        let actions = idm_actions(
+        let idm_clips = match models.idm.config.input {
+            IdmInput::Frames => &image_clips,
+            IdmInput::Latents => clips,
+        };
+        let mut actions = idm_actions(
             gpu,
             &self.idm,
             &models.idm.config,
-            &image_clips,
+            idm_clips,
             starts,
             decoding,
         )?;
+        if decoding.matches_turn() {
+            match_turns(gpu, &image_clips, starts, &mut actions)?;
+        }
         Ok((actions, Some(decoded)))
     }
+}
+
+/// Replaces the turn of each clip's pick-and-place (actions [B, HORIZON, 7] as the primitive
+/// executes them) by the best of [`TurnMatch`] between x0 around the pick and the last frame
+/// around the place, read from image clips [B, 1 + HORIZON, 3, S, S]; a clip whose masks do
+/// not match at any turn keeps the IDM's.
+fn match_turns(
+    gpu: &Gpu,
+    image_clips: &HostTensor,
+    starts: &[ToolPose],
+    actions: &mut HostTensor,
+) -> Result<()> {
+    let [b, t, c, s, r] = super::five(&image_clips.shape)?;
+    let d = actions.shape.last().copied().unwrap_or(0);
+    if d != 7 || actions.numel() != b * HORIZON * 7 {
+        return Err(Error::shape(
+            "turn match",
+            format!("actions {:?}: expected [{b}, {HORIZON}, 7]", actions.shape),
+        ));
+    }
+    let image = c * s * r;
+    let (mut first, mut last, mut points) = (Vec::new(), Vec::new(), Vec::new());
+    let mut primitives = Vec::with_capacity(b);
+    for (k, start) in starts.iter().enumerate().take(b) {
+        let clip = &image_clips.data[k * t * image..(k + 1) * t * image];
+        first.extend_from_slice(&clip[..image]);
+        last.extend_from_slice(&clip[(t - 1) * image..]);
+        let rows: [[f32; 7]; HORIZON] = std::array::from_fn(|f| {
+            std::array::from_fn(|j| actions.data[(k * HORIZON + f) * 7 + j])
+        });
+        let primitive = PickPlace::from_actions(start, &rows);
+        let to_px = |v: f32| v / TABLE * s as f32;
+        points.extend(
+            [
+                primitive.pick[0],
+                primitive.pick[1],
+                primitive.place[0],
+                primitive.place[1],
+            ]
+            .map(to_px),
+        );
+        primitives.push(primitive);
+    }
+    let op = TurnMatch::for_size(s);
+    let tensors = [
+        HostTensor::new([b, c, s, r], first)?,
+        HostTensor::new([b, c, s, r], last)?,
+        HostTensor::new([b, 4], points)?,
+    ]
+    .iter()
+    .map(|h| Tensor::upload(gpu, h, DType::F32))
+    .collect::<Result<Vec<_>>>()?;
+    let scores = run_op(gpu, op, &tensors.iter().collect::<Vec<_>>())?[0].download(gpu)?;
+    for (k, primitive) in primitives.iter_mut().enumerate() {
+        if let Some(turn) = op.best(&scores.data[k * op.angles..(k + 1) * op.angles]) {
+            primitive.turn = turn;
+        }
+        let executed: Vec<f32> = primitive
+            .actions(&starts[k])
+            .into_iter()
+            .flatten()
+            .collect();
+        actions.data[k * HORIZON * 7..(k + 1) * HORIZON * 7].copy_from_slice(&executed);
+    }
+    Ok(())
 }
 
 /// Values in [-1, 1] as an 8-bit image stores them: clamped, then at the nearest of the 256
