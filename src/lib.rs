@@ -1,12 +1,13 @@
 //! ardup-gpu: ARDuP (Active Region Video Diffusion for Universal Policies) on portable WGSL compute.
 //!
-//! Layers, bottom up: [`gpu`] (device, buffers, pipelines, profiling), [`tensor`] (GPU and host
-//! tensors), [`ops`] (one op family per file: shape rule, kernel launch, CPU reference), [`graph`]
-//! (static graph builder, liveness memory plan, recorded executor), and the application layers on
-//! top ([`sim`] the tabletop suite).
+//! Layers, bottom up: [`dtype`] (storage dtypes), [`gpu`] (device, buffers, pipelines,
+//! profiling), [`tensor`] (GPU and host tensors), [`ops`] (one op family per file: shape rule,
+//! kernel launch, CPU reference), [`graph`] (static graph builder, liveness memory plan, recorded
+//! executor), and the application layers on top ([`sim`] the tabletop suite).
 
 pub mod bench;
 pub mod diffusion;
+pub mod dtype;
 pub mod error;
 pub mod eval;
 pub mod gpu;

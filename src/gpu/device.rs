@@ -1,8 +1,7 @@
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use wgpu::util::DeviceExt;
 
-use super::buffers::BufferPool;
 use super::pipelines::{CompiledPipeline, PipelineCache, PipelineKey};
 use crate::error::{Error, Result};
 
@@ -91,7 +90,6 @@ pub struct Gpu {
     pub limits: wgpu::Limits,
     pub report: AdapterReport,
     pub(crate) pipelines: PipelineCache,
-    pub(crate) pool: Mutex<BufferPool>,
     shader_checks: bool,
     /// [`GpuOptions::no_winograd`].
     pub no_winograd: bool,
@@ -221,7 +219,6 @@ impl Gpu {
             limits,
             report,
             pipelines: PipelineCache::from_env(),
-            pool: Mutex::new(BufferPool::default()),
             shader_checks,
             no_winograd: options.no_winograd,
         })
@@ -305,17 +302,6 @@ impl Gpu {
                 contents,
                 usage: Self::storage_usage(),
             })
-    }
-
-    /// A storage buffer of at least `bytes`, from the pool when one is free.
-    pub fn pooled_buffer(&self, bytes: u64) -> Arc<wgpu::Buffer> {
-        let taken = self.pool.lock().expect("buffer pool poisoned").take(bytes);
-        taken.unwrap_or_else(|class| Arc::new(self.create_storage_buffer(class, "pooled")))
-    }
-
-    /// Returns a buffer to the pool once nothing else holds it.
-    pub fn recycle(&self, buffer: Arc<wgpu::Buffer>) {
-        self.pool.lock().expect("buffer pool poisoned").keep(buffer);
     }
 
     /// The pipeline for `key`, compiled on first use.

@@ -2,8 +2,8 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use super::shaders;
+use crate::dtype::DType;
 use crate::error::{Error, Result};
-use crate::tensor::DType;
 
 /// Access mode of a storage binding; must match the WGSL declaration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
