@@ -3,7 +3,7 @@ mod common;
 use ardup_gpu::error::Error;
 use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::conv::{
-    pack_conv_weight, Conv2d, ConvTile, Padding, TemporalConv1d, WeightLayout,
+    pack_conv_weight, Conv2d, ConvInputs, ConvTile, Padding, TemporalConv1d, WeightLayout,
 };
 use ardup_gpu::ops::elementwise::UnaryKind;
 use ardup_gpu::ops::{self, Op};
@@ -41,35 +41,33 @@ struct Case {
 
 /// Inputs in the op's order, weights in the op's layout.
 fn conv_inputs(op: &Conv2d, c: &Case, rng: &mut Rng) -> Vec<HostTensor> {
-    let mut v = vec![HostTensor::random(
-        [c.n, c.c1, c.h, c.w],
-        rng.next_u64(),
-        1.0,
-    )];
-    if op.concat {
-        v.push(HostTensor::random(
-            [c.n, c.c2, c.h, c.w],
-            rng.next_u64(),
-            1.0,
-        ));
-    }
+    let x = HostTensor::random([c.n, c.c1, c.h, c.w], rng.next_u64(), 1.0);
+    let x2 = op
+        .concat
+        .then(|| HostTensor::random([c.n, c.c2, c.h, c.w], rng.next_u64(), 1.0));
     let w = HostTensor::random([c.cout, c.c1 + c.c2, c.k, c.k], rng.next_u64(), 1.0);
-    v.push(match op.weight {
+    let weight = match op.weight {
         WeightLayout::Torch => w,
         WeightLayout::Packed { .. } => pack_conv_weight(&w).unwrap(),
-    });
-    if op.bias {
-        v.push(HostTensor::random([c.cout], rng.next_u64(), 1.0));
-    }
+    };
+    let bias = op
+        .bias
+        .then(|| HostTensor::random([c.cout], rng.next_u64(), 1.0));
+    let mut inputs = ConvInputs {
+        x,
+        x2,
+        weight,
+        bias,
+        residual: None,
+    };
     if op.residual {
-        let descs: Vec<_> = v.iter().map(|h| h.desc(DType::F32)).collect();
         // The residual's shape is the output's, which needs every input but itself.
-        let mut probe = *op;
-        probe.residual = false;
+        let (probe, others) = op.with_inputs(inputs.clone());
+        let descs: Vec<_> = others.iter().map(|h| h.desc(DType::F32)).collect();
         let out = probe.infer(&descs).unwrap().remove(0);
-        v.push(HostTensor::random(out.shape, rng.next_u64(), 1.0));
+        inputs.residual = Some(HostTensor::random(out.shape, rng.next_u64(), 1.0));
     }
-    v
+    inputs.positional(op.name(), &op.input_slots()).unwrap()
 }
 
 fn run_case(op: Conv2d, c: &Case, rng: &mut Rng, dtype: DType) {

@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::ValueId;
 use crate::ops::attention::{Attention, QkvOrder, MAX_HEAD_DIM};
-use crate::ops::conv::{pack_conv_weight, Conv2d as Conv2dOp, Padding, WeightLayout};
+use crate::ops::conv::{pack_conv_weight, Conv2d as Conv2dOp, ConvInputs, Padding, WeightLayout};
 use crate::ops::elementwise::{Binary, BinaryKind, Unary, UnaryKind};
 use crate::ops::matmul::Matmul;
 use crate::ops::norm::GroupNorm as GroupNormOp;
@@ -510,25 +510,23 @@ impl ChunkedConv2d {
                 })?;
                 let mut op = Conv2dOp::new(self.stride, self.padding);
                 op.weight = WeightLayout::Packed { cout: oc };
-                op.concat = pair.len() == 2;
-                let mut ins = vec![x.parts[pair[0]]];
-                if op.concat {
-                    ins.push(x.parts[pair[1]]);
-                }
-                ins.push(wv);
-                if let (true, Some(b)) = (first, &self.b) {
-                    let bkey = format!("{}.b[{o0}..{o1}]", self.key);
-                    let bv = ctx.weight_value(&bkey, || slice_rows(b, o0, o1))?;
-                    op.bias = true;
-                    ins.push(bv);
-                }
-                if let Some(a) = acc {
-                    op.residual = true;
-                    ins.push(a);
-                }
                 if single_op {
                     op.act = self.act;
                 }
+                let bias = match (first, &self.b) {
+                    (true, Some(b)) => {
+                        let bkey = format!("{}.b[{o0}..{o1}]", self.key);
+                        Some(ctx.weight_value(&bkey, || slice_rows(b, o0, o1))?)
+                    }
+                    _ => None,
+                };
+                let (op, ins) = op.with_inputs(ConvInputs {
+                    x: x.parts[pair[0]],
+                    x2: pair.get(1).map(|&i| x.parts[i]),
+                    weight: wv,
+                    bias,
+                    residual: acc,
+                });
                 let node = if chans.len() == 1 && single_op {
                     name.to_string()
                 } else {

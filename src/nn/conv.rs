@@ -5,8 +5,8 @@
 use crate::error::Result;
 use crate::graph::ValueId;
 use crate::ops::conv::{
-    pack_conv_weight, pack_temporal_weight, Conv2d as Conv2dOp, Padding, TemporalConv1d,
-    WeightLayout,
+    pack_conv_weight, pack_temporal_weight, Conv2d as Conv2dOp, ConvInputs, Padding,
+    TemporalConv1d, TemporalConvInputs, WeightLayout,
 };
 use crate::ops::elementwise::UnaryKind;
 use crate::tensor::{HostTensor, Tensor};
@@ -141,9 +141,6 @@ impl Conv2d {
     pub fn forward_fused(&self, ctx: &mut Ctx, x: ValueId, f: Fused) -> Result<ValueId> {
         let name = &self.name;
         let mut op = Conv2dOp::new(self.stride, Padding::Pad(self.k / 2));
-        op.bias = true;
-        op.concat = f.x2.is_some();
-        op.residual = f.residual.is_some();
         op.act = f.act.unwrap_or(UnaryKind::Identity);
         if self.packed {
             op.weight = WeightLayout::Packed { cout: self.cout };
@@ -157,10 +154,13 @@ impl Conv2d {
             }
             None => ctx.constant(&format!("{name}.bias"), &self.b),
         };
-        let mut inputs = vec![x];
-        inputs.extend(f.x2);
-        inputs.extend([w, b]);
-        inputs.extend(f.residual);
+        let (op, inputs) = op.with_inputs(ConvInputs {
+            x,
+            x2: f.x2,
+            weight: w,
+            bias: Some(b),
+            residual: f.residual,
+        });
         ctx.g.op(name, op, &inputs)
     }
 }
@@ -329,12 +329,15 @@ impl VideoConv {
         };
         let op = TemporalConv1d {
             bias_per_clip: f.bias.is_some(),
-            residual: f.residual.is_some(),
             weight: WeightLayout::Packed { cout: t.cout },
             ..TemporalConv1d::new(true)
         };
-        let mut inputs = vec![y, w, bias];
-        inputs.extend(f.residual);
+        let (op, inputs) = op.with_inputs(TemporalConvInputs {
+            x: y,
+            weight: w,
+            bias: Some(bias),
+            residual: f.residual,
+        });
         ctx.g.op(&t.name, op, &inputs)
     }
 }

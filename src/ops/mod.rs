@@ -32,6 +32,7 @@ pub mod contract;
 pub mod conv;
 pub mod elementwise;
 pub mod flow;
+pub mod inputs;
 pub mod keypoints;
 pub mod matmul;
 pub mod norm;

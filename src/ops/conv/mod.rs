@@ -1,10 +1,10 @@
 //! Conv2d as implicit GEMM (kernel 1/3, stride 1/2, symmetric and SD-VAE asymmetric padding, fused bias/SiLU/residual, virtual concat) and temporal conv1d along frames.
 //!
-//! Conv2d inputs, in this order: `x` [N, C1, H, W], then `x2` [N, C2, H, W] if `concat` (the
-//! conv runs over the channel concat [x, x2] without materialising it), then the weight, then
-//! `bias` [Cout] if `bias` ([N / f, Cout] with `bias_frames = f`: one row per clip of f frames,
-//! how a ResBlock's timestep embedding joins the conv bias), then `residual` (shaped like the
-//! output) if `residual`.
+//! Conv2d inputs ([`ConvInputs`], in this order): `x` [N, C1, H, W], then `x2` [N, C2, H, W] if
+//! `concat` (the conv runs over the channel concat [x, x2] without materialising it), then the
+//! weight, then `bias` [Cout] if `bias` ([N / f, Cout] with `bias_frames = f`: one row per clip of
+//! f frames, how a ResBlock's timestep embedding joins the conv bias), then `residual` (shaped
+//! like the output) if `residual`.
 //! Epilogue order: out = act(conv + bias) + residual, as UNet/VAE ResBlocks need.
 //!
 //! The weight is PyTorch's [Cout, Cin, kh, kw], or the packed [Cin, kh, kw, round4(Cout)] from
@@ -19,6 +19,7 @@ use bytemuck::Zeroable;
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::elementwise::UnaryKind;
+use super::inputs::{op_inputs, SlotOrder};
 use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
@@ -145,21 +146,43 @@ impl Conv2d {
         }
     }
 
-    fn n_inputs(&self) -> usize {
-        2 + self.concat as usize + self.bias as usize + self.residual as usize
+    /// The position of each input: the one place the flags decide them.
+    pub fn input_slots(&self) -> ConvInputs<usize> {
+        let mut slot = SlotOrder::new();
+        ConvInputs {
+            x: slot.required(),
+            x2: slot.optional(self.concat),
+            weight: slot.required(),
+            bias: slot.optional(self.bias),
+            residual: slot.optional(self.residual),
+        }
     }
 
-    fn weight_index(&self) -> usize {
-        1 + self.concat as usize
+    /// This conv with `concat`, `bias` and `residual` set by which of `inputs` are given, and
+    /// the inputs in its order: how a graph adds a conv, so that flags and inputs cannot
+    /// disagree.
+    pub fn with_inputs<T>(mut self, inputs: ConvInputs<T>) -> (Self, Vec<T>) {
+        self.concat = inputs.x2.is_some();
+        self.bias = inputs.bias.is_some();
+        self.residual = inputs.residual.is_some();
+        let ordered = inputs
+            .positional(self.name(), &self.input_slots())
+            .expect("the flags follow the inputs");
+        (self, ordered)
     }
+}
 
-    fn bias_index(&self) -> Option<usize> {
-        self.bias.then_some(self.weight_index() + 1)
-    }
-
-    fn residual_index(&self) -> Option<usize> {
-        self.residual
-            .then_some(self.weight_index() + 1 + self.bias as usize)
+op_inputs! {
+    /// Conv2d's inputs by role (see the module doc for their shapes).
+    pub struct ConvInputs<T> {
+        x: T,
+        /// With `concat`.
+        x2: Option<T>,
+        weight: T,
+        /// With `bias`.
+        bias: Option<T>,
+        /// With `residual`.
+        residual: Option<T>,
     }
 }
 
@@ -229,42 +252,32 @@ impl Geom {
 }
 
 impl Conv2d {
-    fn geom(&self, inputs: &[TensorDesc]) -> Result<Geom> {
+    /// `inputs` by role, and the sizes they give.
+    fn geom<'a>(&self, inputs: &'a [TensorDesc]) -> Result<(ConvInputs<&'a TensorDesc>, Geom)> {
         let op = self.name();
-        if inputs.len() != self.n_inputs() {
-            return Err(Error::shape(
-                op,
-                format!(
-                    "expects {} inputs (x{}, weight{}{}), got {}",
-                    self.n_inputs(),
-                    if self.concat { ", x2" } else { "" },
-                    if self.bias { ", bias" } else { "" },
-                    if self.residual { ", residual" } else { "" },
-                    inputs.len()
-                ),
-            ));
-        }
+        let ins = self.input_slots().take(op, inputs)?;
         if self.stride == 0 {
             return Err(Error::shape(op, "stride must be >= 1"));
         }
-        let [n, c1, h, w] = dims4(op, &inputs[0].shape)?;
-        let c2 = if self.concat {
-            let [n2, c2, h2, w2] = dims4(op, &inputs[1].shape)?;
-            if [n2, h2, w2] != [n, h, w] {
-                return Err(Error::shape(
-                    op,
-                    format!(
-                        "x2 must be [{n}, C2, {h}, {w}] like x, found {:?}",
-                        inputs[1].shape
-                    ),
-                ));
+        let [n, c1, h, w] = dims4(op, &ins.x.shape)?;
+        let c2 = match ins.x2 {
+            Some(x2) => {
+                let [n2, c2, h2, w2] = dims4(op, &x2.shape)?;
+                if [n2, h2, w2] != [n, h, w] {
+                    return Err(Error::shape(
+                        op,
+                        format!(
+                            "x2 must be [{n}, C2, {h}, {w}] like x, found {:?}",
+                            x2.shape
+                        ),
+                    ));
+                }
+                c2
             }
-            c2
-        } else {
-            0
+            None => 0,
         };
         let cin = c1 + c2;
-        let ws = &inputs[self.weight_index()].shape;
+        let ws = &ins.weight.shape;
         let (cout, k) = match (self.weight, ws.as_slice()) {
             (WeightLayout::Torch, &[co, ci, kh, kw]) if ci == cin && kh == kw => (co, kh),
             (WeightLayout::Packed { cout }, &[ci, kh, kw, c4])
@@ -303,7 +316,7 @@ impl Conv2d {
         }
         let ho = (h + pt + pb - k) / self.stride + 1;
         let wo = (w + pl + pr - k) / self.stride + 1;
-        if let Some(i) = self.bias_index() {
+        if let Some(bias) = ins.bias {
             let want = bias_shape(n, cout, self.bias_frames);
             if want.is_empty() {
                 return Err(Error::shape(
@@ -314,25 +327,25 @@ impl Conv2d {
                     ),
                 ));
             }
-            if inputs[i].shape != want {
+            if bias.shape != want {
                 return Err(Error::shape(
                     op,
-                    format!("bias must be {want:?}, found {:?}", inputs[i].shape),
+                    format!("bias must be {want:?}, found {:?}", bias.shape),
                 ));
             }
         }
-        if let Some(i) = self.residual_index() {
-            if inputs[i].shape != [n, cout, ho, wo] {
+        if let Some(residual) = ins.residual {
+            if residual.shape != [n, cout, ho, wo] {
                 return Err(Error::shape(
                     op,
                     format!(
                         "residual must match the output [{n}, {cout}, {ho}, {wo}], found {:?}",
-                        inputs[i].shape
+                        residual.shape
                     ),
                 ));
             }
         }
-        Ok(Geom {
+        let g = Geom {
             n,
             c1,
             c2,
@@ -344,7 +357,8 @@ impl Conv2d {
             wo,
             pad_t: pt,
             pad_l: pl,
-        })
+        };
+        Ok((ins, g))
     }
 
     fn choose_tile(&self, gpu: &Gpu, g: &Geom) -> ConvTile {
@@ -491,13 +505,14 @@ impl Op for Conv2d {
     }
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        let g = self.geom(inputs)?;
+        let (_, g) = self.geom(inputs)?;
         let dtype = common_dtype(self.name(), inputs)?;
         Ok(vec![TensorDesc::new([g.n, g.cout, g.ho, g.wo], dtype)])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
-        let g = self.geom(inputs)?;
+        let (ins, g) = self.geom(inputs)?;
+        let slots = self.input_slots();
         let dtype = outputs[0].dtype;
         let es = dtype.size() as u64;
         let img = |c: usize, h: usize, w: usize| (c * h * w) as u64 * es;
@@ -505,17 +520,17 @@ impl Op for Conv2d {
         let x2_img = img(g.c2, g.h, g.w);
         let y_img = img(g.cout, g.ho, g.wo);
         let mut split = vec![
-            ("x", x_img, inputs[0].bytes()),
+            ("x", x_img, ins.x.bytes()),
             ("output", y_img, outputs[0].bytes()),
         ];
-        if self.concat {
-            split.push(("x2", x2_img, inputs[1].bytes()));
+        if let Some(x2) = ins.x2 {
+            split.push(("x2", x2_img, x2.bytes()));
         }
-        if let Some(i) = self.residual_index() {
-            split.push(("residual", y_img, inputs[i].bytes()));
+        if let Some(residual) = ins.residual {
+            split.push(("residual", y_img, residual.bytes()));
         }
         let limit = binding_limit(gpu, self.max_binding_bytes);
-        let w_bytes = inputs[self.weight_index()].bytes();
+        let w_bytes = ins.weight.bytes();
         if w_bytes > limit {
             return Err(Error::BindingLimit {
                 tensor: "conv2d weight".into(),
@@ -544,13 +559,12 @@ impl Op for Conv2d {
                 let r = sub_range(per, es, c, align);
                 (b.range(r.offset, r.size), r.shift)
             };
-            let (bx, x_off) = bind(0, x_img);
-            let (bx2, x2_off) = if self.concat {
-                bind(1, x2_img)
-            } else {
-                (bx.clone(), x_off)
+            let (bx, x_off) = bind(slots.x, x_img);
+            let (bx2, x2_off) = match slots.x2 {
+                Some(i) => bind(i, x2_img),
+                None => (bx.clone(), x_off),
             };
-            let (bres, res_off) = match self.residual_index() {
+            let (bres, res_off) = match slots.residual {
                 Some(i) => bind(i, y_img),
                 None => (bx.clone(), 0),
             };
@@ -560,14 +574,13 @@ impl Op for Conv2d {
                 let r = sub_range(y_img, es, c, align);
                 (Bind::output(0).range(r.offset, r.size), r.shift)
             };
-            let wi = self.weight_index();
-            let bbias = self.bias_index().map_or(Bind::input(wi), Bind::input);
+            let bbias = Bind::input(slots.bias.unwrap_or(slots.weight));
             let offs = [x_off, x2_off, res_off, by.1];
             dispatches.push(
                 self.dispatch(gpu, &g, (c.n0, c.nb), tile, offs, dtype)
                     .bind(bx)
                     .bind(bx2)
-                    .bind(Bind::input(wi))
+                    .bind(Bind::input(slots.weight))
                     .bind(bbias)
                     .bind(bres)
                     .bind(by.0),
@@ -584,17 +597,17 @@ impl Op for Conv2d {
             .iter()
             .map(|t| t.desc(crate::tensor::DType::F32))
             .collect();
-        let g = self.geom(&descs)?;
-        let w = self.torch_weight(inputs[self.weight_index()], &g);
-        let x2 = self.concat.then(|| inputs[1]);
+        let (_, g) = self.geom(&descs)?;
+        let ins = self.input_slots().take(self.name(), inputs)?.copied();
+        let w = self.torch_weight(ins.weight, &g);
         let mut out = HostTensor::zeros([g.n, g.cout, g.ho, g.wo]);
         let cin = g.c1 + g.c2;
         let kk = g.k * g.k;
         let pix = |c: usize, n: usize, iy: usize, ix: usize| -> f32 {
             if c < g.c1 {
-                inputs[0].data[((n * g.c1 + c) * g.h + iy) * g.w + ix]
+                ins.x.data[((n * g.c1 + c) * g.h + iy) * g.w + ix]
             } else {
-                x2.expect("c >= c1 only with concat").data
+                ins.x2.expect("c >= c1 only with concat").data
                     [((n * g.c2 + c - g.c1) * g.h + iy) * g.w + ix]
             }
         };
@@ -617,13 +630,13 @@ impl Op for Conv2d {
                                 }
                             }
                         }
-                        if let Some(b) = self.bias_index() {
-                            acc += bias_value(inputs[b], n, co, g.cout, self.bias_frames);
+                        if let Some(b) = ins.bias {
+                            acc += bias_value(b, n, co, g.cout, self.bias_frames);
                         }
                         let mut v = self.act.apply(acc);
                         let i = ((n * g.cout + co) * g.ho + oy) * g.wo + ox;
-                        if let Some(r) = self.residual_index() {
-                            v += inputs[r].data[i];
+                        if let Some(r) = ins.residual {
+                            v += r.data[i];
                         }
                         out.data[i] = v;
                     }
@@ -636,7 +649,7 @@ impl Op for Conv2d {
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
         let flops = self
             .geom(inputs)
-            .map(|g| 2.0 * (g.n * g.ho * g.wo) as f64 * g.cout as f64 * g.ktot() as f64)
+            .map(|(_, g)| 2.0 * (g.n * g.ho * g.wo) as f64 * g.cout as f64 * g.ktot() as f64)
             .unwrap_or(0.0);
         Cost {
             flops,
@@ -805,7 +818,8 @@ fn torch_layout(layout: WeightLayout, w: &HostTensor, k: usize) -> Vec<f32> {
 /// Conv1d) or packed [Cin, kt, 1, round4(Cout)] ([`pack_conv_weight`] of the [Cout, Cin, kt, 1]
 /// view), optional bias [Cout] (or [B, Cout] with `bias_per_clip`), optional residual shaped like
 /// the output; zero padding kt/2 along F; output [B, F, Cout, H, W] = conv + bias + residual.
-/// Inputs: x, weight, [bias], [residual]. Clips over the binding limit are split over B.
+/// Inputs ([`TemporalConvInputs`]): x, weight, [bias], [residual]. Clips over the binding limit
+/// are split over B.
 ///
 /// With 8-lane subgroups it runs conv2d's subgroup GEMM over the clip read as [B, F, C, H*W]
 /// ("frames outer"), the (kt x 1) kernel sliding over frames.
@@ -834,12 +848,38 @@ impl TemporalConv1d {
         }
     }
 
-    fn n_inputs(&self) -> usize {
-        2 + self.bias as usize + self.residual as usize
+    /// The position of each input: the one place the flags decide them.
+    pub fn input_slots(&self) -> TemporalConvInputs<usize> {
+        let mut slot = SlotOrder::new();
+        TemporalConvInputs {
+            x: slot.required(),
+            weight: slot.required(),
+            bias: slot.optional(self.bias),
+            residual: slot.optional(self.residual),
+        }
     }
 
-    fn residual_index(&self) -> Option<usize> {
-        self.residual.then_some(2 + self.bias as usize)
+    /// This conv with `bias` and `residual` set by which of `inputs` are given, and the inputs
+    /// in its order (see [`Conv2d::with_inputs`]).
+    pub fn with_inputs<T>(mut self, inputs: TemporalConvInputs<T>) -> (Self, Vec<T>) {
+        self.bias = inputs.bias.is_some();
+        self.residual = inputs.residual.is_some();
+        let ordered = inputs
+            .positional(self.name(), &self.input_slots())
+            .expect("the flags follow the inputs");
+        (self, ordered)
+    }
+}
+
+op_inputs! {
+    /// The temporal conv's inputs by role (see [`TemporalConv1d`] for their shapes).
+    pub struct TemporalConvInputs<T> {
+        x: T,
+        weight: T,
+        /// With `bias`.
+        bias: Option<T>,
+        /// With `residual`.
+        residual: Option<T>,
     }
 }
 
@@ -887,21 +927,14 @@ struct TGeom {
 }
 
 impl TemporalConv1d {
-    fn geom(&self, inputs: &[TensorDesc]) -> Result<TGeom> {
+    /// `inputs` by role, and the sizes they give.
+    fn geom<'a>(
+        &self,
+        inputs: &'a [TensorDesc],
+    ) -> Result<(TemporalConvInputs<&'a TensorDesc>, TGeom)> {
         let op = self.name();
-        let want = self.n_inputs();
-        if inputs.len() != want {
-            return Err(Error::shape(
-                op,
-                format!(
-                    "expects {want} inputs (x, weight{}{}), got {}",
-                    if self.bias { ", bias" } else { "" },
-                    if self.residual { ", residual" } else { "" },
-                    inputs.len()
-                ),
-            ));
-        }
-        let (b, f, c, h, w) = match inputs[0].shape.as_slice() {
+        let ins = self.input_slots().take(op, inputs)?;
+        let (b, f, c, h, w) = match ins.x.shape.as_slice() {
             &[b, f, c, h, w] => (b, f, c, h, w),
             s => {
                 return Err(Error::shape(
@@ -910,7 +943,7 @@ impl TemporalConv1d {
                 ))
             }
         };
-        let (cout, kt) = match (self.weight, inputs[1].shape.as_slice()) {
+        let (cout, kt) = match (self.weight, ins.weight.shape.as_slice()) {
             (WeightLayout::Torch, &[co, ci, kt]) if ci == c && kt % 2 == 1 => (co, kt),
             (WeightLayout::Packed { cout }, &[ci, kt, 1, c4])
                 if ci == c && kt % 2 == 1 && c4 == cout.div_ceil(4) * 4 =>
@@ -930,39 +963,40 @@ impl TemporalConv1d {
                 ));
             }
         };
-        if self.bias {
+        if let Some(bias) = ins.bias {
             let want = if self.bias_per_clip {
                 vec![b, cout]
             } else {
                 vec![cout]
             };
-            if inputs[2].shape != want {
+            if bias.shape != want {
                 return Err(Error::shape(
                     op,
-                    format!("bias must be {want:?}, found {:?}", inputs[2].shape),
+                    format!("bias must be {want:?}, found {:?}", bias.shape),
                 ));
             }
         }
-        if let Some(i) = self.residual_index() {
+        if let Some(residual) = ins.residual {
             let want = [b, f, cout, h, w];
-            if inputs[i].shape != want {
+            if residual.shape != want {
                 return Err(Error::shape(
                     op,
                     format!(
                         "residual must match the output {want:?}, found {:?}",
-                        inputs[i].shape
+                        residual.shape
                     ),
                 ));
             }
         }
-        Ok(TGeom {
+        let g = TGeom {
             b,
             f,
             cin: c,
             cout,
             hw: h * w,
             kt,
-        })
+        };
+        Ok((ins, g))
     }
 
     /// The subgroup GEMM's dispatch for clips c.n0.. (frames outer, kernel kt x 1).
@@ -1076,9 +1110,9 @@ impl Op for TemporalConv1d {
     }
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        let g = self.geom(inputs)?;
+        let (ins, g) = self.geom(inputs)?;
         let dtype = common_dtype(self.name(), inputs)?;
-        let s = &inputs[0].shape;
+        let s = &ins.x.shape;
         Ok(vec![TensorDesc::new(
             [s[0], s[1], g.cout, s[3], s[4]],
             dtype,
@@ -1086,7 +1120,8 @@ impl Op for TemporalConv1d {
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
-        let g = self.geom(inputs)?;
+        let (ins, g) = self.geom(inputs)?;
+        let slots = self.input_slots();
         let dtype = outputs[0].dtype;
         let es = dtype.size() as u64;
         let x_clip = (g.f * g.cin * g.hw) as u64 * es;
@@ -1094,11 +1129,11 @@ impl Op for TemporalConv1d {
         let limit = binding_limit(gpu, self.max_binding_bytes);
         let align = gpu.limits.min_storage_buffer_offset_alignment.max(4) as u64;
         let mut split = vec![
-            ("x", x_clip, inputs[0].bytes()),
+            ("x", x_clip, ins.x.bytes()),
             ("output", y_clip, outputs[0].bytes()),
         ];
-        if let Some(i) = self.residual_index() {
-            split.push(("residual", y_clip, inputs[i].bytes()));
+        if let Some(residual) = ins.residual {
+            split.push(("residual", y_clip, residual.bytes()));
         }
         let chunks = split_batch(g.b, &split, limit, align)?;
         let whole = chunks.len() == 1;
@@ -1112,26 +1147,27 @@ impl Op for TemporalConv1d {
                 let r = sub_range(per, es, c, align);
                 (b.range(r.offset, r.size), r.shift)
             };
-            let (bx, x_off) = bind(Bind::input(0), x_clip);
-            let (bres, res_off) = match self.residual_index() {
+            let (bx, x_off) = bind(Bind::input(slots.x), x_clip);
+            let (bres, res_off) = match slots.residual {
                 Some(i) => bind(Bind::input(i), y_clip),
                 None => (bx.clone(), 0),
             };
             let (by, y_off) = bind(Bind::output(0), y_clip);
-            let bias = Bind::input(if self.bias { 2 } else { 1 });
+            let bweight = Bind::input(slots.weight);
+            let bias = Bind::input(slots.bias.unwrap_or(slots.weight));
             let offs = [x_off, res_off, y_off];
             let d = if subgroup {
                 self.subgroup_dispatch(gpu, &g, c, offs, dtype)
                     .bind(bx.clone())
                     .bind(bx)
-                    .bind(Bind::input(1))
+                    .bind(bweight)
                     .bind(bias)
                     .bind(bres)
                     .bind(by)
             } else {
                 self.plain_dispatch(gpu, &g, c, offs, dtype)
                     .bind(bx)
-                    .bind(Bind::input(1))
+                    .bind(bweight)
                     .bind(bias)
                     .bind(bres)
                     .bind(by)
@@ -1149,9 +1185,10 @@ impl Op for TemporalConv1d {
             .iter()
             .map(|t| t.desc(crate::tensor::DType::F32))
             .collect();
-        let g = self.geom(&descs)?;
-        let x = inputs[0];
-        let w = self.torch_weight(inputs[1], &g);
+        let (_, g) = self.geom(&descs)?;
+        let ins = self.input_slots().take(self.name(), inputs)?.copied();
+        let x = ins.x;
+        let w = self.torch_weight(ins.weight, &g);
         let s = &x.shape;
         let (f, cin, cout, hw, kt) = (g.f, g.cin, g.cout, g.hw, g.kt);
         let mut out = HostTensor::zeros([g.b, f, cout, s[3], s[4]]);
@@ -1159,10 +1196,10 @@ impl Op for TemporalConv1d {
         for bi in 0..g.b {
             for fo in 0..f {
                 for co in 0..cout {
-                    let bias = match (self.bias, self.bias_per_clip) {
-                        (false, _) => 0.0,
-                        (true, false) => inputs[2].data[co],
-                        (true, true) => inputs[2].data[bi * cout + co],
+                    let bias = match (ins.bias, self.bias_per_clip) {
+                        (None, _) => 0.0,
+                        (Some(b), false) => b.data[co],
+                        (Some(b), true) => b.data[bi * cout + co],
                     };
                     for px in 0..hw {
                         let mut acc = 0.0f32;
@@ -1177,7 +1214,7 @@ impl Op for TemporalConv1d {
                             }
                         }
                         let i = ((bi * f + fo) * cout + co) * hw + px;
-                        let res = self.residual_index().map_or(0.0, |r| inputs[r].data[i]);
+                        let res = ins.residual.map_or(0.0, |r| r.data[i]);
                         out.data[i] = acc + bias + res;
                     }
                 }
@@ -1189,7 +1226,7 @@ impl Op for TemporalConv1d {
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
         let flops = self
             .geom(inputs)
-            .map(|g| 2.0 * (g.b * g.f * g.hw) as f64 * (g.cout * g.cin * g.kt) as f64)
+            .map(|(_, g)| 2.0 * (g.b * g.f * g.hw) as f64 * (g.cout * g.cin * g.kt) as f64)
             .unwrap_or(0.0);
         Cost {
             flops,

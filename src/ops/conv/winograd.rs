@@ -178,7 +178,7 @@ pub(super) fn plan(
     let packed = matches!(conv.weight, WeightLayout::Packed { .. }) as u8 as f64;
     // By one image's tiles, like `fit`: the batch never changes how an image is computed.
     let rows = tiles_as_rows(g.cout, tiles_y * tiles_x);
-    let wi = conv.weight_index();
+    let slots = conv.input_slots();
     let setup = vec![WEIGHT
         .dispatch(dtype, &base)
         .constant("WG", WG as f64)
@@ -186,12 +186,12 @@ pub(super) fn plan(
         .constant("TILES_AS_ROWS", rows as u8 as f64)
         .workgroups(grid(gpu, ((g.cout * cin) as u64).div_ceil(WG as u64)))
         .label("weight")
-        .bind(Bind::input(wi))
+        .bind(Bind::input(slots.weight))
         .bind(bind(U))];
     let mut dispatches = Vec::new();
-    let x2 = if conv.concat { 1 } else { 0 };
-    let bias = conv.bias_index().map_or(bind(M), Bind::input);
-    let res = conv.residual_index().map_or(bind(M), Bind::input);
+    let x2 = Bind::input(slots.x2.unwrap_or(slots.x));
+    let bias = slots.bias.map_or(bind(M), Bind::input);
+    let res = slots.residual.map_or(bind(M), Bind::input);
     for t0 in (0..tiles).step_by(per_chunk) {
         let nt = per_chunk.min(tiles - t0);
         let ld = nt.div_ceil(4) * 4;
@@ -208,8 +208,8 @@ pub(super) fn plan(
                 .constant("HAS_X2", conv.concat as u8 as f64)
                 .workgroups(grid(gpu, ((cin * ld) as u64).div_ceil(WG as u64)))
                 .label("input")
-                .bind(Bind::input(0))
-                .bind(Bind::input(x2))
+                .bind(Bind::input(slots.x))
+                .bind(x2.clone())
                 .bind(bind(V)),
         );
         dispatches.push(gemm(gpu, g, ld, rows)?);
