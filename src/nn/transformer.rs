@@ -6,7 +6,7 @@ use crate::error::Result;
 use crate::graph::ValueId;
 use crate::ops::attention::Attention;
 use crate::ops::elementwise::UnaryKind;
-use crate::ops::matmul::Matmul;
+use crate::ops::matmul::{Matmul, MatmulInputs};
 use crate::ops::norm::{LayerNorm as LayerNormOp, RmsNorm as RmsNormOp};
 use crate::ops::tensor::{EmbeddingGather, Permute};
 use crate::tensor::Tensor;
@@ -39,16 +39,16 @@ impl MatmulLinear {
     /// Rows x [M, in] -> [M, out] with a fused activation.
     pub fn forward(&self, ctx: &mut Ctx, x: ValueId, act: UnaryKind) -> Result<ValueId> {
         let w = ctx.constant(&format!("{}.weight", self.name), &self.w);
+        let bias = self
+            .b
+            .as_ref()
+            .map(|b| ctx.constant(&format!("{}.bias", self.name), b));
         let op = Matmul {
             trans_b: true,
-            bias: self.b.is_some(),
             ..Matmul::default()
         }
         .with_act(act);
-        let mut inputs = vec![x, w];
-        if let Some(b) = &self.b {
-            inputs.push(ctx.constant(&format!("{}.bias", self.name), b));
-        }
+        let (op, inputs) = op.with_inputs(MatmulInputs { a: x, b: w, bias });
         ctx.g.op(&self.name, op, &inputs)
     }
 }

@@ -1,14 +1,16 @@
 //! Matmul and batched matmul (transposes, bias, fused activation), tiled and register-blocked, with a
 //! per-adapter tile table.
 //!
-//! Inputs: `a` [batch.., M, K] ([batch.., K, M] with `trans_a`), `b` [batch.., K, N]
-//! ([batch.., N, K] with `trans_b`, the Linear weight layout), and with `bias` a third input [N].
+//! Inputs ([`MatmulInputs`]): `a` [batch.., M, K] ([batch.., K, M] with `trans_a`), `b`
+//! [batch.., K, N] ([batch.., N, K] with `trans_b`, the Linear weight layout), and with `bias` a
+//! third input [N].
 //! Batch dims broadcast numpy-style. Output [batch.., M, N] = act(alpha * a b + bias).
 
 use bytemuck::Zeroable;
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
 use super::elementwise::{broadcast_shape, UnaryKind};
+use super::inputs::{op_inputs, SlotOrder};
 use super::{common_dtype, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
@@ -262,6 +264,16 @@ impl Default for Matmul {
     }
 }
 
+op_inputs! {
+    /// The matmul's inputs by role (see the module doc for their shapes).
+    pub struct MatmulInputs<T> {
+        a: T,
+        b: T,
+        /// With `bias`.
+        bias: Option<T>,
+    }
+}
+
 /// The matrix dims and batch geometry of one matmul.
 struct Geometry {
     m: usize,
@@ -328,6 +340,26 @@ impl Matmul {
     pub fn with_tiles(mut self, tiles: Tiles) -> Matmul {
         self.tiles = Some(tiles);
         self
+    }
+
+    /// The position of each input: the one place `bias` decides them.
+    pub fn input_slots(&self) -> MatmulInputs<usize> {
+        let mut slot = SlotOrder::new();
+        MatmulInputs {
+            a: slot.required(),
+            b: slot.required(),
+            bias: slot.optional(self.bias),
+        }
+    }
+
+    /// This matmul with `bias` set by whether `inputs` has one, and the inputs in its order
+    /// (see [`crate::ops::conv::Conv2d::with_inputs`]).
+    pub fn with_inputs<T>(mut self, inputs: MatmulInputs<T>) -> (Self, Vec<T>) {
+        self.bias = inputs.bias.is_some();
+        let ordered = inputs
+            .positional(self.name(), &self.input_slots())
+            .expect("the flag follows the inputs");
+        (self, ordered)
     }
 
     fn geometry(&self, a: &[usize], b: &[usize]) -> Result<Geometry> {
@@ -405,23 +437,13 @@ impl Op for Matmul {
     }
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        let want = if self.bias { 3 } else { 2 };
-        if inputs.len() != want {
-            return Err(Error::shape(
-                self.name(),
-                format!(
-                    "expects {want} inputs (a, b{}), got {}",
-                    if self.bias { ", bias" } else { "" },
-                    inputs.len()
-                ),
-            ));
-        }
+        let ins = self.input_slots().take(self.name(), inputs)?;
         let dtype = common_dtype(self.name(), inputs)?;
-        let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
-        if self.bias && inputs[2].shape != [g.n] {
+        let g = self.geometry(&ins.a.shape, &ins.b.shape)?;
+        if let Some(bias) = ins.bias.filter(|b| b.shape != [g.n]) {
             return Err(Error::shape(
                 self.name(),
-                format!("bias must be [{}] (N), got {:?}", g.n, inputs[2].shape),
+                format!("bias must be [{}] (N), got {:?}", g.n, bias.shape),
             ));
         }
         let mut shape = g.batch.clone();
@@ -430,7 +452,9 @@ impl Op for Matmul {
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Result<KernelPlan> {
-        let g = self.geometry(&inputs[0].shape, &inputs[1].shape)?;
+        let slots = self.input_slots();
+        let ins = slots.take(self.name(), inputs)?;
+        let g = self.geometry(&ins.a.shape, &ins.b.shape)?;
         let a_vec = if self.trans_a { g.m } else { g.k } % 4 == 0;
         let b_vec = if self.trans_b { g.k } else { g.n } % 4 == 0;
         let mut tiles = self
@@ -473,18 +497,18 @@ impl Op for Matmul {
             Tiles::Subgroup8 { sg_x, .. } => d = d.constant("SG_X", sg_x as f64),
             Tiles::Workgroup => {}
         }
-        let bias = if self.bias { 2 } else { 0 };
         Ok(KernelPlan::single(
-            d.bind(Bind::input(0))
-                .bind(Bind::input(1))
-                .bind(Bind::input(bias))
+            d.bind(Bind::input(slots.a))
+                .bind(Bind::input(slots.b))
+                .bind(Bind::input(slots.bias.unwrap_or(slots.a)))
                 .bind(Bind::output(0))
                 .workgroups(grid(gpu, workgroups)),
         ))
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
-        let (a, b) = (inputs[0], inputs[1]);
+        let ins = self.input_slots().take(self.name(), inputs)?.copied();
+        let (a, b) = (ins.a, ins.b);
         let g = self.geometry(&a.shape, &b.shape)?;
         let (m, n, k) = (g.m, g.n, g.k);
         let a_at = |base: usize, i: usize, kk: usize| {
@@ -493,7 +517,7 @@ impl Op for Matmul {
         let b_at = |base: usize, kk: usize, j: usize| {
             b.data[base + if self.trans_b { j * k + kk } else { kk * n + j }]
         };
-        let bias = |j: usize| if self.bias { inputs[2].data[j] } else { 0.0 };
+        let bias = |j: usize| ins.bias.map_or(0.0, |bias| bias.data[j]);
         let mut data = Vec::with_capacity(g.count() * m * n);
         for bi in 0..g.count() {
             let (oa, ob) = g.offsets(bi);
@@ -510,11 +534,8 @@ impl Op for Matmul {
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
-        let k = if self.trans_a {
-            inputs[0].dim(-2)
-        } else {
-            inputs[0].dim(-1)
-        };
+        let a = &inputs[self.input_slots().a];
+        let k = if self.trans_a { a.dim(-2) } else { a.dim(-1) };
         Cost {
             flops: 2.0 * outputs[0].numel() as f64 * k as f64,
             ..Cost::memory(inputs, outputs)

@@ -273,9 +273,10 @@ fn gemm(gpu: &Gpu, g: &Geom, ld: usize, rows: bool) -> Result<Dispatch> {
         .dispatches
         .pop()
         .expect("matmul plans one dispatch");
+    let mm_slots = mm.input_slots();
     for b in &mut d.bindings {
         b.slot = match b.slot {
-            Slot::Input(1) => slots[1],
+            Slot::Input(i) if i == mm_slots.b => slots[1],
             Slot::Output(0) => M,
             _ => slots[0],
         };
