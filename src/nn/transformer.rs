@@ -4,7 +4,7 @@
 
 use crate::error::Result;
 use crate::graph::ValueId;
-use crate::ops::attention::Attention;
+use crate::ops::attention::{Attention, AttentionInputs};
 use crate::ops::elementwise::UnaryKind;
 use crate::ops::matmul::{Matmul, MatmulInputs};
 use crate::ops::norm::{LayerNorm as LayerNormOp, RmsNorm as RmsNormOp};
@@ -191,19 +191,20 @@ impl SelfAttention {
         if let Some(s) = self.scale {
             op = op.scale(s);
         }
-        if bias.is_some() {
-            op = op.with_bias();
-        }
-        let mut inputs = Vec::with_capacity(4);
-        for (v, part) in qkv.iter().zip(["q", "k", "v"]) {
-            let x = ctx.g.reshape(*v, [b, l, c])?;
-            inputs.push(if per_sample && b > 1 {
+        let mut views = qkv;
+        for (view, part) in views.iter_mut().zip(["q", "k", "v"]) {
+            let x = ctx.g.reshape(*view, [b, l, c])?;
+            *view = if per_sample && b > 1 {
                 sample_major_heads(ctx, &format!("{name}.{part}"), x, [b, l, c])?
             } else {
                 x
-            });
+            };
         }
-        inputs.extend(bias);
+        let [q, k, v] = views;
+        let (op, inputs) = op.with_inputs(AttentionInputs {
+            bias,
+            ..AttentionInputs::separate(q, k, v)
+        })?;
         let out = ctx.g.op(name, op, &inputs)?;
         let out = if per_sample && b > 1 {
             let lbc = ctx.g.reshape(out, [l, b, c])?;

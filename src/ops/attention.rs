@@ -1,7 +1,7 @@
 //! Fused flash-style attention: online softmax with f32 state, multi-head layouts, bias, causal
 //! mask, text key/value prefix.
 //!
-//! Inputs, in order (only the parts the op is configured for are present):
+//! Inputs ([`AttentionInputs`]), in order (only the parts the op is configured for are present):
 //! 1. self q, k, v, by [`SelfLayout`]: `Tokens` and `Temporal` take three tensors q, k, v;
 //!    `ChannelFirstQkv` and `TokenQkv` take one `qkv` tensor that is read as q, k and v at
 //!    different offsets;
@@ -14,8 +14,9 @@
 //! causal mask touches them. The causal mask is aligned top-left: query t sees self keys 0..=t.
 
 use super::contract::{self, uniform_struct, KernelContract};
+use super::inputs::{op_inputs, SlotOrder};
 use super::matmul::has_8_lane_subgroups;
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
+use super::{common_dtype, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::{AdapterClass, BindingKind, Gpu};
@@ -189,25 +190,105 @@ impl Attention {
         Self::new(heads, SelfLayout::TokenQkv(order))
     }
 
-    fn self_inputs(&self) -> usize {
-        match self.layout {
-            SelfLayout::ChannelFirstQkv(_) | SelfLayout::TokenQkv(_) => 1,
-            _ => 3,
+    /// The position of each input: the one place the layouts and flags decide them.
+    pub fn input_slots(&self) -> AttentionInputs<usize> {
+        let fused = matches!(
+            self.layout,
+            SelfLayout::ChannelFirstQkv(_) | SelfLayout::TokenQkv(_)
+        );
+        let prefix = |layout| self.prefix.is_some_and(|p| p.layout == layout);
+        let mut slot = SlotOrder::new();
+        AttentionInputs {
+            qkv: slot.optional(fused),
+            q: slot.optional(!fused),
+            k: slot.optional(!fused),
+            v: slot.optional(!fused),
+            bias: slot.optional(self.bias),
+            prefix_k: slot.optional(prefix(PrefixLayout::Tokens)),
+            prefix_v: slot.optional(prefix(PrefixLayout::Tokens)),
+            encoder_kv: slot.optional(prefix(PrefixLayout::ChannelFirstKv)),
+            prefix_mask: slot.optional(self.prefix.is_some_and(|p| p.masked)),
         }
     }
 
-    fn input_count(&self) -> usize {
-        let prefix = match self.prefix {
-            None => 0,
-            Some(p) => {
-                let kv = match p.layout {
-                    PrefixLayout::Tokens => 2,
-                    PrefixLayout::ChannelFirstKv => 1,
-                };
-                kv + p.masked as usize
+    /// This attention with `bias` and `prefix` set by which of `inputs` are given, and the
+    /// inputs in its order (see [`crate::ops::conv::Conv2d::with_inputs`]). The self inputs
+    /// must be the layout's (`qkv`, or `q`, `k` and `v`), which no input can choose.
+    pub fn with_inputs<T>(mut self, inputs: AttentionInputs<T>) -> Result<(Self, Vec<T>)> {
+        let tokens = inputs.prefix_k.is_some() || inputs.prefix_v.is_some();
+        let layout = match (tokens, inputs.encoder_kv.is_some()) {
+            (false, false) => None,
+            (true, false) => Some(PrefixLayout::Tokens),
+            (false, true) => Some(PrefixLayout::ChannelFirstKv),
+            (true, true) => {
+                return Err(Error::shape(
+                    self.name(),
+                    "a prefix given both as prefix_k / prefix_v and as encoder_kv",
+                ))
             }
         };
-        self.self_inputs() + self.bias as usize + prefix
+        self.bias = inputs.bias.is_some();
+        self.prefix = layout.map(|layout| Prefix {
+            layout,
+            masked: inputs.prefix_mask.is_some(),
+        });
+        let ordered = inputs.positional(self.name(), &self.input_slots())?;
+        Ok((self, ordered))
+    }
+}
+
+op_inputs! {
+    /// Attention's inputs by role (see the module doc for their shapes).
+    pub struct AttentionInputs<T> {
+        /// The one self tensor of `ChannelFirstQkv` and `TokenQkv`.
+        qkv: Option<T>,
+        /// The self tensors of `Tokens` and `Temporal`.
+        q: Option<T>,
+        k: Option<T>,
+        v: Option<T>,
+        /// With `bias`.
+        bias: Option<T>,
+        /// A `PrefixLayout::Tokens` prefix.
+        prefix_k: Option<T>,
+        prefix_v: Option<T>,
+        /// A `PrefixLayout::ChannelFirstKv` prefix.
+        encoder_kv: Option<T>,
+        /// With a masked prefix.
+        prefix_mask: Option<T>,
+    }
+}
+
+impl<T> AttentionInputs<T> {
+    /// One fused qkv tensor, nothing else yet.
+    pub fn fused(qkv: T) -> Self {
+        AttentionInputs {
+            qkv: Some(qkv),
+            ..Self::none()
+        }
+    }
+
+    /// Separate q, k and v, nothing else yet.
+    pub fn separate(q: T, k: T, v: T) -> Self {
+        AttentionInputs {
+            q: Some(q),
+            k: Some(k),
+            v: Some(v),
+            ..Self::none()
+        }
+    }
+
+    fn none() -> Self {
+        AttentionInputs {
+            qkv: None,
+            q: None,
+            k: None,
+            v: None,
+            bias: None,
+            prefix_k: None,
+            prefix_v: None,
+            encoder_kv: None,
+            prefix_mask: None,
+        }
     }
 }
 
@@ -226,7 +307,8 @@ struct Resolved {
     o: Strided,
     pk: Strided,
     pv: Strided,
-    /// Input indices of q, k, v, and of the optional bias, prefix k, prefix v, prefix mask.
+    /// The inputs the kernel reads as q, k, v, bias, prefix k, prefix v and prefix mask (one
+    /// tensor may serve several), from `Attention::input_slots`.
     q_in: usize,
     k_in: usize,
     v_in: usize,
@@ -272,34 +354,39 @@ fn expect_shape(op: &str, what: &str, d: &TensorDesc, want: &[usize]) -> Result<
 impl Attention {
     fn resolve(&self, inputs: &[TensorDesc]) -> Result<Resolved> {
         let op = "attention";
-        expect_inputs(op, inputs, self.input_count())?;
+        let slots = self.input_slots();
+        let ins = slots.zip(slots.take(op, inputs)?);
         common_dtype(op, inputs)?;
-        let mut r = match self.layout {
-            SelfLayout::Tokens => self.resolve_tokens(inputs)?,
-            SelfLayout::ChannelFirstQkv(order) => self.resolve_adm(&inputs[0], order, false)?,
-            SelfLayout::TokenQkv(order) => self.resolve_adm(&inputs[0], order, true)?,
-            SelfLayout::Temporal => self.resolve_temporal(inputs)?,
+        let (mut r, self_in) = match (self.layout, ins.qkv, ins.q, ins.k, ins.v) {
+            (SelfLayout::Tokens, _, Some(q), Some(k), Some(v)) => {
+                (self.resolve_tokens(q.1, k.1, v.1)?, [q.0, k.0, v.0])
+            }
+            (SelfLayout::Temporal, _, Some(q), Some(k), Some(v)) => {
+                (self.resolve_temporal(q.1, k.1, v.1)?, [q.0, k.0, v.0])
+            }
+            (SelfLayout::ChannelFirstQkv(order), Some((i, qkv)), ..) => {
+                (self.resolve_adm(qkv, order, false)?, [i; 3])
+            }
+            (SelfLayout::TokenQkv(order), Some((i, qkv)), ..) => {
+                (self.resolve_adm(qkv, order, true)?, [i; 3])
+            }
+            _ => unreachable!("input_slots gives every layout its self inputs"),
         };
-        let mut next = self.self_inputs();
-        if self.bias {
+        [r.q_in, r.k_in, r.v_in] = self_in;
+        if let Some((i, bias)) = ins.bias {
             let want = [self.heads, r.tq, r.tk];
-            expect_shape(op, "bias [heads, Tq, Tk]", &inputs[next], &want)?;
-            r.bias_in = Some(next);
-            next += 1;
+            expect_shape(op, "bias [heads, Tq, Tk]", bias, &want)?;
+            r.bias_in = Some(i);
         }
-        if let Some(prefix) = self.prefix {
-            next = self.resolve_prefix(&mut r, prefix, inputs, next)?;
-        }
-        debug_assert_eq!(next, inputs.len());
+        self.resolve_prefix(&mut r, &ins)?;
         Ok(r)
     }
 
-    fn resolve_tokens(&self, inputs: &[TensorDesc]) -> Result<Resolved> {
+    fn resolve_tokens(&self, q: &TensorDesc, k: &TensorDesc, v: &TensorDesc) -> Result<Resolved> {
         let op = "attention";
-        for (what, d) in ["q", "k", "v"].iter().zip(inputs) {
+        for (what, d) in [("q", q), ("k", k), ("v", v)] {
             expect_rank(op, &format!("{what} [B, T, H*D]"), d, 3)?;
         }
-        let (q, k, v) = (&inputs[0], &inputs[1], &inputs[2]);
         let (b, tq, c) = (q.shape[0], q.shape[1], q.shape[2]);
         let d = head_dim(op, "q", c, self.heads)?;
         let tk = k.shape[1];
@@ -332,9 +419,6 @@ impl Attention {
             k: view(tk),
             v: view(tk),
             o: view(tq),
-            q_in: 0,
-            k_in: 1,
-            v_in: 2,
             out_shape: q.shape.clone(),
             ..Default::default()
         })
@@ -400,12 +484,12 @@ impl Attention {
         })
     }
 
-    fn resolve_temporal(&self, inputs: &[TensorDesc]) -> Result<Resolved> {
+    fn resolve_temporal(&self, q: &TensorDesc, k: &TensorDesc, v: &TensorDesc) -> Result<Resolved> {
         let op = "attention";
-        expect_rank(op, "q [B, F, C, H, W]", &inputs[0], 5)?;
-        let s = &inputs[0].shape;
-        expect_shape(op, "k (same as q)", &inputs[1], s)?;
-        expect_shape(op, "v (same as q)", &inputs[2], s)?;
+        expect_rank(op, "q [B, F, C, H, W]", q, 5)?;
+        let s = &q.shape;
+        expect_shape(op, "k (same as q)", k, s)?;
+        expect_shape(op, "v (same as q)", v, s)?;
         let (b, f, c, pixels) = (s[0], s[1], s[2], s[3] * s[4]);
         let d = head_dim(op, "q", c, self.heads)?;
         let view = Strided {
@@ -426,36 +510,25 @@ impl Attention {
             k: view,
             v: view,
             o: view,
-            q_in: 0,
-            k_in: 1,
-            v_in: 2,
             out_shape: s.clone(),
             ..Default::default()
         })
     }
 
-    /// Fills the prefix views; returns the index after the prefix inputs.
+    /// Fills the prefix views and inputs, if the op has a prefix.
     fn resolve_prefix(
         &self,
         r: &mut Resolved,
-        prefix: Prefix,
-        inputs: &[TensorDesc],
-        mut next: usize,
-    ) -> Result<usize> {
+        ins: &AttentionInputs<(usize, &TensorDesc)>,
+    ) -> Result<()> {
         let op = "attention";
         let c = self.heads * r.d;
-        match prefix.layout {
-            PrefixLayout::Tokens => {
-                let pk = &inputs[next];
+        match (ins.prefix_k, ins.prefix_v, ins.encoder_kv) {
+            (Some((k_in, pk)), Some((v_in, pv)), _) => {
                 expect_rank(op, "prefix_k [B, L, H*D]", pk, 3)?;
                 let l = pk.shape[1];
                 expect_shape(op, "prefix_k [B, L, H*D]", pk, &[r.n_b1, l, c])?;
-                expect_shape(
-                    op,
-                    "prefix_v [B, L, H*D]",
-                    &inputs[next + 1],
-                    &[r.n_b1, l, c],
-                )?;
+                expect_shape(op, "prefix_v [B, L, H*D]", pv, &[r.n_b1, l, c])?;
                 let view = Strided {
                     offset: 0,
                     batch1: l * c,
@@ -465,11 +538,9 @@ impl Attention {
                     dim: 1,
                 };
                 (r.plen, r.pk, r.pv) = (l, view, view);
-                (r.pk_in, r.pv_in) = (Some(next), Some(next + 1));
-                next += 2;
+                (r.pk_in, r.pv_in) = (Some(k_in), Some(v_in));
             }
-            PrefixLayout::ChannelFirstKv => {
-                let kv = &inputs[next];
+            (_, _, Some((kv_in, kv))) => {
                 expect_rank(op, "encoder_kv [B, 2*H*D, L]", kv, 3)?;
                 let l = kv.shape[2];
                 expect_shape(op, "encoder_kv [B, 2*H*D, L]", kv, &[r.n_b1, 2 * c, l])?;
@@ -482,9 +553,9 @@ impl Attention {
                     dim: l,
                 };
                 (r.plen, r.pk, r.pv) = (l, view(0), view(1));
-                (r.pk_in, r.pv_in) = (Some(next), Some(next));
-                next += 1;
+                (r.pk_in, r.pv_in) = (Some(kv_in), Some(kv_in));
             }
+            _ => return Ok(()),
         }
         if r.plen == 0 {
             return Err(Error::shape(
@@ -492,12 +563,11 @@ impl Attention {
                 "the key/value prefix has no tokens (L = 0)",
             ));
         }
-        if prefix.masked {
-            expect_shape(op, "prefix_mask [B, L]", &inputs[next], &[r.n_b1, r.plen])?;
-            r.mask_in = Some(next);
-            next += 1;
+        if let Some((i, mask)) = ins.prefix_mask {
+            expect_shape(op, "prefix_mask [B, L]", mask, &[r.n_b1, r.plen])?;
+            r.mask_in = Some(i);
         }
-        Ok(next)
+        Ok(())
     }
 
     fn scale_for(&self, d: usize) -> f32 {

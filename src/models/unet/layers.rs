@@ -5,7 +5,7 @@
 use crate::error::Result;
 use crate::graph::ValueId;
 use crate::nn::{Conv2d, ConvCfg, Ctx, Fused, GroupNorm, Linear, Loader, VideoConv};
-use crate::ops::attention::{Attention, PrefixLayout, QkvOrder};
+use crate::ops::attention::{Attention, AttentionInputs, QkvOrder};
 use crate::ops::elementwise::UnaryKind;
 use crate::ops::matmul::Matmul;
 use crate::ops::norm::GroupNormMode;
@@ -254,7 +254,7 @@ impl AttnBlock {
         // conv weight [C, 1, 1, 3C] is the matmul's [K, N] when 3C needs no padding.
         let token_major = hw.is_multiple_of(4) && self.qkv.cout.is_multiple_of(4);
         // ADM scales q and k by ch^-1/4 each: the default 1/sqrt(D) on the logits.
-        let (qkv, mut op) = if token_major {
+        let (qkv, op) = if token_major {
             let x3 = f.g.reshape(xf, [n, c, hw])?;
             let w = f.constant(&format!("{p}.qkv.weight"), &self.qkv.w);
             let w = f.g.reshape(w, [c, self.qkv.cout])?;
@@ -271,17 +271,17 @@ impl AttnBlock {
             let qkv = f.g.reshape(qkv, [n, 3 * c, hw])?;
             (qkv, Attention::adm(self.heads, self.order))
         };
-        let mut inputs = vec![qkv];
+        let mut inputs = AttentionInputs::fused(qkv);
         if let (Some(ekv), Some((tokens, mask))) = (&self.encoder_kv, f.text) {
             let kv = ekv.forward(f, tokens)?;
             let ts = f.g.desc(kv).shape.clone();
             let kv = f.g.reshape(kv, [ts[0], ts[1], ts[2]])?;
             let kv = f.repeat_frames(&format!("{p}.encoder_kv.frames"), kv, s[1])?;
             let kv = f.g.reshape(kv, [n, ts[1], ts[2]])?;
-            op = op.with_prefix(PrefixLayout::ChannelFirstKv, mask.is_some());
-            inputs.push(kv);
-            inputs.extend(mask);
+            inputs.encoder_kv = Some(kv);
+            inputs.prefix_mask = mask;
         }
+        let (op, inputs) = op.with_inputs(inputs)?;
         let a = f.g.op(&format!("{p}.attention"), op, &inputs)?;
         let a = f.g.reshape(a, [n, c, s[3], s[4]])?;
         let res = f.frames_view(x)?;
