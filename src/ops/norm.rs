@@ -7,11 +7,12 @@
 //! still fill a GPU.
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::inputs::{op_inputs, SlotOrder};
 use super::{common_dtype, grid, Bind, Cost, Dispatch, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::{AdapterClass, Gpu};
-use crate::tensor::{HostTensor, TensorDesc};
+use crate::tensor::{DType, HostTensor, TensorDesc};
 
 const SHADER: &str = "norm";
 /// Matches `MAX_WG` in the shader, which sizes the reduction arrays.
@@ -102,13 +103,31 @@ impl Rows {
     }
 }
 
-/// What the apply step does after normalising.
+/// What the apply step does after normalising, besides the affine vectors it is given.
 #[derive(Debug, Clone, Copy, Default)]
 struct Flags {
     rms: bool,
-    gamma: bool,
-    beta: bool,
     silu: bool,
+}
+
+op_inputs! {
+    /// A norm's inputs by role: x and the per-channel affine vectors.
+    pub struct NormInputs<T> {
+        x: T,
+        gamma: Option<T>,
+        beta: Option<T>,
+    }
+}
+
+/// The positions of group and layer norm's inputs, which take the affine vectors they are
+/// given: gamma from two inputs on, beta too from three.
+fn affine_slots(count: usize) -> NormInputs<usize> {
+    let mut slot = SlotOrder::new();
+    NormInputs {
+        x: slot.required(),
+        gamma: slot.optional(count >= 2),
+        beta: slot.optional(count >= 3),
+    }
 }
 
 /// Workgroup size and the longest row a single workgroup reduces, per adapter class.
@@ -167,7 +186,8 @@ fn plan_rows(
     rows: Rows,
     eps: f32,
     flags: Flags,
-    inputs: &[TensorDesc],
+    slots: &NormInputs<usize>,
+    dtype: DType,
     override_chunk: Option<usize>,
 ) -> Result<KernelPlan> {
     if rows.count() == 0 || rows.len() == 0 {
@@ -191,7 +211,6 @@ fn plan_rows(
     };
     let vec4 = rows.seg().is_multiple_of(4);
     let pick = |scalar, vector| if vec4 { vector } else { scalar };
-    let dtype = inputs[0].dtype;
     let kernel = |kernel: Kernel<Params>, label: &'static str| {
         kernel
             .dispatch(dtype, &params)
@@ -200,12 +219,12 @@ fn plan_rows(
             .label(label)
     };
     let affine_inputs = |d: Dispatch| {
-        d.bind(Bind::input(0))
-            .bind(Bind::input(if flags.gamma { 1 } else { 0 }))
-            .bind(Bind::input(if flags.beta { 2 } else { 0 }))
+        d.bind(Bind::input(slots.x))
+            .bind(Bind::input(slots.gamma.unwrap_or(slots.x)))
+            .bind(Bind::input(slots.beta.unwrap_or(slots.x)))
             .bind(Bind::output(0))
-            .constant("HAS_GAMMA", flags.gamma as u32 as f64)
-            .constant("HAS_BETA", flags.beta as u32 as f64)
+            .constant("HAS_GAMMA", slots.gamma.is_some() as u32 as f64)
+            .constant("HAS_BETA", slots.beta.is_some() as u32 as f64)
             .constant("SILU", flags.silu as u32 as f64)
     };
     let chunks = (rows.count() * splits) as u64;
@@ -215,7 +234,7 @@ fn plan_rows(
         ));
     }
     let partial = kernel(pick(PARTIAL, PARTIAL4), "partial")
-        .bind(Bind::input(0))
+        .bind(Bind::input(slots.x))
         .bind(Bind::scratch(0))
         .workgroups(grid(gpu, chunks));
     let combine = kernel(COMBINE, "combine")
@@ -234,10 +253,10 @@ fn plan_rows(
 
 /// The CPU reference: centred two-pass statistics per row, accumulated in f64 so it is the
 /// ground truth for the GPU's f32 merges.
-fn cpu_rows(rows: &Rows, eps: f32, flags: Flags, inputs: &[&HostTensor]) -> HostTensor {
-    let x = inputs[0];
-    let gamma = flags.gamma.then(|| &inputs[1].data);
-    let beta = flags.beta.then(|| &inputs[2].data);
+fn cpu_rows(rows: &Rows, eps: f32, flags: Flags, inputs: NormInputs<&HostTensor>) -> HostTensor {
+    let x = inputs.x;
+    let gamma = inputs.gamma.map(|g| &g.data);
+    let beta = inputs.beta.map(|b| &b.data);
     let mut out = vec![0.0f32; x.numel()];
     let n = rows.len() as f64;
     for r in 0..rows.count() {
@@ -281,16 +300,20 @@ fn norm_cost(inputs: &[TensorDesc], outputs: &[TensorDesc], silu: bool) -> Cost 
     }
 }
 
-/// Checks the optional affine vectors (inputs 1 and 2) are `[channels]`.
-fn check_affine(op: &str, inputs: &[TensorDesc], channels: usize, what: &str) -> Result<()> {
-    for (i, d) in inputs.iter().enumerate().skip(1) {
-        if d.shape != [channels] {
-            let name = if i == 1 { "gamma" } else { "beta" };
+/// Checks the affine vectors given are `[channels]`.
+fn check_affine(
+    op: &str,
+    inputs: &NormInputs<&TensorDesc>,
+    channels: usize,
+    what: &str,
+) -> Result<()> {
+    for (name, d) in [("gamma", inputs.gamma), ("beta", inputs.beta)] {
+        if let Some(d) = d.filter(|d| d.shape != [channels]) {
             return Err(Error::shape(
                 op,
                 format!(
                     "{name} must be [{channels}] ({what} of x {:?}), found {:?}",
-                    inputs[0].shape, d.shape
+                    inputs.x.shape, d.shape
                 ),
             ));
         }
@@ -404,11 +427,9 @@ impl GroupNorm {
         })
     }
 
-    fn flags(&self, inputs: usize) -> Flags {
+    fn flags(&self) -> Flags {
         Flags {
             rms: false,
-            gamma: inputs > 1,
-            beta: inputs > 2,
             silu: self.silu,
         }
     }
@@ -450,26 +471,27 @@ impl Op for GroupNorm {
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
         expect_input_range(self.name(), inputs, 1, 3)?;
+        let ins = affine_slots(inputs.len()).take(self.name(), inputs)?;
         common_dtype(self.name(), inputs)?;
-        let rows = self.rows(&inputs[0].shape)?;
-        check_affine(self.name(), inputs, rows.channels(), "channels")?;
-        Ok(vec![inputs[0].clone()])
+        let rows = self.rows(&ins.x.shape)?;
+        check_affine(self.name(), &ins, rows.channels(), "channels")?;
+        Ok(vec![ins.x.clone()])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
-        let rows = self.rows(&inputs[0].shape)?;
-        let flags = self.flags(inputs.len());
-        plan_rows(gpu, rows, self.eps, flags, inputs, self.max_chunk)
+        let slots = affine_slots(inputs.len());
+        let x = slots.take(self.name(), inputs)?.x;
+        let rows = self.rows(&x.shape)?;
+        let flags = self.flags();
+        plan_rows(gpu, rows, self.eps, flags, &slots, x.dtype, self.max_chunk)
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
-        let rows = self.rows(&inputs[0].shape)?;
-        Ok(vec![cpu_rows(
-            &rows,
-            self.eps,
-            self.flags(inputs.len()),
-            inputs,
-        )])
+        let ins = affine_slots(inputs.len())
+            .take(self.name(), inputs)?
+            .copied();
+        let rows = self.rows(&ins.x.shape)?;
+        Ok(vec![cpu_rows(&rows, self.eps, self.flags(), ins)])
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
@@ -511,14 +533,10 @@ impl LayerNorm {
         }
     }
 
-    fn flags(inputs: usize) -> Flags {
-        Flags {
-            rms: false,
-            gamma: inputs > 1,
-            beta: inputs > 2,
-            silu: false,
-        }
-    }
+    const FLAGS: Flags = Flags {
+        rms: false,
+        silu: false,
+    };
 }
 
 impl Op for LayerNorm {
@@ -528,22 +546,27 @@ impl Op for LayerNorm {
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
         expect_input_range(self.name(), inputs, 1, 3)?;
+        let ins = affine_slots(inputs.len()).take(self.name(), inputs)?;
         common_dtype(self.name(), inputs)?;
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        check_affine(self.name(), inputs, rows.channels(), "last dim")?;
-        Ok(vec![inputs[0].clone()])
+        let rows = last_dim_rows(self.name(), &ins.x.shape)?;
+        check_affine(self.name(), &ins, rows.channels(), "last dim")?;
+        Ok(vec![ins.x.clone()])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        let flags = Self::flags(inputs.len());
-        plan_rows(gpu, rows, self.eps, flags, inputs, self.max_chunk)
+        let slots = affine_slots(inputs.len());
+        let x = slots.take(self.name(), inputs)?.x;
+        let rows = last_dim_rows(self.name(), &x.shape)?;
+        let flags = Self::FLAGS;
+        plan_rows(gpu, rows, self.eps, flags, &slots, x.dtype, self.max_chunk)
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        let flags = Self::flags(inputs.len());
-        Ok(vec![cpu_rows(&rows, self.eps, flags, inputs)])
+        let ins = affine_slots(inputs.len())
+            .take(self.name(), inputs)?
+            .copied();
+        let rows = last_dim_rows(self.name(), &ins.x.shape)?;
+        Ok(vec![cpu_rows(&rows, self.eps, Self::FLAGS, ins)])
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
@@ -569,10 +592,18 @@ impl RmsNorm {
 
     const FLAGS: Flags = Flags {
         rms: true,
-        gamma: true,
-        beta: false,
         silu: false,
     };
+
+    /// The positions of x and the gain w, the one input it always scales by.
+    pub fn input_slots(&self) -> NormInputs<usize> {
+        let mut slot = SlotOrder::new();
+        NormInputs {
+            x: slot.required(),
+            gamma: slot.optional(true),
+            beta: slot.optional(false),
+        }
+    }
 }
 
 impl Op for RmsNorm {
@@ -581,21 +612,25 @@ impl Op for RmsNorm {
     }
 
     fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        super::expect_inputs(self.name(), inputs, 2)?;
+        let ins = self.input_slots().take(self.name(), inputs)?;
         common_dtype(self.name(), inputs)?;
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        check_affine(self.name(), inputs, rows.channels(), "last dim")?;
-        Ok(vec![inputs[0].clone()])
+        let rows = last_dim_rows(self.name(), &ins.x.shape)?;
+        check_affine(self.name(), &ins, rows.channels(), "last dim")?;
+        Ok(vec![ins.x.clone()])
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        plan_rows(gpu, rows, self.eps, Self::FLAGS, inputs, self.max_chunk)
+        let slots = self.input_slots();
+        let x = slots.take(self.name(), inputs)?.x;
+        let rows = last_dim_rows(self.name(), &x.shape)?;
+        let flags = Self::FLAGS;
+        plan_rows(gpu, rows, self.eps, flags, &slots, x.dtype, self.max_chunk)
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
-        let rows = last_dim_rows(self.name(), &inputs[0].shape)?;
-        Ok(vec![cpu_rows(&rows, self.eps, Self::FLAGS, inputs)])
+        let ins = self.input_slots().take(self.name(), inputs)?.copied();
+        let rows = last_dim_rows(self.name(), &ins.x.shape)?;
+        Ok(vec![cpu_rows(&rows, self.eps, Self::FLAGS, ins)])
     }
 
     fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
