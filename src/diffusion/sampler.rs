@@ -18,7 +18,8 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
 use crate::ops::random::RandomNormal;
-use crate::ops::sampler::{DdimStep, DdpmStep, Objective, Variance};
+use crate::ops::sampler::{DdimStep, DdpmStep, Objective, StepInputs, Variance};
+use crate::ops::Op;
 use crate::tensor::{DType, HostTensor};
 
 /// A model the sampler can evaluate inside its graph.
@@ -245,17 +246,23 @@ impl Sampler {
             )));
         }
         let guidance = self.guided().then_some((1.0 + self.cfg.guidance) as f32);
-        let mut ins = vec![x, cond];
-        ins.extend(uncond);
-        if p.sigma > 0.0 {
-            ins.push(noise.ok_or_else(|| {
-                Error::Invalid(format!(
+        let noise = match (p.sigma > 0.0, noise) {
+            (false, _) => None,
+            (true, Some(z)) => Some(z),
+            (true, None) => {
+                return Err(Error::Invalid(format!(
                     "step {i} (t = {}) adds noise but none was given",
                     p.t
-                ))
-            })?);
-        }
-        let outs = self.step_node(g, i, p, guidance, &ins)?;
+                )))
+            }
+        };
+        let ins = StepInputs {
+            x_t: x,
+            model_out: cond,
+            model_out_uncond: uncond,
+            noise,
+        };
+        let outs = self.step_node(g, i, p, guidance, ins)?;
         Ok((outs[0], outs[1]))
     }
 
@@ -265,7 +272,7 @@ impl Sampler {
         i: usize,
         p: &StepPlan,
         guidance: Option<f32>,
-        ins: &[ValueId],
+        ins: StepInputs<ValueId>,
     ) -> Result<Vec<ValueId>> {
         let name = format!("step{i}.update");
         match self.cfg.method {
@@ -279,7 +286,8 @@ impl Sampler {
                     guidance,
                     write_x0: true,
                 };
-                g.op_multi(&name, op, ins)
+                let ins = ins.positional(op.name(), &op.input_slots())?;
+                g.op_multi(&name, op, &ins)
             }
             Method::Ddpm => {
                 let op = DdpmStep {
@@ -292,7 +300,8 @@ impl Sampler {
                     guidance,
                     write_x0: true,
                 };
-                g.op_multi(&name, op, ins)
+                let ins = ins.positional(op.name(), &op.input_slots())?;
+                g.op_multi(&name, op, &ins)
             }
         }
     }

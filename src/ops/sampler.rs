@@ -5,11 +5,13 @@
 //! fused elementwise kernel, so a step reads each input once and writes x_prev (and optionally
 //! the predicted x0) once.
 //!
-//! Inputs of the step ops, in order: x_t, model_out, [model_out_uncond when `guidance` is set],
-//! [noise when the step's standard deviation is > 0]. With guidance, model_out is the conditional
-//! prediction and the model output used is uncond + w (cond - uncond).
+//! Inputs of the step ops ([`StepInputs`]), in order: x_t, model_out, [model_out_uncond when
+//! `guidance` is set], [noise when the step's standard deviation is > 0]. With guidance,
+//! model_out is the conditional prediction and the model output used is uncond + w (cond -
+//! uncond).
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::inputs::{op_inputs, SlotOrder};
 use super::random::{binding_chunks, chunk_range, workgroup_size};
 use super::{common_dtype, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
@@ -256,6 +258,18 @@ impl Op for CfgMix {
     }
 }
 
+op_inputs! {
+    /// A step op's inputs by role (see the module doc).
+    pub struct StepInputs<T> {
+        x_t: T,
+        model_out: T,
+        /// With `guidance`.
+        model_out_uncond: Option<T>,
+        /// Where the step's standard deviation is > 0.
+        noise: Option<T>,
+    }
+}
+
 /// What a step kernel computes, in shader terms: the affine update's coefficients and flags.
 #[derive(Debug, Clone, Copy)]
 struct Update {
@@ -275,24 +289,28 @@ impl Update {
         self.c_z > 0.0
     }
 
-    fn input_names(&self) -> Vec<&'static str> {
-        let mut names = vec!["x_t", "model_out"];
-        if self.guidance.is_some() {
-            names.push("model_out_uncond");
+    /// The position of each input: the one place guidance and noise decide them.
+    fn input_slots(&self) -> StepInputs<usize> {
+        let mut slot = SlotOrder::new();
+        StepInputs {
+            x_t: slot.required(),
+            model_out: slot.required(),
+            model_out_uncond: slot.optional(self.guidance.is_some()),
+            noise: slot.optional(self.has_noise()),
         }
-        if self.has_noise() {
-            names.push("noise");
-        }
-        names
     }
 
     fn infer(&self, op: &str, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
-        check_same(op, inputs, &self.input_names())?;
+        let slots = self.input_slots();
+        let x = slots.take(op, inputs)?.x_t;
+        check_same(op, inputs, &slots.names())?;
         let outs = if self.write_x0 { 2 } else { 1 };
-        Ok(vec![inputs[0].clone(); outs])
+        Ok(vec![x.clone(); outs])
     }
 
-    fn plan(&self, gpu: &Gpu, x: &TensorDesc) -> KernelPlan {
+    fn plan(&self, op: &str, gpu: &Gpu, inputs: &[TensorDesc]) -> Result<KernelPlan> {
+        let slots = self.input_slots();
+        let x = slots.take(op, inputs)?.x_t;
         let ab = self.alpha_bar_t;
         let params = Params {
             guidance: self.guidance.unwrap_or(1.0),
@@ -305,17 +323,11 @@ impl Update {
             c_z: self.c_z as f32,
             ..Default::default()
         };
-        let uncond = self.guidance.map_or(0, |_| 2);
-        let noise = match (self.has_noise(), self.guidance) {
-            (false, _) => 0,
-            (true, Some(_)) => 3,
-            (true, None) => 2,
-        };
         let mut binds = vec![
-            Bind::input(0),
-            Bind::input(1),
-            Bind::input(uncond),
-            Bind::input(noise),
+            Bind::input(slots.x_t),
+            Bind::input(slots.model_out),
+            Bind::input(slots.model_out_uncond.unwrap_or(slots.x_t)),
+            Bind::input(slots.noise.unwrap_or(slots.x_t)),
             Bind::output(0),
         ];
         let mut kernels = STEP;
@@ -330,30 +342,28 @@ impl Update {
             ("HAS_UNCOND", flag(self.guidance.is_some())),
             ("HAS_NOISE", flag(self.has_noise())),
         ];
-        elementwise_plan(gpu, x, kernels, &binds, params, &constants)
+        Ok(elementwise_plan(
+            gpu, x, kernels, &binds, params, &constants,
+        ))
     }
 
     /// Runs `f(x_t, model, noise) -> (x_prev, x0)` per element after the guidance mix.
     fn cpu(
         &self,
+        op: &str,
         inputs: &[&HostTensor],
         f: impl Fn(f32, f32, f32) -> (f32, f32),
     ) -> Result<Vec<HostTensor>> {
-        let x = inputs[0];
-        let mut next = 2;
-        let uncond = self.guidance.map(|_| {
-            next += 1;
-            inputs[next - 1]
-        });
-        let noise = self.has_noise().then(|| inputs[next]);
+        let ins = self.input_slots().take(op, inputs)?.copied();
+        let x = ins.x_t;
         let mut xp = Vec::with_capacity(x.numel());
         let mut x0 = Vec::with_capacity(x.numel());
         for i in 0..x.numel() {
-            let m = match (uncond, self.guidance) {
-                (Some(u), Some(w)) => cfg_mix(w, inputs[1].data[i], u.data[i]),
-                _ => inputs[1].data[i],
+            let m = match (ins.model_out_uncond, self.guidance) {
+                (Some(u), Some(w)) => cfg_mix(w, ins.model_out.data[i], u.data[i]),
+                _ => ins.model_out.data[i],
             };
-            let z = noise.map_or(0.0, |z| z.data[i]);
+            let z = ins.noise.map_or(0.0, |z| z.data[i]);
             let (a, b) = f(x.data[i], m, z);
             xp.push(a);
             x0.push(b);
@@ -418,6 +428,11 @@ pub struct DdimStep {
 }
 
 impl DdimStep {
+    /// The position of each input (see [`StepInputs`]).
+    pub fn input_slots(&self) -> StepInputs<usize> {
+        self.update().input_slots()
+    }
+
     fn update(&self) -> Update {
         let (ab, abp, sig) = (
             self.alpha_bar_t as f64,
@@ -468,13 +483,13 @@ impl Op for DdimStep {
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
-        Ok(self.update().plan(gpu, &inputs[0]))
+        self.update().plan(self.name(), gpu, inputs)
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
         let (abp, sig) = (self.alpha_bar_prev, self.eta_sigma);
         let dir = (1.0 - abp - sig * sig).max(0.0).sqrt();
-        self.update().cpu(inputs, |x, m, z| {
+        self.update().cpu(self.name(), inputs, |x, m, z| {
             let (x0, eps) = predict_x0_eps(self.objective, self.alpha_bar_t, self.clip_x0, x, m);
             (abp.sqrt() * x0 + dir * eps + sig * z, x0)
         })
@@ -513,6 +528,11 @@ impl DdpmStep {
             }
             Variance::FixedLarge => self.beta_t,
         }
+    }
+
+    /// The position of each input (see [`StepInputs`]).
+    pub fn input_slots(&self) -> StepInputs<usize> {
+        self.update().input_slots()
     }
 
     fn update(&self) -> Update {
@@ -559,7 +579,7 @@ impl Op for DdpmStep {
     }
 
     fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
-        Ok(self.update().plan(gpu, &inputs[0]))
+        self.update().plan(self.name(), gpu, inputs)
     }
 
     fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
@@ -567,7 +587,7 @@ impl Op for DdpmStep {
         let coef1 = beta * abp.sqrt() / (1.0 - ab);
         let coef2 = (1.0 - abp) * (1.0 - beta).sqrt() / (1.0 - ab);
         let sd = self.variance_value().sqrt();
-        self.update().cpu(inputs, |x, m, z| {
+        self.update().cpu(self.name(), inputs, |x, m, z| {
             let (x0, _) = predict_x0_eps(self.objective, ab, self.clip_x0, x, m);
             (coef1 * x0 + coef2 * x + sd * z, x0)
         })
