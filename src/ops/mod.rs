@@ -10,6 +10,11 @@
 //! - each entry point is declared once, next to its op, as a [`contract::Kernel`] (its `Params`
 //!   type, defined with `uniform_struct!`, and the access of each binding), and dispatched through
 //!   that declaration; `tests/contract.rs` checks every declaration against the WGSL with naga;
+//! - an op whose inputs depend on its configuration (optional bias, fused residual, ...) declares
+//!   them by role ([`inputs`]: `ConvInputs`, `AttentionInputs`, ...) and numbers them in its
+//!   `input_slots` alone; `infer`, `plan` and `cpu` read them by role, absent ones bind a present
+//!   input in their place (the kernel's flags keep it unread), and graphs add such an op through
+//!   its `with_inputs` (or the roles' `positional`), so no other code computes a position;
 //! - shapes travel in the uniform block, never in the shader text; override constants specialise
 //!   (workgroup size, tile sizes, fused activation);
 //! - storage uses the `elem`/`elem4` aliases (f32 or f16) and arithmetic is f32;
