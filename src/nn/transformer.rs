@@ -4,9 +4,9 @@
 
 use crate::error::Result;
 use crate::graph::ValueId;
-use crate::ops::attention::Attention;
+use crate::ops::attention::{Attention, AttentionInputs};
 use crate::ops::elementwise::UnaryKind;
-use crate::ops::matmul::Matmul;
+use crate::ops::matmul::{Matmul, MatmulInputs};
 use crate::ops::norm::{LayerNorm as LayerNormOp, RmsNorm as RmsNormOp};
 use crate::ops::tensor::{EmbeddingGather, Permute};
 use crate::tensor::Tensor;
@@ -39,16 +39,16 @@ impl MatmulLinear {
     /// Rows x [M, in] -> [M, out] with a fused activation.
     pub fn forward(&self, ctx: &mut Ctx, x: ValueId, act: UnaryKind) -> Result<ValueId> {
         let w = ctx.constant(&format!("{}.weight", self.name), &self.w);
+        let bias = self
+            .b
+            .as_ref()
+            .map(|b| ctx.constant(&format!("{}.bias", self.name), b));
         let op = Matmul {
             trans_b: true,
-            bias: self.b.is_some(),
             ..Matmul::default()
         }
         .with_act(act);
-        let mut inputs = vec![x, w];
-        if let Some(b) = &self.b {
-            inputs.push(ctx.constant(&format!("{}.bias", self.name), b));
-        }
+        let (op, inputs) = op.with_inputs(MatmulInputs { a: x, b: w, bias });
         ctx.g.op(&self.name, op, &inputs)
     }
 }
@@ -191,19 +191,20 @@ impl SelfAttention {
         if let Some(s) = self.scale {
             op = op.scale(s);
         }
-        if bias.is_some() {
-            op = op.with_bias();
-        }
-        let mut inputs = Vec::with_capacity(4);
-        for (v, part) in qkv.iter().zip(["q", "k", "v"]) {
-            let x = ctx.g.reshape(*v, [b, l, c])?;
-            inputs.push(if per_sample && b > 1 {
+        let mut views = qkv;
+        for (view, part) in views.iter_mut().zip(["q", "k", "v"]) {
+            let x = ctx.g.reshape(*view, [b, l, c])?;
+            *view = if per_sample && b > 1 {
                 sample_major_heads(ctx, &format!("{name}.{part}"), x, [b, l, c])?
             } else {
                 x
-            });
+            };
         }
-        inputs.extend(bias);
+        let [q, k, v] = views;
+        let (op, inputs) = op.with_inputs(AttentionInputs {
+            bias,
+            ..AttentionInputs::separate(q, k, v)
+        })?;
         let out = ctx.g.op(name, op, &inputs)?;
         let out = if per_sample && b > 1 {
             let lbc = ctx.g.reshape(out, [l, b, c])?;
