@@ -21,7 +21,7 @@ pub struct EvalArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
-    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place",
+    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place-match",
           help = super::actions::HELP)]
     pub actions: ActionDecoding,
     /// Episodes per task and variant (scene seeds 10000.., as `sim eval` uses them).

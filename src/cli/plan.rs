@@ -46,7 +46,7 @@ pub struct PlanArgs {
     #[arg(long, value_parser = super::rules::parse, default_value = "cliport",
           help = super::rules::HELP)]
     pub rules: Rules,
-    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place",
+    #[arg(long, value_parser = super::actions::parse, default_value = "pick-place-match",
           help = super::actions::HELP)]
     pub actions: ActionDecoding,
     /// With --image: the robot's tool pose x,y,z,yaw (metres, radians) in the image; IDMs that
