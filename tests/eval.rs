@@ -847,7 +847,8 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
     let got = six_actions(&plans[0].actions);
     let want = six_actions(&primitive);
     common::assert_close(&got, &want, 1e-5, 1e-4, "oracle-video pick-place actions");
-    // The turn match changes the turn only: the same pick and place, then the primitive.
+    // The match keeps the place, moves the pick at most the snap radius, and executes the
+    // primitive.
     let mut matching =
         DemoVideoPlanner::new(g, &models, 2, ActionDecoding::PickPlaceMatch).unwrap();
     let matched = matching
@@ -858,17 +859,19 @@ fn oracle_video_decodes_the_demonstrations_own_frames() {
         PickPlace::from_actions(&start, &rows),
         PickPlace::from_actions(&start, &rows_m),
     );
-    for (a, b) in read
-        .pick
-        .iter()
-        .chain(&read.place)
-        .zip(with_turn.pick.iter().chain(&with_turn.place))
-    {
+    for (a, b) in read.place.iter().zip(&with_turn.place) {
         assert!(
             (a - b).abs() < 1e-5,
-            "pick/place moved: {read:?} -> {with_turn:?}"
+            "place moved: {read:?} -> {with_turn:?}"
         );
     }
+    let snap = ardup_gpu::ops::pick_snap::PickSnap::for_size(s).radius * 0.5 / s as f32;
+    let moved = (read.pick[0] - with_turn.pick[0]).hypot(read.pick[1] - with_turn.pick[1]);
+    assert!(
+        moved <= snap + 1e-4,
+        "pick moved {moved} m: {read:?} -> {with_turn:?}"
+    );
+    assert!((read.pick[2] - with_turn.pick[2]).abs() < 1e-5);
     assert!(
         with_turn.turn.abs() <= std::f32::consts::PI + 1e-5,
         "{with_turn:?}"

@@ -3,6 +3,7 @@ mod common;
 use ardup_gpu::graph::run_op;
 use ardup_gpu::ops::ccl::Ccl;
 use ardup_gpu::ops::flow::{PatchTrack, Pyramid};
+use ardup_gpu::ops::pick_snap::PickSnap;
 use ardup_gpu::ops::region_match::{RegionMatch, TABLE_COLS};
 use ardup_gpu::ops::turn_match::{TurnMatch, MAX_SIDE};
 use ardup_gpu::ops::{self, Op};
@@ -680,4 +681,76 @@ fn turn_match_rejects_bad_shapes() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("radius"), "{err}");
+}
+
+// Random frames with a random fraction of changed pixels, picks inside, at the border and
+// outside the image: the kernel runs the CPU reference's loop, so results are equal.
+#[test]
+fn pick_snap_matches_cpu() {
+    let cases: [(usize, usize, usize, f32); 4] = [
+        (3, 64, 64, 8.0),
+        (5, 17, 23, 4.5),
+        (2, 9, 31, 12.3),
+        (70, 12, 12, 3.0),
+    ];
+    for dtype in dtypes() {
+        for (b, h, w, radius) in cases {
+            let mut rng = Rng::new(3 + h as u64 * 7 + b as u64);
+            let first = HostTensor::from_fn([b, 3, h, w], |_| -0.5);
+            let last = HostTensor::from_fn([b, 3, h, w], |_| {
+                if rng.next_u64() % 13 == 0 {
+                    0.4
+                } else {
+                    -0.5
+                }
+            });
+            let picks = HostTensor::from_fn([b, 2], |i| {
+                let side = if i % 2 == 0 { w } else { h } as u64;
+                (rng.next_u64() % (side * 140)) as f32 / 100.0 - 0.2 * side as f32
+            });
+            let op = PickSnap {
+                radius,
+                threshold: 0.47,
+            };
+            check_op(
+                op,
+                &[first, last, picks],
+                dtype,
+                0.0,
+                0.0,
+                &format!("pick snap {b}x{h}x{w} r{radius}"),
+            );
+        }
+    }
+}
+
+// An object that left a 4x3 block at (10..14, 20..23): a pick on it stays, one 3 px to its left
+// moves to the nearest pixel of the block, one beyond the radius or over an unchanged frame stays.
+#[test]
+fn pick_snap_moves_a_missed_pick_onto_the_object() {
+    let (h, w) = (32, 32);
+    let first = HostTensor::from_fn([1, 3, h, w], |i| {
+        let (y, x) = ((i / w) % h, i % w);
+        if (10..14).contains(&x) && (20..23).contains(&y) {
+            0.8
+        } else {
+            -0.5
+        }
+    });
+    let last = HostTensor::from_fn([1, 3, h, w], |_| -0.5);
+    let op = PickSnap::for_size(64);
+    let snap = |from: &HostTensor, p: [f32; 2]| {
+        let picks = HostTensor::new([1, 2], p.to_vec()).unwrap();
+        ops::run_cpu(&op, &[from, &last, &picks]).unwrap()[0]
+            .data
+            .clone()
+    };
+    assert_eq!(snap(&first, [11.3, 21.7]), vec![11.3, 21.7]);
+    assert_eq!(snap(&first, [7.2, 21.6]), vec![10.5, 21.5]);
+    assert_eq!(snap(&first, [25.0, 5.0]), vec![25.0, 5.0]);
+    assert_eq!(snap(&last, [7.2, 21.6]), vec![7.2, 21.6]);
+    let bad = TensorDesc::new([1, 3], DType::F32);
+    let img = TensorDesc::new([1, 3, h, w], DType::F32);
+    let err = op.infer(&[img.clone(), img, bad]).unwrap_err().to_string();
+    assert!(err.contains("pick_snap") && err.contains("picks"), "{err}");
 }

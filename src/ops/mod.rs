@@ -41,6 +41,7 @@ pub mod inputs;
 pub mod keypoints;
 pub mod matmul;
 pub mod norm;
+pub mod pick_snap;
 pub mod random;
 pub mod region_match;
 pub mod sampler;
@@ -177,6 +178,7 @@ pub fn kernels() -> impl Iterator<Item = &'static contract::KernelContract> {
         keypoints::KERNELS,
         matmul::KERNELS,
         norm::KERNELS,
+        pick_snap::KERNELS,
         random::KERNELS,
         region_match::KERNELS,
         sampler::KERNELS,

@@ -36,6 +36,7 @@ use crate::graph::{Executable, Graph, ValueId};
 use crate::models::idm::{action_inputs, ActionDecoding, IdmConfig, IdmInput, ToolPose};
 use crate::models::unet::UNet;
 use crate::models::vae::{IMAGE, LATENT};
+use crate::ops::pick_snap::PickSnap;
 use crate::ops::random::stream_normals;
 use crate::ops::turn_match::TurnMatch;
 use crate::sim::primitive::PickPlace;
@@ -957,17 +958,18 @@ impl IdmStage {
             decoding,
         )?;
         if decoding.matches_turn() {
-            match_turns(gpu, &image_clips, starts, &mut actions)?;
+            match_pick_and_turn(gpu, &image_clips, starts, &mut actions)?;
         }
         Ok((actions, Some(decoded)))
     }
 }
 
-/// Replaces the turn of each clip's pick-and-place (actions [B, HORIZON, 7] as the primitive
-/// executes them) by the best of [`TurnMatch`] between x0 around the pick and the last frame
-/// around the place, read from image clips [B, 1 + HORIZON, 3, S, S]; a clip whose masks do
-/// not match at any turn keeps the IDM's.
-fn match_turns(
+/// Reads each clip's pick-and-place (actions [B, HORIZON, 7] as the primitive executes them)
+/// again from the frames of image clips [B, 1 + HORIZON, 3, S, S]: the pick snapped onto the
+/// object that left its place between x0 and the last frame ([`PickSnap`]), then the turn the
+/// best of [`TurnMatch`] between x0 around that pick and the last frame around the place (a clip
+/// whose masks match at no turn keeps the IDM's).
+fn match_pick_and_turn(
     gpu: &Gpu,
     image_clips: &HostTensor,
     starts: &[ToolPose],
@@ -982,7 +984,8 @@ fn match_turns(
         ));
     }
     let image = c * s * r;
-    let (mut first, mut last, mut points) = (Vec::new(), Vec::new(), Vec::new());
+    let to_px = |v: f32| v / TABLE * s as f32;
+    let (mut first, mut last, mut picks) = (Vec::new(), Vec::new(), Vec::new());
     let mut primitives = Vec::with_capacity(b);
     for (k, start) in starts.iter().enumerate().take(b) {
         let clip = &image_clips.data[k * t * image..(k + 1) * t * image];
@@ -992,28 +995,31 @@ fn match_turns(
             std::array::from_fn(|j| actions.data[(k * HORIZON + f) * 7 + j])
         });
         let primitive = PickPlace::from_actions(start, &rows);
-        let to_px = |v: f32| v / TABLE * s as f32;
-        points.extend(
-            [
-                primitive.pick[0],
-                primitive.pick[1],
-                primitive.place[0],
-                primitive.place[1],
-            ]
-            .map(to_px),
-        );
+        picks.extend([to_px(primitive.pick[0]), to_px(primitive.pick[1])]);
         primitives.push(primitive);
     }
+    let upload = |h: HostTensor| Tensor::upload(gpu, &h, DType::F32);
+    let first = upload(HostTensor::new([b, c, s, r], first)?)?;
+    let last = upload(HostTensor::new([b, c, s, r], last)?)?;
+    let picks = upload(HostTensor::new([b, 2], picks)?)?;
+    let snapped = run_op(gpu, PickSnap::for_size(s), &[&first, &last, &picks])?[0].download(gpu)?;
+    let points: Vec<f32> = primitives
+        .iter_mut()
+        .zip(snapped.data.chunks_exact(2))
+        .flat_map(|(primitive, pick)| {
+            primitive.pick[0] = pick[0] / s as f32 * TABLE;
+            primitive.pick[1] = pick[1] / s as f32 * TABLE;
+            [
+                pick[0],
+                pick[1],
+                to_px(primitive.place[0]),
+                to_px(primitive.place[1]),
+            ]
+        })
+        .collect();
     let op = TurnMatch::for_size(s);
-    let tensors = [
-        HostTensor::new([b, c, s, r], first)?,
-        HostTensor::new([b, c, s, r], last)?,
-        HostTensor::new([b, 4], points)?,
-    ]
-    .iter()
-    .map(|h| Tensor::upload(gpu, h, DType::F32))
-    .collect::<Result<Vec<_>>>()?;
-    let scores = run_op(gpu, op, &tensors.iter().collect::<Vec<_>>())?[0].download(gpu)?;
+    let points = upload(HostTensor::new([b, 4], points)?)?;
+    let scores = run_op(gpu, op, &[&first, &last, &points])?[0].download(gpu)?;
     for (k, primitive) in primitives.iter_mut().enumerate() {
         if let Some(turn) = op.best(&scores.data[k * op.angles..(k + 1) * op.angles]) {
             primitive.turn = turn;

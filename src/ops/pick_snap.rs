@@ -1,0 +1,211 @@
+//! Picks moved onto the object they were meant to grasp ([`PickSnap`]).
+//!
+//! CLIPort's suction grasps what the cup touches, so a pick read a centimetre off a 2 cm letter
+//! stroke grasps nothing, and the same video read again misses again. The object a
+//! pick-and-place carries leaves its place, so the pixels around the pick that differ between
+//! the first and the last frame show where it stood; a pick off them moves to the nearest one.
+
+use bytemuck::Zeroable;
+
+use super::contract::{uniform_struct, Kernel, KernelContract};
+use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
+use crate::error::{Error, Result};
+use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
+use crate::gpu::Gpu;
+use crate::tensor::{DType, HostTensor, TensorDesc};
+
+const SHADER: &str = "pick_snap";
+/// Clips per workgroup (one invocation each).
+const WG: u32 = 64;
+/// Widest search window (pixels per side).
+pub const MAX_SIDE: usize = 64;
+
+uniform_struct! {
+    struct Params {
+        clips: u32,
+        h: u32,
+        w: u32,
+        side: u32,
+        radius: f32,
+        threshold: f32,
+        _pad0: f32,
+        _pad1: f32,
+    }
+}
+
+/// first, last, picks, snapped.
+const SNAP: Kernel<Params> = Kernel::new(
+    SHADER,
+    "pick_snap",
+    &[ReadOnly, ReadOnly, ReadOnly, ReadWrite],
+);
+
+pub const KERNELS: &[KernelContract] = &[SNAP.contract()];
+
+/// Inputs: `first` and `last` images [B, 3, H, W] and `picks` [B, 2] (x, y in pixels, pixel (i,
+/// j) centred at (i + 0.5, j + 0.5)). Output f32 [B, 2]: the pick, or, when the pixel under it
+/// did not change (sum over RGB of |first - last| at most `threshold`, in the images' units),
+/// the centre of the nearest changed pixel whose centre is within `radius` (the first in
+/// row-major order at equal distance); the pick as given when none is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PickSnap {
+    pub radius: f32,
+    pub threshold: f32,
+}
+
+impl PickSnap {
+    /// The settings measured on held-out Pack Object clips, for images in [-1, 1] of side
+    /// `size`: 8 px at 64 px, 60 levels of 255 summed over RGB.
+    pub fn for_size(size: usize) -> PickSnap {
+        PickSnap {
+            radius: 8.0 * size as f32 / 64.0,
+            threshold: 60.0 / 127.5,
+        }
+    }
+
+    pub fn side(&self) -> usize {
+        (2.0 * self.radius).floor() as usize + 2
+    }
+
+    fn dims(&self, inputs: &[TensorDesc]) -> Result<(usize, usize, usize)> {
+        let name = self.name();
+        let f = &inputs[0];
+        if f.rank() != 4 || f.shape[1] != 3 || f.shape.contains(&0) {
+            return Err(Error::shape(
+                name,
+                format!("first: expected images [B, 3, H, W], found {f}"),
+            ));
+        }
+        if inputs[1].shape != f.shape {
+            return Err(Error::shape(
+                name,
+                format!(
+                    "last: expected {:?} like first, found {}",
+                    f.shape, inputs[1]
+                ),
+            ));
+        }
+        if inputs[2].shape != [f.shape[0], 2] {
+            return Err(Error::shape(
+                name,
+                format!(
+                    "picks: expected [{}, 2] (x, y), found {}",
+                    f.shape[0], inputs[2]
+                ),
+            ));
+        }
+        if self.radius.is_nan() || self.radius <= 0.0 || self.side() > MAX_SIDE {
+            return Err(Error::shape(
+                name,
+                format!(
+                    "radius: expected in (0, {}) pixels, found {}",
+                    MAX_SIDE / 2 - 1,
+                    self.radius
+                ),
+            ));
+        }
+        Ok((f.shape[0], f.shape[2], f.shape[3]))
+    }
+
+    /// The kernel's loop for one clip, in plain Rust.
+    fn snap(
+        &self,
+        first: &[f32],
+        last: &[f32],
+        (h, w): (usize, usize),
+        [u, v]: [f32; 2],
+    ) -> [f32; 2] {
+        let changed = |x: usize, y: usize| {
+            let d: f32 = (0..3)
+                .map(|c| (first[(c * h + y) * w + x] - last[(c * h + y) * w + x]).abs())
+                .fold(0.0, |s, e| s + e);
+            d > self.threshold
+        };
+        let (pi, pj) = (u.floor() as i64, v.floor() as i64);
+        let inside = pi >= 0 && pj >= 0 && pi < w as i64 && pj < h as i64;
+        if inside && changed(pi as usize, pj as usize) {
+            return [u, v];
+        }
+        let (ox, oy) = (
+            (u - self.radius).floor() as i64,
+            (v - self.radius).floor() as i64,
+        );
+        let side = self.side();
+        let (mut best, mut best_d) = ([u, v], self.radius * self.radius);
+        for k in 0..side * side {
+            let (i, j) = (ox + (k % side) as i64, oy + (k / side) as i64);
+            if i < 0 || j < 0 || i >= w as i64 || j >= h as i64 {
+                continue;
+            }
+            let (cx, cy) = (i as f32 + 0.5, j as f32 + 0.5);
+            let d = (cx - u) * (cx - u) + (cy - v) * (cy - v);
+            if d < best_d && changed(i as usize, j as usize) {
+                best_d = d;
+                best = [cx, cy];
+            }
+        }
+        best
+    }
+}
+
+impl Op for PickSnap {
+    fn name(&self) -> &'static str {
+        "pick_snap"
+    }
+
+    fn infer(&self, inputs: &[TensorDesc]) -> Result<Vec<TensorDesc>> {
+        expect_inputs(self.name(), inputs, 3)?;
+        common_dtype(self.name(), inputs)?;
+        let (b, _, _) = self.dims(inputs)?;
+        Ok(vec![TensorDesc::new([b, 2], DType::F32)])
+    }
+
+    fn plan(&self, gpu: &Gpu, inputs: &[TensorDesc], _: &[TensorDesc]) -> Result<KernelPlan> {
+        let (b, h, w) = self.dims(inputs)?;
+        let params = Params {
+            clips: b as u32,
+            h: h as u32,
+            w: w as u32,
+            side: self.side() as u32,
+            radius: self.radius,
+            threshold: self.threshold,
+            ..Zeroable::zeroed()
+        };
+        Ok(KernelPlan::single(
+            SNAP.dispatch(inputs[0].dtype, &params)
+                .constant("WG", WG as f64)
+                .workgroups(grid(gpu, b.div_ceil(WG as usize) as u64))
+                .bind(Bind::input(0))
+                .bind(Bind::input(1))
+                .bind(Bind::input(2))
+                .bind(Bind::output(0)),
+        ))
+    }
+
+    fn cpu(&self, inputs: &[&HostTensor]) -> Result<Vec<HostTensor>> {
+        let descs: Vec<TensorDesc> = inputs.iter().map(|x| x.desc(DType::F32)).collect();
+        let (b, h, w) = self.dims(&descs)?;
+        let image = 3 * h * w;
+        let out = (0..b)
+            .flat_map(|k| {
+                let frame = k * image..(k + 1) * image;
+                let pick = [inputs[2].data[2 * k], inputs[2].data[2 * k + 1]];
+                self.snap(
+                    &inputs[0].data[frame.clone()],
+                    &inputs[1].data[frame],
+                    (h, w),
+                    pick,
+                )
+            })
+            .collect();
+        Ok(vec![HostTensor::new([b, 2], out)?])
+    }
+
+    fn cost(&self, inputs: &[TensorDesc], outputs: &[TensorDesc]) -> Cost {
+        let cells = (self.side() * self.side()) as f64;
+        Cost {
+            flops: outputs[0].numel() as f64 * cells * 8.0,
+            ..Cost::memory(inputs, outputs)
+        }
+    }
+}
