@@ -724,8 +724,9 @@ fn pick_snap_matches_cpu() {
     }
 }
 
-// An object that left a 4x3 block at (10..14, 20..23): a pick on it stays, one 3 px to its left
-// moves to the nearest pixel of the block, one beyond the radius or over an unchanged frame stays.
+// An object that left a 4x3 block at (10..14, 20..23): a pick on its interior stays, one 3 px to
+// its left or on its edge moves to the nearest interior pixel, one beyond the radius or over an
+// unchanged frame stays, and a one-pixel-wide stroke (no interior) takes its nearest pixel.
 #[test]
 fn pick_snap_moves_a_missed_pick_onto_the_object() {
     let (h, w) = (32, 32);
@@ -746,9 +747,19 @@ fn pick_snap_moves_a_missed_pick_onto_the_object() {
             .clone()
     };
     assert_eq!(snap(&first, [11.3, 21.7]), vec![11.3, 21.7]);
-    assert_eq!(snap(&first, [7.2, 21.6]), vec![10.5, 21.5]);
+    assert_eq!(snap(&first, [7.2, 21.6]), vec![11.5, 21.5]);
+    assert_eq!(snap(&first, [10.2, 20.1]), vec![11.5, 21.5]);
     assert_eq!(snap(&first, [25.0, 5.0]), vec![25.0, 5.0]);
     assert_eq!(snap(&last, [7.2, 21.6]), vec![7.2, 21.6]);
+    let stroke = HostTensor::from_fn([1, 3, h, w], |i| {
+        let (y, x) = ((i / w) % h, i % w);
+        if x == 5 && (3..20).contains(&y) {
+            0.8
+        } else {
+            -0.5
+        }
+    });
+    assert_eq!(snap(&stroke, [8.1, 9.7]), vec![5.5, 9.5]);
     let bad = TensorDesc::new([1, 3], DType::F32);
     let img = TensorDesc::new([1, 3, h, w], DType::F32);
     let err = op.infer(&[img.clone(), img, bad]).unwrap_err().to_string();

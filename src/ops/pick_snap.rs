@@ -43,10 +43,12 @@ const SNAP: Kernel<Params> = Kernel::new(
 pub const KERNELS: &[KernelContract] = &[SNAP.contract()];
 
 /// Inputs: `first` and `last` images [B, 3, H, W] and `picks` [B, 2] (x, y in pixels, pixel (i,
-/// j) centred at (i + 0.5, j + 0.5)). Output f32 [B, 2]: the pick, or, when the pixel under it
-/// did not change (sum over RGB of |first - last| at most `threshold`, in the images' units),
-/// the centre of the nearest changed pixel whose centre is within `radius` (the first in
-/// row-major order at equal distance); the pick as given when none is.
+/// j) centred at (i + 0.5, j + 0.5)). A pixel is *changed* where the sum over RGB of |first -
+/// last| exceeds `threshold` (the images' units), *interior* where it and its four neighbours
+/// are changed. Output f32 [B, 2]: the pick when its pixel is interior, else the centre of the
+/// nearest interior pixel whose centre is within `radius`, else of the nearest changed one,
+/// else the pick as given (the first in row-major order at equal distance). A suction cup on
+/// an object's edge pixel grasps nothing.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PickSnap {
     pub radius: f32,
@@ -115,15 +117,24 @@ impl PickSnap {
         (h, w): (usize, usize),
         [u, v]: [f32; 2],
     ) -> [f32; 2] {
-        let changed = |x: usize, y: usize| {
+        let changed = |x: i64, y: i64| {
+            if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+                return false;
+            }
+            let at = |c: usize| (c * h + y as usize) * w + x as usize;
             let d: f32 = (0..3)
-                .map(|c| (first[(c * h + y) * w + x] - last[(c * h + y) * w + x]).abs())
+                .map(|c| (first[at(c)] - last[at(c)]).abs())
                 .fold(0.0, |s, e| s + e);
             d > self.threshold
         };
-        let (pi, pj) = (u.floor() as i64, v.floor() as i64);
-        let inside = pi >= 0 && pj >= 0 && pi < w as i64 && pj < h as i64;
-        if inside && changed(pi as usize, pj as usize) {
+        let interior = |x: i64, y: i64| {
+            changed(x, y)
+                && changed(x - 1, y)
+                && changed(x + 1, y)
+                && changed(x, y - 1)
+                && changed(x, y + 1)
+        };
+        if interior(u.floor() as i64, v.floor() as i64) {
             return [u, v];
         }
         let (ox, oy) = (
@@ -131,20 +142,20 @@ impl PickSnap {
             (v - self.radius).floor() as i64,
         );
         let side = self.side();
-        let (mut best, mut best_d) = ([u, v], self.radius * self.radius);
+        let r2 = self.radius * self.radius;
+        let (mut inner, mut edge) = ((r2, None), (r2, None));
         for k in 0..side * side {
             let (i, j) = (ox + (k % side) as i64, oy + (k / side) as i64);
-            if i < 0 || j < 0 || i >= w as i64 || j >= h as i64 {
-                continue;
-            }
             let (cx, cy) = (i as f32 + 0.5, j as f32 + 0.5);
             let d = (cx - u) * (cx - u) + (cy - v) * (cy - v);
-            if d < best_d && changed(i as usize, j as usize) {
-                best_d = d;
-                best = [cx, cy];
+            if d < edge.0 && changed(i, j) {
+                edge = (d, Some([cx, cy]));
+            }
+            if d < inner.0 && interior(i, j) {
+                inner = (d, Some([cx, cy]));
             }
         }
-        best
+        inner.1.or(edge.1).unwrap_or([u, v])
     }
 }
 
