@@ -1,9 +1,10 @@
 //! ardup-gpu: ARDuP (Active Region Video Diffusion for Universal Policies) on portable WGSL compute.
 //!
 //! Layers, bottom up: [`dtype`] (storage dtypes), [`gpu`] (device, buffers, pipelines,
-//! profiling), [`tensor`] (GPU and host tensors), [`ops`] (one op family per file: shape rule,
-//! kernel launch, CPU reference), [`graph`] (static graph builder, liveness memory plan, recorded
-//! executor), and the application layers on top ([`sim`] the tabletop suite).
+//! profiling), [`tensor`] (GPU and host tensors), [`weights`] (the safetensors file format),
+//! [`ops`] (one op family per file: shape rule, kernel launch, CPU reference), [`graph`] (static
+//! graph builder, liveness memory plan, recorded executor), and the application layers on top
+//! ([`sim`] the tabletop suite).
 
 pub mod bench;
 pub mod diffusion;
@@ -21,5 +22,6 @@ pub mod pipeline;
 pub mod shard;
 pub mod sim;
 pub mod tensor;
+pub mod weights;
 
 pub use error::{Error, Result};

@@ -231,7 +231,7 @@ fn unsupported_dtype_names_file_key_and_dtype() {
     let mut spec = WeightSpec::new();
     spec.add(key.clone(), w.shape(&key).expect("shape").to_vec());
     spec.ignore_prefix("");
-    let e = err_text(w.check(&spec));
+    let e = err_text(spec.check(&w));
     assert!(
         e.contains("unsupported dtype") && e.contains(&key) && e.contains("F64"),
         "{e}"
@@ -250,7 +250,7 @@ fn spec_of(w: &WeightFile) -> WeightSpec {
 #[test]
 fn key_check_lists_missing_unexpected_and_mismatched_at_once() {
     let w = WeightFile::open(fixtures().join("idm/weights.safetensors")).expect("idm");
-    w.check(&spec_of(&w)).expect("a file matches its own spec");
+    spec_of(&w).check(&w).expect("a file matches its own spec");
 
     let mut spec = WeightSpec::new();
     for k in w.keys().filter(|k| *k != "norm_out.bias") {
@@ -263,7 +263,7 @@ fn key_check_lists_missing_unexpected_and_mismatched_at_once() {
     }
     spec.add("stages.9.extra.weight", [3, 4]);
     spec.add("stages.9.other.bias", [5]);
-    let e = err_text(w.check(&spec));
+    let e = err_text(spec.check(&w));
     for needle in [
         "idm/weights.safetensors",
         "latent_idm",
@@ -277,7 +277,7 @@ fn key_check_lists_missing_unexpected_and_mismatched_at_once() {
     }
 
     spec.ignore_prefix("norm_out.");
-    let e = err_text(w.check(&spec));
+    let e = err_text(spec.check(&w));
     assert!(
         !e.contains("norm_out.bias") && e.contains("head.weight"),
         "{e}"
@@ -506,15 +506,15 @@ fn compvis_vae_file_loads_as_diffusers_after_remap() {
     std::fs::write(&path, serialize(&refs, &[])).expect("write");
 
     let raw = WeightFile::open(&path).expect("open");
-    let e = err_text(raw.check(&spec_of(&diffusers)));
+    let e = err_text(spec_of(&diffusers).check(&raw));
     assert!(
         e.contains(&format!("{} missing", diffusers.len())),
         "unmapped names must fail: {e}"
     );
 
     let mapped = raw.remap(&vae_key_map(levels)).expect("remap");
-    mapped
-        .check(&spec_of(&diffusers))
+    spec_of(&diffusers)
+        .check(&mapped)
         .unwrap_or_else(|e| panic!("{e}"));
     for k in diffusers.keys() {
         assert_eq!(
@@ -679,7 +679,7 @@ fn committed_minilm_f16_weights_open_and_match_their_config() {
         spec.linear(&format!("{p}.output.dense"), d, ff, true);
         spec.norm(&format!("{p}.output.LayerNorm"), d);
     }
-    w.check(&spec).unwrap_or_else(|e| panic!("{e}"));
+    spec.check(&w).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(
         w.stored_dtype("embeddings.LayerNorm.weight"),
         Some(Dtype::F16)

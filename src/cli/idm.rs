@@ -18,9 +18,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use ardup_gpu::models::idm::{action_inputs, ActionDecoding, IdmInput, LatentIdm, ToolPose};
 use ardup_gpu::models::vae::{Vae, VaeOptions};
-use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::pipeline::batch::round_to_image_levels;
 use ardup_gpu::tensor::{DType, HostTensor};
+use ardup_gpu::weights::WeightFile;
 
 use super::gpu_args::GpuArgs;
 

@@ -4,7 +4,7 @@
 //! for MiniLM, `text.pooled` [B, D] (mean over real tokens, L2-normalised: the
 //! sentence-transformers embedding). The texts are right-padded to the longest one; states of
 //! padded tokens are not meaningful. The file is the precomputed-embedding format the models
-//! read (`models::weights::TextEmbeddings`), so embeddings from other encoders (T5-XXL) can be
+//! read (`weights::TextEmbeddings`), so embeddings from other encoders (T5-XXL) can be
 //! written in it and used in place of this command's output.
 //!
 //! - Empty text: tokenised to `[CLS] [SEP]` and encoded like any other text (a valid, nonzero
@@ -22,9 +22,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use ardup_gpu::models::text::TextEncoder;
-use ardup_gpu::models::weights::WeightFile;
 use ardup_gpu::models::TextTokenizer;
 use ardup_gpu::tensor::DType;
+use ardup_gpu::weights::WeightFile;
 
 use super::gpu_args::GpuArgs;
 

@@ -13,9 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use ardup_gpu::models::taesd::Taesd;
 use ardup_gpu::models::vae::{Vae, VaeOptions, LATENT, LOGVAR, MEAN};
-use ardup_gpu::models::weights::write_safetensors;
-use ardup_gpu::models::WeightFile;
 use ardup_gpu::tensor::{DType, HostTensor};
+use ardup_gpu::weights::{write_safetensors, WeightFile};
 
 use super::gpu_args::GpuArgs;
 

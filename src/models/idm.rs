@@ -26,7 +26,7 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::{WeightFile, WeightSpec};
+use crate::models::weights::WeightSpec;
 use crate::nn::{Conv2d, ConvCfg, Ctx, Fused, GroupNorm, Linear, Loader, Source};
 use crate::ops::elementwise::{Binary, BinaryKind};
 use crate::ops::keypoints::SpatialSoftArgmax;
@@ -34,6 +34,7 @@ use crate::ops::tensor::Concat;
 use crate::sim::phases::PHASES;
 use crate::sim::primitive::PickPlace;
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use crate::weights::WeightFile;
 
 pub const ARCH: &str = "latent_idm";
 

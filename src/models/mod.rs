@@ -1,5 +1,5 @@
-//! Model components: weight files ([`weights`]), tokenisation ([`tokenizer`]), and the networks
-//! built from them.
+//! Model components: what they expect of weight files ([`weights`], over the file format of
+//! [`crate::weights`]), tokenisation ([`tokenizer`]), and the networks built from them.
 //!
 //! Every network reads one safetensors file per component (`vae.safetensors`,
 //! `text_encoder.safetensors`, ...) with PyTorch state_dict keys and layouts; its architecture

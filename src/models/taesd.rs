@@ -9,13 +9,13 @@
 use serde_json::Value;
 
 use super::vae::{check_spec, nchw, read_spec, IMAGE, LATENT};
-use super::weights::{Mapped, Tensors, WeightFile};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
 use crate::nn::{Act, ChunkedConv2d, Chunking, Ctx, Loader, Source, UploadCache, WeightMode};
 use crate::ops::elementwise::UnaryKind;
 use crate::tensor::{DType, HostTensor};
+use crate::weights::{Mapped, Tensors, WeightFile};
 
 /// Chunk counts must divide this; TAESD has no group norm, so any split on 4-channel
 /// boundaries is exact, and 16 is enough for 64 channels at 2048x2048 in f32.

@@ -16,7 +16,7 @@
 
 use serde_json::Value;
 
-use super::weights::{vae_canonical, Mapped, Tensors, WeightFile};
+use super::weights::{vae_canonical, vae_key_map};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
@@ -27,6 +27,7 @@ use crate::nn::{
 use crate::ops::conv::Padding;
 use crate::ops::elementwise::{BinaryKind, UnaryKind};
 use crate::tensor::{DType, HostTensor};
+use crate::weights::{Mapped, Tensors, WeightFile};
 
 /// Graph input/output names.
 pub const IMAGE: &str = "image";
@@ -362,7 +363,7 @@ impl Vae {
             None => VaeConfig::sd_vae_ft_mse(),
         };
         let levels = cfg.block_out_channels.len();
-        let wf = wf.remap(&super::weights::vae_key_map(levels))?;
+        let wf = wf.remap(&vae_key_map(levels))?;
         let weights = read_spec(&wf, &cfg.spec(), "vae")?;
         Vae::new(cfg, weights, opts)
     }

@@ -11,8 +11,8 @@ use std::collections::BTreeSet;
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::models::weights::{convertible, Tensors, WeightFile};
 use crate::tensor::{DType, HostTensor, Tensor};
+use crate::weights::{convertible, Tensors, WeightFile};
 
 /// Where the tensors come from.
 #[derive(Clone, Copy)]

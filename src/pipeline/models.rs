@@ -15,10 +15,10 @@ use crate::models::idm::{
 use crate::models::text::TextEncoder;
 use crate::models::unet::{UNet, UNetConfig};
 use crate::models::vae::{Vae, VaeConfig, VaeOptions};
-use crate::models::weights::{WeightFile, FORMAT_VERSION};
 use crate::models::TextTokenizer;
 use crate::ops::sampler::Objective;
 use crate::tensor::{DType, HostTensor};
+use crate::weights::{WeightFile, FORMAT_VERSION};
 
 pub const VAE_FILE: &str = "vae.safetensors";
 pub const ACTIVE_REGION_FILE: &str = "active_region.safetensors";

@@ -17,11 +17,11 @@ use super::{check_batch, is_padded, TextOutput, MASK_LOGIT};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::WeightFile;
 use crate::nn::{Ctx, Embedding, LayerNorm, Loader, MatmulLinear, RmsNorm, SelfAttention, Source};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
 use crate::ops::tensor::{MeanTokens, Slice};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use crate::weights::WeightFile;
 
 pub const ARCH: &str = "bert";
 /// Name of the load-time sum of position and token-type-0 embeddings.

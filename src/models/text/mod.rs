@@ -23,8 +23,8 @@ pub mod t5;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::models::tokenizer::TokenBatch;
-use crate::models::weights::{TextEmbeddings, WeightFile};
 use crate::tensor::{DType, HostTensor};
+use crate::weights::{TextEmbeddings, WeightFile};
 
 pub use minilm::{BertConfig, MiniLm};
 pub use t5::{T5Config, T5Encoder};

@@ -23,11 +23,11 @@ use super::{check_batch, is_padded, key_bias};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::WeightFile;
 use crate::nn::{Ctx, Embedding, Loader, MatmulLinear, RmsNorm, SelfAttention, Source};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
 use crate::ops::tensor::Permute;
 use crate::tensor::{DType, HostTensor, TensorDesc};
+use crate::weights::WeightFile;
 
 pub const ARCH: &str = "t5_encoder";
 const REL_BIAS: &str = "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight";

@@ -21,11 +21,11 @@ pub use config::UNetConfig;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Graph, ValueId};
-use crate::models::weights::WeightFile;
 use crate::nn::{Ctx, GroupNorm, Linear, Loader, Source, VideoConv};
 use crate::ops::elementwise::{Binary, BinaryKind, UnaryKind};
 use crate::ops::tensor::{Permute, TimestepEmbedding};
 use crate::tensor::{DType, HostTensor, Tensor, TensorDesc};
+use crate::weights::WeightFile;
 use layers::{load_norm, norm, AttnBlock, Fwd, Layer, ResBlock, TemporalAttnBlock};
 
 /// Text token states prepared once per graph for every attention block's encoder_kv.
