@@ -21,8 +21,8 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
 use crate::nn::{
-    slice_rows, Act, ChunkedConv2d, ChunkedGroupNorm, Chunking, Ctx, Loader, Source,
-    SpatialAttention, UploadCache, WeightMode,
+    slice_rows, Act, ChunkedConv2d, Chunking, Ctx, GroupNorm, Loader, Source, SpatialAttention,
+    UploadCache, WeightMode,
 };
 use crate::ops::conv::Padding;
 use crate::ops::elementwise::{BinaryKind, UnaryKind};
@@ -492,27 +492,24 @@ pub(crate) fn nchw(what: &str, s: &[usize]) -> Result<[usize; 4]> {
     }
 }
 
+/// The VAE's group norm `prefix` over `c` channels.
+fn norm(l: &Loader, prefix: &str, cfg: &VaeConfig, c: usize) -> Result<GroupNorm> {
+    GroupNorm::load(l, prefix, cfg.norm_num_groups, c, cfg.norm_eps)
+}
+
 /// diffusers `ResnetBlock2D` without a time embedding: norm1 -> SiLU -> conv1 -> norm2 -> SiLU
 /// -> conv2, + shortcut (a 1x1 `conv_shortcut` when the widths differ).
 struct ResnetBlock2D {
-    norm1: ChunkedGroupNorm,
+    norm1: GroupNorm,
     conv1: ChunkedConv2d,
-    norm2: ChunkedGroupNorm,
+    norm2: GroupNorm,
     conv2: ChunkedConv2d,
     conv_shortcut: Option<ChunkedConv2d>,
 }
 
 impl ResnetBlock2D {
     fn load(l: &Loader, p: &str, cfg: &VaeConfig, cin: usize, cout: usize) -> Result<Self> {
-        let gn = |name: &str, c: usize| {
-            ChunkedGroupNorm::load(
-                l,
-                &format!("{p}.{name}"),
-                cfg.norm_num_groups,
-                c,
-                cfg.norm_eps,
-            )
-        };
+        let gn = |name: &str, c: usize| norm(l, &format!("{p}.{name}"), cfg, c);
         let conv = |name: &str, cin: usize, k: usize| {
             ChunkedConv2d::load(l, &format!("{p}.{name}"), cin, cout, k, true)
         };
@@ -528,9 +525,9 @@ impl ResnetBlock2D {
     }
 
     fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
-        let h = self.norm1.forward(ctx, x, true)?;
+        let h = self.norm1.forward_chunks(ctx, x, true)?;
         let h = self.conv1.forward(ctx, &h)?;
-        let h = self.norm2.forward(ctx, &h, true)?;
+        let h = self.norm2.forward_chunks(ctx, &h, true)?;
         let skip = match &self.conv_shortcut {
             Some(c) => c.forward(ctx, x)?,
             None => x.clone(),
@@ -542,7 +539,7 @@ impl ResnetBlock2D {
 /// diffusers `Attention` with its own `group_norm` and the residual added (the mid block's).
 struct AttentionBlock {
     prefix: String,
-    group_norm: ChunkedGroupNorm,
+    group_norm: GroupNorm,
     attn: SpatialAttention,
 }
 
@@ -550,19 +547,13 @@ impl AttentionBlock {
     fn load(l: &Loader, p: &str, cfg: &VaeConfig, c: usize, max_head_dim: usize) -> Result<Self> {
         Ok(AttentionBlock {
             prefix: p.to_string(),
-            group_norm: ChunkedGroupNorm::load(
-                l,
-                &format!("{p}.group_norm"),
-                cfg.norm_num_groups,
-                c,
-                cfg.norm_eps,
-            )?,
+            group_norm: norm(l, &format!("{p}.group_norm"), cfg, c)?,
             attn: SpatialAttention::load(l, p, c, max_head_dim)?,
         })
     }
 
     fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
-        let norm = self.group_norm.forward(ctx, x, false)?;
+        let norm = self.group_norm.forward_chunks(ctx, x, false)?;
         self.attn.forward(ctx, &self.prefix, x, &norm)
     }
 }
@@ -626,7 +617,7 @@ struct Encoder {
     conv_in: ChunkedConv2d,
     down_blocks: Vec<DownEncoderBlock2D>,
     mid_block: UNetMidBlock2D,
-    conv_norm_out: ChunkedGroupNorm,
+    conv_norm_out: GroupNorm,
     conv_out: ChunkedConv2d,
     quant_conv: ChunkedConv2d,
 }
@@ -668,13 +659,7 @@ impl Encoder {
             conv_in,
             down_blocks,
             mid_block: UNetMidBlock2D::load(l, "encoder.mid_block", cfg, max_head_dim)?,
-            conv_norm_out: ChunkedGroupNorm::load(
-                l,
-                "encoder.conv_norm_out",
-                cfg.norm_num_groups,
-                top,
-                cfg.norm_eps,
-            )?,
+            conv_norm_out: norm(l, "encoder.conv_norm_out", cfg, top)?,
             conv_out: ChunkedConv2d::load(l, "encoder.conv_out", top, 2 * lat, 3, true)?,
             quant_conv: ChunkedConv2d::load(l, "quant_conv", 2 * lat, 2 * lat, 1, true)?,
         })
@@ -694,7 +679,7 @@ impl Encoder {
             ctx.tap_act(&block.prefix, &x)?;
         }
         let x = self.mid_block.forward(ctx, &x)?;
-        let x = self.conv_norm_out.forward(ctx, &x, true)?;
+        let x = self.conv_norm_out.forward_chunks(ctx, &x, true)?;
         let moments = self.conv_out.forward(ctx, &x)?;
         self.quant(ctx, &moments)
     }
@@ -772,7 +757,7 @@ struct Decoder {
     conv_in: ChunkedConv2d,
     mid_block: UNetMidBlock2D,
     up_blocks: Vec<UpDecoderBlock2D>,
-    conv_norm_out: ChunkedGroupNorm,
+    conv_norm_out: GroupNorm,
     conv_out: ChunkedConv2d,
 }
 
@@ -812,13 +797,7 @@ impl Decoder {
             conv_in: ChunkedConv2d::load(l, "decoder.conv_in", lat, top, 3, true)?,
             mid_block: UNetMidBlock2D::load(l, "decoder.mid_block", cfg, max_head_dim)?,
             up_blocks,
-            conv_norm_out: ChunkedGroupNorm::load(
-                l,
-                "decoder.conv_norm_out",
-                cfg.norm_num_groups,
-                boc[0],
-                cfg.norm_eps,
-            )?,
+            conv_norm_out: norm(l, "decoder.conv_norm_out", cfg, boc[0])?,
             conv_out: ChunkedConv2d::load(
                 l,
                 "decoder.conv_out",
@@ -853,7 +832,7 @@ impl Decoder {
             }
             ctx.tap_act(&block.prefix, &x)?;
         }
-        let x = self.conv_norm_out.forward(ctx, &x, true)?;
+        let x = self.conv_norm_out.forward_chunks(ctx, &x, true)?;
         let img = self.conv_out.forward(ctx, &x)?;
         ctx.output_act(IMAGE, &img)
     }

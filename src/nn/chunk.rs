@@ -10,9 +10,10 @@
 //! upsampling and activations are per channel. Row tiling would need halos and would break the
 //! group norm statistics.
 //!
-//! The chunked layers ([`ChunkedConv2d`], [`ChunkedGroupNorm`], [`SpatialAttention`] and
-//! [`Ctx::upsample2x`]) keep their weights on the host (read and checked through a host
-//! [`Loader`]), since the slices they upload depend on the chunking of each graph.
+//! The chunked layers ([`ChunkedConv2d`], [`SpatialAttention`] and [`Ctx::upsample2x`], and
+//! the chunked forward of [`GroupNorm`], [`GroupNorm::forward_chunks`]) keep their weights on
+//! the host (read and checked through a host [`Loader`]), since the slices they upload depend on
+//! the chunking of each graph.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -28,7 +29,7 @@ use crate::ops::norm::GroupNorm as GroupNormOp;
 use crate::ops::tensor::{Concat, Permute, Slice, Upsample2x};
 use crate::tensor::{HostTensor, Tensor, TensorDesc};
 
-use super::{Ctx, Loader};
+use super::{Ctx, GroupNorm, Loader};
 
 /// Uploaded weight slices, reused by every graph built from one model.
 pub(crate) type UploadCache = Mutex<HashMap<String, Tensor>>;
@@ -553,28 +554,9 @@ impl ChunkedConv2d {
     }
 }
 
-/// `nn.GroupNorm` (+ SiLU) over chunked activations, per chunk on whole groups.
-pub(crate) struct ChunkedGroupNorm {
-    pub name: String,
-    gamma: HostTensor,
-    beta: HostTensor,
-    groups: usize,
-    eps: f32,
-}
-
-impl ChunkedGroupNorm {
-    /// `prefix.weight` and `prefix.bias`, both [c].
-    pub fn load(l: &Loader, prefix: &str, groups: usize, c: usize, eps: f32) -> Result<Self> {
-        Ok(ChunkedGroupNorm {
-            name: prefix.to_string(),
-            gamma: l.tensor(&format!("{prefix}.weight"), &[c])?,
-            beta: l.tensor(&format!("{prefix}.bias"), &[c])?,
-            groups,
-            eps,
-        })
-    }
-
-    pub fn forward(&self, ctx: &mut Ctx, x: &Act, silu: bool) -> Result<Act> {
+/// The chunked forward of [`GroupNorm`]: per chunk on whole groups, with host gain and bias.
+impl GroupNorm {
+    pub fn forward_chunks(&self, ctx: &mut Ctx, x: &Act, silu: bool) -> Result<Act> {
         let (name, prefix) = (self.name.as_str(), self.name.as_str());
         let (groups, c) = (self.groups, x.channels());
         if groups == 0 || !c.is_multiple_of(groups) {
@@ -584,7 +566,8 @@ impl ChunkedGroupNorm {
             ));
         }
         let gsize = c / groups;
-        for (what, t) in [("weight", &self.gamma), ("bias", &self.beta)] {
+        let (gamma, beta) = (self.gamma.host(name)?, self.beta.host(name)?);
+        for (what, t) in [("weight", gamma), ("bias", beta)] {
             if t.shape != [c] {
                 return Err(Error::shape(
                     name,
@@ -600,10 +583,10 @@ impl ChunkedGroupNorm {
                 )));
             }
             let gv = ctx.weight_value(&format!("{prefix}.weight[{c0}..{c1}]"), || {
-                slice_rows(&self.gamma, c0, c1)
+                slice_rows(gamma, c0, c1)
             })?;
             let bv = ctx.weight_value(&format!("{prefix}.bias[{c0}..{c1}]"), || {
-                slice_rows(&self.beta, c0, c1)
+                slice_rows(beta, c0, c1)
             })?;
             let op = GroupNormOp::new((c1 - c0) / gsize, self.eps).with_silu(silu);
             let node = chunk_name(name, j, x.parts.len());

@@ -14,6 +14,44 @@ use crate::gpu::Gpu;
 use crate::tensor::{DType, HostTensor, Tensor};
 use crate::weights::{convertible, Tensors, WeightFile};
 
+/// A layer's tensor as its [`Loader`] left it: a device loader uploads at load, a host loader
+/// keeps the tensor as read, for layers whose forward slices it to the channel chunks of each
+/// graph and uploads the slices through the context's [`super::Chunking`].
+#[derive(Clone)]
+pub(crate) enum Param {
+    /// Uploaded in the storage dtype, in the layout the layer's kernels read.
+    Device(Tensor),
+    /// As read (f32, PyTorch layout).
+    Host(HostTensor),
+}
+
+impl Param {
+    /// The uploaded tensor; an error naming `what` for one kept on the host.
+    pub fn device(&self, what: &str) -> Result<&Tensor> {
+        match self {
+            Param::Device(t) => Ok(t),
+            Param::Host(_) => Err(Error::Graph(format!(
+                "`{what}`: weights kept on the host (a host loader's) feed chunked forwards only"
+            ))),
+        }
+    }
+
+    /// The host tensor; an error naming `what` for one uploaded at load.
+    pub fn host(&self, what: &str) -> Result<&HostTensor> {
+        match self {
+            Param::Host(t) => Ok(t),
+            Param::Device(_) => Err(Self::uploaded(what)),
+        }
+    }
+
+    fn uploaded(what: &str) -> Error {
+        Error::Graph(format!(
+            "`{what}`: a chunked forward slices host weights, and these were uploaded at load \
+             (read them with a host loader)"
+        ))
+    }
+}
+
 /// Where the tensors come from.
 #[derive(Clone, Copy)]
 pub(crate) enum Source<'a> {
@@ -71,8 +109,9 @@ impl<'a> Loader<'a> {
         }
     }
 
-    /// A loader that reads and checks host tensors only (models that upload later, sliced to
-    /// the activation chunking of each graph).
+    /// A loader that reads and checks host tensors only: layers loaded through it keep their
+    /// weights on the host ([`Param::Host`]) and upload them later, sliced to the activation
+    /// chunking of each graph.
     pub fn host(source: Source<'a>) -> Self {
         Loader {
             gpu: None,
@@ -203,6 +242,25 @@ impl<'a> Loader<'a> {
             Source::File(f) => f.upload_host(gpu, key, host, self.dtype),
             _ => Tensor::upload(gpu, host, self.dtype),
         }
+    }
+
+    /// `host`, read under `key`, as a layer keeps it ([`Param`]): a device loader uploads it,
+    /// re-laid out by `layout` when given (the layout the layer's kernels read); a host loader
+    /// keeps it as read.
+    pub fn keep(
+        &self,
+        key: &str,
+        host: HostTensor,
+        layout: Option<fn(&HostTensor) -> Result<HostTensor>>,
+    ) -> Result<Param> {
+        if self.gpu.is_none() {
+            return Ok(Param::Host(host));
+        }
+        let t = match layout {
+            Some(f) => self.upload(key, &f(&host)?)?,
+            None => self.upload(key, &host)?,
+        };
+        Ok(Param::Device(t))
     }
 
     /// `tensor(key, shape)` uploaded as it is.

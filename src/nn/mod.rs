@@ -11,7 +11,8 @@
 //!   [`MatmulLinear`], [`LayerNorm`], [`RmsNorm`], [`Embedding`], [`SelfAttention`].
 //! - Chunked layers, for a [`Ctx`] with a [`Chunking`] policy: activations as channel chunks
 //!   ([`Act`]) so none outgrows one binding, weights sliced and uploaded to match
-//!   ([`ChunkedConv2d`], [`ChunkedGroupNorm`], [`SpatialAttention`], [`Ctx::upsample2x`]).
+//!   ([`ChunkedConv2d`], [`GroupNorm::forward_chunks`] of host weights ([`Param`]),
+//!   [`SpatialAttention`], [`Ctx::upsample2x`]).
 
 mod chunk;
 mod conv;
@@ -21,11 +22,10 @@ mod norm;
 mod transformer;
 
 pub(crate) use chunk::{
-    slice_rows, Act, ChunkedConv2d, ChunkedGroupNorm, Chunking, SpatialAttention, UploadCache,
-    WeightMode,
+    slice_rows, Act, ChunkedConv2d, Chunking, SpatialAttention, UploadCache, WeightMode,
 };
 pub(crate) use conv::{Conv2d, ConvCfg, Fused, Linear, VideoConv};
 pub(crate) use ctx::Ctx;
-pub(crate) use loader::{Loader, Source};
+pub(crate) use loader::{Loader, Param, Source};
 pub(crate) use norm::GroupNorm;
 pub(crate) use transformer::{Embedding, LayerNorm, MatmulLinear, RmsNorm, SelfAttention};

@@ -3,25 +3,33 @@
 use crate::error::Result;
 use crate::graph::ValueId;
 use crate::ops::norm::{GroupNorm as GroupNormOp, GroupNormMode};
-use crate::tensor::Tensor;
 
-use super::{Ctx, Loader};
+use super::{Ctx, Loader, Param};
 
+/// `nn.GroupNorm`; its gain and bias are what its [`Loader`] made of them ([`Param`]): uploaded
+/// at load for [`GroupNorm::forward`] on single tensors, or kept on the host for the chunked
+/// forward ([`GroupNorm::forward_chunks`], `super::chunk`), which normalises each channel chunk
+/// of whole groups with its slice of them.
 pub(crate) struct GroupNorm {
     pub name: String,
-    gamma: Tensor,
-    beta: Tensor,
-    groups: usize,
-    eps: f32,
+    pub(super) gamma: Param,
+    pub(super) beta: Param,
+    pub(super) groups: usize,
+    pub(super) eps: f32,
 }
 
 impl GroupNorm {
     /// `prefix.weight` and `prefix.bias`, both [c].
     pub fn load(l: &Loader, prefix: &str, groups: usize, c: usize, eps: f32) -> Result<Self> {
+        let param = |what: &str| {
+            let key = format!("{prefix}.{what}");
+            let t = l.tensor(&key, &[c])?;
+            l.keep(&key, t, None)
+        };
         Ok(GroupNorm {
             name: prefix.to_string(),
-            gamma: l.param(&format!("{prefix}.weight"), &[c])?,
-            beta: l.param(&format!("{prefix}.bias"), &[c])?,
+            gamma: param("weight")?,
+            beta: param("bias")?,
             groups,
             eps,
         })
@@ -42,8 +50,9 @@ impl GroupNorm {
         let op = GroupNormOp::new(self.groups, self.eps)
             .with_silu(silu)
             .with_mode(mode);
-        let g = ctx.constant(&format!("{}.weight", self.name), &self.gamma);
-        let b = ctx.constant(&format!("{}.bias", self.name), &self.beta);
-        ctx.g.op(&self.name, op, &[x, g, b])
+        let (name, gamma, beta) = (&self.name, &self.gamma, &self.beta);
+        let g = ctx.constant(&format!("{name}.weight"), gamma.device(name)?);
+        let b = ctx.constant(&format!("{name}.bias"), beta.device(name)?);
+        ctx.g.op(name, op, &[x, g, b])
     }
 }
