@@ -12,7 +12,7 @@ use super::vae::{check_spec, nchw, read_spec, IMAGE, LATENT};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
-use crate::nn::{Act, ChunkedConv2d, Chunking, Ctx, Loader, Source, UploadCache, WeightMode};
+use crate::nn::{Act, Chunking, Conv2d, ConvCfg, Ctx, Loader, Source, UploadCache, WeightMode};
 use crate::ops::elementwise::UnaryKind;
 use crate::tensor::{DType, HostTensor};
 use crate::weights::{Mapped, Tensors, WeightFile};
@@ -126,13 +126,13 @@ enum Layer {
 /// TAESD's `Block`: conv -> ReLU -> conv -> ReLU -> conv, + x, then ReLU.
 struct Block {
     prefix: String,
-    conv: [ChunkedConv2d; 3],
+    conv: [Conv2d; 3],
 }
 
 impl Block {
     fn load(l: &Loader, p: &str, c: usize) -> Result<Self> {
         let conv = |j: usize, act: UnaryKind| {
-            ChunkedConv2d::load(l, &format!("{p}.conv.{j}"), c, c, 3, true)
+            Conv2d::load(l, &format!("{p}.conv.{j}"), c, c, 3, ConvCfg::packed(1))
                 .map(|cv| cv.with_act(act))
         };
         Ok(Block {
@@ -146,9 +146,9 @@ impl Block {
     }
 
     fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
-        let h = self.conv[0].forward(ctx, x)?;
-        let h = self.conv[1].forward(ctx, &h)?;
-        let h = self.conv[2].forward_residual(ctx, &h, Some(x))?;
+        let h = self.conv[0].forward_chunks(ctx, x)?;
+        let h = self.conv[1].forward_chunks(ctx, &h)?;
+        let h = self.conv[2].forward_chunks_residual(ctx, &h, Some(x))?;
         ctx.unary_act(&format!("{}.fuse", self.prefix), &h, UnaryKind::Relu)
     }
 }
@@ -157,7 +157,7 @@ impl Block {
 enum Module {
     /// tanh(x/3)*3.
     Clamp,
-    Conv(ChunkedConv2d),
+    Conv(Box<Conv2d>),
     /// Fused into the conv before it.
     Relu,
     Block(Box<Block>),
@@ -177,18 +177,20 @@ impl TaesdDecoder {
             .into_iter()
             .map(|(i, layer)| {
                 let p = format!("decoder.layers.{i}");
-                let conv = |cin, cout, bias| ChunkedConv2d::load(l, &p, cin, cout, 3, bias);
+                let conv = |cin, cout, conv_cfg, act| -> Result<Module> {
+                    let conv = Conv2d::load(l, &p, cin, cout, 3, conv_cfg)?.with_act(act);
+                    Ok(Module::Conv(Box::new(conv)))
+                };
+                let (packed, id) = (ConvCfg::packed(1), UnaryKind::Identity);
                 let m = match layer {
                     Layer::Clamp => Module::Clamp,
                     // Layer 2's ReLU is fused here; the tap of layer 1 alone is not needed.
-                    Layer::ConvIn => {
-                        Module::Conv(conv(cfg.latent_channels, c, true)?.with_act(UnaryKind::Relu))
-                    }
+                    Layer::ConvIn => conv(cfg.latent_channels, c, packed, UnaryKind::Relu)?,
                     Layer::Relu => Module::Relu,
                     Layer::Block => Module::Block(Box::new(Block::load(l, &p, c)?)),
                     Layer::Upsample => Module::Upsample,
-                    Layer::ConvNoBias => Module::Conv(conv(c, c, false)?),
-                    Layer::ConvOut => Module::Conv(conv(c, cfg.out_channels, true)?),
+                    Layer::ConvNoBias => conv(c, c, packed.without_bias(), id)?,
+                    Layer::ConvOut => conv(c, cfg.out_channels, packed, id)?,
                 };
                 Ok((p, m))
             })
@@ -220,7 +222,7 @@ impl TaesdDecoder {
                         },
                     )?
                 }
-                Module::Conv(conv) => conv.forward(ctx, &x)?,
+                Module::Conv(conv) => conv.forward_chunks(ctx, &x)?,
                 Module::Relu => x,
                 Module::Block(b) => b.forward(ctx, &x)?,
                 Module::Upsample => ctx.upsample2x(p, &x)?,

@@ -10,9 +10,10 @@
 //!   `image`, not clamped.
 //!
 //! Keys are diffusers names; CompVis and pre-0.14 diffusers files are mapped onto them at load
-//! (see [`canonical_key`]). The graph is built from `nn`'s chunked layers, one struct per
-//! diffusers module, which hold activations too large for one storage binding as channel chunks
-//! ([`crate::nn::Chunking`]), so a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
+//! (see [`canonical_key`]). The graph is built from `nn`'s layers, one struct per diffusers
+//! module, loaded through a host loader and run by their chunked forwards, which hold
+//! activations too large for one storage binding as channel chunks ([`crate::nn::Chunking`]), so
+//! a 512x512 sd-vae-ft-mse encode and decode fit a 128 MiB limit.
 
 use serde_json::Value;
 
@@ -21,7 +22,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::graph::{Executable, Graph};
 use crate::nn::{
-    slice_rows, Act, ChunkedConv2d, Chunking, Ctx, GroupNorm, Loader, Source, SpatialAttention,
+    slice_rows, Act, Chunking, Conv2d, ConvCfg, Ctx, GroupNorm, Loader, Source, SpatialAttention,
     UploadCache, WeightMode,
 };
 use crate::ops::conv::Padding;
@@ -492,6 +493,11 @@ pub(crate) fn nchw(what: &str, s: &[usize]) -> Result<[usize; 4]> {
     }
 }
 
+/// A 3x3 or 1x1 conv with bias, stride 1 (the VAE's every conv but the downsamplers' stride).
+fn conv(l: &Loader, prefix: &str, cin: usize, cout: usize, k: usize) -> Result<Conv2d> {
+    Conv2d::load(l, prefix, cin, cout, k, ConvCfg::packed(1))
+}
+
 /// The VAE's group norm `prefix` over `c` channels.
 fn norm(l: &Loader, prefix: &str, cfg: &VaeConfig, c: usize) -> Result<GroupNorm> {
     GroupNorm::load(l, prefix, cfg.norm_num_groups, c, cfg.norm_eps)
@@ -501,17 +507,17 @@ fn norm(l: &Loader, prefix: &str, cfg: &VaeConfig, c: usize) -> Result<GroupNorm
 /// -> conv2, + shortcut (a 1x1 `conv_shortcut` when the widths differ).
 struct ResnetBlock2D {
     norm1: GroupNorm,
-    conv1: ChunkedConv2d,
+    conv1: Conv2d,
     norm2: GroupNorm,
-    conv2: ChunkedConv2d,
-    conv_shortcut: Option<ChunkedConv2d>,
+    conv2: Conv2d,
+    conv_shortcut: Option<Conv2d>,
 }
 
 impl ResnetBlock2D {
     fn load(l: &Loader, p: &str, cfg: &VaeConfig, cin: usize, cout: usize) -> Result<Self> {
         let gn = |name: &str, c: usize| norm(l, &format!("{p}.{name}"), cfg, c);
         let conv = |name: &str, cin: usize, k: usize| {
-            ChunkedConv2d::load(l, &format!("{p}.{name}"), cin, cout, k, true)
+            Conv2d::load(l, &format!("{p}.{name}"), cin, cout, k, ConvCfg::packed(1))
         };
         Ok(ResnetBlock2D {
             norm1: gn("norm1", cin)?,
@@ -526,13 +532,13 @@ impl ResnetBlock2D {
 
     fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
         let h = self.norm1.forward_chunks(ctx, x, true)?;
-        let h = self.conv1.forward(ctx, &h)?;
+        let h = self.conv1.forward_chunks(ctx, &h)?;
         let h = self.norm2.forward_chunks(ctx, &h, true)?;
         let skip = match &self.conv_shortcut {
-            Some(c) => c.forward(ctx, x)?,
+            Some(c) => c.forward_chunks(ctx, x)?,
             None => x.clone(),
         };
-        self.conv2.forward_residual(ctx, &h, Some(&skip))
+        self.conv2.forward_chunks_residual(ctx, &h, Some(&skip))
     }
 }
 
@@ -599,14 +605,14 @@ impl UNetMidBlock2D {
 struct DownEncoderBlock2D {
     prefix: String,
     resnets: Vec<ResnetBlock2D>,
-    downsampler: Option<ChunkedConv2d>,
+    downsampler: Option<Conv2d>,
 }
 
 /// diffusers `UpDecoderBlock2D`: resnets, then nearest x2 and a conv except at the last level.
 struct UpDecoderBlock2D {
     prefix: String,
     resnets: Vec<ResnetBlock2D>,
-    upsampler: Option<ChunkedConv2d>,
+    upsampler: Option<Conv2d>,
 }
 
 /// `AutoencoderKL.encoder` plus `quant_conv`.
@@ -614,12 +620,12 @@ struct Encoder {
     in_channels: usize,
     latent_channels: usize,
     scaling_factor: f32,
-    conv_in: ChunkedConv2d,
+    conv_in: Conv2d,
     down_blocks: Vec<DownEncoderBlock2D>,
     mid_block: UNetMidBlock2D,
     conv_norm_out: GroupNorm,
-    conv_out: ChunkedConv2d,
-    quant_conv: ChunkedConv2d,
+    conv_out: Conv2d,
+    quant_conv: Conv2d,
 }
 
 impl Encoder {
@@ -627,7 +633,7 @@ impl Encoder {
         let boc = &cfg.block_out_channels;
         let top = *boc.last().expect("validated");
         let lat = cfg.latent_channels;
-        let conv_in = ChunkedConv2d::load(l, "encoder.conv_in", cfg.in_channels, boc[0], 3, true)?;
+        let conv_in = conv(l, "encoder.conv_in", cfg.in_channels, boc[0], 3)?;
         let mut down_blocks = Vec::with_capacity(boc.len());
         let mut prev = boc[0];
         for (i, &c) in boc.iter().enumerate() {
@@ -640,9 +646,8 @@ impl Encoder {
                 .collect::<Result<_>>()?;
             let downsampler = (i + 1 < boc.len())
                 .then(|| {
-                    let conv =
-                        ChunkedConv2d::load(l, &format!("{p}.downsamplers.0.conv"), c, c, 3, true);
-                    conv.map(|d| d.strided(2, Padding::DownAsym))
+                    let down = conv(l, &format!("{p}.downsamplers.0.conv"), c, c, 3);
+                    down.map(|d| d.strided(2, Padding::DownAsym))
                 })
                 .transpose()?;
             down_blocks.push(DownEncoderBlock2D {
@@ -660,27 +665,27 @@ impl Encoder {
             down_blocks,
             mid_block: UNetMidBlock2D::load(l, "encoder.mid_block", cfg, max_head_dim)?,
             conv_norm_out: norm(l, "encoder.conv_norm_out", cfg, top)?,
-            conv_out: ChunkedConv2d::load(l, "encoder.conv_out", top, 2 * lat, 3, true)?,
-            quant_conv: ChunkedConv2d::load(l, "quant_conv", 2 * lat, 2 * lat, 1, true)?,
+            conv_out: conv(l, "encoder.conv_out", top, 2 * lat, 3)?,
+            quant_conv: conv(l, "quant_conv", 2 * lat, 2 * lat, 1)?,
         })
     }
 
     fn forward(&self, ctx: &mut Ctx, n: usize, h: usize, w: usize) -> Result<()> {
         let x = ctx.input_act(IMAGE, n, self.in_channels, h, w)?;
-        let mut x = self.conv_in.forward(ctx, &x)?;
+        let mut x = self.conv_in.forward_chunks(ctx, &x)?;
         ctx.tap_act("encoder.conv_in", &x)?;
         for block in &self.down_blocks {
             for r in &block.resnets {
                 x = r.forward(ctx, &x)?;
             }
             if let Some(d) = &block.downsampler {
-                x = d.forward(ctx, &x)?;
+                x = d.forward_chunks(ctx, &x)?;
             }
             ctx.tap_act(&block.prefix, &x)?;
         }
         let x = self.mid_block.forward(ctx, &x)?;
         let x = self.conv_norm_out.forward_chunks(ctx, &x, true)?;
-        let moments = self.conv_out.forward(ctx, &x)?;
+        let moments = self.conv_out.forward_chunks(ctx, &x)?;
         self.quant(ctx, &moments)
     }
 
@@ -690,57 +695,47 @@ impl Encoder {
         let lat = self.latent_channels;
         let q = &self.quant_conv;
         if ctx.taps.is_some() {
-            let full = q.forward(ctx, moments)?;
+            let full = q.forward_chunks(ctx, moments)?;
             ctx.tap_act("quant_conv", &full)?;
         }
-        let half = |r0: usize, scale: f32, key: &str| -> Result<ChunkedConv2d> {
-            let mut w = slice_rows(&q.w, r0, r0 + lat)?;
-            let mut bias = slice_rows(q.b.as_ref().expect("bias"), r0, r0 + lat)?;
+        let (qw, qb) = q.host_weights()?;
+        let qb = qb.ok_or_else(|| Error::Invalid("`quant_conv` needs a bias".into()))?;
+        // Rows r0.. times `scale`, `shift` then subtracted from the bias.
+        let half = |r0: usize, scale: f32, shift: f32, key: &str| -> Result<Conv2d> {
+            let mut w = slice_rows(qw, r0, r0 + lat)?;
+            let mut bias = slice_rows(qb, r0, r0 + lat)?;
             w.data
                 .iter_mut()
                 .chain(bias.data.iter_mut())
                 .for_each(|v| *v *= scale);
-            Ok(ChunkedConv2d::from_host(key, w, Some(bias)))
+            if shift != 0.0 {
+                bias.data.iter_mut().for_each(|b| *b -= shift);
+            }
+            Ok(Conv2d::derived(key, w, Some(bias)))
         };
         let sf = self.scaling_factor;
-        let mean = half(0, 1.0, "quant_conv.mean")?
+        let mean = half(0, 1.0, 0.0, "quant_conv.mean")?
             .named(MEAN)
-            .forward(ctx, moments)?;
-        let latent = half(0, sf, "quant_conv.latent")?
+            .forward_chunks(ctx, moments)?;
+        let latent = half(0, sf, 0.0, "quant_conv.latent")?
             .named(LATENT)
-            .forward(ctx, moments)?;
+            .forward_chunks(ctx, moments)?;
         // clamp(v, -30, 20) = v - relu(v - 20) + relu(-30 - v): both corrections are exactly 0
         // unless the clamp bites, so f16 storage loses nothing (a shifted form would round
         // v + 30 to 11 bits). The shifts ride on the 1x1 convs' biases, the ReLUs on their
         // epilogues.
-        let v = half(lat, 1.0, "quant_conv.logvar")?
+        let v = half(lat, 1.0, 0.0, "quant_conv.logvar")?
             .named("logvar.raw")
-            .forward(ctx, moments)?;
-        let mut above = half(lat, 1.0, "quant_conv.logvar_above")?;
-        above
-            .b
-            .as_mut()
-            .expect("bias")
-            .data
-            .iter_mut()
-            .for_each(|b| *b -= 20.0);
-        let mut below = half(lat, -1.0, "quant_conv.logvar_below")?;
-        below
-            .b
-            .as_mut()
-            .expect("bias")
-            .data
-            .iter_mut()
-            .for_each(|b| *b -= 30.0);
+            .forward_chunks(ctx, moments)?;
         let relu = UnaryKind::Relu;
-        let above = above
+        let above = half(lat, 1.0, 20.0, "quant_conv.logvar_above")?
             .named("logvar.above")
             .with_act(relu)
-            .forward(ctx, moments)?;
-        let below = below
+            .forward_chunks(ctx, moments)?;
+        let below = half(lat, -1.0, 30.0, "quant_conv.logvar_below")?
             .named("logvar.below")
             .with_act(relu)
-            .forward(ctx, moments)?;
+            .forward_chunks(ctx, moments)?;
         let t = ctx.binary_act("logvar.hi", &v, &above, BinaryKind::Sub)?;
         let logvar = ctx.binary_act(LOGVAR, &t, &below, BinaryKind::Add)?;
         ctx.output_act(LATENT, &latent)?;
@@ -753,12 +748,12 @@ impl Encoder {
 struct Decoder {
     latent_channels: usize,
     factor: usize,
-    post_quant_conv: ChunkedConv2d,
-    conv_in: ChunkedConv2d,
+    post_quant_conv: Conv2d,
+    conv_in: Conv2d,
     mid_block: UNetMidBlock2D,
     up_blocks: Vec<UpDecoderBlock2D>,
     conv_norm_out: GroupNorm,
-    conv_out: ChunkedConv2d,
+    conv_out: Conv2d,
 }
 
 impl Decoder {
@@ -766,10 +761,11 @@ impl Decoder {
         let boc = &cfg.block_out_channels;
         let top = *boc.last().expect("validated");
         let lat = cfg.latent_channels;
-        let mut post_quant_conv = ChunkedConv2d::load(l, "post_quant_conv", lat, lat, 1, true)?;
+        let mut post_quant_conv = conv(l, "post_quant_conv", lat, lat, 1)?;
         // decode(z) = post_quant_conv(z / scaling_factor): the division folds into the weights.
         let inv = 1.0 / cfg.scaling_factor;
-        post_quant_conv.w.data.iter_mut().for_each(|v| *v *= inv);
+        let w = post_quant_conv.w.host_mut("post_quant_conv")?;
+        w.data.iter_mut().for_each(|v| *v *= inv);
         let mut up_blocks = Vec::with_capacity(boc.len());
         let mut prev = top;
         for (i, &c) in boc.iter().rev().enumerate() {
@@ -781,7 +777,7 @@ impl Decoder {
                 })
                 .collect::<Result<_>>()?;
             let upsampler = (i + 1 < boc.len())
-                .then(|| ChunkedConv2d::load(l, &format!("{p}.upsamplers.0.conv"), c, c, 3, true))
+                .then(|| conv(l, &format!("{p}.upsamplers.0.conv"), c, c, 3))
                 .transpose()?;
             up_blocks.push(UpDecoderBlock2D {
                 prefix: p,
@@ -794,18 +790,11 @@ impl Decoder {
             latent_channels: lat,
             factor: cfg.factor(),
             post_quant_conv,
-            conv_in: ChunkedConv2d::load(l, "decoder.conv_in", lat, top, 3, true)?,
+            conv_in: conv(l, "decoder.conv_in", lat, top, 3)?,
             mid_block: UNetMidBlock2D::load(l, "decoder.mid_block", cfg, max_head_dim)?,
             up_blocks,
             conv_norm_out: norm(l, "decoder.conv_norm_out", cfg, boc[0])?,
-            conv_out: ChunkedConv2d::load(
-                l,
-                "decoder.conv_out",
-                boc[0],
-                cfg.out_channels,
-                3,
-                true,
-            )?,
+            conv_out: conv(l, "decoder.conv_out", boc[0], cfg.out_channels, 3)?,
         })
     }
 
@@ -817,9 +806,9 @@ impl Decoder {
             )));
         }
         let z = ctx.input_act(LATENT, n, self.latent_channels, h / f, w / f)?;
-        let x = self.post_quant_conv.forward(ctx, &z)?;
+        let x = self.post_quant_conv.forward_chunks(ctx, &z)?;
         ctx.tap_act("post_quant_conv", &x)?;
-        let x = self.conv_in.forward(ctx, &x)?;
+        let x = self.conv_in.forward_chunks(ctx, &x)?;
         ctx.tap_act("decoder.conv_in", &x)?;
         let mut x = self.mid_block.forward(ctx, &x)?;
         for block in &self.up_blocks {
@@ -828,12 +817,12 @@ impl Decoder {
             }
             if let Some(conv) = &block.upsampler {
                 let up = ctx.upsample2x(&format!("{}.upsample", block.prefix), &x)?;
-                x = conv.forward(ctx, &up)?;
+                x = conv.forward_chunks(ctx, &up)?;
             }
             ctx.tap_act(&block.prefix, &x)?;
         }
         let x = self.conv_norm_out.forward_chunks(ctx, &x, true)?;
-        let img = self.conv_out.forward(ctx, &x)?;
+        let img = self.conv_out.forward_chunks(ctx, &x)?;
         ctx.output_act(IMAGE, &img)
     }
 }

@@ -10,10 +10,11 @@
 //! upsampling and activations are per channel. Row tiling would need halos and would break the
 //! group norm statistics.
 //!
-//! The chunked layers ([`ChunkedConv2d`], [`SpatialAttention`] and [`Ctx::upsample2x`], and
-//! the chunked forward of [`GroupNorm`], [`GroupNorm::forward_chunks`]) keep their weights on
-//! the host (read and checked through a host [`Loader`]), since the slices they upload depend on
-//! the chunking of each graph.
+//! The layers are the ones single-tensor graphs use: [`Conv2d`] and [`GroupNorm`] have a chunked
+//! forward here ([`Conv2d::forward_chunks`], [`GroupNorm::forward_chunks`]) beside their
+//! forward on one tensor, and [`SpatialAttention`] and [`Ctx::upsample2x`] are chunked only.
+//! Read through a host [`Loader`], layers keep their weights on the host ([`super::Param`]),
+//! since the slices these forwards upload depend on the chunking of each graph.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -29,7 +30,7 @@ use crate::ops::norm::GroupNorm as GroupNormOp;
 use crate::ops::tensor::{Concat, Permute, Slice, Upsample2x};
 use crate::tensor::{HostTensor, Tensor, TensorDesc};
 
-use super::{Ctx, GroupNorm, Loader};
+use super::{Conv2d, ConvCfg, Ctx, GroupNorm, Loader};
 
 /// Uploaded weight slices, reused by every graph built from one model.
 pub(crate) type UploadCache = Mutex<HashMap<String, Tensor>>;
@@ -361,114 +362,35 @@ fn chunk_name(name: &str, j: usize, chunks: usize) -> String {
     }
 }
 
-/// `nn.Conv2d` over chunked activations, with host weights PyTorch [Cout, Cin, k, k] and an
-/// optional bias [Cout]; `name` is the node name, `key` names the uploaded slices.
-#[derive(Clone)]
-pub(crate) struct ChunkedConv2d {
-    pub name: String,
-    pub key: String,
-    pub w: HostTensor,
-    pub b: Option<HostTensor>,
-    pub stride: usize,
-    pub padding: Padding,
-    /// Fused after the conv (and before a residual).
-    pub act: UnaryKind,
-}
-
-impl ChunkedConv2d {
-    /// `prefix.weight` [cout, cin, k, k] and (if `bias`) `prefix.bias` [cout]; stride 1,
-    /// padding k / 2, no activation.
-    pub fn load(
-        l: &Loader,
-        prefix: &str,
-        cin: usize,
-        cout: usize,
-        k: usize,
-        bias: bool,
-    ) -> Result<Self> {
-        let w = l.tensor(&format!("{prefix}.weight"), &[cout, cin, k, k])?;
-        let b = if bias {
-            Some(l.tensor(&format!("{prefix}.bias"), &[cout])?)
-        } else {
-            None
-        };
-        Ok(Self::from_host(prefix, w, b))
-    }
-
-    /// nn.Linear `prefix` [cout, cin] (with bias) as a 1x1 conv.
-    pub fn load_linear(l: &Loader, prefix: &str, cin: usize, cout: usize) -> Result<Self> {
-        let w = l.tensor(&format!("{prefix}.weight"), &[cout, cin])?;
-        let b = l.tensor(&format!("{prefix}.bias"), &[cout])?;
-        Ok(Self::from_host(
-            prefix,
-            w.reshape([cout, cin, 1, 1])?,
-            Some(b),
-        ))
-    }
-
-    /// From host weights, named and keyed `prefix`; stride 1, padding k / 2, no activation.
-    pub fn from_host(prefix: &str, w: HostTensor, b: Option<HostTensor>) -> Self {
-        let k = w.shape[2];
-        ChunkedConv2d {
-            name: prefix.to_string(),
-            key: prefix.to_string(),
-            w,
-            b,
-            stride: 1,
-            padding: Padding::Pad(k / 2),
-            act: UnaryKind::Identity,
-        }
-    }
-
-    pub fn named(mut self, name: impl Into<String>) -> Self {
-        self.name = name.into();
-        self
-    }
-
-    pub fn keyed(mut self, key: impl Into<String>) -> Self {
-        self.key = key.into();
-        self
-    }
-
-    pub fn strided(mut self, stride: usize, padding: Padding) -> Self {
-        self.stride = stride;
-        self.padding = padding;
-        self
-    }
-
-    pub fn with_act(mut self, act: UnaryKind) -> Self {
-        self.act = act;
-        self
-    }
-
-    pub fn cout(&self) -> usize {
-        self.w.shape[0]
-    }
-
-    fn k(&self) -> usize {
-        self.w.shape[2]
-    }
-
-    pub fn forward(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
-        self.forward_residual(ctx, x, None)
+/// The chunked forward of [`Conv2d`], for a [`Ctx`] with a [`Chunking`] policy and weights
+/// kept on the host (a host [`Loader`]'s), which it slices to the chunks and packs.
+impl Conv2d {
+    pub fn forward_chunks(&self, ctx: &mut Ctx, x: &Act) -> Result<Act> {
+        self.forward_chunks_residual(ctx, x, None)
     }
 
     /// Conv over a chunked activation: every output chunk sums its input chunks two at a time
     /// (virtual concat), chaining partial sums through the residual epilogue; `residual` (chunked
     /// like the output) is added by the first conv of each chain.
-    pub fn forward_residual(&self, ctx: &mut Ctx, x: &Act, residual: Option<&Act>) -> Result<Act> {
+    pub fn forward_chunks_residual(
+        &self,
+        ctx: &mut Ctx,
+        x: &Act,
+        residual: Option<&Act>,
+    ) -> Result<Act> {
         let name = self.name.as_str();
+        let (w, b) = self.host_weights()?;
         let cin = x.channels();
-        if self.w.shape.len() != 4 || self.w.shape[1] != cin {
+        if w.shape.len() != 4 || w.shape[1] != cin {
             return Err(Error::shape(
                 name,
                 format!(
                     "weight `{}.weight` expected [Cout, {cin}, k, k], found {:?}",
-                    self.key, self.w.shape
+                    self.key, w.shape
                 ),
             ));
         }
-        let (k, cout) = (self.k(), self.cout());
+        let (k, cout) = (self.k, self.cout);
         let (pt, pb) = match self.padding {
             Padding::Pad(p) => (p, p),
             Padding::DownAsym => (0, 1),
@@ -507,14 +429,14 @@ impl ChunkedConv2d {
                 let first = pi == 0;
                 let wkey = format!("{}.w[{o0}..{o1}][{i0}..{i1}]", self.key);
                 let wv = ctx.weight_value(&wkey, || {
-                    pack_conv_weight(&slice_conv_weight(&self.w, o0, o1, i0, i1))
+                    pack_conv_weight(&slice_conv_weight(w, o0, o1, i0, i1))
                 })?;
                 let mut op = Conv2dOp::new(self.stride, self.padding);
                 op.weight = WeightLayout::Packed { cout: oc };
                 if single_op {
                     op.act = self.act;
                 }
-                let bias = match (first, &self.b) {
+                let bias = match (first, b) {
                     (true, Some(b)) => {
                         let bkey = format!("{}.b[{o0}..{o1}]", self.key);
                         Some(ctx.weight_value(&bkey, || slice_rows(b, o0, o1))?)
@@ -600,10 +522,10 @@ impl GroupNorm {
 /// `to_out.0` Linear [C, C], as the SD-VAE mid block has it) on chunked activations.
 pub(crate) struct SpatialAttention {
     prefix: String,
-    to_q: ChunkedConv2d,
-    to_k: ChunkedConv2d,
-    to_v: ChunkedConv2d,
-    to_out: ChunkedConv2d,
+    to_q: Conv2d,
+    to_k: Conv2d,
+    to_v: Conv2d,
+    to_out: Conv2d,
     c: usize,
     /// The widest attention run as one head (at most [`MAX_HEAD_DIM`]).
     max_head_dim: usize,
@@ -611,7 +533,10 @@ pub(crate) struct SpatialAttention {
 
 impl SpatialAttention {
     pub fn load(l: &Loader, prefix: &str, c: usize, max_head_dim: usize) -> Result<Self> {
-        let lin = |part: &str| ChunkedConv2d::load_linear(l, &format!("{prefix}.{part}"), c, c);
+        let lin = |part: &str| {
+            let p = format!("{prefix}.{part}");
+            Conv2d::load_linear(l, &p, c, c, ConvCfg::packed(1), None)
+        };
         Ok(SpatialAttention {
             prefix: prefix.to_string(),
             to_q: lin("to_q")?,
@@ -638,11 +563,12 @@ impl SpatialAttention {
             // on lavapipe (about 11 s of a 25 s cold plan).
             let a = if t.is_multiple_of(4) && c.is_multiple_of(4) && norm.parts.len() == 1 {
                 let xn = ctx.g.reshape(norm.single(name)?, [x.n, c, t])?;
+                let (qw, qb) = qkv_w.host_weights()?;
                 let w = ctx.weight_value(&format!("{}.w_rows", qkv_w.key), || {
-                    qkv_w.w.clone().reshape([3 * c, c])
+                    qw.clone().reshape([3 * c, c])
                 })?;
                 let b = ctx.weight_value(&format!("{}.b", qkv_w.key), || {
-                    qkv_w.b.clone().ok_or_else(|| {
+                    qb.cloned().ok_or_else(|| {
                         Error::Invalid(format!(
                             "`{}`: attention projections need biases",
                             qkv_w.key
@@ -657,7 +583,9 @@ impl SpatialAttention {
                 ctx.g
                     .op(name, Attention::adm_tokens(1, QkvOrder::New), &[qkv])?
             } else {
-                let qkv = qkv_w.named(format!("{name}.qkv")).forward(ctx, norm)?;
+                let qkv = qkv_w
+                    .named(format!("{name}.qkv"))
+                    .forward_chunks(ctx, norm)?;
                 let qkv = qkv.single(name)?;
                 let flat = ctx.g.reshape(qkv, [x.n, 3 * c, t])?;
                 ctx.g.op(name, Attention::adm(1, QkvOrder::New), &[flat])?
@@ -679,7 +607,7 @@ impl SpatialAttention {
         self.to_out
             .clone()
             .named(format!("{name}.out"))
-            .forward_residual(ctx, &a, Some(x))
+            .forward_chunks_residual(ctx, &a, Some(x))
     }
 
     /// Attention of one image whose channel count exceeds the attention op's head dim: the
@@ -692,25 +620,24 @@ impl SpatialAttention {
         let prefix = &self.prefix;
         let c = norm.channels();
         let t = norm.h * norm.w;
-        let lin = |lw: &ChunkedConv2d, part: &str, scale: f32, node: String| {
-            let mut w = lw
-                .clone()
-                .named(node)
-                .keyed(format!("{prefix}.{part}*{scale}"));
-            w.w.data.iter_mut().for_each(|v| *v *= scale);
-            if let Some(b) = w.b.as_mut() {
-                b.data.iter_mut().for_each(|v| *v *= scale);
-            }
-            w
+        let lin = |lw: &Conv2d, part: &str, scale: f32, node: String| -> Result<Conv2d> {
+            let (w, b) = lw.host_weights()?;
+            let scaled = |t: &HostTensor| {
+                let mut t = t.clone();
+                t.data.iter_mut().for_each(|v| *v *= scale);
+                t
+            };
+            let key = format!("{prefix}.{part}*{scale}");
+            Ok(Conv2d::derived(&key, scaled(w), b.map(scaled)).named(node))
         };
         let q = lin(
             &self.to_q,
             "to_q",
             1.0 / (c as f32).sqrt(),
             format!("{name}.q"),
-        )
-        .forward(ctx, norm)?;
-        let k = lin(&self.to_k, "to_k", 1.0, format!("{name}.k")).forward(ctx, norm)?;
+        )?
+        .forward_chunks(ctx, norm)?;
+        let k = lin(&self.to_k, "to_k", 1.0, format!("{name}.k"))?.forward_chunks(ctx, norm)?;
         let (q, k) = (q.single(name)?, k.single(name)?);
         let q = ctx.g.reshape(q, [1, c, t])?;
         let qt = ctx.g.op(
@@ -732,16 +659,17 @@ impl SpatialAttention {
             .rev()
             .find(|d| c.is_multiple_of(*d))
             .expect("1 divides c");
-        let v = &self.to_v;
+        let (vw, vb) = self.to_v.host_weights()?;
+        let vb = vb.ok_or_else(|| Error::Invalid(format!("`{prefix}.to_v` needs a bias")))?;
         let mut parts = Vec::with_capacity(c / d);
         for j in 0..c / d {
             let mut w = HostTensor::zeros([3 * d, c, 1, 1]);
-            w.data[2 * d * c..].copy_from_slice(&v.w.data[j * d * c..(j + 1) * d * c]);
+            w.data[2 * d * c..].copy_from_slice(&vw.data[j * d * c..(j + 1) * d * c]);
             let mut b = HostTensor::zeros([3 * d]);
-            b.data[2 * d..].copy_from_slice(&v.b.as_ref().expect("bias").data[j * d..(j + 1) * d]);
-            let cw = ChunkedConv2d::from_host(&format!("{prefix}.to_v[{j}]"), w, Some(b))
+            b.data[2 * d..].copy_from_slice(&vb.data[j * d..(j + 1) * d]);
+            let cw = Conv2d::derived(&format!("{prefix}.to_v[{j}]"), w, Some(b))
                 .named(format!("{name}.v{j}"));
-            let qkv = cw.forward(ctx, norm)?;
+            let qkv = cw.forward_chunks(ctx, norm)?;
             let qkv = ctx.g.reshape(qkv.single(name)?, [1, 3 * d, t])?;
             let op = Attention::adm(1, QkvOrder::New).scale(0.0).with_bias();
             let a = ctx.g.op(&format!("{name}.attn{j}"), op, &[qkv, bias])?;
@@ -757,7 +685,7 @@ impl SpatialAttention {
 
     /// to_q, to_k, to_v stacked as one 1x1 conv [3C, C, 1, 1] keyed `prefix.qkv`: q rows, then
     /// k, then v, which is `QkvOrder::New` with one head.
-    fn qkv_weight(&self, c: usize) -> Result<ChunkedConv2d> {
+    fn qkv_weight(&self, c: usize) -> Result<Conv2d> {
         let prefix = &self.prefix;
         if c != self.c {
             return Err(Error::shape(
@@ -768,10 +696,13 @@ impl SpatialAttention {
         let mut w = Vec::with_capacity(3 * c * c);
         let mut b = Vec::with_capacity(3 * c);
         for lw in [&self.to_q, &self.to_k, &self.to_v] {
-            w.extend_from_slice(&lw.w.data);
-            b.extend_from_slice(&lw.b.as_ref().expect("linear bias").data);
+            let (lw, lb) = lw.host_weights()?;
+            let lb =
+                lb.ok_or_else(|| Error::Invalid(format!("`{prefix}`: linear needs a bias")))?;
+            w.extend_from_slice(&lw.data);
+            b.extend_from_slice(&lb.data);
         }
-        Ok(ChunkedConv2d::from_host(
+        Ok(Conv2d::derived(
             &format!("{prefix}.qkv"),
             HostTensor::new([3 * c, c, 1, 1], w)?,
             Some(HostTensor::new([3 * c], b)?),

@@ -11,14 +11,18 @@ use crate::ops::conv::{
 use crate::ops::elementwise::UnaryKind;
 use crate::tensor::{HostTensor, Tensor};
 
-use super::{Ctx, Loader};
+use super::{Ctx, Loader, Param};
 
-/// How a conv is laid out and strided; the padding is `k / 2` ("same" for odd k).
+/// How a conv is laid out and strided; the padding is `k / 2` ("same" for odd k) unless
+/// [`Conv2d::strided`] says otherwise.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct ConvCfg {
     pub stride: usize,
-    /// Weights packed for vec4 output-channel loads ([`pack_conv_weight`]), else PyTorch's.
+    /// Weights uploaded packed for vec4 output-channel loads ([`pack_conv_weight`]), else as
+    /// PyTorch stores them; a chunked forward packs its slices either way.
     pub packed: bool,
+    /// Reads `prefix.bias` (else the conv has none).
+    pub bias: bool,
 }
 
 impl ConvCfg {
@@ -26,6 +30,7 @@ impl ConvCfg {
         ConvCfg {
             stride,
             packed: true,
+            bias: true,
         }
     }
 
@@ -33,6 +38,14 @@ impl ConvCfg {
         ConvCfg {
             stride,
             packed: false,
+            bias: true,
+        }
+    }
+
+    pub fn without_bias(self) -> Self {
+        ConvCfg {
+            bias: false,
+            ..self
         }
     }
 }
@@ -44,26 +57,40 @@ pub(crate) struct Fused {
     pub x2: Option<ValueId>,
     /// Added after the conv (shaped like the output).
     pub residual: Option<ValueId>,
-    /// Applied last (none: identity).
+    /// Applied last (none: the layer's own, identity unless [`Conv2d::with_act`]).
     pub act: Option<UnaryKind>,
     /// [B, Cout] replacing the layer's bias, one row per clip of the frames view.
     pub bias: Option<ValueId>,
 }
 
-/// Conv2d with bias on NCHW values; `name` is the node name (the state_dict prefix unless
-/// [`Conv2d::named`] says otherwise).
+/// `nn.Conv2d` (optional bias) on NCHW values; `name` is the node name (the state_dict prefix
+/// unless [`Conv2d::named`] says otherwise).
+///
+/// Its weights are what its [`Loader`] made of them ([`Param`]): uploaded at load by a device
+/// loader, for [`Conv2d::forward`] on single tensors; kept on the host by a host loader, for
+/// the chunked forward ([`Conv2d::forward_chunks`], `super::chunk`), which slices, packs and
+/// uploads them to match each graph's channel chunks under the context's [`super::Chunking`].
+#[derive(Clone)]
 pub(crate) struct Conv2d {
     pub name: String,
-    pub w: Tensor,
-    pub b: Tensor,
+    /// Names the weight slices a chunked forward uploads (the state_dict prefix, or what
+    /// [`Conv2d::derived`] was given).
+    pub key: String,
+    /// [Cout, Cin, k, k] on the host; uploaded packed or as stored (`packed`).
+    pub w: Param,
+    /// [Cout].
+    pub b: Option<Param>,
     pub cout: usize,
-    k: usize,
-    stride: usize,
+    pub(super) k: usize,
+    pub(super) stride: usize,
+    pub(super) padding: Padding,
     packed: bool,
+    /// Fused after the conv (and before a residual).
+    pub(super) act: UnaryKind,
 }
 
 impl Conv2d {
-    /// `prefix.weight` [cout, cin, k, k] and `prefix.bias` [cout].
+    /// `prefix.weight` [cout, cin, k, k] and (if `cfg.bias`) `prefix.bias` [cout].
     pub fn load(
         l: &Loader,
         prefix: &str,
@@ -73,34 +100,83 @@ impl Conv2d {
         cfg: ConvCfg,
     ) -> Result<Self> {
         let w = l.tensor(&format!("{prefix}.weight"), &[cout, cin, k, k])?;
-        let b = l.tensor(&format!("{prefix}.bias"), &[cout])?;
-        Self::from_host(l, prefix, w, b, cfg)
+        let b = if cfg.bias {
+            Some(l.tensor(&format!("{prefix}.bias"), &[cout])?)
+        } else {
+            None
+        };
+        Self::from_tensors(l, prefix, w, b, cfg)
     }
 
-    /// From host weights [O, I, k, k] and bias [O] read under `prefix`.
-    pub fn from_host(
+    /// nn.Linear `prefix` [cout, cin] (with bias) as a 1x1 conv laid out by `cfg`, `extra`
+    /// [cout] added to the bias when given.
+    pub fn load_linear(
+        l: &Loader,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+        cfg: ConvCfg,
+        extra: Option<&HostTensor>,
+    ) -> Result<Self> {
+        let w = l.tensor(&format!("{prefix}.weight"), &[cout, cin])?;
+        let mut b = l.tensor(&format!("{prefix}.bias"), &[cout])?;
+        if let Some(e) = extra {
+            for (v, x) in b.data.iter_mut().zip(&e.data) {
+                *v += x;
+            }
+        }
+        let w = w.reshape([cout, cin, 1, 1])?;
+        Self::from_tensors(l, prefix, w, Some(b), cfg)
+    }
+
+    /// From host weights [O, I, k, k] and bias [O] read under `prefix`, kept as the loader
+    /// keeps them.
+    fn from_tensors(
         l: &Loader,
         prefix: &str,
         w: HostTensor,
-        b: HostTensor,
+        b: Option<HostTensor>,
         cfg: ConvCfg,
     ) -> Result<Self> {
         let (cout, k) = (w.shape[0], w.shape[2]);
-        let wkey = format!("{prefix}.weight");
-        let w = if cfg.packed {
-            l.upload(&wkey, &pack_conv_weight(&w)?)?
-        } else {
-            l.upload(&wkey, &w)?
+        let pack: Option<fn(&HostTensor) -> Result<HostTensor>> =
+            cfg.packed.then_some(pack_conv_weight);
+        let w = l.keep(&format!("{prefix}.weight"), w, pack)?;
+        let b = match b {
+            Some(b) => Some(l.keep(&format!("{prefix}.bias"), b, None)?),
+            None => None,
         };
         Ok(Conv2d {
             name: prefix.to_string(),
+            key: prefix.to_string(),
             w,
-            b: l.upload(&format!("{prefix}.bias"), &b)?,
+            b,
             cout,
             k,
             stride: cfg.stride,
+            padding: Padding::Pad(k / 2),
             packed: cfg.packed,
+            act: UnaryKind::Identity,
         })
+    }
+
+    /// A conv of weights derived on the host (slices, stacks or scaled copies of loaded ones)
+    /// [O, I, k, k] and [O], named and keyed `key`, for chunked forwards; stride 1, padding
+    /// k / 2, no activation.
+    pub fn derived(key: &str, w: HostTensor, b: Option<HostTensor>) -> Self {
+        let (cout, k) = (w.shape[0], w.shape[2]);
+        Conv2d {
+            name: key.to_string(),
+            key: key.to_string(),
+            w: Param::Host(w),
+            b: b.map(Param::Host),
+            cout,
+            k,
+            stride: 1,
+            padding: Padding::Pad(k / 2),
+            packed: true,
+            act: UnaryKind::Identity,
+        }
     }
 
     /// nn.Conv1d(k=1) `prefix` [out, in, 1] as a 1x1 conv (packed), its rows picked (and
@@ -125,7 +201,7 @@ impl Conv2d {
         let n = rows.len();
         let w = HostTensor::from_fn([n, cin, 1, 1], |i| w.data[rows[i / cin] * cin + i % cin]);
         let b = HostTensor::from_fn([n], |i| b.data[rows[i]]);
-        Self::from_host(l, prefix, w, b, ConvCfg::packed(1))
+        Self::from_tensors(l, prefix, w, Some(b), ConvCfg::packed(1))
     }
 
     /// The same layer under another node name.
@@ -134,31 +210,62 @@ impl Conv2d {
         self
     }
 
+    pub fn strided(mut self, stride: usize, padding: Padding) -> Self {
+        self.stride = stride;
+        self.padding = padding;
+        self
+    }
+
+    pub fn with_act(mut self, act: UnaryKind) -> Self {
+        self.act = act;
+        self
+    }
+
+    /// The uploaded weight and bias.
+    pub fn device_weights(&self) -> Result<(&Tensor, Option<&Tensor>)> {
+        let b = match &self.b {
+            Some(b) => Some(b.device(&self.key)?),
+            None => None,
+        };
+        Ok((self.w.device(&self.key)?, b))
+    }
+
+    /// The host weight [Cout, Cin, k, k] and bias [Cout].
+    pub fn host_weights(&self) -> Result<(&HostTensor, Option<&HostTensor>)> {
+        let b = match &self.b {
+            Some(b) => Some(b.host(&self.key)?),
+            None => None,
+        };
+        Ok((self.w.host(&self.key)?, b))
+    }
+
     pub fn forward(&self, ctx: &mut Ctx, x: ValueId) -> Result<ValueId> {
         self.forward_fused(ctx, x, Fused::default())
     }
 
     pub fn forward_fused(&self, ctx: &mut Ctx, x: ValueId, f: Fused) -> Result<ValueId> {
         let name = &self.name;
-        let mut op = Conv2dOp::new(self.stride, Padding::Pad(self.k / 2));
-        op.act = f.act.unwrap_or(UnaryKind::Identity);
+        let (w, b) = self.device_weights()?;
+        let mut op = Conv2dOp::new(self.stride, self.padding);
+        op.act = f.act.unwrap_or(self.act);
         if self.packed {
             op.weight = WeightLayout::Packed { cout: self.cout };
         }
-        let w = ctx.constant(&format!("{name}.weight"), &self.w);
-        let b = match f.bias {
-            Some(cb) => {
+        let w = ctx.constant(&format!("{name}.weight"), w);
+        let b = match (f.bias, b) {
+            (Some(cb), _) => {
                 let rows = ctx.g.desc(cb).shape[0];
                 op.bias_frames = ctx.g.desc(x).shape[0] / rows.max(1);
-                cb
+                Some(cb)
             }
-            None => ctx.constant(&format!("{name}.bias"), &self.b),
+            (None, Some(b)) => Some(ctx.constant(&format!("{name}.bias"), b)),
+            (None, None) => None,
         };
         let (op, inputs) = op.with_inputs(ConvInputs {
             x,
             x2: f.x2,
             weight: w,
-            bias: Some(b),
+            bias: b,
             residual: f.residual,
         });
         ctx.g.op(name, op, &inputs)
@@ -184,16 +291,8 @@ impl Linear {
         cfg: ConvCfg,
         extra: Option<&HostTensor>,
     ) -> Result<Self> {
-        let w = l.tensor(&format!("{prefix}.weight"), &[cout, cin])?;
-        let mut b = l.tensor(&format!("{prefix}.bias"), &[cout])?;
-        if let Some(e) = extra {
-            for (v, x) in b.data.iter_mut().zip(&e.data) {
-                *v += x;
-            }
-        }
-        let w = w.reshape([cout, cin, 1, 1])?;
         Ok(Linear {
-            conv: Conv2d::from_host(l, prefix, w, b, cfg)?,
+            conv: Conv2d::load_linear(l, prefix, cin, cout, cfg, extra)?,
         })
     }
 

@@ -17,7 +17,7 @@ pub(crate) struct Ctx<'a> {
     pub dtype: DType,
     /// Inner activations by module path (parity fixtures), when asked for.
     pub taps: Option<&'a mut Vec<(String, ValueId)>>,
-    /// Channel chunking of [`super::Act`] activations (the chunked layers need one).
+    /// Channel chunking of [`super::Act`] activations (the chunked forwards need one).
     pub chunk: Option<Chunking<'a>>,
 }
 

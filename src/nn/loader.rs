@@ -44,6 +44,13 @@ impl Param {
         }
     }
 
+    pub fn host_mut(&mut self, what: &str) -> Result<&mut HostTensor> {
+        match self {
+            Param::Host(t) => Ok(t),
+            Param::Device(_) => Err(Self::uploaded(what)),
+        }
+    }
+
     fn uploaded(what: &str) -> Error {
         Error::Graph(format!(
             "`{what}`: a chunked forward slices host weights, and these were uploaded at load \

@@ -2,7 +2,7 @@
 //! PyTorch module of `python/ardup_ref/{nn,unet}.py`. Activations are clips [B, F, C, H, W]
 //! throughout; per-frame spatial ops see the free [B*F, C, H, W] view.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::graph::ValueId;
 use crate::nn::{Conv2d, ConvCfg, Ctx, Fused, GroupNorm, Linear, Loader, VideoConv};
 use crate::ops::attention::{Attention, AttentionInputs, QkvOrder};
@@ -256,9 +256,11 @@ impl AttnBlock {
         // ADM scales q and k by ch^-1/4 each: the default 1/sqrt(D) on the logits.
         let (qkv, op) = if token_major {
             let x3 = f.g.reshape(xf, [n, c, hw])?;
-            let w = f.constant(&format!("{p}.qkv.weight"), &self.qkv.w);
+            let (qw, qb) = self.qkv.device_weights()?;
+            let qb = qb.ok_or_else(|| Error::Invalid(format!("`{p}.qkv` needs a bias")))?;
+            let w = f.constant(&format!("{p}.qkv.weight"), qw);
             let w = f.g.reshape(w, [c, self.qkv.cout])?;
-            let b = f.constant(&format!("{p}.qkv.bias"), &self.qkv.b);
+            let b = f.constant(&format!("{p}.qkv.bias"), qb);
             let mm = Matmul {
                 trans_a: true,
                 bias: true,
