@@ -698,7 +698,7 @@ fn pick_snap_matches_cpu() {
             let mut rng = Rng::new(3 + h as u64 * 7 + b as u64);
             let first = HostTensor::from_fn([b, 3, h, w], |_| -0.5);
             let last = HostTensor::from_fn([b, 3, h, w], |_| {
-                if rng.next_u64() % 13 == 0 {
+                if rng.next_u64().is_multiple_of(13) {
                     0.4
                 } else {
                     -0.5
