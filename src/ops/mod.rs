@@ -260,6 +260,53 @@ pub fn expect_inputs(op: &str, inputs: &[TensorDesc], n: usize) -> Result<()> {
 }
 
 /// Errors unless all inputs share one dtype; returns it.
+/// (B, H, W) of the inputs of the ops that read a clip's first and last frames
+/// ([`turn_match`], [`pick_snap`]): `first` and `last` images [B, 3, H, W] of one shape, then a
+/// row of `cols` per clip (`what` names the columns in the error), and a search window of
+/// `radius` pixels whose side (`side`) fits the kernel's `max_side`.
+pub fn frame_pair_dims(
+    op: &str,
+    inputs: &[TensorDesc],
+    (cols, what): (usize, &str),
+    (radius, side, max_side): (f32, usize, usize),
+) -> Result<(usize, usize, usize)> {
+    let f = &inputs[0];
+    if f.rank() != 4 || f.shape[1] != 3 || f.shape.contains(&0) {
+        return Err(Error::shape(
+            op,
+            format!("first: expected images [B, 3, H, W], found {f}"),
+        ));
+    }
+    if inputs[1].shape != f.shape {
+        return Err(Error::shape(
+            op,
+            format!(
+                "last: expected {:?} like first, found {}",
+                f.shape, inputs[1]
+            ),
+        ));
+    }
+    if inputs[2].shape != [f.shape[0], cols] {
+        return Err(Error::shape(
+            op,
+            format!(
+                "{what}: expected [{}, {cols}], found {}",
+                f.shape[0], inputs[2]
+            ),
+        ));
+    }
+    if radius.is_nan() || radius <= 0.0 || side > max_side {
+        return Err(Error::shape(
+            op,
+            format!(
+                "radius: expected in (0, {}) pixels, found {radius}",
+                max_side / 2 - 1
+            ),
+        ));
+    }
+    Ok((f.shape[0], f.shape[2], f.shape[3]))
+}
+
 pub fn common_dtype(op: &str, inputs: &[TensorDesc]) -> Result<DType> {
     let dtype = inputs.first().map(|d| d.dtype).unwrap_or(DType::F32);
     if let Some(d) = inputs.iter().find(|d| d.dtype != dtype) {

@@ -8,8 +8,8 @@
 use bytemuck::Zeroable;
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
-use crate::error::{Error, Result};
+use super::{common_dtype, expect_inputs, frame_pair_dims, grid, Bind, Cost, KernelPlan, Op};
+use crate::error::Result;
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::Gpu;
 use crate::tensor::{DType, HostTensor, TensorDesc};
@@ -70,43 +70,12 @@ impl PickSnap {
     }
 
     fn dims(&self, inputs: &[TensorDesc]) -> Result<(usize, usize, usize)> {
-        let name = self.name();
-        let f = &inputs[0];
-        if f.rank() != 4 || f.shape[1] != 3 || f.shape.contains(&0) {
-            return Err(Error::shape(
-                name,
-                format!("first: expected images [B, 3, H, W], found {f}"),
-            ));
-        }
-        if inputs[1].shape != f.shape {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "last: expected {:?} like first, found {}",
-                    f.shape, inputs[1]
-                ),
-            ));
-        }
-        if inputs[2].shape != [f.shape[0], 2] {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "picks: expected [{}, 2] (x, y), found {}",
-                    f.shape[0], inputs[2]
-                ),
-            ));
-        }
-        if self.radius.is_nan() || self.radius <= 0.0 || self.side() > MAX_SIDE {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "radius: expected in (0, {}) pixels, found {}",
-                    MAX_SIDE / 2 - 1,
-                    self.radius
-                ),
-            ));
-        }
-        Ok((f.shape[0], f.shape[2], f.shape[3]))
+        frame_pair_dims(
+            self.name(),
+            inputs,
+            (2, "picks (x, y)"),
+            (self.radius, self.side(), MAX_SIDE),
+        )
     }
 
     /// The kernel's loop for one clip, in plain Rust.

@@ -11,7 +11,7 @@
 use bytemuck::Zeroable;
 
 use super::contract::{uniform_struct, Kernel, KernelContract};
-use super::{common_dtype, expect_inputs, grid, Bind, Cost, KernelPlan, Op};
+use super::{common_dtype, expect_inputs, frame_pair_dims, grid, Bind, Cost, KernelPlan, Op};
 use crate::error::{Error, Result};
 use crate::gpu::BindingKind::{ReadOnly, ReadWrite};
 use crate::gpu::Gpu;
@@ -105,41 +105,12 @@ impl TurnMatch {
 
     fn dims(&self, inputs: &[TensorDesc]) -> Result<(usize, usize, usize)> {
         let name = self.name();
-        let f = &inputs[0];
-        if f.rank() != 4 || f.shape[1] != 3 || f.shape.contains(&0) {
-            return Err(Error::shape(
-                name,
-                format!("first: expected images [B, 3, H, W], found {f}"),
-            ));
-        }
-        if inputs[1].shape != f.shape {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "last: expected {:?} like first, found {}",
-                    f.shape, inputs[1]
-                ),
-            ));
-        }
-        if inputs[2].shape != [f.shape[0], 4] {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "points: expected [{}, 4] (pick x, y, place x, y), found {}",
-                    f.shape[0], inputs[2]
-                ),
-            ));
-        }
-        if self.radius.is_nan() || self.radius <= 0.0 || self.side() > MAX_SIDE {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "radius: expected in (0, {}) pixels, found {}",
-                    MAX_SIDE / 2 - 1,
-                    self.radius
-                ),
-            ));
-        }
+        let dims = frame_pair_dims(
+            name,
+            inputs,
+            (4, "points (pick x, y, place x, y)"),
+            (self.radius, self.side(), MAX_SIDE),
+        )?;
         if self.angles == 0 || self.sigma.is_nan() || self.sigma <= 0.0 {
             return Err(Error::shape(
                 name,
@@ -149,7 +120,7 @@ impl TurnMatch {
                 ),
             ));
         }
-        Ok((f.shape[0], f.shape[2], f.shape[3]))
+        Ok(dims)
     }
 
     fn params(&self, (clips, h, w): (usize, usize, usize)) -> Params {
