@@ -72,6 +72,16 @@ def best_turn(scores):
     return None if scores[j] <= 0 else -math.pi + 2 * math.pi * j / len(scores)
 
 
+def peak_contrast(scores):
+    """(max - min) / max of a clip's scores, 0 when nothing matched: how far the best turn stands
+    out of the curve (a blurred block scores nearly the same at every turn)."""
+    top = float(np.max(scores))
+    return 0.0 if top <= 0 else (top - float(np.min(scores))) / top
+
+
+GATES = (0.0, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.10, 0.15)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("data")
@@ -101,14 +111,16 @@ def main():
             last = np.concatenate([D.from_unit_range(reconstruct(vae, last[j:j + 128])).numpy()
                                    for j in range(0, len(last), 128)])
     radius = args.radius * size / 64
-    errs, tasks, none = [], [], 0
+    errs, tasks, none, contrasts = [], [], 0, []
     for n, i in enumerate(va):
         to_px = lambda xy: (xy[0] / TABLE * size, xy[1] / TABLE * size)
         pick = to_px(poses[i, 0:3, :2].mean(0))
         place = to_px(poses[i, 3:5, :2].mean(0))
         first = ds.frames[i, 0].astype(np.float64) / 127.5 - 1
         lastf = last[n].astype(np.float64) / 127.5 - 1
-        t = best_turn(turn_scores(first, lastf, pick, place, radius, args.sigma / 127.5, args.angles))
+        scores = turn_scores(first, lastf, pick, place, radius, args.sigma / 127.5, args.angles)
+        contrasts.append(peak_contrast(scores))
+        t = best_turn(scores)
         if t is None:
             none += 1
             t = 0.0
@@ -118,13 +130,24 @@ def main():
         tasks.append(ds.tasks[i])
     e = np.array(errs)
     zero = np.array([math.degrees(abs((0 - poses[i, 3:5, 5].mean() + math.pi / k[i]) % (2 * math.pi / k[i]) - math.pi / k[i])) for i in va])
+    cs = np.array(contrasts)
     per = {t: {"median_deg": round(float(np.median(e[[x == t for x in tasks]])), 1),
-               "no_turn_median_deg": round(float(np.median(zero[[x == t for x in tasks]])), 1)}
+               "no_turn_median_deg": round(float(np.median(zero[[x == t for x in tasks]])), 1),
+               "median_peak_contrast": round(float(np.median(cs[[x == t for x in tasks]])), 3)}
            for t in sorted(set(tasks))}
+    # The gated reading: the match where its peak stands out by at least g, else no turn (what
+    # the IDM reads).
+    gated = {}
+    for g in GATES:
+        eg = np.where(cs >= g, e, zero)
+        gated[f"{g:.2f}"] = {"median_deg": round(float(np.median(eg)), 1), "mean_deg": round(float(eg.mean()), 1),
+                             "matched": round(float((cs >= g).mean()), 3),
+                             "per_task_mean_deg": {t: round(float(eg[[x == t for x in tasks]].mean()), 1)
+                                                   for t in sorted(set(tasks))}}
     out = {"data": Path(args.data).name, "clips": len(va), "last_frame": "vae round trip" if args.vae else "as rendered",
            "sigma_levels": args.sigma, "radius_px_at_64": args.radius, "angles": args.angles,
            "median_deg": round(float(np.median(e)), 1), "p90_deg": round(float(np.percentile(e, 90)), 1),
-           "no_turn_median_deg": round(float(np.median(zero)), 1), "no_match": none, "per_task": per,
+           "no_turn_median_deg": round(float(np.median(zero)), 1), "no_match": none, "per_task": per, "gated_by_peak_contrast": gated,
            "seconds": round(time.time() - t0)}
     print(json.dumps(out))
     if args.out:
