@@ -8,6 +8,9 @@ the CPU, so the Rust/lavapipe plan can be compared with its reference in one run
     ardup-gpu plan --weights /tmp/plan_w --image /tmp/plan_w/x0.png --task "..." --out /tmp/p --json
     # 3. the same plan in PyTorch, per-stage medians:
     python python/scripts/bench_plan.py --weights /tmp/plan_w --runs 3 --threads 2
+    # 4. on a machine with an NVIDIA GPU, PyTorch CUDA eager as the baseline of a GPU run
+    #    (python/scripts/gpu_check.sh runs all of this):
+    python python/scripts/bench_plan.py --weights /tmp/plan_w --runs 5 --device cuda
 
 Stages mirror src/pipeline/mod.rs: encode x0 (posterior mean x scaling factor), text (MiniLM
 tokenise + mean-pooled, L2-normalised sentence vector), active_region (psi, DDIM over F=1),
@@ -73,13 +76,22 @@ def sampler(unet, sched, conds, text, steps, shape):
     def model_fn(x, t):
         return unet(build_input(x, *conds), t, text_emb=text)
 
-    return ddim_sample(model_fn, sched, unet.cfg.objective, torch.randn(shape), steps)
+    noise = torch.randn(shape, device=conds[0].device)
+    return ddim_sample(model_fn, sched, unet.cfg.objective, noise, steps)
+
+
+def synchronize(device: torch.device) -> None:
+    """A stage's time ends when its kernels have run, not when they were queued."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def plan_once(m, x0, steps, timings):
     def timed(name, fn):
+        synchronize(x0.device)
         t = time.perf_counter()
         r = fn()
+        synchronize(x0.device)
         timings.setdefault(name, []).append(time.perf_counter() - t)
         return r
 
@@ -89,7 +101,7 @@ def plan_once(m, x0, steps, timings):
 
     def embed():
         ids, mask = tokenize(tok, [INSTRUCTION])
-        return bert(ids, mask)["embedding"]
+        return bert(ids.to(x0.device), mask.to(x0.device))["embedding"]
 
     text = timed("text", embed)
     sched_psi = make_schedule(psi.cfg.schedule, psi.cfg.timesteps)
@@ -109,25 +121,33 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="cpu, or cuda (eager, f32) as a GPU run's baseline")
     a = ap.parse_args()
     if a.export:
         export_defaults(a.export, a.seed)
         return
     if not a.weights:
         ap.error("give --export DIR or --weights DIR")
+    device = torch.device(a.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        sys.exit(f"--device {a.device}: this PyTorch ({torch.__version__}) sees no CUDA device")
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    comps = [load_component(a.weights / f"{n}.safetensors")[0] for n in ("vae", "active_region", "planner", "idm")]
+    comps = [load_component(a.weights / f"{n}.safetensors")[0].to(device)
+             for n in ("vae", "active_region", "planner", "idm")]
     bert, tok = load_minilm()
-    x0 = load_x0(a.image or a.weights / "x0.png")
+    bert = bert.to(device)
+    x0 = load_x0(a.image or a.weights / "x0.png").to(device)
     timings: dict[str, list[float]] = {}
     with torch.inference_mode():
         plan_once((*comps, bert, tok), x0, a.steps, {})  # warm-up (allocator, oneDNN kernels)
         for _ in range(a.runs):
             plan_once((*comps, bert, tok), x0, a.steps, timings)
     ms = {k: round(statistics.median(v) * 1e3, 1) for k, v in timings.items()}
-    report = {"torch": torch.__version__, "threads": a.threads, "steps": a.steps, "runs": a.runs,
+    report = {"torch": torch.__version__, "device": str(device),
+              "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+              "threads": a.threads, "steps": a.steps, "runs": a.runs,
               "stage_ms_median": ms, "total_ms": round(sum(ms.values()), 1)}
     print(json.dumps(report))
 

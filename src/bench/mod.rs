@@ -17,6 +17,7 @@ mod elementwise;
 mod flow;
 mod matmul;
 mod norm;
+pub mod peak;
 mod random;
 mod sampler;
 mod tensor;
@@ -74,6 +75,21 @@ pub struct BenchResult {
     pub baseline_gflops: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ratio: Option<f64>,
+    /// The adapter's f32 peak (GFLOP/s; [`peak`]) and this case's share of it, in percent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peak_gflops: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pct_of_peak: Option<f64>,
+}
+
+impl BenchResult {
+    /// This result read against an f32 peak of `peak_gflops` (none: the figures stay absent).
+    pub fn with_peak(mut self, peak_gflops: Option<f64>) -> Self {
+        let peak = peak_gflops.filter(|&p| p > 0.0);
+        self.peak_gflops = peak;
+        self.pct_of_peak = peak.map(|p| 100.0 * self.gflops / p);
+        self
+    }
 }
 
 /// Every registered case. Families add theirs here.
@@ -178,5 +194,7 @@ fn measure(
         baseline: case.baseline_name.map(str::to_string),
         baseline_gflops,
         ratio: baseline_gflops.filter(|&b| b > 0.0).map(|b| gflops / b),
+        peak_gflops: None,
+        pct_of_peak: None,
     })
 }

@@ -24,6 +24,11 @@ pub struct BenchArgs {
     /// so stdout stays one object per line.
     #[arg(long)]
     pub profile: bool,
+    /// The adapter's f32 peak in GFLOP/s, for the "% peak" figures: overrides the table of
+    /// known GPUs (`src/bench/peak.rs`); without either no share of peak is printed.
+    #[arg(long, env = "ARDUP_PEAK_GFLOPS", allow_negative_numbers = true,
+          value_parser = super::bounds::real(1.0, 1e9))]
+    pub peak_gflops: Option<f64>,
     /// Time whole plans instead of kernels: every graph compiled once, one warm-up plan, then
     /// the median per stage over --runs plans (what `python/scripts/bench_plan.py` measures).
     #[arg(long)]
@@ -117,11 +122,17 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             names
         );
     }
+    let peak = args
+        .peak_gflops
+        .or_else(|| bench::peak::f32_peak_gflops(&gpu.adapter_name()));
     if !args.json {
-        println!("adapter: {}", gpu.adapter_name());
+        let of_peak = peak.map_or("f32 peak unknown (--peak-gflops)".to_string(), |p| {
+            format!("f32 peak {p:.0} GFLOP/s")
+        });
+        println!("adapter: {} ({of_peak})", gpu.adapter_name());
         println!(
-            "{:<20} {:<44} {:>10} {:>9} {:>8} {:>9} {:>7}",
-            "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "base GF/s", "ratio"
+            "{:<20} {:<44} {:>10} {:>9} {:>8} {:>9} {:>7} {:>7}",
+            "kernel", "shape", "median ms", "GFLOP/s", "GB/s", "base GF/s", "ratio", "% peak"
         );
     }
     for case in &cases {
@@ -131,6 +142,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         } else {
             (bench::run_case(&gpu, case, args.runs, args.budget_s)?, None)
         };
+        let r = r.with_peak(peak);
         if let Some(p) = &profile {
             if args.json {
                 eprintln!("{p}");
@@ -145,14 +157,15 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 None => r.shape.clone(),
             };
             println!(
-                "{:<20} {:<44} {:>10.3} {:>9.2} {:>8} {:>9} {:>7}",
+                "{:<20} {:<44} {:>10.3} {:>9.2} {:>8} {:>9} {:>7} {:>7}",
                 r.kernel,
                 shape,
                 r.median_ms,
                 r.gflops,
                 opt(r.gbps, 2),
                 opt(r.baseline_gflops, 1),
-                opt(r.ratio, 3)
+                opt(r.ratio, 3),
+                opt(r.pct_of_peak, 2)
             );
             if let Some(p) = &profile {
                 println!("{p}");
