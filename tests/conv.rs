@@ -374,26 +374,39 @@ fn temporal_conv_matches_cpu() {
 }
 
 #[test]
-fn temporal_conv_fused_epilogue_and_packed_weights_on_both_kernels() {
+fn temporal_conv_fused_epilogue_and_packed_weights_on_every_kernel() {
     use ardup_gpu::ops::conv::pack_temporal_weight;
     let mut rng = Rng::new(17);
-    for tile in [ConvTile::Subgroup8, ConvTile::Register { tp: 8, tc4: 2 }] {
-        for (i, &(b, f, cin, cout, h, w)) in [
-            (1, 6, 32, 32, 4, 4),
-            (2, 6, 7, 70, 3, 5),
-            (2, 3, 5, 9, 2, 3),
-            (1, 1, 4, 3, 1, 1),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let packed = i % 2 == 0;
-            let per_clip = i != 2;
-            let w_torch = HostTensor::random([cout, cin, 3], rng.next_u64(), 1.0);
+    // (tile, frame GEMM allowed): the frame GEMM, conv2d's subgroup kernel, the plain kernel.
+    let paths = [
+        (ConvTile::Subgroup8, true),
+        (ConvTile::Subgroup8, false),
+        (ConvTile::Register { tp: 8, tc4: 2 }, true),
+    ];
+    // (b, f, cin, cout, h, w, kt, packed, per-clip bias). The packed ones over a multiple of 4
+    // channels and at least 64 pixels (a multiple of 4) take the frame GEMM: one block (32 x 64
+    // at 8x8), ragged channel and pixel blocks (70 channels, 9x12 and 8x10 pixels), one and two
+    // frames (every tap past an end), kt 1 and 5; the others fall back, 4x4 for too few pixels.
+    let cases = [
+        (1, 6, 32, 32, 8, 8, 3, true, true),
+        (3, 6, 8, 70, 9, 12, 3, true, true),
+        (2, 2, 4, 33, 8, 10, 3, true, false),
+        (1, 1, 12, 5, 9, 8, 3, true, true),
+        (2, 6, 16, 40, 8, 9, 5, true, true),
+        (1, 4, 20, 8, 8, 8, 1, true, false),
+        (1, 6, 32, 32, 4, 4, 3, true, true),
+        (2, 6, 7, 70, 3, 5, 3, false, true),
+        (2, 3, 5, 9, 2, 3, 3, true, false),
+        (1, 1, 4, 3, 1, 1, 3, false, true),
+    ];
+    for (tile, frame_gemm) in paths {
+        for &(b, f, cin, cout, h, w, kt, packed, per_clip) in &cases {
+            let w_torch = HostTensor::random([cout, cin, kt], rng.next_u64(), 1.0);
             let mut op = TemporalConv1d {
                 bias_per_clip: per_clip,
                 residual: true,
                 tile: Some(tile),
+                frame_gemm,
                 ..TemporalConv1d::new(true)
             };
             let weight = if packed {
@@ -409,9 +422,33 @@ fn temporal_conv_fused_epilogue_and_packed_weights_on_both_kernels() {
                 HostTensor::random(bias_shape, rng.next_u64(), 1.0),
                 HostTensor::random([b, f, cout, h, w], rng.next_u64(), 1.0),
             ];
-            let (atol, rtol) = tol(DType::F32, cin * 3);
-            let ctx = format!("temporal {tile:?} b{b} f{f} {cin}->{cout} packed {packed}");
-            check_op(op, &inputs, DType::F32, atol, rtol, &ctx);
+            let ctx = format!(
+                "temporal {tile:?} gemm {frame_gemm} b{b} f{f} {cin}->{cout} {h}x{w} kt{kt} packed {packed}"
+            );
+            let descs: Vec<_> = inputs.iter().map(|h| h.desc(DType::F32)).collect();
+            let outs = op.infer(&descs).unwrap();
+            let plan = op.plan(gpu(), &descs, &outs).unwrap();
+            let g = gpu();
+            let subgroups = g.supports_subgroups()
+                && g.info.subgroup_min_size == 8
+                && g.info.subgroup_max_size == 8;
+            let want_gemm = subgroups
+                && tile == ConvTile::Subgroup8
+                && frame_gemm
+                && packed
+                && cin % 4 == 0
+                && (h * w) % 4 == 0
+                && h * w >= 64;
+            assert_eq!(
+                plan.dispatches[0].entry == "temporal_mm",
+                want_gemm,
+                "{ctx}: planned {}",
+                plan.dispatches[0].entry
+            );
+            for dtype in dtypes() {
+                let (atol, rtol) = tol(dtype, cin * kt);
+                check_op(op, &inputs, dtype, atol, rtol, &format!("{ctx} {dtype:?}"));
+            }
         }
     }
     // The packed temporal weight equals the packed [Cout, Cin, kt, 1] conv weight.
@@ -420,6 +457,45 @@ fn temporal_conv_fused_epilogue_and_packed_weights_on_both_kernels() {
     assert_eq!(p.shape, vec![3, 3, 1, 8]);
     assert_eq!(p.data[(2 * 3 + 1) * 8 + 4], w.data[(4 * 3 + 2) * 3 + 1]);
     assert!(pack_temporal_weight(&HostTensor::zeros([5, 3])).is_err());
+}
+
+#[test]
+fn temporal_frame_gemm_splits_clips_over_the_binding_limit() {
+    use ardup_gpu::ops::conv::pack_temporal_weight;
+    let mut rng = Rng::new(19);
+    let (b, f, c, cout, h, w) = (3, 4, 8, 12, 8, 8);
+    let per_clip = (f * c.max(cout) * h * w * 4) as u64;
+    let op = TemporalConv1d {
+        bias_per_clip: true,
+        residual: true,
+        weight: WeightLayout::Packed { cout },
+        tile: Some(ConvTile::Subgroup8),
+        max_binding_bytes: Some(per_clip + 256),
+        ..TemporalConv1d::new(true)
+    };
+    let inputs = vec![
+        HostTensor::random([b, f, c, h, w], rng.next_u64(), 1.0),
+        pack_temporal_weight(&HostTensor::random([cout, c, 3], rng.next_u64(), 1.0)).unwrap(),
+        HostTensor::random([b, cout], rng.next_u64(), 1.0),
+        HostTensor::random([b, f, cout, h, w], rng.next_u64(), 1.0),
+    ];
+    let descs: Vec<_> = inputs.iter().map(|h| h.desc(DType::F32)).collect();
+    let outs = op.infer(&descs).unwrap();
+    let plan = op.plan(gpu(), &descs, &outs).unwrap();
+    assert_eq!(plan.dispatches.len(), 3, "one dispatch per clip");
+    let g = gpu();
+    if g.supports_subgroups() && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8 {
+        assert!(plan.dispatches.iter().all(|d| d.entry == "temporal_mm"));
+    }
+    let (atol, rtol) = tol(DType::F32, c * 3);
+    check_op(
+        op,
+        &inputs,
+        DType::F32,
+        atol,
+        rtol,
+        "temporal frame GEMM split",
+    );
 }
 
 #[test]

@@ -60,21 +60,7 @@ pub fn cases() -> Vec<BenchCase> {
             TensorDesc::f32([128, 3, 1, 128]),
             TensorDesc::f32([128]),
         ],
-        // The same GEMM as a (3 x 1) window over [C, frames, pixels]: M = F * HW, K = 3 C.
-        Im2col {
-            n: 1,
-            c: 128,
-            h: 6,
-            w: 32 * 32,
-            kh: 3,
-            kw: 1,
-            stride: 1,
-            pad_t: 1,
-            pad_l: 0,
-            ho: 6,
-            wo: 32 * 32,
-            cout: 128,
-        },
+        Im2col::frames(128, 6, 32 * 32, 128),
     );
     // The default UNets' layers: psi (one 16x16 frame, 64 and 128 channels) and phi (six frames).
     let layers = [
@@ -99,6 +85,28 @@ pub fn cases() -> Vec<BenchCase> {
         })
         .collect();
     cases.extend([down, temporal]);
+    // phi's temporal layers (six frames, 16x16 / 8x8 / 4x4 latents), each on the frame GEMM and
+    // on conv2d's subgroup kernel, so the choice is measured in one run.
+    for (c, side) in [(32, 16), (64, 16), (64, 8), (64, 4)] {
+        for frame_gemm in [true, false] {
+            let op = TemporalConv1d {
+                weight: WeightLayout::Packed { cout: c },
+                frame_gemm,
+                ..TemporalConv1d::new(true)
+            };
+            let how = if frame_gemm { "" } else { " direct" };
+            cases.push(case(
+                format!("temporal k3 [1, 6, {c}, {side}, {side}] -> {c} +bias f32{how}"),
+                op,
+                vec![
+                    TensorDesc::f32([1, 6, c, side, side]),
+                    TensorDesc::f32([c, 3, 1, c.div_ceil(4) * 4]),
+                    TensorDesc::f32([c]),
+                ],
+                Im2col::frames(c, 6, side * side, c),
+            ));
+        }
+    }
     cases
 }
 
@@ -179,6 +187,25 @@ impl Im2col {
             pad_l: pad,
             ho: out,
             wo: out,
+            cout,
+        }
+    }
+
+    /// A k3 temporal conv over `frames` frames of `pixels` pixels as the (3 x 1) window over
+    /// [C, frames, pixels]: M = frames * pixels, K = 3 C.
+    fn frames(c: usize, frames: usize, pixels: usize, cout: usize) -> Self {
+        Im2col {
+            n: 1,
+            c,
+            h: frames,
+            w: pixels,
+            kh: 3,
+            kw: 1,
+            stride: 1,
+            pad_t: 1,
+            pad_l: 0,
+            ho: frames,
+            wo: pixels,
             cout,
         }
     }

@@ -44,7 +44,8 @@ pub const KERNELS: &[KernelContract] = &[
     CONV_WG.contract(),
     CONV_SG8.contract(),
     CONV_SG8_C32.contract(),
-    temporal::CONTRACT,
+    temporal::CONTRACTS[0],
+    temporal::CONTRACTS[1],
 ];
 
 /// Subgroup entries as (kernel, pixels, output channels per 8-lane subgroup): conv_sg8 and, for

@@ -1,6 +1,6 @@
 //! The temporal half of AVDC's pseudo-3D conv ([`TemporalConv1d`]): a conv1d along frames, on
-//! conv.wgsl's `temporal` entry or, with 8-lane subgroups, on conv2d's subgroup GEMM over the
-//! clip read as [B, F, C, H*W].
+//! conv.wgsl's `temporal` entry or, with 8-lane subgroups, as one GEMM per output frame
+//! (temporal_sg.wgsl) or on conv2d's subgroup kernel over the clip read as [B, F, C, H*W].
 
 use bytemuck::Zeroable;
 
@@ -22,7 +22,16 @@ const KERNEL: Kernel<TParams> = Kernel::new(
     "temporal",
     &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite],
 );
-pub(super) const CONTRACT: KernelContract = KERNEL.contract();
+/// The same bindings: one GEMM per output frame over its kt input frames.
+const FRAME_GEMM: Kernel<TParams> = Kernel::new(
+    "temporal_sg",
+    "temporal_mm",
+    &[ReadOnly, ReadOnly, ReadOnly, ReadOnly, ReadWrite],
+);
+pub(super) const CONTRACTS: [KernelContract; 2] = [KERNEL.contract(), FRAME_GEMM.contract()];
+/// Frame GEMM block: output channels x pixels per 8-lane subgroup (one per workgroup).
+const GEMM_CO: usize = 32;
+const GEMM_PX: usize = 64;
 /// Temporal entry: pixels x output channels per invocation (4 x TCO in conv.wgsl).
 const T_PX: usize = 4;
 const T_CO: usize = 4;
@@ -34,8 +43,12 @@ const T_CO: usize = 4;
 /// Inputs ([`TemporalConvInputs`]): x, weight, [bias], [residual]. Clips over the binding limit
 /// are split over B.
 ///
-/// With 8-lane subgroups it runs conv2d's subgroup GEMM over the clip read as [B, F, C, H*W]
-/// ("frames outer"), the (kt x 1) kernel sliding over frames.
+/// With 8-lane subgroups and a packed weight over a multiple of 4 input channels and of 4 pixels
+/// (H * W), each output frame is one GEMM of the weight [Cout, kt * Cin] with its kt input frames,
+/// which are contiguous rows in [B, F, C, H*W] (`temporal_mm`, `frame_gemm`); otherwise it runs
+/// conv2d's subgroup kernel over the clip read as [B, F, C, H*W] ("frames outer"), the (kt x 1)
+/// kernel sliding over frames. The frame GEMM's loads are aligned vec4s with no per-tap index
+/// math, where the direct kernel gathers scalars behind padding selects.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TemporalConv1d {
     pub bias: bool,
@@ -45,6 +58,9 @@ pub struct TemporalConv1d {
     /// `Some(Subgroup8)` or `Some(other)` forces the subgroup GEMM or the plain kernel (tests);
     /// `None` picks by adapter as conv2d does.
     pub tile: Option<ConvTile>,
+    /// On the subgroup path, take the frame GEMM wherever its conditions hold (default); false
+    /// keeps conv2d's subgroup kernel (tests compare the two).
+    pub frame_gemm: bool,
     pub max_binding_bytes: Option<u64>,
 }
 
@@ -57,6 +73,7 @@ impl TemporalConv1d {
             residual: false,
             weight: WeightLayout::Torch,
             tile: None,
+            frame_gemm: true,
             max_binding_bytes: None,
         }
     }
@@ -272,6 +289,59 @@ impl TemporalConv1d {
         d
     }
 
+    /// Whether the frame GEMM computes this conv: a packed weight (its rows are the GEMM's
+    /// transposed a), input channels and pixels in whole vec4s with the x sub-range starting on
+    /// one, and at least one whole block of pixels. Below that lanes idle: on lavapipe phi's 4x4
+    /// layer ran at 0.5x the direct kernel, its 8x8 and 16x16 layers at 1.9-3.1x (`bench
+    /// --kernel conv`, session 22).
+    fn frame_gemm_fits(&self, g: &TGeom, x_off: u32) -> bool {
+        self.frame_gemm
+            && matches!(self.weight, WeightLayout::Packed { .. })
+            && g.cin.is_multiple_of(4)
+            && g.hw.is_multiple_of(4)
+            && g.hw >= GEMM_PX
+            && x_off.is_multiple_of(4)
+    }
+
+    /// The frame GEMM's dispatch for clips c.n0..: one 8-lane workgroup per block of 32 output
+    /// channels x 64 pixels of each output frame.
+    fn frame_gemm_dispatch(
+        &self,
+        gpu: &Gpu,
+        g: &TGeom,
+        c: &Chunk,
+        offs: [u32; 3],
+        dtype: crate::tensor::DType,
+    ) -> Dispatch {
+        let hw_tiles = g.hw.div_ceil(GEMM_PX);
+        let co_tiles = g.cout.div_ceil(GEMM_CO);
+        let tiles = (c.nb * g.f * hw_tiles * co_tiles) as u64;
+        let p = TParams {
+            b: c.nb as u32,
+            f: g.f as u32,
+            cin: g.cin as u32,
+            cout: g.cout as u32,
+            hw: g.hw as u32,
+            kt: g.kt as u32,
+            pad: (g.kt / 2) as u32,
+            hw_tiles: hw_tiles as u32,
+            co_tiles: co_tiles as u32,
+            tiles: tiles as u32,
+            x_off: offs[0],
+            res_off: offs[1],
+            y_off: offs[2],
+            clip0: c.n0 as u32,
+            cout4: g.cout.div_ceil(4) as u32,
+            bias_per_clip: self.bias_per_clip as u32,
+        };
+        FRAME_GEMM
+            .dispatch(dtype, &p)
+            .constant("HAS_BIAS", self.bias as u32 as f64)
+            .constant("HAS_RES", self.residual as u32 as f64)
+            .workgroups(grid(gpu, tiles))
+            .label("temporal_mm")
+    }
+
     fn plain_dispatch(
         &self,
         gpu: &Gpu,
@@ -369,7 +439,14 @@ impl Op for TemporalConv1d {
             let bweight = Bind::input(slots.weight);
             let bias = Bind::input(slots.bias.unwrap_or(slots.weight));
             let offs = [x_off, res_off, y_off];
-            let d = if subgroup {
+            let d = if subgroup && self.frame_gemm_fits(&g, x_off) {
+                self.frame_gemm_dispatch(gpu, &g, c, offs, dtype)
+                    .bind(bx)
+                    .bind(bweight)
+                    .bind(bias)
+                    .bind(bres)
+                    .bind(by)
+            } else if subgroup {
                 self.subgroup_dispatch(gpu, &g, c, offs, dtype)
                     .bind(bx.clone())
                     .bind(bx)
