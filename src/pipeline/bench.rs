@@ -46,7 +46,9 @@ pub fn time_plans(
         seed: scene.seed,
         decode: true,
         start_pose: scene.start_pose,
-        ..PlanOptions::default()
+        // What `plan` and `eval` execute by default, so the IDM stage includes the pick snap and
+        // the turn match.
+        actions: crate::models::idm::ActionDecoding::PickPlaceMatch,
     };
     let mut bp = BatchPlanner::for_plan(gpu, models, &opts)?;
     let s = models.image_size;
