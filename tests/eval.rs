@@ -1115,9 +1115,18 @@ fn plan_profile_times_every_stage_by_op() {
     let scene = sim_scene(TEST_SUITE[0], 3, m.image_size, 4);
     let (timing, profiles) = time_plans(common::gpu(), &m, &scene, 2, 1, true).unwrap();
     let stages: Vec<&str> = profiles.iter().map(|(s, _)| *s).collect();
+    // The default decoding matches the turn on decoded frames, so the IDM stage decodes the
+    // planned latents ("idm decode") even for this latent IDM.
     assert_eq!(
         stages,
-        ["encode", "active_region", "planner", "idm", "decode"]
+        [
+            "encode",
+            "active_region",
+            "planner",
+            "idm decode",
+            "idm",
+            "decode"
+        ]
     );
     for (stage, p) in &profiles {
         assert!(!p.rows.is_empty(), "{stage}: no ops");
