@@ -179,25 +179,9 @@ fn conv_wg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
 // Temporal conv1d along frames of a [B, F, C, H, W] clip: per (b, f) a GEMM of HW pixels x Cout
 // over Cin * kt. Weight is PyTorch Conv1d [Cout, Cin, kt], or with PACKED [Cin * kt, round4(Cout)].
 // Bias is [Cout], or [B, Cout] with bias_per_clip. Bindings: x, weight, bias, residual, y.
-// (Adapters with 8-lane subgroups run conv_sg.wgsl's GEMM with FRAMES_OUTER instead.)
-struct TParams {
-    b: u32,
-    f: u32,
-    cin: u32,
-    cout: u32,
-    hw: u32,
-    kt: u32,
-    pad: u32,
-    hw_tiles: u32,
-    co_tiles: u32,
-    tiles: u32,
-    x_off: u32,
-    y_off: u32,
-    res_off: u32,
-    clip0: u32,   // this dispatch's first clip in the whole batch (bias rows)
-    cout4: u32,
-    bias_per_clip: u32,
-}
+// (Adapters with 8-lane subgroups run temporal_sg.wgsl's frame GEMM, or conv_sg.wgsl's kernel
+// with FRAMES_OUTER, instead.)
+#include "temporal_params.wgsl"
 
 @group(0) @binding(0) var<uniform> tp: TParams;
 @group(0) @binding(1) var<storage, read> tx: array<elem>;

@@ -13,24 +13,7 @@
 // per clip) and the residual. The op takes this entry where Cin and HW are multiples of 4 and
 // the weight is packed; channels and pixels past the end are clamped on load, not stored.
 
-struct TParams {
-    b: u32,
-    f: u32,
-    cin: u32,
-    cout: u32,
-    hw: u32,
-    kt: u32,
-    pad: u32,
-    hw_tiles: u32,
-    co_tiles: u32,
-    tiles: u32,
-    x_off: u32,
-    y_off: u32,
-    res_off: u32,
-    clip0: u32,
-    cout4: u32,
-    bias_per_clip: u32,
-}
+#include "temporal_params.wgsl"
 
 @group(0) @binding(0) var<uniform> tp: TParams;
 @group(0) @binding(1) var<storage, read> tx: array<elem4>;

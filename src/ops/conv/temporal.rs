@@ -289,6 +289,39 @@ impl TemporalConv1d {
         d
     }
 
+    /// The uniform of both temporal entries for clips c.n0.., tiled in blocks of (pixels,
+    /// output channels), and the number of blocks.
+    fn tparams(
+        &self,
+        g: &TGeom,
+        c: &Chunk,
+        offs: [u32; 3],
+        block: (usize, usize),
+    ) -> (TParams, u64) {
+        let hw_tiles = g.hw.div_ceil(block.0);
+        let co_tiles = g.cout.div_ceil(block.1);
+        let tiles = (c.nb * g.f * hw_tiles * co_tiles) as u64;
+        let p = TParams {
+            b: c.nb as u32,
+            f: g.f as u32,
+            cin: g.cin as u32,
+            cout: g.cout as u32,
+            hw: g.hw as u32,
+            kt: g.kt as u32,
+            pad: (g.kt / 2) as u32,
+            hw_tiles: hw_tiles as u32,
+            co_tiles: co_tiles as u32,
+            tiles: tiles as u32,
+            x_off: offs[0],
+            res_off: offs[1],
+            y_off: offs[2],
+            clip0: c.n0 as u32,
+            cout4: g.cout.div_ceil(4) as u32,
+            bias_per_clip: self.bias_per_clip as u32,
+        };
+        (p, tiles)
+    }
+
     /// Whether the frame GEMM computes this conv: a packed weight (its rows are the GEMM's
     /// transposed a), input channels and pixels in whole vec4s with the x sub-range starting on
     /// one, and at least one whole block of pixels. Below that lanes idle: on lavapipe phi's 4x4
@@ -313,27 +346,7 @@ impl TemporalConv1d {
         offs: [u32; 3],
         dtype: crate::tensor::DType,
     ) -> Dispatch {
-        let hw_tiles = g.hw.div_ceil(GEMM_PX);
-        let co_tiles = g.cout.div_ceil(GEMM_CO);
-        let tiles = (c.nb * g.f * hw_tiles * co_tiles) as u64;
-        let p = TParams {
-            b: c.nb as u32,
-            f: g.f as u32,
-            cin: g.cin as u32,
-            cout: g.cout as u32,
-            hw: g.hw as u32,
-            kt: g.kt as u32,
-            pad: (g.kt / 2) as u32,
-            hw_tiles: hw_tiles as u32,
-            co_tiles: co_tiles as u32,
-            tiles: tiles as u32,
-            x_off: offs[0],
-            res_off: offs[1],
-            y_off: offs[2],
-            clip0: c.n0 as u32,
-            cout4: g.cout.div_ceil(4) as u32,
-            bias_per_clip: self.bias_per_clip as u32,
-        };
+        let (p, tiles) = self.tparams(g, c, offs, (GEMM_PX, GEMM_CO));
         FRAME_GEMM
             .dispatch(dtype, &p)
             .constant("HAS_BIAS", self.bias as u32 as f64)
@@ -350,27 +363,7 @@ impl TemporalConv1d {
         offs: [u32; 3],
         dtype: crate::tensor::DType,
     ) -> Dispatch {
-        let hw_tiles = g.hw.div_ceil(T_PX);
-        let co_tiles = g.cout.div_ceil(T_CO);
-        let tiles = (c.nb * g.f * hw_tiles * co_tiles) as u64;
-        let p = TParams {
-            b: c.nb as u32,
-            f: g.f as u32,
-            cin: g.cin as u32,
-            cout: g.cout as u32,
-            hw: g.hw as u32,
-            kt: g.kt as u32,
-            pad: (g.kt / 2) as u32,
-            hw_tiles: hw_tiles as u32,
-            co_tiles: co_tiles as u32,
-            tiles: tiles as u32,
-            x_off: offs[0],
-            res_off: offs[1],
-            y_off: offs[2],
-            clip0: c.n0 as u32,
-            cout4: g.cout.div_ceil(4) as u32,
-            bias_per_clip: self.bias_per_clip as u32,
-        };
+        let (p, tiles) = self.tparams(g, c, offs, (T_PX, T_CO));
         let packed = matches!(self.weight, WeightLayout::Packed { .. });
         KERNEL
             .dispatch(dtype, &p)
