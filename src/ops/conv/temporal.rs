@@ -43,12 +43,13 @@ const T_CO: usize = 4;
 /// Inputs ([`TemporalConvInputs`]): x, weight, [bias], [residual]. Clips over the binding limit
 /// are split over B.
 ///
-/// With 8-lane subgroups and a packed weight over a multiple of 4 input channels and of 4 pixels
-/// (H * W), each output frame is one GEMM of the weight [Cout, kt * Cin] with its kt input frames,
-/// which are contiguous rows in [B, F, C, H*W] (`temporal_mm`, `frame_gemm`); otherwise it runs
-/// conv2d's subgroup kernel over the clip read as [B, F, C, H*W] ("frames outer"), the (kt x 1)
-/// kernel sliding over frames. The frame GEMM's loads are aligned vec4s with no per-tap index
-/// math, where the direct kernel gathers scalars behind padding selects.
+/// With 8-lane subgroups, a packed weight, and input channels and pixels (H * W) multiples of 4
+/// with at least 64 pixels (one full pixel block), each output frame is one GEMM of the weight
+/// [Cout, kt * Cin] with its kt input frames, which are contiguous rows in [B, F, C, H*W]
+/// (`temporal_mm`, `frame_gemm`); otherwise it runs conv2d's subgroup kernel over the clip read
+/// as [B, F, C, H*W] ("frames outer"), the (kt x 1) kernel sliding over frames. The frame GEMM's
+/// loads are aligned vec4s with no per-tap index math, where the direct kernel gathers scalars
+/// behind padding selects.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TemporalConv1d {
     pub bias: bool,
